@@ -1,0 +1,15 @@
+# Example: a 6-DoF arm with a gripper that is passed through unsmoothed.
+# Use: ros2 run lipo_ros smoother --ros-args --params-file config/arm6_gripper.yaml
+# Every other parameter keeps its default (see lipo.yaml for all of them, commented).
+/**:
+  ros__parameters:
+    joint_names: [shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3, gripper]
+    passthrough_joints: [gripper]   # follows the policy's blended gripper command, no QP
+    # Per-joint bounds: looser on the proximal joints, none on the gripper (passthrough).
+    eps_blend_rad: [0.02, 0.02, 0.02, 0.03, 0.03, 0.03, 0.0]
+    eps_path_rad: [0.003, 0.003, 0.003, 0.005, 0.005, 0.005, 0.0]
+    position_lower_rad: [-3.14, -3.14, -3.14, -3.14, -3.14, -6.28, 0.0]
+    position_upper_rad: [3.14, 3.14, 3.14, 3.14, 3.14, 6.28, 0.085]
+    output_mode: both
+    command_topic: /arm_controller/joint_trajectory
+    array_command_topic: /forward_position_controller/commands

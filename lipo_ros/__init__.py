@@ -1,0 +1,1 @@
+"""lipo_ros: LiPo smoothing of learned-policy action chunks for ROS 2."""

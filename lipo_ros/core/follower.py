@@ -1,0 +1,165 @@
+"""The interpolator's state: the current spline, C2 plan switches and sampling at any time."""
+
+import math
+
+import numpy as np
+
+from .spline import QuinticSpline
+
+
+class PlanFollower:
+    """
+    What the 400 Hz interpolator runs: the current spline, C2 switches, an optional clamp.
+
+    ``set_plan(t_switch, ...)`` starts the new spline from the follower's own (q, qd, qdd) at
+    ``t_switch``, so the output is continuous in all three across the switch whatever the new
+    plan does later. Samples before ``t_switch`` keep coming from the spline that was in force
+    there, so a switch time a little after the caller's clock (its next tick) is fine.
+    """
+
+    def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,
+                 lower_limits=None, upper_limits=None):
+        """
+        Create a follower for ``num_joints`` joints, without a trajectory yet.
+
+        ``min_switch_gap_s`` is passed to ``QuinticSpline.from_state`` (None: a quarter of the
+        plan's dt). The optional limits clamp sampled positions as a last-resort guard.
+        """
+        if int(num_joints) != num_joints or num_joints < 1:
+            raise ValueError(f'num_joints must be a positive integer, got {num_joints}')
+        self._num_joints = int(num_joints)
+        if min_switch_gap_s is not None:
+            min_switch_gap_s = float(min_switch_gap_s)
+            if not (math.isfinite(min_switch_gap_s) and min_switch_gap_s >= 0.0):
+                raise ValueError(f'min_switch_gap_s must be finite and >= 0, got '
+                                 f'{min_switch_gap_s}')
+        self._min_switch_gap_s = min_switch_gap_s
+        self.set_limits(lower_limits, upper_limits)
+        self._spline: QuinticSpline | None = None
+        self._previous_spline: QuinticSpline | None = None
+        self._switch_time_s = -math.inf
+        self._has_plan = False
+        self._num_switches = 0
+        self._num_clamped_samples = 0
+
+    def set_limits(self, lower_limits=None, upper_limits=None) -> None:
+        """Set (or clear, with None) the position clamp; the spline is kept."""
+        lower = self._limit_vector(lower_limits, 'lower_limits', -np.inf)
+        upper = self._limit_vector(upper_limits, 'upper_limits', np.inf)
+        if np.any(lower > upper):
+            raise ValueError('lower_limits must be <= upper_limits for every joint')
+        self._lower_limits, self._upper_limits = lower, upper
+        self._clamps = lower_limits is not None or upper_limits is not None
+
+    def _limit_vector(self, limits, name: str, default: float) -> np.ndarray:
+        """Return limits as a (J,) float array (NaN not allowed, inf allowed) or raise."""
+        if limits is None:
+            return np.full(self._num_joints, default)
+        array = np.array(limits, dtype=float).reshape(-1)
+        if array.shape != (self._num_joints,) or np.any(np.isnan(array)):
+            raise ValueError(f'{name} must be {self._num_joints} numbers (no NaN), got {limits}')
+        return array
+
+    def reset(self, t: float, q) -> None:
+        """Forget any plan and hold position q from time t on (and before)."""
+        q = np.array(q, dtype=float).reshape(-1)
+        if q.shape != (self._num_joints,):
+            raise ValueError(f'q must have {self._num_joints} entries, got shape {q.shape}')
+        self._spline = QuinticSpline.hold(t, q)
+        self._previous_spline = None
+        self._switch_time_s = -math.inf
+        self._has_plan = False
+
+    def _active_spline(self, t: float) -> QuinticSpline:
+        """Return the spline in force at time t."""
+        if t < self._switch_time_s and self._previous_spline is not None:
+            return self._previous_spline
+        return self._spline
+
+    def set_plan(self, t_switch: float, t0: float, dt: float, positions: np.ndarray) -> None:
+        """
+        Follow the plan ``positions[i]`` at ``t0 + i * dt`` from ``t_switch`` on.
+
+        The new spline starts from the current trajectory's (q, qd, qdd) at ``t_switch``
+        (unclamped). Without a previous ``reset`` or plan there is no state to continue from,
+        so the plan's own spline is followed as is. Raises ValueError for positions that are not
+        a finite (N, J) array with J = num_joints, or for non-finite times.
+        """
+        positions = np.asarray(positions, dtype=float)
+        if positions.ndim != 2 or positions.shape[1] != self._num_joints:
+            raise ValueError(f'plan positions must have shape (N, {self._num_joints}), got '
+                             f'{positions.shape}')
+        t_switch = float(t_switch)
+        if not math.isfinite(t_switch):
+            raise ValueError(f't_switch must be finite, got {t_switch}')
+        if self._spline is None:
+            new_spline = QuinticSpline.through_samples(t0, dt, positions)
+            old_spline = None
+        else:
+            old_spline = self._active_spline(t_switch)
+            q, qd, qdd = old_spline.evaluate(t_switch)
+            new_spline = QuinticSpline.from_state(t_switch, q, qd, qdd, t0, dt, positions,
+                                                  min_first_gap_s=self._min_switch_gap_s)
+        self._previous_spline = old_spline
+        self._switch_time_s = t_switch if old_spline is not None else -math.inf
+        self._spline = new_spline
+        self._has_plan = True
+        self._num_switches += 1
+
+    def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return (q, qd, qdd) at time t, q clamped to the limits if any were given.
+
+        A clamped joint gets zero velocity and acceleration: the guard stops it at the limit
+        rather than report motion into it. Raises RuntimeError before any reset or plan.
+        """
+        if self._spline is None:
+            raise RuntimeError('PlanFollower.sample called before reset() or set_plan(): '
+                               'there is no trajectory to sample yet')
+        if not math.isfinite(t):
+            raise ValueError(f'sample time must be finite, got {t}')
+        q, qd, qdd = self._active_spline(t).evaluate(t)
+        if self._clamps:
+            clamped = (q < self._lower_limits) | (q > self._upper_limits)
+            if clamped.any():
+                self._num_clamped_samples += 1
+                q = np.clip(q, self._lower_limits, self._upper_limits)
+                qd = np.where(clamped, 0.0, qd)
+                qdd = np.where(clamped, 0.0, qdd)
+        return q, qd, qdd
+
+    @property
+    def num_joints(self) -> int:
+        """Return the number of joints J."""
+        return self._num_joints
+
+    @property
+    def has_plan(self) -> bool:
+        """Whether a plan was set since construction or the last reset."""
+        return self._has_plan
+
+    @property
+    def num_switches(self) -> int:
+        """How many plans ``set_plan`` has accepted (never reset)."""
+        return self._num_switches
+
+    @property
+    def num_clamped_samples(self) -> int:
+        """How many samples the position guard had to clamp (a plan bug if not zero)."""
+        return self._num_clamped_samples
+
+    @property
+    def plan_end_time_s(self) -> float:
+        """
+        When the current trajectory comes to rest (the hold time after a reset).
+
+        Raises RuntimeError before any reset or plan.
+        """
+        if self._spline is None:
+            raise RuntimeError('PlanFollower has no trajectory yet')
+        return self._spline.rest_time_s
+
+    @property
+    def spline(self) -> QuinticSpline | None:
+        """Return the spline in force since the last switch (None before any reset or plan)."""
+        return self._spline

@@ -1,0 +1,371 @@
+"""
+C2 quintic Hermite splines through uniformly sampled plans, with C2 starts from a given state.
+
+A plan is sampled at ``t0 + i * dt``. Every knot gets a position, velocity and acceleration
+(central differences inside, one-sided second-order formulas at the ends, rest at a held end),
+and each segment is the unique quintic matching both ends' (p, v, a). The spline is therefore C2
+by construction, exact at the knots and local: segment ``[t_i, t_i+1]`` depends on
+``p[i-1..i+2]`` only. That locality is what makes plan switches inside LiPo's frozen window
+invisible: two plans that agree on the samples around a time produce the same segments there.
+"""
+
+import math
+
+import numpy as np
+
+# Each segment is stored in the normalised variable s = (t - t_start) / h, s in [0, 1]: the
+# coefficients stay of the order of the position change even for a very short first segment,
+# where coefficients in unscaled time would grow like 1 / h**5.
+_NUM_COEFFICIENTS = 6
+
+
+def _validated_positions(positions) -> np.ndarray:
+    """Return positions as a float (N, J) array, N >= 1, J >= 1, all finite, or raise."""
+    array = np.asarray(positions, dtype=float)
+    if array.ndim != 2 or array.shape[0] < 1 or array.shape[1] < 1:
+        raise ValueError(f'plan positions must have shape (N, J) with N, J >= 1, '
+                         f'got shape {array.shape}')
+    if not np.all(np.isfinite(array)):
+        raise ValueError('plan positions contain NaN or infinite values')
+    return array
+
+
+def _validated_time(value: float, name: str) -> float:
+    """Return value as a finite float or raise ValueError naming it."""
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f'{name} must be finite, got {value}')
+    return value
+
+
+def _validated_period(dt: float) -> float:
+    """Return dt as a finite positive float or raise ValueError."""
+    dt = float(dt)
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise ValueError(f'dt must be finite and > 0, got {dt}')
+    return dt
+
+
+def _validated_joint_vector(value, num_joints: int, name: str) -> np.ndarray:
+    """Return value as a finite float (J,) array (a copy) or raise ValueError naming it."""
+    array = np.array(value, dtype=float).reshape(-1)
+    if array.shape != (num_joints,):
+        raise ValueError(f'{name} must have {num_joints} entries, got shape {np.shape(value)}')
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f'{name} contains NaN or infinite values')
+    return array
+
+
+def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return (velocities, accelerations), each (N, J), at the knots of a uniform sampling.
+
+    Interior knots use central differences (velocity exact for quadratics, acceleration exact
+    for cubics). The first knot uses one-sided second-order formulas (exact for quadratics and
+    cubics respectively). At the last knot a joint whose last two samples are equal is at rest
+    (v = a = 0: the plan's stop tail); otherwise the mirrored one-sided formulas are used. With
+    fewer than four samples the one-sided formulas fall back to the highest order available.
+    """
+    p = _validated_positions(positions)
+    dt = _validated_period(dt)
+    num_samples = p.shape[0]
+    velocities = np.zeros_like(p)
+    accelerations = np.zeros_like(p)
+    if num_samples == 1:
+        return velocities, accelerations
+    if num_samples >= 3:
+        velocities[1:-1] = (p[2:] - p[:-2]) / (2.0 * dt)
+        accelerations[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / (dt * dt)
+
+    def one_sided(first, second, third, fourth):
+        """Return (v, a) at sample `first` from it and the next samples (reversed for the end)."""
+        if num_samples == 2:
+            return (second - first) / dt, np.zeros_like(first)
+        velocity = (-3.0 * first + 4.0 * second - third) / (2.0 * dt)
+        if num_samples == 3:
+            return velocity, (first - 2.0 * second + third) / (dt * dt)
+        return velocity, (2.0 * first - 5.0 * second + 4.0 * third - fourth) / (dt * dt)
+
+    fourth_first = p[3] if num_samples >= 4 else None
+    velocities[0], accelerations[0] = one_sided(p[0], p[1], p[min(2, num_samples - 1)],
+                                                fourth_first)
+    fourth_last = p[-4] if num_samples >= 4 else None
+    # Going backwards in time flips the sign of odd derivatives.
+    velocity_end, acceleration_end = one_sided(p[-1], p[-2], p[max(-3, -num_samples)],
+                                               fourth_last)
+    at_rest = p[-1] == p[-2]
+    velocities[-1] = np.where(at_rest, 0.0, -velocity_end)
+    accelerations[-1] = np.where(at_rest, 0.0, acceleration_end)
+    return velocities, accelerations
+
+
+def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarray:
+    """
+    Return the (..., 6, J) coefficients b_k of q(s) = sum_k b_k s**k, s = (t - t_start) / h.
+
+    The quintic matches (p0, v0, a0) at s = 0 and (p1, v1, a1) at s = 1, derivatives taken in
+    time t. Inputs broadcast: ``duration_s`` is (...,) and the states are (..., J).
+    """
+    h = np.asarray(duration_s, dtype=float)[..., None]
+    p0, v0, a0, p1, v1, a1 = (np.asarray(x, dtype=float) for x in (p0, v0, a0, p1, v1, a1))
+    change = p1 - p0
+    v0h = v0 * h
+    v1h = v1 * h
+    a0h2 = a0 * h * h
+    a1h2 = a1 * h * h
+    return np.stack([
+        np.broadcast_to(p0, change.shape),
+        np.broadcast_to(v0h, change.shape),
+        np.broadcast_to(0.5 * a0h2, change.shape),
+        10.0 * change - 6.0 * v0h - 4.0 * v1h - 1.5 * a0h2 + 0.5 * a1h2,
+        -15.0 * change + 8.0 * v0h + 7.0 * v1h + 1.5 * a0h2 - a1h2,
+        6.0 * change - 3.0 * v0h - 3.0 * v1h - 0.5 * a0h2 + 0.5 * a1h2,
+    ], axis=-2)
+
+
+class QuinticSpline:
+    """
+    A C2 piecewise quintic in time: an optional first segment, then segments on a uniform grid.
+
+    Build it with ``through_samples``, ``from_state`` or ``hold``. Before ``start_time_s`` it
+    returns the start state (q, qd, qdd as at the start, constant in time, so the output is
+    continuous if a clock jitters slightly backwards); from ``end_time_s`` on it holds the last
+    position with zero velocity and acceleration.
+    """
+
+    def __init__(self, *, start_time_s: float, start_state, final_position: np.ndarray,
+                 segment_start_times_s: np.ndarray, segment_durations_s: np.ndarray,
+                 coefficients: np.ndarray, num_leading_segments: int,
+                 uniform_origin_s: float, uniform_dt_s: float, end_time_s: float):
+        """
+        Store precomputed segments; use the classmethods rather than calling this directly.
+
+        Segments ``num_leading_segments..`` start at ``uniform_origin_s + m * uniform_dt_s``
+        (m = 0, 1, ...), which lets ``evaluate`` find its segment arithmetically.
+        """
+        self._start_time_s = float(start_time_s)
+        self._start_state = tuple(np.array(x, dtype=float) for x in start_state)
+        self._final_position = np.array(final_position, dtype=float)
+        self._segment_start_times_s = np.asarray(segment_start_times_s, dtype=float)
+        self._segment_inverse_durations = 1.0 / np.asarray(segment_durations_s, dtype=float)
+        self._coefficients = np.ascontiguousarray(coefficients, dtype=float)
+        self._num_segments = int(self._coefficients.shape[0])
+        self._num_leading_segments = int(num_leading_segments)
+        self._uniform_origin_s = float(uniform_origin_s)
+        self._uniform_inverse_dt = 1.0 / float(uniform_dt_s)
+        self._end_time_s = float(end_time_s)
+        self._num_joints = int(self._final_position.shape[0])
+        # Python floats and ints: indexing numpy arrays for scalars in the 400 Hz path is slower.
+        self._segment_starts_list = self._segment_start_times_s.tolist()
+        self._inverse_durations_list = self._segment_inverse_durations.tolist()
+        self._rest_time_s = self._compute_rest_time()
+
+    def _compute_rest_time(self) -> float:
+        """Return the time from which the spline is constant at its final position."""
+        if self._num_segments == 0:
+            return self._start_time_s
+        moving = (np.any(self._coefficients[:, 1:, :] != 0.0, axis=(1, 2))
+                  | np.any(self._coefficients[:, 0, :] != self._final_position, axis=1))
+        moving_indices = np.flatnonzero(moving)
+        if moving_indices.size == 0:
+            return self._start_time_s
+        last = int(moving_indices[-1])
+        if last == self._num_segments - 1:
+            return self._end_time_s
+        return float(self._segment_start_times_s[last + 1])
+
+    @classmethod
+    def through_samples(cls, t0: float, dt: float, positions: np.ndarray) -> 'QuinticSpline':
+        """
+        Return the spline through ``positions[i]`` at ``t0 + i * dt``.
+
+        Knot velocities and accelerations come from ``knot_derivatives``.
+        """
+        p = _validated_positions(positions)
+        t0 = _validated_time(t0, 't0')
+        dt = _validated_period(dt)
+        velocities, accelerations = knot_derivatives(p, dt)
+        num_segments = p.shape[0] - 1
+        starts = t0 + np.arange(num_segments) * dt
+        durations = np.full(num_segments, dt)
+        coefficients = quintic_hermite_coefficients(
+            durations, p[:-1], velocities[:-1], accelerations[:-1],
+            p[1:], velocities[1:], accelerations[1:])
+        return cls(start_time_s=t0, start_state=(p[0], velocities[0], accelerations[0]),
+                   final_position=p[-1], segment_start_times_s=starts,
+                   segment_durations_s=durations, coefficients=coefficients,
+                   num_leading_segments=0, uniform_origin_s=t0, uniform_dt_s=dt,
+                   end_time_s=t0 + num_segments * dt)
+
+    @classmethod
+    def from_state(cls, t: float, q, qd, qdd, t0: float, dt: float, positions: np.ndarray,
+                   min_first_gap_s: float | None = None) -> 'QuinticSpline':
+        """
+        Return a spline that starts at time ``t`` in state (q, qd, qdd) and joins the plan.
+
+        The first segment runs from (t, q, qd, qdd) to the first plan knot later than
+        ``t + min_first_gap_s`` (default a quarter of ``dt``: a closer knot would mean a huge
+        jerk over a tiny interval), whose velocity and acceleration come from the plan's own
+        neighbours, so pass the whole plan, samples before ``t`` included. After that the
+        segments are those of ``through_samples``: if (q, qd, qdd) is the state of an older
+        spline at ``t`` and both plans share the samples around ``t``, the result coincides
+        with the older spline there (the quintic through six end conditions is unique).
+
+        Calling it with ``t = t0`` gives the spline through the samples with a caller-given
+        start state. If no plan knot is later than ``t + min_first_gap_s``, the plan is extended
+        by holding its last sample (what a spline does after its end) and the spline comes to
+        rest at the first such grid time.
+        """
+        p = _validated_positions(positions)
+        num_samples, num_joints = p.shape
+        t = _validated_time(t, 't')
+        t0 = _validated_time(t0, 't0')
+        dt = _validated_period(dt)
+        gap = 0.25 * dt if min_first_gap_s is None else float(min_first_gap_s)
+        if not (math.isfinite(gap) and gap >= 0.0):
+            raise ValueError(f'min_first_gap_s must be finite and >= 0, got {min_first_gap_s}')
+        start_state = tuple(_validated_joint_vector(x, num_joints, name)
+                            for x, name in ((q, 'q'), (qd, 'qd'), (qdd, 'qdd')))
+
+        earliest = t + gap
+        first = max(0, math.floor((earliest - t0) / dt) + 1)
+        # floor() of a rounded quotient can be one off; fix it against the actual knot times.
+        while t0 + first * dt <= earliest:
+            first += 1
+        while first > 0 and t0 + (first - 1) * dt > earliest:
+            first -= 1
+
+        if first >= num_samples:
+            knot_p = p[-1:]
+            knot_v = np.zeros((1, num_joints))
+            knot_a = np.zeros((1, num_joints))
+        else:
+            velocities, accelerations = knot_derivatives(p, dt)
+            knot_p = p[first:]
+            knot_v = velocities[first:]
+            knot_a = accelerations[first:]
+        first_knot_time = t0 + first * dt
+        num_uniform = knot_p.shape[0] - 1
+        starts = np.concatenate(([t], first_knot_time + np.arange(num_uniform) * dt))
+        durations = np.concatenate(([first_knot_time - t], np.full(num_uniform, dt)))
+        segment_p0 = np.vstack((start_state[0], knot_p[:-1]))
+        segment_v0 = np.vstack((start_state[1], knot_v[:-1]))
+        segment_a0 = np.vstack((start_state[2], knot_a[:-1]))
+        coefficients = quintic_hermite_coefficients(
+            durations, segment_p0, segment_v0, segment_a0, knot_p, knot_v, knot_a)
+        return cls(start_time_s=t, start_state=start_state, final_position=knot_p[-1],
+                   segment_start_times_s=starts, segment_durations_s=durations,
+                   coefficients=coefficients, num_leading_segments=1,
+                   uniform_origin_s=first_knot_time, uniform_dt_s=dt,
+                   end_time_s=first_knot_time + num_uniform * dt)
+
+    @classmethod
+    def hold(cls, t: float, q) -> 'QuinticSpline':
+        """Return a spline that stays at position ``q`` (zero velocity and acceleration)."""
+        t = _validated_time(t, 't')
+        q = np.array(q, dtype=float).reshape(-1)
+        if q.size < 1 or not np.all(np.isfinite(q)):
+            raise ValueError(f'hold position must be a non-empty finite vector, got {q}')
+        zeros = np.zeros_like(q)
+        return cls(start_time_s=t, start_state=(q, zeros, zeros), final_position=q,
+                   segment_start_times_s=np.zeros(0), segment_durations_s=np.ones(0),
+                   coefficients=np.zeros((0, _NUM_COEFFICIENTS, q.size)),
+                   num_leading_segments=0, uniform_origin_s=t, uniform_dt_s=1.0,
+                   end_time_s=t)
+
+    @property
+    def start_time_s(self) -> float:
+        """Time of the start state; earlier times return it unchanged."""
+        return self._start_time_s
+
+    @property
+    def end_time_s(self) -> float:
+        """Time of the last knot; from here on the spline holds the last position."""
+        return self._end_time_s
+
+    @property
+    def rest_time_s(self) -> float:
+        """Time from which the spline no longer moves (at most ``end_time_s``)."""
+        return self._rest_time_s
+
+    @property
+    def num_joints(self) -> int:
+        """Return the number of joints J."""
+        return self._num_joints
+
+    @property
+    def num_segments(self) -> int:
+        """Return the number of quintic segments (0 for a hold)."""
+        return self._num_segments
+
+    @property
+    def final_position(self) -> np.ndarray:
+        """Return the position held after ``end_time_s`` (a copy)."""
+        return self._final_position.copy()
+
+    def _segment_index(self, t: float) -> int:
+        """Return the segment containing t, for start_time_s <= t < end_time_s."""
+        if t < self._uniform_origin_s:
+            return 0
+        index = self._num_leading_segments + int(
+            (t - self._uniform_origin_s) * self._uniform_inverse_dt)
+        return min(index, self._num_segments - 1)
+
+    def evaluate(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (q, qd, qdd) at time t: (J,) views of one new array, safe to keep."""
+        if t < self._start_time_s:
+            return tuple(x.copy() for x in self._start_state)
+        if t >= self._end_time_s:
+            zeros = np.zeros(self._num_joints)
+            return self._final_position.copy(), zeros, zeros.copy()
+        index = self._segment_index(t)
+        inverse_h = self._inverse_durations_list[index]
+        s = (t - self._segment_starts_list[index]) * inverse_h
+        s2 = s * s
+        s3 = s2 * s
+        s4 = s3 * s
+        inverse_h2 = inverse_h * inverse_h
+        # One (3, 6) @ (6, J) product gives q, qd, qdd: the cheapest form from Python.
+        basis = np.array((
+            1.0, s, s2, s3, s4, s4 * s,
+            0.0, inverse_h, 2.0 * s * inverse_h, 3.0 * s2 * inverse_h, 4.0 * s3 * inverse_h,
+            5.0 * s4 * inverse_h,
+            0.0, 0.0, 2.0 * inverse_h2, 6.0 * s * inverse_h2, 12.0 * s2 * inverse_h2,
+            20.0 * s3 * inverse_h2,
+        )).reshape(3, _NUM_COEFFICIENTS)
+        state = np.dot(basis, self._coefficients[index])
+        return state[0], state[1], state[2]
+
+    def evaluate_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return (q, qd, qdd) at each of the K times, each a (K, J) array."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        num_times = times.shape[0]
+        q = np.empty((num_times, self._num_joints))
+        qd = np.empty_like(q)
+        qdd = np.empty_like(q)
+        before = times < self._start_time_s
+        after = ~before & (times >= self._end_time_s)
+        inside = ~(before | after)
+        q[before], qd[before], qdd[before] = self._start_state
+        q[after] = self._final_position
+        qd[after] = 0.0
+        qdd[after] = 0.0
+        if np.any(inside):
+            t_inside = times[inside]
+            uniform_index = self._num_leading_segments + np.floor(
+                (t_inside - self._uniform_origin_s) * self._uniform_inverse_dt).astype(np.int64)
+            index = np.where(t_inside < self._uniform_origin_s, 0,
+                             np.minimum(uniform_index, self._num_segments - 1))
+            inverse_h = self._segment_inverse_durations[index]
+            s = (t_inside - self._segment_start_times_s[index]) * inverse_h
+            powers = s[:, None] ** np.arange(_NUM_COEFFICIENTS)
+            coefficients = self._coefficients[index]
+            k = np.arange(1, _NUM_COEFFICIENTS)
+            q[inside] = np.einsum('kc,kcj->kj', powers, coefficients)
+            qd[inside] = np.einsum('kc,kcj->kj', powers[:, :-1] * k * inverse_h[:, None],
+                                   coefficients[:, 1:])
+            k2 = k[1:] * k[:-1]
+            qdd[inside] = np.einsum('kc,kcj->kj',
+                                    powers[:, :-2] * k2 * (inverse_h ** 2)[:, None],
+                                    coefficients[:, 2:])
+        return q, qd, qdd

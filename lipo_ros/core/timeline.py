@@ -1,0 +1,414 @@
+"""The LiPo timeline: chunk scheduling, delay windows, blending, the QP and starvation handling.
+
+The timeline never reads a clock. The smoother node calls ``tick(t)`` from its timer and
+``on_chunk(t_arrival, chunk)`` when a chunk arrives; offline replay calls the same methods in
+simulated time, so both produce the same plans from the same chunk stream.
+
+Time grid: every plan is sampled on one grid ``anchor + n * dt`` fixed at ``reset``. A chunk
+observed at ``t_o`` starts its plan at the first grid time at or after ``t_o``; if that is not
+``t_o`` itself the chunk is resampled (cubic) by less than one step. Keeping one grid is what
+lets a new plan equal the old one on every committed sample bit for bit, so the interpolator's
+plan switch continues the very same spline.
+"""
+
+from collections import deque
+from dataclasses import dataclass
+import math
+from typing import Deque, Optional
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from .chunk import (Chunk, ChunkJumpError, FutureChunkError, HoldingError, OutOfOrderChunkError,
+                    StaleChunkError)
+from .config import LipoConfig
+from .plan import Plan, stop_tail
+from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
+from .reference import build_reference
+
+# Grid times closer than this to an observation time count as equal (float rounding of stamps).
+GRID_TOLERANCE_S = 1e-7
+
+STATE_WAITING = 'waiting'      # holding still, no chunk yet (start-up) or at rest after a stop
+STATE_MOVING = 'moving'        # following chunk-derived samples
+STATE_RAMPING = 'ramping'      # start-up ramp from the measured state toward the first chunk
+STATE_STOPPING = 'stopping'    # in the stop tail: a chunk was late or the operator asked to hold
+STATE_HOLDING = 'holding'      # operator hold: chunks are ignored until resume
+
+
+@dataclass(frozen=True)
+class TickResult:
+    """What the timeline says at time t."""
+
+    step: int
+    state: str
+    request_chunk: bool
+    starvation_started: bool
+
+
+@dataclass(frozen=True)
+class ChunkOutcome:
+    """A chunk accepted into a new plan, with what the plots and metrics need."""
+
+    plan: Plan
+    delay_steps: int
+    blend_end_steps: int
+    latency_s: float
+    q_new: np.ndarray        # the chunk on the plan grid (steps 0..n-1)
+    q_ref: np.ndarray        # blended reference on the same steps
+    eps_bound: np.ndarray    # |eps| bound per step and joint (0 on the frozen window)
+    eps: np.ndarray          # applied perturbation per step and joint
+    smooth: Optional[SmoothResult]
+    ramp: bool = False
+
+    @property
+    def max_abs_eps(self) -> np.ndarray:
+        """Largest |eps| per joint."""
+        return np.max(np.abs(self.eps), axis=0)
+
+
+class LatencyEstimator:
+    """A high percentile of recent chunk latencies, leaving the cold-start inference out."""
+
+    def __init__(self, initial_s: float, window: int, percentile: float):
+        self.initial_s = initial_s
+        self.percentile = percentile
+        self._samples: Deque[float] = deque(maxlen=window)
+        self._seen_first = False
+        self.last_s: Optional[float] = None
+
+    def add(self, latency_s: float) -> None:
+        """Record one arrival latency (t_arrival - t_observation)."""
+        self.last_s = latency_s
+        if not self._seen_first:
+            # The first inference warms caches and GPU kernels: often several times slower.
+            self._seen_first = True
+            return
+        self._samples.append(latency_s)
+
+    @property
+    def estimate_s(self) -> float:
+        """Latency the scheduler plans with."""
+        if not self._samples:
+            return self.initial_s
+        return float(np.percentile(self._samples, self.percentile))
+
+    @property
+    def num_samples(self) -> int:
+        """Latencies in the window."""
+        return len(self._samples)
+
+
+class Timeline:
+    """Holds the executing plan and turns chunks into new plans (see module docstring)."""
+
+    def __init__(self, config: LipoConfig, smoother: Optional[JerkSmoother] = None):
+        self._config = config
+        self._smoother = smoother or JerkSmoother(time_limit_s=config.solver_time_limit_s)
+        self.latency = LatencyEstimator(config.initial_latency_s, config.latency_window,
+                                        config.latency_percentile)
+        self.smoothing_enabled = True
+        self._plan: Optional[Plan] = None
+        self._anchor_s = 0.0
+        self._plan_grid_index = 0
+        self._origin_s = 0.0
+        self._last_obs_s: Optional[float] = None
+        self._request_time_s: Optional[float] = None
+        self._operator_hold = False
+        self._starved_plan_sequence = -1
+        self._sequence = 0
+        self.starvation_events = 0
+
+    # ----------------------------------------------------------------------------- state
+    @property
+    def config(self) -> LipoConfig:
+        """The configuration in force."""
+        return self._config
+
+    @property
+    def plan(self) -> Plan:
+        """The plan the arm follows now."""
+        if self._plan is None:
+            raise RuntimeError('Timeline.reset(t, q) must be called before use')
+        return self._plan
+
+    @property
+    def started(self) -> bool:
+        """True once reset() gave the timeline a starting state."""
+        return self._plan is not None
+
+    @property
+    def holding(self) -> bool:
+        """True while the operator hold is on."""
+        return self._operator_hold
+
+    def set_config(self, config: LipoConfig) -> None:
+        """Swap the configuration; the running plan is kept, new chunks use the new values."""
+        if config.joint_names != self._config.joint_names:
+            raise ValueError('joint_names cannot change at runtime')
+        if config.solver_time_limit_s != self._config.solver_time_limit_s:
+            self._smoother = JerkSmoother(time_limit_s=config.solver_time_limit_s)
+        latency = self.latency
+        if (config.latency_window, config.latency_percentile, config.initial_latency_s) != (
+                self._config.latency_window, self._config.latency_percentile,
+                self._config.initial_latency_s):
+            self.latency = LatencyEstimator(config.initial_latency_s, config.latency_window,
+                                            config.latency_percentile)
+            for sample in list(latency._samples):
+                self.latency._samples.append(sample)
+            self.latency._seen_first = latency._seen_first
+        self._config = config
+
+    def reset(self, t: float, q) -> Plan:
+        """Start (or restart) holding at the measured position q from time t."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self._config.num_joints,) or not np.all(np.isfinite(q)):
+            raise ValueError(f'reset position must be {self._config.num_joints} finite values, '
+                             f'got {q}')
+        if self._config.has_position_limits:
+            q = np.clip(q, self._config.array('position_lower_rad'),
+                        self._config.array('position_upper_rad'))
+        self._anchor_s = float(t)
+        self._plan_grid_index = 0
+        self._origin_s = float(t)
+        self._last_obs_s = None
+        self._request_time_s = None
+        self._plan = Plan.hold(t, self._config.action_period_s, q, sequence=self._next_sequence())
+        return self._plan
+
+    def _next_sequence(self) -> int:
+        self._sequence += 1
+        return self._sequence
+
+    def _grid_time(self, index: int) -> float:
+        return self._anchor_s + index * self._config.action_period_s
+
+    def _commit_step(self, t: float) -> int:
+        """First step of the current plan that the interpolator cannot have used yet."""
+        dt = self._config.action_period_s
+        t_commit = t + self._config.commit_lookahead_s
+        # A quintic Hermite segment at time t depends on the samples up to two steps ahead.
+        return int(math.floor((t_commit - self.plan.start_time_s) / dt + GRID_TOLERANCE_S)) + 2
+
+    def state_at(self, t: float) -> str:
+        """Describe what the arm is doing at time t."""
+        plan = self.plan
+        if self._operator_hold:
+            return STATE_HOLDING
+        if plan.source == 'hold' or t >= plan.rest_time_s:
+            return STATE_WAITING
+        if plan.source == 'ramp':
+            return STATE_RAMPING
+        if plan.source == 'stop' or t > plan.motion_end_time_s:
+            return STATE_STOPPING
+        return STATE_MOVING
+
+    # ------------------------------------------------------------------------------ tick
+    def tick(self, t: float) -> TickResult:
+        """Advance to time t: which step executes, and whether to request the next chunk."""
+        config = self._config
+        plan = self.plan
+        step = int(math.floor(plan.step_at(t) + GRID_TOLERANCE_S))
+        state = self.state_at(t)
+
+        starvation_started = False
+        if (plan.source == 'chunk' and t > plan.motion_end_time_s
+                and self._starved_plan_sequence != plan.sequence):
+            self._starved_plan_sequence = plan.sequence
+            self.starvation_events += 1
+            starvation_started = True
+
+        request = False
+        outstanding = (self._request_time_s is not None
+                       and t - self._request_time_s < config.request_timeout_s)
+        if not self._operator_hold and not outstanding:
+            if state in (STATE_WAITING, STATE_STOPPING):
+                request = True
+            elif state == STATE_RAMPING:
+                request = plan.motion_end_time_s - t <= (self.latency.estimate_s
+                                                         + config.request_margin_s)
+            else:
+                # Counted from the observation the plan was inferred from, not from the grid
+                # start it was snapped to, so the closed-loop period does not creep by a step.
+                steps_run = (t - self._last_obs_s) / config.action_period_s
+                lead_s = (self.latency.estimate_s + config.blend_end_steps
+                          * config.action_period_s + config.request_margin_s)
+                request = (steps_run >= config.execution_horizon_steps - GRID_TOLERANCE_S
+                           or plan.motion_end_time_s - t <= lead_s)
+        if request:
+            self._request_time_s = t
+        return TickResult(step=step, state=state, request_chunk=request,
+                          starvation_started=starvation_started)
+
+    # ---------------------------------------------------------------------- operator hold
+    def hold(self, t: float) -> Plan:
+        """Bring the arm smoothly to rest from what is already committed; ignore chunks."""
+        config = self._config
+        self._operator_hold = True
+        self._request_time_s = None
+        self._plan = self.plan.stopped_at(self._commit_step(t), config.stop_tail_steps,
+                                          *self._limits(), sequence=self._next_sequence())
+        return self._plan
+
+    def resume(self, t: float) -> None:
+        """Accept chunks again; the next tick requests one."""
+        self._operator_hold = False
+        self._origin_s = float(t)
+        self._request_time_s = None
+
+    def _limits(self):
+        if not self._config.has_position_limits:
+            return None, None
+        return self._config.array('position_lower_rad'), self._config.array('position_upper_rad')
+
+    # ----------------------------------------------------------------------------- chunks
+    def on_chunk(self, t_arrival: float, chunk: Chunk) -> ChunkOutcome:
+        """Turn a validated chunk that arrived at t_arrival into the new plan.
+
+        Raises a ChunkError subclass (the running plan is kept) when the chunk cannot be used.
+        """
+        config = self._config
+        plan = self.plan
+        dt = config.action_period_s
+        t_obs = chunk.obs_time_s
+        if self._operator_hold:
+            raise HoldingError('operator hold is on; call resume to accept chunks')
+        if t_obs > t_arrival + config.max_future_stamp_s:
+            raise FutureChunkError(
+                f'observation stamp {t_obs - t_arrival:.3f} s in the future '
+                f'(tolerance {config.max_future_stamp_s:.3f} s): clocks out of sync?')
+        if self._last_obs_s is not None and t_obs <= self._last_obs_s:
+            raise OutOfOrderChunkError(
+                f'observation {t_obs:.4f} s is not newer than the last accepted '
+                f'{self._last_obs_s:.4f} s')
+        if t_obs < self._origin_s - dt:
+            raise StaleChunkError(
+                f'observation {t_obs:.4f} s is older than the running plan '
+                f'(origin {self._origin_s:.4f} s)')
+
+        grid_index = int(math.ceil((t_obs - self._anchor_s) / dt - GRID_TOLERANCE_S / dt))
+        start_s = self._grid_time(grid_index)
+        q_new = self._chunk_on_grid(chunk, start_s - t_obs)
+        num_steps = q_new.shape[0]
+        latency_s = t_arrival - t_obs
+
+        shift = grid_index - self._plan_grid_index
+        t_commit_step_new = self._commit_step(t_arrival) - shift
+        delay = max(config.delay_steps, t_commit_step_new)
+        blend_end = max(config.blend_end_steps, delay + config.min_blend_steps)
+        if blend_end > num_steps - 2:
+            raise StaleChunkError(
+                f'latency {latency_s:.3f} s leaves no usable part: the delay window '
+                f'({delay} steps) and blend reach step {blend_end} of a {num_steps}-step chunk')
+
+        past = plan.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + blend_end + 1)
+        history, q_past = past[:HISTORY_STEPS], past[HISTORY_STEPS:]
+
+        at_rest = t_arrival >= plan.rest_time_s
+        gap = float(np.max(np.abs(q_new[delay + 1] - q_past[delay + 1])))
+        if gap > config.max_chunk_jump_rad:
+            if at_rest:
+                return self._startup_ramp(t_arrival, t_obs, grid_index, q_new, latency_s)
+            raise ChunkJumpError(
+                f'first usable action is {gap:.3f} rad from the plan (limit '
+                f'{config.max_chunk_jump_rad:.3f} rad)')
+
+        lower, upper = self._limits()
+        if self.smoothing_enabled:
+            q_ref = build_reference(q_past, q_new, delay, blend_end)
+        else:
+            # Bypass for A/B comparison: the raw chunk after the frozen window, no blend, no QP.
+            q_ref = q_new.copy()
+            q_ref[:delay + 1] = q_past[:delay + 1]
+        if lower is not None:
+            q_ref[delay + 1:] = np.clip(q_ref[delay + 1:], lower, upper)
+
+        eps_bound = np.zeros_like(q_ref)
+        eps_bound[delay + 1:blend_end + 1] = config.array('eps_blend_rad')
+        eps_bound[blend_end + 1:] = config.array('eps_path_rad')
+        eps_bound[:, ~config.smoothed_joint_mask] = 0.0
+
+        eps = np.zeros_like(q_ref)
+        smooth = None
+        if self.smoothing_enabled:
+            smooth, eps = self._smooth(history, q_ref, delay, eps_bound, lower, upper)
+        positions = q_ref + eps
+        positions[:delay + 1] = q_past[:delay + 1]
+
+        samples = np.vstack([history, positions,
+                             stop_tail(positions, config.stop_tail_steps, lower, upper)])
+        new_plan = Plan(start_time_s=start_s, dt_s=dt, samples=samples, motion_steps=num_steps,
+                        frozen_steps=delay + 1, source='chunk', sequence=self._next_sequence())
+        self._accept(new_plan, grid_index, t_obs, latency_s)
+        return ChunkOutcome(plan=new_plan, delay_steps=delay, blend_end_steps=blend_end,
+                            latency_s=latency_s, q_new=q_new, q_ref=q_ref, eps_bound=eps_bound,
+                            eps=eps, smooth=smooth)
+
+    def _smooth(self, history, q_ref, delay, eps_bound, lower, upper):
+        mask = self._config.smoothed_joint_mask
+        x_ref = np.vstack([history, q_ref])[:, mask]
+        bound = np.vstack([np.zeros((HISTORY_STEPS, q_ref.shape[1])), eps_bound])[:, mask]
+        eps_lower, eps_upper = -bound, bound.copy()
+        if lower is not None:
+            # Joint limits tighten the box; q_ref is inside the limits, so 0 stays feasible.
+            eps_lower = np.maximum(eps_lower, lower[mask] - x_ref)
+            eps_upper = np.minimum(eps_upper, upper[mask] - x_ref)
+            eps_lower = np.minimum(eps_lower, 0.0)
+            eps_upper = np.maximum(eps_upper, 0.0)
+        result = self._smoother.solve(x_ref, HISTORY_STEPS + delay + 1, eps_lower, eps_upper)
+        eps = np.zeros_like(q_ref)
+        eps[:, mask] = result.eps[HISTORY_STEPS:]
+        return result, eps
+
+    def _chunk_on_grid(self, chunk: Chunk, offset_s: float) -> np.ndarray:
+        """Return the chunk's targets at start + i * dt, where start = obs time + offset_s."""
+        dt = chunk.dt_s
+        if offset_s <= GRID_TOLERANCE_S:
+            return np.array(chunk.positions)
+        num_steps = chunk.num_steps
+        times = offset_s + dt * np.arange(num_steps - 1)
+        spline = CubicSpline(dt * np.arange(num_steps), chunk.positions, axis=0)
+        return spline(times)
+
+    def _accept(self, plan: Plan, grid_index: int, t_obs: float, latency_s: float) -> None:
+        self._plan = plan
+        self._plan_grid_index = grid_index
+        self._last_obs_s = t_obs
+        self._request_time_s = None
+        self.latency.add(latency_s)
+
+    def _startup_ramp(self, t_arrival, t_obs, grid_index, q_new, latency_s) -> ChunkOutcome:
+        """Move from rest to the chunk's first action with bounded velocity, then wait.
+
+        The chunk's timing cannot be honoured from this far away; the arm goes to where the
+        policy wants to start and a fresh chunk (inferred near the arm) continues from there.
+        """
+        config = self._config
+        dt = config.action_period_s
+        plan = self.plan
+        start_index = max(grid_index, self._plan_grid_index
+                          + self._commit_step(t_arrival))
+        shift = start_index - self._plan_grid_index
+        past = plan.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + 1)
+        start_q = past[-1]
+        target = q_new[0]
+        distance = float(np.max(np.abs(target - start_q)))
+        # A minimum-jerk move peaks at 1.875 times its mean speed.
+        duration = max(1.875 * distance / config.startup_max_velocity_rad_s, 3 * dt)
+        num_steps = int(math.ceil(duration / dt)) + 1
+        s = np.linspace(0.0, 1.0, num_steps)[:, None]
+        profile = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
+        ramp = start_q + profile * (target - start_q)
+        lower, upper = self._limits()
+        if lower is not None:
+            ramp = np.clip(ramp, lower, upper)
+        samples = np.vstack([past[:HISTORY_STEPS], ramp, np.repeat(ramp[-1:], 2, axis=0)])
+        new_plan = Plan(start_time_s=self._grid_time(start_index), dt_s=dt, samples=samples,
+                        motion_steps=num_steps, frozen_steps=1, source='ramp',
+                        sequence=self._next_sequence())
+        self._accept(new_plan, start_index, t_obs, latency_s)
+        self._origin_s = new_plan.start_time_s
+        zeros = np.zeros_like(ramp)
+        return ChunkOutcome(plan=new_plan, delay_steps=0, blend_end_steps=0,
+                            latency_s=latency_s, q_new=q_new, q_ref=ramp, eps_bound=zeros,
+                            eps=zeros, smooth=None, ramp=True)

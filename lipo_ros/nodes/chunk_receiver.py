@@ -1,0 +1,98 @@
+"""Chunk receiver: policy chunks in (JointTrajectory or Float64MultiArray), validated chunks out.
+
+Validation (joint mapping by name, shape, NaN/inf, timing, limits) happens here so that a bad
+policy message is rejected with its reason before it reaches the smoother, which may run on
+another host.
+"""
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from lipo_ros.conversions import (chunk_from_float64_array, chunk_from_joint_trajectory,
+                                  chunk_to_joint_trajectory)
+from lipo_ros.core.chunk import ChunkError
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, LipoParameters, RejectCounter,
+                                   diagnostic_status, spin_node_main)
+from lipo_ros.parameters import RECEIVER_PARAMETERS
+
+NODE_NAME = 'lipo_chunk_receiver'
+
+
+class ChunkReceiver(Node):
+    """Validates policy chunks and republishes them in the configured joint order."""
+
+    def __init__(self, **kwargs):
+        super().__init__(kwargs.pop('node_name', NODE_NAME), **kwargs)
+        self.parameters = LipoParameters(self, RECEIVER_PARAMETERS, on_config=lambda _: None)
+        self.rejects = RejectCounter(self)
+        self.accepted = 0
+        self.unstamped = 0
+        value = self.parameters.value
+        self._publisher = self.create_publisher(JointTrajectory, value('validated_chunk_topic'),
+                                                CHUNK_QOS)
+        self.create_subscription(JointTrajectory, value('chunk_topic'), self._on_trajectory,
+                                 CHUNK_QOS)
+        self.create_subscription(Float64MultiArray, value('chunk_array_topic'), self._on_array,
+                                 CHUNK_QOS)
+        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                  DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+    def _now_s(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_trajectory(self, msg: JointTrajectory) -> None:
+        config = self.parameters.config
+        try:
+            chunk, unstamped = chunk_from_joint_trajectory(
+                msg, config, self._now_s(), self.parameters.value('array_latency_s'))
+        except ChunkError as error:
+            self.rejects.reject(error.reason, str(error))
+            return
+        if unstamped:
+            self.unstamped += 1
+            self.get_logger().warning(
+                'chunk has header.stamp 0: observation time taken as arrival - '
+                'array_latency_s; stamp chunks with their observation time',
+                throttle_duration_sec=5.0)
+        self._forward(chunk)
+
+    def _on_array(self, msg: Float64MultiArray) -> None:
+        config = self.parameters.config
+        try:
+            chunk = chunk_from_float64_array(msg, config, self._now_s(),
+                                             self.parameters.value('array_latency_s'))
+        except ChunkError as error:
+            self.rejects.reject(error.reason, str(error))
+            return
+        self._forward(chunk)
+
+    def _forward(self, chunk) -> None:
+        self.accepted += 1
+        self._publisher.publish(chunk_to_joint_trajectory(chunk,
+                                                          self.parameters.config.joint_names))
+
+    def _publish_diagnostics(self) -> None:
+        level = DiagnosticStatus.OK
+        message = 'receiving chunks' if self.accepted else 'no valid chunk yet'
+        if self.rejects.total:
+            level = DiagnosticStatus.WARN
+            message = f'{self.rejects.total} chunks rejected'
+        values = {'accepted': self.accepted, 'unstamped': self.unstamped}
+        values.update({f'rejected_{k}': v for k, v in sorted(self.rejects.counts.items())})
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [diagnostic_status(f'{self.get_name()}: chunks', 'lipo_ros', level,
+                                          message, values)]
+        self._diagnostics.publish(array)
+
+
+def main(args=None):
+    """Run the chunk receiver alone (split deployments)."""
+    spin_node_main(lambda: ChunkReceiver(), args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,216 @@
+"""What the three nodes share: parameter declaration and validation, QoS, diagnostics, main()."""
+
+from collections import Counter
+import time
+from typing import Callable, Dict, Iterable, List, Optional
+
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+import rclpy
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+
+from lipo_ros.parameters import (BOOL, DOUBLE, DOUBLE_ARRAY, INT, LIPO_PARAMETERS,
+                                 ParameterSpec, STRING, STRING_ARRAY, config_from_values)
+
+# Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
+# are worth queueing (a backlog of old chunks would only be rejected as stale).
+CHUNK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
+                       reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+# A late-joining interpolator (split deployment, restart) must get the plan in force now.
+PLAN_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Requests are events: a stale one is useless, a lost one is re-sent after request_timeout_s.
+REQUEST_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+# Streamed commands: only the newest matters; reliable matches JTC's default subscription.
+COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+# Joint states: sensor data (best effort matches both reliable and best-effort publishers).
+JOINT_STATE_QOS = qos_profile_sensor_data
+DIAGNOSTICS_QOS = 10
+
+_TYPES = {
+    BOOL: Parameter.Type.BOOL, INT: Parameter.Type.INTEGER, DOUBLE: Parameter.Type.DOUBLE,
+    STRING: Parameter.Type.STRING, DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
+    STRING_ARRAY: Parameter.Type.STRING_ARRAY,
+}
+
+
+def descriptor_for(spec: ParameterSpec) -> ParameterDescriptor:
+    """Build the ParameterDescriptor (description, range, read-only) of one spec."""
+    descriptor = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.low is not None and spec.kind in (DOUBLE, DOUBLE_ARRAY):
+        descriptor.floating_point_range = [FloatingPointRange(
+            from_value=float(spec.low), to_value=float(spec.high), step=0.0)]
+        if spec.kind == DOUBLE_ARRAY:
+            descriptor.additional_constraints = (
+                f'every element in [{spec.low}, {spec.high}]')
+    if spec.low is not None and spec.kind == INT:
+        descriptor.integer_range = [IntegerRange(from_value=int(spec.low),
+                                                 to_value=int(spec.high), step=1)]
+    return descriptor
+
+
+def declare_specs(node: Node, specs: Iterable[ParameterSpec]) -> None:
+    """Declare every spec with its descriptor (empty array defaults are declared by type)."""
+    for spec in specs:
+        if node.has_parameter(spec.name):  # declared by another group already
+            continue
+        if isinstance(spec.default, list) and not spec.default:
+            node.declare_parameter(spec.name, _TYPES[spec.kind], descriptor_for(spec))
+        else:
+            node.declare_parameter(spec.name, spec.default, descriptor_for(spec))
+
+
+def parameter_values(node: Node, specs: Iterable[ParameterSpec],
+                     overrides: Optional[Dict[str, object]] = None) -> Dict[str, object]:
+    """Current values of the specs' parameters, with proposed overrides applied."""
+    values = {}
+    for spec in specs:
+        try:
+            value = node.get_parameter(spec.name).value
+        except ParameterUninitializedException:  # an array declared by type, never set
+            value = None
+        if value is None:
+            value = []
+        values[spec.name] = list(value) if isinstance(value, (list, tuple)) or hasattr(
+            value, 'tolist') else value
+    for name, value in (overrides or {}).items():
+        values[name] = list(value) if hasattr(value, '__len__') and not isinstance(
+            value, str) else value
+    return values
+
+
+def check_array_ranges(specs: Dict[str, ParameterSpec], values: Dict[str, object]) -> str:
+    """Return a reason string for the first array element outside its range, else ''."""
+    for name, value in values.items():
+        spec = specs.get(name)
+        if spec is None or spec.kind != DOUBLE_ARRAY or spec.low is None:
+            continue
+        for element in value or []:
+            if not spec.low <= float(element) <= spec.high:
+                return f'{name}: element {element} is outside [{spec.low}, {spec.high}]'
+    return ''
+
+
+class LipoParameters:
+    """Declares the shared LiPo parameters on a node and validates every change as a whole.
+
+    Cross-field rules live in LipoConfig; a proposed change is rejected with its reason
+    (SetParametersResult) before it takes effect, and ``on_config`` runs after it did.
+    """
+
+    def __init__(self, node: Node, extra_specs: Iterable[ParameterSpec],
+                 on_config: Callable[[object], None],
+                 extra_check: Optional[Callable[[Dict[str, object]], str]] = None):
+        self._node = node
+        self._specs = {s.name: s for s in list(LIPO_PARAMETERS) + list(extra_specs)}
+        self._on_config = on_config
+        self._extra_check = extra_check
+        declare_specs(node, self._specs.values())
+        values = parameter_values(node, self._specs.values())
+        reason = check_array_ranges(self._specs, values) or (
+            extra_check(values) if extra_check else '')
+        if reason:
+            raise ValueError(reason)
+        self.config = config_from_values(values)
+        node.add_on_set_parameters_callback(self._validate)
+        node.add_post_set_parameters_callback(self._apply)
+
+    def value(self, name: str):
+        """Current value of one parameter (arrays as lists, unset arrays as [])."""
+        return parameter_values(self._node, [self._specs[name]])[name]
+
+    def _validate(self, parameters: List[Parameter]) -> SetParametersResult:
+        changes = {p.name: p.value for p in parameters if p.name in self._specs}
+        if not changes:
+            return SetParametersResult(successful=True)
+        values = parameter_values(self._node, self._specs.values(), changes)
+        reason = check_array_ranges(self._specs, changes)
+        if not reason and self._extra_check:
+            reason = self._extra_check(values)
+        if not reason:
+            try:
+                config_from_values(values)
+            except ValueError as error:
+                reason = str(error)
+        if reason:
+            self._node.get_logger().warning(f'rejected parameter change: {reason}')
+        return SetParametersResult(successful=not reason, reason=reason)
+
+    def _apply(self, parameters: List[Parameter]) -> None:
+        if not any(p.name in self._specs for p in parameters):
+            return
+        self.config = config_from_values(parameter_values(self._node, self._specs.values()))
+        self._on_config(self.config)
+
+
+class RejectCounter:
+    """Counts rejects by reason and throttles their log lines per reason."""
+
+    def __init__(self, node: Node, throttle_s: float = 2.0):
+        self._node = node
+        self._throttle_s = throttle_s
+        self.counts: Counter = Counter()
+        self._last_log: Dict[str, float] = {}
+
+    def reject(self, reason: str, message: str) -> None:
+        """Count one reject and log it unless the same reason logged recently."""
+        self.counts[reason] += 1
+        now = time.monotonic()
+        if now - self._last_log.get(reason, -1e9) >= self._throttle_s:
+            self._last_log[reason] = now
+            self._node.get_logger().warning(
+                f'chunk rejected ({reason}, {self.counts[reason]} so far): {message}')
+
+    @property
+    def total(self) -> int:
+        """All rejects so far."""
+        return sum(self.counts.values())
+
+
+def diagnostic_status(name: str, hardware_id: str, level: bytes, message: str,
+                      values: Dict[str, object]) -> DiagnosticStatus:
+    """Build a DiagnosticStatus with its key values as strings."""
+    return DiagnosticStatus(
+        level=level, name=name, message=message, hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=_format(v)) for k, v in values.items()])
+
+
+def _format(value) -> str:
+    if isinstance(value, float):
+        return f'{value:.6g}'
+    return str(value)
+
+
+def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
+    """Run nodes like demos' talker.py: clean exit on Ctrl-C and external shutdown."""
+    rclpy.init(args=args)
+    nodes = []
+    try:
+        nodes = node_factory()
+        if not isinstance(nodes, (list, tuple)):
+            nodes = [nodes]
+        executor = rclpy.executors.SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in nodes:
+            shutdown = getattr(node, 'shutdown', None)
+            if shutdown is not None:
+                shutdown()
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,238 @@
+"""Interpolator node: samples the quintic spline of the current plan at 400 Hz.
+
+Every tick samples the spline at the current clock time (a late tick is still on the
+trajectory) and publishes one JointTrajectory point with positions, velocities and
+accelerations (and/or a Float64MultiArray for forward_position_controller). A new plan is
+switched in at the next tick, C2-continuously (core PlanFollower).
+
+Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
+schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
+thread cannot hold it for Python's default 5 ms; with use_sim_time an rclpy timer on the ROS
+clock drives it, so tests can step /clock deterministically.
+"""
+
+from collections import deque
+import os
+import sys
+import threading
+import time
+from typing import Deque, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+from rclpy.node import Node
+from rclpy.time import Time
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
+
+from lipo_ros.conversions import (command_point, plan_from_joint_trajectory,
+                                  seconds_to_duration)
+from lipo_ros.core.chunk import ChunkError
+from lipo_ros.core.follower import PlanFollower
+from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
+                                   diagnostic_status, spin_node_main)
+from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
+
+NODE_NAME = 'lipo_interpolator'
+# The GIL is handed over at least this often, so a busy executor thread delays a tick by at
+# most about this much (Python's default is 5 ms, two 400 Hz periods).
+GIL_SWITCH_INTERVAL_S = 0.0002
+GAP_WARN_S = 0.005
+
+
+class TickStatistics:
+    """Periods and CPU time of recent ticks (for diagnostics and benchmarks)."""
+
+    def __init__(self, window: int = 4000):
+        self.periods: Deque[float] = deque(maxlen=window)
+        self.cpu: Deque[float] = deque(maxlen=window)
+        self.ticks = 0
+        self.gaps = 0
+        self._last: Optional[float] = None
+
+    def record(self, wall_s: float, cpu_s: float) -> None:
+        """Record one tick that started at wall_s (monotonic) and used cpu_s."""
+        if self._last is not None:
+            period = wall_s - self._last
+            self.periods.append(period)
+            if period > GAP_WARN_S:
+                self.gaps += 1
+        self._last = wall_s
+        self.cpu.append(cpu_s)
+        self.ticks += 1
+
+    def summary(self) -> dict:
+        """Rate, period percentiles, gaps and CPU per tick."""
+        periods = np.array(self.periods)
+        cpu = np.array(self.cpu)
+        if periods.size == 0:
+            return {'ticks': self.ticks}
+        return {
+            'ticks': self.ticks,
+            'rate_hz': float(1.0 / np.mean(periods)),
+            'period_p50_ms': float(np.percentile(periods, 50) * 1e3),
+            'period_p99_ms': float(np.percentile(periods, 99) * 1e3),
+            'period_max_ms': float(np.max(periods) * 1e3),
+            'gaps_over_5ms': self.gaps,
+            'cpu_per_tick_mean_us': float(np.mean(cpu) * 1e6),
+            'cpu_per_tick_p99_us': float(np.percentile(cpu, 99) * 1e6),
+        }
+
+
+class Interpolator(Node):
+    """Streams the smoothed plan to the arm controller at the command rate."""
+
+    def __init__(self, **kwargs):
+        super().__init__(kwargs.pop('node_name', NODE_NAME), **kwargs)
+        self.parameters = LipoParameters(self, INTERPOLATOR_PARAMETERS,
+                                         on_config=self._on_config,
+                                         extra_check=self._check_output_mode)
+        value = self.parameters.value
+        config = self.parameters.config
+        self.joint_names = config.joint_names
+        self.rate_hz = value('rate_hz')
+        self.follower = self._make_follower(config)
+        self.statistics = TickStatistics()
+        self.plans_received = 0
+        self.plans_rejected = 0
+        self.last_command = None
+        self._pending_plan = None
+        mode = value('output_mode')
+        self._trajectory_publisher = None
+        self._array_publisher = None
+        if mode in ('joint_trajectory', 'both'):
+            self._trajectory_publisher = self.create_publisher(
+                JointTrajectory, value('command_topic'), COMMAND_QOS)
+        if mode in ('float64_array', 'both'):
+            self._array_publisher = self.create_publisher(
+                Float64MultiArray, value('array_command_topic'), COMMAND_QOS)
+        self._point_lead = seconds_to_duration(value('point_time_from_start_s'))
+        self._trajectory_msg = None
+        self._array_msg = Float64MultiArray()
+        self.create_subscription(JointTrajectory, value('plan_topic'), self._on_plan, PLAN_QOS)
+        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                  DIAGNOSTICS_QOS)
+        self.create_timer(1.0, self._publish_diagnostics)
+
+        self._stop = threading.Event()
+        self._thread = None
+        use_sim_time = self.get_parameter('use_sim_time').value
+        if value('realtime_thread') and not use_sim_time:
+            sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+            self._thread = threading.Thread(target=self._run_loop, name='lipo_interpolator',
+                                            daemon=True)
+            self._thread.start()
+        else:
+            self.create_timer(1.0 / self.rate_hz, lambda: self._tick(self.get_clock().now()))
+
+    def _check_output_mode(self, values) -> str:
+        if values.get('output_mode', OUTPUT_MODES[0]) not in OUTPUT_MODES:
+            return f'output_mode: must be one of {OUTPUT_MODES}, got {values["output_mode"]!r}'
+        return ''
+
+    def _make_follower(self, config) -> PlanFollower:
+        lower = upper = None
+        if config.has_position_limits:
+            lower, upper = config.array('position_lower_rad'), config.array('position_upper_rad')
+        return PlanFollower(config.num_joints, lower_limits=lower, upper_limits=upper)
+
+    def _on_config(self, config) -> None:
+        # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
+        if config.has_position_limits:
+            self.follower.set_limits(config.array('position_lower_rad'),
+                                     config.array('position_upper_rad'))
+        else:
+            self.follower.set_limits(None, None)
+
+    def _on_plan(self, msg: JointTrajectory) -> None:
+        try:
+            plan = plan_from_joint_trajectory(msg, self.joint_names)
+        except ChunkError as error:
+            self.plans_rejected += 1
+            self.get_logger().error(f'plan rejected: {error}', throttle_duration_sec=2.0)
+            return
+        # Handed to the tick (the only place the follower is touched, whatever thread it
+        # runs on); a plan superseded before the tick is simply replaced.
+        self._pending_plan = plan
+        self.plans_received += 1
+
+    def _tick(self, now: Time) -> None:
+        """Sample the current plan at ``now`` and publish the command."""
+        wall = time.monotonic()
+        cpu = time.thread_time()
+        t = now.nanoseconds * 1e-9
+        plan, self._pending_plan = self._pending_plan, None
+        if plan is not None:
+            start_s, dt, positions = plan
+            self.follower.set_plan(t, start_s, dt, positions)
+        if not self.follower.has_plan:
+            return
+        q, qd, qdd = self.follower.sample(t)
+        self.last_command = (t, q, qd, qdd)
+        if self._trajectory_publisher is not None:
+            self._trajectory_msg = command_point(self.joint_names, q, qd, qdd, self._point_lead,
+                                                 self._trajectory_msg)
+            self._trajectory_publisher.publish(self._trajectory_msg)
+        if self._array_publisher is not None:
+            self._array_msg.data = q.tolist()
+            self._array_publisher.publish(self._array_msg)
+        self.statistics.record(wall, time.thread_time() - cpu)
+
+    def _run_loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -period:
+                # Fell behind by more than a tick (machine stalled): resynchronise instead of
+                # bursting the missed ticks; sampling by clock time keeps us on trajectory.
+                deadline = time.monotonic()
+            if self._stop.is_set():
+                break
+            try:
+                self._tick(self.get_clock().now())
+            except Exception as error:  # keep streaming; a crash here would freeze the arm
+                self.get_logger().error(f'interpolator tick failed: {error!r}',
+                                        throttle_duration_sec=1.0)
+
+    def shutdown(self) -> None:
+        """Stop the loop thread (called before destroy_node)."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+
+    def destroy_node(self):
+        """Stop the loop thread, then destroy the node."""
+        self.shutdown()
+        return super().destroy_node()
+
+    def _publish_diagnostics(self) -> None:
+        values = self.statistics.summary()
+        values.update({'plans_received': self.plans_received,
+                       'plans_rejected': self.plans_rejected,
+                       'plan_switches': self.follower.num_switches,
+                       'clamped_samples': self.follower.num_clamped_samples,
+                       'target_rate_hz': self.rate_hz,
+                       'pid': os.getpid()})
+        level, message = DiagnosticStatus.OK, 'streaming'
+        if not self.follower.has_plan:
+            level, message = DiagnosticStatus.WARN, 'no plan yet'
+        elif values.get('period_p99_ms', 0.0) > 2.75 * 400.0 / self.rate_hz:
+            level, message = DiagnosticStatus.WARN, 'period jitter high'
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [diagnostic_status(f'{self.get_name()}: interpolator', 'lipo_ros', level,
+                                          message, values)]
+        self._diagnostics.publish(array)
+
+
+def main(args=None):
+    """Run the interpolator alone (e.g. on the robot PC)."""
+    spin_node_main(lambda: Interpolator(), args)
+
+
+if __name__ == '__main__':
+    main()

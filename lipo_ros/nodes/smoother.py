@@ -1,0 +1,319 @@
+"""Smoother node: drives the core Timeline from a timer at the action rate.
+
+Validated chunks in, plans out (for the interpolator), chunk requests out (for the policy).
+All bookkeeping (delay windows, blending, the QP, starvation) lives in the core timeline; this
+node only translates messages, keeps counters and publishes diagnostics.
+"""
+
+from collections import deque
+import math
+import time
+from typing import Deque, Optional
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+from rclpy.node import Node
+from rclpy.time import Time
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+from std_srvs.srv import SetBool, Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from lipo_ros.conversions import chunk_from_joint_trajectory, plan_to_joint_trajectory
+from lipo_ros.core.chunk import ChunkError, map_joint_names
+from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
+                                   PLAN_QOS, REQUEST_QOS, RejectCounter, diagnostic_status,
+                                   spin_node_main)
+from lipo_ros.parameters import SMOOTHER_PARAMETERS
+
+NODE_NAME = 'lipo_smoother'
+METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps',
+                'blend_end_steps', 'max_eps_ratio', 'qp_fallback', 'qp_iterations')
+# |eps| this close to its bound counts as "on the bound" in the diagnostics.
+ON_BOUND_RATIO = 0.99
+
+
+def seconds(stamp: Time) -> float:
+    """An rclpy Time as float seconds."""
+    return stamp.nanoseconds * 1e-9
+
+
+class Smoother(Node):
+    """The LiPo smoother: timer-driven timeline, QP per chunk, requests, diagnostics."""
+
+    def __init__(self, **kwargs):
+        super().__init__(kwargs.pop('node_name', NODE_NAME), **kwargs)
+        self.parameters = LipoParameters(self, SMOOTHER_PARAMETERS, on_config=self._on_config,
+                                         extra_check=self._check_initial_positions)
+        config = self.parameters.config
+        self.timeline = Timeline(config)
+        self.rejects = RejectCounter(self)
+        self.accepted = 0
+        self.qp_fallbacks = 0
+        self.ramps = 0
+        self.requests_sent = 0
+        self.last_outcome = None
+        self.last_state = None
+        self._solve_times: Deque[float] = deque(maxlen=500)
+        self._process_times: Deque[float] = deque(maxlen=500)
+        self._on_bound: Deque[float] = deque(maxlen=200)
+        self._pending_chunk: Optional[JointTrajectory] = None
+        self._last_processed_s = -math.inf
+        self._started_s: Optional[float] = None
+        self._joint_state_warned = False
+        self._fallbacks_reported = 0
+        self._rejects_reported = 0
+
+        value = self.parameters.value
+        self._plan_publisher = self.create_publisher(JointTrajectory, value('plan_topic'),
+                                                     PLAN_QOS)
+        self._request_publisher = self.create_publisher(Header, value('request_topic'),
+                                                        REQUEST_QOS)
+        self._metrics_publisher = self.create_publisher(Float64MultiArray, '/lipo/metrics', 10)
+        self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
+                                                  DIAGNOSTICS_QOS)
+        self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
+                                 self._on_chunk_message, CHUNK_QOS)
+        self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
+                                 JOINT_STATE_QOS)
+        self.create_service(Trigger, '~/hold', self._on_hold)
+        self.create_service(Trigger, '~/resume', self._on_resume)
+        self.create_service(SetBool, '~/bypass', self._on_bypass)
+        self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
+        self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
+
+    # ------------------------------------------------------------------------ parameters
+    def _check_initial_positions(self, values) -> str:
+        initial = values.get('initial_positions') or []
+        if initial and len(initial) != len(values['joint_names']):
+            return (f'initial_positions: needs {len(values["joint_names"])} values (one per '
+                    f'joint) or none, got {len(initial)}')
+        return ''
+
+    def _on_config(self, config) -> None:
+        # Called between callbacks of this single-threaded node: the swap is atomic with
+        # respect to chunk processing, and the running plan is kept (no jump).
+        self.timeline.set_config(config)
+        self.get_logger().info('parameters updated; they apply from the next chunk')
+
+    # ---------------------------------------------------------------------------- inputs
+    def _on_joint_state(self, msg: JointState) -> None:
+        if self.timeline.started:
+            return
+        config = self.timeline.config
+        try:
+            columns = map_joint_names(list(msg.name), config.joint_names)
+            q = np.asarray(msg.position, dtype=float)[columns]
+        except (ChunkError, IndexError) as error:
+            self.get_logger().warning(f'joint state unusable: {error}',
+                                      throttle_duration_sec=5.0)
+            return
+        if not np.all(np.isfinite(q)):
+            self.get_logger().warning('joint state has NaN/inf positions; waiting for a good one',
+                                      throttle_duration_sec=5.0)
+            return
+        self._start(seconds(self.get_clock().now()), q, 'measured joint state')
+
+    def _start(self, now_s: float, q, source: str) -> None:
+        plan = self.timeline.reset(now_s, q)
+        self.get_logger().info(f'holding at the {source}; requesting chunks')
+        self._publish_plan(plan)
+
+    def _on_chunk_message(self, msg: JointTrajectory) -> None:
+        # Latest wins: a flood costs one decode per message, but at most one QP per half
+        # action period; the rest of the work waits for the timer tick.
+        self._pending_chunk = msg
+        now_s = seconds(self.get_clock().now())
+        if now_s - self._last_processed_s >= 0.5 * self.timeline.config.action_period_s:
+            self._process_pending(now_s)
+
+    def _process_pending(self, now_s: float) -> None:
+        msg, self._pending_chunk = self._pending_chunk, None
+        if msg is None:
+            return
+        self._last_processed_s = now_s
+        started = time.perf_counter()
+        if not self.timeline.started:
+            self.rejects.reject('not_started', 'no joint state yet: the start position is '
+                                'unknown')
+            return
+        config = self.timeline.config
+        try:
+            chunk, _ = chunk_from_joint_trajectory(msg, config, now_s)
+            outcome = self.timeline.on_chunk(now_s, chunk)
+        except ChunkError as error:
+            self.rejects.reject(error.reason, str(error))
+            return
+        self._publish_plan(outcome.plan)
+        self._process_times.append(time.perf_counter() - started)
+        self._record(outcome)
+
+    def _record(self, outcome) -> None:
+        self.accepted += 1
+        self.last_outcome = outcome
+        if outcome.ramp:
+            self.ramps += 1
+            self.get_logger().info('first chunk is far from the arm: ramping there with bounded '
+                                   'velocity, then continuing with fresh chunks')
+        smooth = outcome.smooth
+        ratio = 0.0
+        if smooth is not None:
+            self._solve_times.append(smooth.solve_time_s)
+            if smooth.used_fallback:
+                self.qp_fallbacks += 1
+                self.get_logger().warning(f'QP fallback to the blended reference: {smooth.status}',
+                                          throttle_duration_sec=2.0)
+            free = outcome.eps_bound > 0
+            if np.any(free):
+                ratios = np.abs(outcome.eps[free]) / outcome.eps_bound[free]
+                ratio = float(np.max(ratios))
+                self._on_bound.append(float(np.mean(ratios >= ON_BOUND_RATIO)))
+        metrics = Float64MultiArray()
+        metrics.layout.dim = [MultiArrayDimension(label=','.join(METRIC_NAMES),
+                                                  size=len(METRIC_NAMES), stride=1)]
+        metrics.data = [outcome.latency_s, self.timeline.latency.estimate_s,
+                        smooth.solve_time_s if smooth else 0.0, float(outcome.delay_steps),
+                        float(outcome.blend_end_steps), ratio,
+                        float(bool(smooth and smooth.used_fallback)),
+                        float(smooth.iterations if smooth else 0)]
+        self._metrics_publisher.publish(metrics)
+
+    def _publish_plan(self, plan) -> None:
+        self._plan_publisher.publish(plan_to_joint_trajectory(
+            plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
+            self.timeline.config.joint_names))
+
+    # ------------------------------------------------------------------------------ tick
+    def _tick(self, now: Time) -> None:
+        """One action period: late chunk work, start-up timeout, requests, starvation."""
+        now_s = seconds(now)
+        if self._started_s is None:
+            self._started_s = now_s
+        if not self.timeline.started:
+            self._check_start_timeout(now_s)
+            return
+        if self._pending_chunk is not None:
+            self._process_pending(now_s)
+        result = self.timeline.tick(now_s)
+        if result.request_chunk:
+            self.requests_sent += 1
+            self._request_publisher.publish(Header(stamp=now.to_msg(), frame_id='lipo_request'))
+        if result.starvation_started:
+            self.get_logger().warning(
+                'no new chunk before the plan ran out: stopping smoothly and holding '
+                f'(starvation #{self.timeline.starvation_events}); latency estimate '
+                f'{self.timeline.latency.estimate_s:.3f} s')
+        if result.state != self.last_state:
+            self.get_logger().info(f'state: {result.state}')
+            self.last_state = result.state
+
+    def _check_start_timeout(self, now_s: float) -> None:
+        timeout = self.parameters.value('joint_state_timeout_s')
+        if now_s - self._started_s < timeout:
+            return
+        initial = self.parameters.value('initial_positions')
+        if initial:
+            self.get_logger().warning(f'no joint state within {timeout:.1f} s: starting from '
+                                      'the configured initial_positions')
+            self._start(now_s, np.asarray(initial, dtype=float), 'configured initial position')
+        elif not self._joint_state_warned:
+            self._joint_state_warned = True
+            self.get_logger().error(
+                f'no joint state on {self.parameters.value("joint_states_topic")} within '
+                f'{timeout:.1f} s: not moving until one arrives (set initial_positions to '
+                'start without one)')
+
+    # -------------------------------------------------------------------------- services
+    def _on_hold(self, request, response):
+        if not self.timeline.started:
+            response.success, response.message = False, 'not started (no joint state yet)'
+            return response
+        plan = self.timeline.hold(seconds(self.get_clock().now()))
+        self._publish_plan(plan)
+        response.success = True
+        response.message = f'stopping smoothly; at rest from t={plan.rest_time_s:.3f} s'
+        self.get_logger().info('hold requested by operator')
+        return response
+
+    def _on_resume(self, request, response):
+        was_holding = self.timeline.holding
+        self.timeline.resume(seconds(self.get_clock().now()))
+        response.success = True
+        response.message = 'resumed: requesting chunks' if was_holding else 'was not holding'
+        self.get_logger().info('resume requested by operator')
+        return response
+
+    def _on_bypass(self, request, response):
+        self.timeline.smoothing_enabled = not request.data
+        response.success = True
+        response.message = ('bypass on: raw chunks after the frozen window' if request.data
+                            else 'bypass off: LiPo smoothing')
+        self.get_logger().info(response.message + ' (from the next chunk)')
+        return response
+
+    # ----------------------------------------------------------------------- diagnostics
+    def diagnostics_values(self):
+        """Key values reported on /diagnostics."""
+        latency = self.timeline.latency
+        solve_ms = np.array(self._solve_times) * 1e3
+        process_ms = np.array(self._process_times) * 1e3
+        values = {
+            'state': self.last_state or 'waiting_for_joint_state',
+            'chunks_accepted': self.accepted,
+            'chunks_rejected': self.rejects.total,
+            'requests_sent': self.requests_sent,
+            'latency_last_s': latency.last_s if latency.last_s is not None else float('nan'),
+            'latency_estimate_s': latency.estimate_s,
+            'solve_time_p50_ms': float(np.percentile(solve_ms, 50)) if solve_ms.size else 0.0,
+            'solve_time_p99_ms': float(np.percentile(solve_ms, 99)) if solve_ms.size else 0.0,
+            'chunk_to_plan_p99_ms': (float(np.percentile(process_ms, 99)) if process_ms.size
+                                     else 0.0),
+            'eps_on_bound_fraction': (float(np.mean(self._on_bound)) if self._on_bound
+                                      else 0.0),
+            'qp_fallbacks': self.qp_fallbacks,
+            'startup_ramps': self.ramps,
+            'starvation_events': self.timeline.starvation_events,
+            'holding': self.timeline.holding,
+            'bypass': not self.timeline.smoothing_enabled,
+        }
+        values.update({f'rejected_{k}': v for k, v in sorted(self.rejects.counts.items())})
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        values = self.diagnostics_values()
+        level, message = DiagnosticStatus.OK, 'smoothing'
+        state = values['state']
+        new_fallbacks = self.qp_fallbacks - self._fallbacks_reported
+        new_rejects = self.rejects.total - self._rejects_reported
+        self._fallbacks_reported, self._rejects_reported = self.qp_fallbacks, self.rejects.total
+        if not self.timeline.started:
+            level = DiagnosticStatus.ERROR if self._joint_state_warned else DiagnosticStatus.WARN
+            message = 'waiting for the first joint state'
+        elif self.timeline.holding:
+            level, message = DiagnosticStatus.WARN, 'operator hold'
+        elif state == STATE_STOPPING:
+            level, message = DiagnosticStatus.WARN, 'chunk late: stopping smoothly'
+        elif state != STATE_MOVING and self.accepted:
+            level, message = DiagnosticStatus.WARN, 'no chunks: holding still'
+        elif new_fallbacks:
+            level, message = DiagnosticStatus.WARN, f'{new_fallbacks} QP fallbacks'
+        elif new_rejects:
+            level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
+        elif not self.accepted:
+            message = 'waiting for the first chunk'
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [diagnostic_status(f'{self.get_name()}: smoother', 'lipo_ros', level,
+                                          message, values)]
+        self._diagnostics.publish(array)
+
+
+def main(args=None):
+    """Run the smoother node alone."""
+    spin_node_main(lambda: Smoother(), args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,31 @@
+"""The blended reference exactly as the paper defines it (with its t_d / t_b swap corrected)."""
+
+from lipo_ros.core.reference import blend_weights, build_reference
+import numpy as np
+import pytest
+
+
+def test_blend_weights_paper_defaults():
+    alpha = blend_weights(50, 5, 10)
+    np.testing.assert_array_equal(alpha[:6], 0.0)
+    np.testing.assert_allclose(alpha[6:11], [0.2, 0.4, 0.6, 0.8, 1.0], atol=1e-15)
+    np.testing.assert_array_equal(alpha[11:], 1.0)
+
+
+def test_reference_freezes_blends_and_follows():
+    rng = np.random.default_rng(0)
+    q_past = rng.normal(size=(11, 3))
+    q_new = rng.normal(size=(50, 3))
+    q_ref = build_reference(q_past, q_new, 5, 10)
+    np.testing.assert_array_equal(q_ref[:6], q_past[:6])
+    for i in range(6, 10):
+        a = (i - 5) / 5
+        np.testing.assert_allclose(q_ref[i], (1 - a) * q_past[i] + a * q_new[i], atol=1e-15)
+    np.testing.assert_array_equal(q_ref[10:], q_new[10:])
+
+
+def test_reference_rejects_short_past_and_bad_windows():
+    with pytest.raises(ValueError, match='does not cover'):
+        build_reference(np.zeros((10, 2)), np.zeros((50, 2)), 5, 10)
+    with pytest.raises(ValueError, match='delay_steps < blend_end_steps'):
+        build_reference(np.zeros((11, 2)), np.zeros((50, 2)), 10, 10)

@@ -1,0 +1,269 @@
+"""The timeline: scheduling, delay windows, bounds, starvation, rejects, start-up and hold."""
+
+import math
+
+from lipo_ros.core import chunk as chunk_errors
+from lipo_ros.core.chunk import validate_chunk
+from lipo_ros.core.config import LipoConfig
+from lipo_ros.core.plan import third_difference_matrix
+from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, STATE_WAITING, Timeline
+import numpy as np
+import pytest
+
+JOINTS = ('j1', 'j2', 'j3')
+DT = 1.0 / 30.0
+# Bounds are enforced by clipping in the solver; float sums add at most a few ulps.
+BOUND_ATOL = 1e-12
+
+
+def truth(t, joints=3):
+    """A smooth motion with a fast swing, like a throw."""
+    t = np.asarray(t, dtype=float)[..., None]
+    phase = np.arange(joints) * 0.7
+    return 0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)
+
+
+class FakePolicy:
+    """Answers requests after a latency with the true motion plus a per-chunk bias."""
+
+    def __init__(self, config, latency_s=0.1, bias_rad=0.03, seed=0, joints=3, clip=None):
+        self.config = config
+        self.clip = clip
+        self.offset = 0.0
+        self.continue_from = None
+        self.latency_s = latency_s
+        self.bias_rad = bias_rad
+        self.rng = np.random.default_rng(seed)
+        self.joints = joints
+        self.pending = []
+
+    def request(self, t):
+        if self.continue_from is not None:
+            # A policy that sees the arm at rest where it stopped starts from there.
+            self.offset = self.continue_from - truth(t, self.joints)
+            self.continue_from = None
+        self._request(t)
+
+    def _request(self, t):
+        times = t + DT * np.arange(self.config.chunk_length_steps)
+        actions = (truth(times, self.joints) + self.offset
+                   + self.rng.uniform(-1, 1, self.joints) * self.bias_rad)
+        if self.clip is not None:
+            actions = np.clip(actions, -self.clip, self.clip)
+        self.pending.append((t + self.latency_s, t, actions))
+
+    def arrivals(self, t):
+        ready = [p for p in self.pending if p[0] <= t]
+        self.pending = [p for p in self.pending if p[0] > t]
+        return ready
+
+
+def run(timeline, policy, t_start, duration_s, tick_s=1.0 / 400.0, answer_until=None):
+    """Drive the timeline like the smoother node: ticks, requests, arrivals."""
+    outcomes, ticks = [], []
+    steps = int(round(duration_s / tick_s))
+    for k in range(steps + 1):
+        t = t_start + k * tick_s
+        for t_arrival, t_obs, actions in policy.arrivals(t):
+            chunk = validate_chunk(actions, t_obs, timeline.config)
+            outcomes.append((t, timeline.plan, timeline.on_chunk(t, chunk)))
+        result = timeline.tick(t)
+        ticks.append((t, result))
+        if result.request_chunk and (answer_until is None or t < answer_until):
+            policy.request(t)
+    return outcomes, ticks
+
+
+def started_timeline(config, t0=0.0):
+    timeline = Timeline(config)
+    timeline.reset(t0, truth(t0, config.num_joints))
+    return timeline
+
+
+def test_stream_never_stalls_and_keeps_every_invariant():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.12)
+    outcomes, ticks = run(timeline, policy, 0.0, 6.0)
+
+    assert len(outcomes) >= 6
+    assert timeline.starvation_events == 0
+    moving_from = outcomes[0][0] + 0.1
+    assert all(r.state == STATE_MOVING for t, r in ticks if t > moving_from)
+
+    for t_arrival, old_plan, outcome in outcomes:
+        jerk = third_difference_matrix(HISTORY_STEPS + outcome.plan.motion_steps)
+        plan = outcome.plan
+        d = outcome.delay_steps
+        assert d >= config.delay_steps
+        assert plan.start_time_s <= t_arrival
+        # Frozen window and history equal the old plan bit for bit.
+        shift = int(round((plan.start_time_s - old_plan.start_time_s) / DT))
+        old = old_plan.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + d + 1)
+        np.testing.assert_array_equal(plan.samples[:HISTORY_STEPS + d + 1], old)
+        # Deviation within the blend / path bounds, zero on the frozen window.
+        deviation = np.abs(plan.steps[:plan.motion_steps] - outcome.q_ref)
+        assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
+        assert np.all(outcome.eps[:d + 1] == 0.0)
+        if outcome.smooth is not None and not outcome.smooth.used_fallback:
+            smoothed = plan.samples[:HISTORY_STEPS + plan.motion_steps]
+            reference = np.vstack([plan.samples[:HISTORY_STEPS], outcome.q_ref])
+            assert np.sum((jerk @ smoothed) ** 2) <= np.sum((jerk @ reference) ** 2) + 1e-12
+
+
+def test_requests_follow_the_execution_horizon_with_one_outstanding():
+    config = LipoConfig(joint_names=JOINTS, execution_horizon_steps=20)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1)
+    outcomes, ticks = run(timeline, policy, 0.0, 4.0)
+    request_times = np.array([t for t, r in ticks if r.request_chunk])
+    # After start-up, one request per execution horizon, each answered before the next.
+    intervals = np.diff(request_times[1:])
+    np.testing.assert_allclose(intervals, 20 * DT, atol=2.0 / 400.0 + 1e-9)
+    assert len(request_times) == len(outcomes) or len(request_times) == len(outcomes) + 1
+
+
+def test_request_timeout_asks_again_when_unanswered():
+    config = LipoConfig(joint_names=JOINTS, request_timeout_s=0.5)
+    timeline = started_timeline(config)
+    requests = [t for t in np.arange(0, 2.0, 0.01) if timeline.tick(t).request_chunk]
+    np.testing.assert_allclose(requests, [0.0, 0.5, 1.0, 1.5], atol=0.011)
+
+
+def test_starvation_ends_in_a_smooth_stop_and_resumes():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1)
+    outcomes, ticks = run(timeline, policy, 0.0, 6.0, answer_until=2.0)
+    assert timeline.starvation_events == 1
+    assert sum(r.starvation_started for _, r in ticks) == 1
+    states = [r.state for _, r in ticks]
+    assert STATE_STOPPING in states and states[-1] == STATE_WAITING
+    plan = timeline.plan
+    # The stop tail decelerates to rest: last samples equal, velocity decreasing to zero.
+    velocity = np.diff(plan.samples, axis=0) / DT
+    np.testing.assert_array_equal(plan.samples[-1], plan.samples[-3])
+    tail_speed = np.max(np.abs(velocity[HISTORY_STEPS + plan.motion_steps - 1:]), axis=1)
+    assert tail_speed[-1] == 0.0 and tail_speed[0] > tail_speed[-3]
+    accel = np.diff(plan.samples, 2, axis=0) / DT ** 2
+    assert np.max(np.abs(accel)) < 20.0
+
+    # Chunks come back from a policy that sees the arm where it stopped: motion resumes
+    # from the held state, the first steps equal to it.
+    held = plan.final_position.copy()
+    policy.continue_from = held
+    outcomes, ticks = run(timeline, policy, 6.0, 4.0)
+    first = outcomes[0][2]
+    assert not first.ramp
+    np.testing.assert_array_equal(first.plan.samples[:HISTORY_STEPS + first.delay_steps + 1],
+                                  np.repeat(held[None], HISTORY_STEPS + first.delay_steps + 1, 0))
+    assert ticks[-1][1].state == STATE_MOVING
+    assert timeline.starvation_events == 1
+
+
+def test_rejects_keep_the_running_plan():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1, bias_rad=0.0)
+    run(timeline, policy, 0.0, 1.0)
+    plan = timeline.plan
+    t = 1.0
+    actions = truth(t - 0.1 + DT * np.arange(50))
+
+    cases = [
+        (t + 0.2, chunk_errors.FutureChunkError),                  # stamp in the future
+        (plan.start_time_s - 0.5, chunk_errors.OutOfOrderChunkError),  # older than last
+    ]
+    for t_obs, error in cases:
+        with pytest.raises(error):
+            timeline.on_chunk(t, validate_chunk(actions, t_obs, config))
+        assert timeline.plan is plan
+    late = validate_chunk(actions, t - 0.05, config)
+    with pytest.raises(chunk_errors.StaleChunkError, match='no usable part'):
+        timeline.on_chunk(t - 0.05 + 49 * DT, late)
+    jump = validate_chunk(actions + 0.5, t - 0.05, config)
+    with pytest.raises(chunk_errors.ChunkJumpError):
+        timeline.on_chunk(t, jump)
+    assert timeline.plan is plan
+
+
+def test_stale_chunk_from_before_reset():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config, t0=10.0)
+    with pytest.raises(chunk_errors.StaleChunkError, match='older than the running plan'):
+        timeline.on_chunk(10.1, validate_chunk(np.zeros((50, 3)), 9.0, config))
+
+
+def test_startup_ramp_has_bounded_velocity():
+    config = LipoConfig(joint_names=JOINTS, startup_max_velocity_rad_s=0.5)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    far = np.full((50, 3), 1.0)
+    outcome = timeline.on_chunk(0.5, validate_chunk(far, 0.4, config))
+    assert outcome.ramp
+    samples = outcome.plan.samples
+    speed = np.max(np.abs(np.diff(samples, axis=0))) / DT
+    assert speed <= 0.5 * 1.01
+    np.testing.assert_allclose(samples[-1], 1.0, atol=1e-12)
+    np.testing.assert_array_equal(samples[:HISTORY_STEPS + 1], 0.0)
+
+
+def test_off_grid_observation_is_resampled_onto_the_plan_grid():
+    config = LipoConfig(joint_names=JOINTS, eps_blend_rad=0.0, eps_path_rad=0.0)
+    t_obs = 0.3 + 0.4 * DT
+    timeline = started_timeline(config, t0=t_obs - 0.2)
+    chunk = validate_chunk(truth(t_obs + DT * np.arange(50)), t_obs, config)
+    outcome = timeline.on_chunk(t_obs + 0.1, chunk)
+    plan = outcome.plan
+    assert (plan.start_time_s / DT) == pytest.approx(round(plan.start_time_s / DT), abs=1e-9)
+    assert 0 <= plan.start_time_s - t_obs < DT
+    times = plan.start_time_s + DT * np.arange(outcome.q_new.shape[0])
+    # Cubic resampling of a smooth motion: error well below the path bound.
+    np.testing.assert_allclose(outcome.q_new, truth(times), atol=2e-4)
+
+
+def test_hold_stops_smoothly_and_ignores_chunks_until_resume():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1)
+    run(timeline, policy, 0.0, 2.0)
+    before = timeline.plan
+    plan = timeline.hold(2.0)
+    assert timeline.tick(2.01).state == 'holding'
+    assert not timeline.tick(2.02).request_chunk
+    shift_steps = int(math.floor((2.0 - before.start_time_s) / DT))
+    np.testing.assert_array_equal(plan.samples[:HISTORY_STEPS + shift_steps + 2],
+                                  before.samples[:HISTORY_STEPS + shift_steps + 2])
+    with pytest.raises(chunk_errors.HoldingError):
+        timeline.on_chunk(2.1, validate_chunk(truth(2.0 + DT * np.arange(50)), 2.0, config))
+    timeline.resume(3.0)
+    assert timeline.tick(3.0).request_chunk
+
+
+def test_passthrough_joint_follows_the_blended_reference_and_limits_hold():
+    config = LipoConfig(joint_names=JOINTS, passthrough_joints=('j3',),
+                        position_lower_rad=(-0.3, -2, -2), position_upper_rad=(0.3, 2, 2))
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1, bias_rad=0.05, clip=0.3)
+    timeline.reset(0.0, np.clip(truth(0.0), -0.3, 0.3))
+    outcomes, _ = run(timeline, policy, 0.0, 5.0)
+    assert outcomes
+    for _, _, outcome in outcomes:
+        np.testing.assert_array_equal(outcome.eps[:, 2], 0.0)
+        np.testing.assert_array_equal(outcome.plan.steps[:outcome.plan.motion_steps, 2],
+                                      outcome.q_ref[:, 2])
+        assert np.all(np.abs(outcome.plan.samples[:, 0]) <= 0.3)
+
+
+def test_bypass_uses_the_raw_chunk_after_the_frozen_window():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    timeline.smoothing_enabled = False
+    policy = FakePolicy(config, latency_s=0.1)
+    outcomes, _ = run(timeline, policy, 0.0, 2.0)
+    for _, _, outcome in outcomes[1:]:
+        d = outcome.delay_steps
+        np.testing.assert_array_equal(outcome.plan.steps[d + 1:outcome.plan.motion_steps],
+                                      outcome.q_new[d + 1:])
+        assert outcome.smooth is None

@@ -1,0 +1,331 @@
+"""Tests of the C2 quintic Hermite spline through uniformly sampled plans."""
+
+from lipo_ros.core.spline import knot_derivatives, quintic_hermite_coefficients, QuinticSpline
+import numpy as np
+from numpy.testing import assert_allclose
+import pytest
+
+DT = 1.0 / 30.0
+SEEDS = [0, 1, 2]
+
+
+def random_plan(rng, num_moving=30, num_tail=4, num_joints=None):
+    """Return (t0, positions): smooth random motion, then a held stop tail."""
+    if num_joints is None:
+        num_joints = int(rng.integers(1, 8))
+    times = np.arange(num_moving)[:, None] * DT
+    amplitude = rng.uniform(0.1, 0.8, num_joints)
+    frequency = rng.uniform(0.3, 1.5, num_joints) * 2.0 * np.pi
+    phase = rng.uniform(0, 2 * np.pi, num_joints)
+    moving = rng.uniform(-1, 1, num_joints) + amplitude * np.sin(frequency * times + phase)
+    positions = np.vstack([moving, np.repeat(moving[-1:], num_tail, axis=0)])
+    return float(rng.uniform(-5.0, 100.0)), positions
+
+
+def knot_times(t0, num_samples):
+    """Return the plan's sample times."""
+    return t0 + np.arange(num_samples) * DT
+
+
+def left_right(spline, times, eps=1e-10):
+    """Return the spline's (q, qd, qdd) just before and just after each time."""
+    return spline.evaluate_many(times - eps), spline.evaluate_many(times + eps)
+
+
+# A C1-only spline jumps in acceleration by O(1) rad/s^2 at knots; these bounds are far below
+# that and far above what eps = 1e-10 s times the jerk (< 1e4 rad/s^3 here) can change.
+CONTINUITY_ATOL = (1e-8, 1e-6, 1e-4)
+
+
+def assert_continuous(left, right):
+    """Assert that (q, qd, qdd) agree on both sides within CONTINUITY_ATOL."""
+    for side_left, side_right, atol in zip(left, right, CONTINUITY_ATOL):
+        assert_allclose(side_left, side_right, rtol=0, atol=atol)
+
+
+def test_hermite_coefficients_reproduce_any_quintic():
+    rng = np.random.default_rng(10)
+    num_joints = 3
+    h = 0.05
+    coefficients = rng.normal(size=(6, num_joints))   # q(tau) = sum c_k tau^k
+
+    def state(tau):
+        powers = tau ** np.arange(6)
+        q = powers @ coefficients
+        qd = (np.arange(1, 6) * powers[:5]) @ coefficients[1:]
+        qdd = (np.arange(2, 6) * np.arange(1, 5) * powers[:4]) @ coefficients[2:]
+        return q, qd, qdd
+
+    normalised = quintic_hermite_coefficients(h, *state(0.0), *state(h))
+    expected = coefficients * (h ** np.arange(6))[:, None]
+    assert_allclose(normalised, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_knot_derivatives_exact_for_quadratics():
+    rng = np.random.default_rng(11)
+    c0, c1, c2 = rng.normal(size=(3, 4))
+    t = np.arange(12)[:, None] * DT
+    positions = c0 + c1 * t + c2 * t * t
+    velocities, accelerations = knot_derivatives(positions, DT)
+    # Interior central differences and both one-sided ends are exact for quadratics.
+    assert_allclose(velocities, c1 + 2 * c2 * t, rtol=0, atol=1e-10)
+    assert_allclose(accelerations, np.broadcast_to(2 * c2, positions.shape), rtol=0, atol=1e-8)
+
+
+def test_knot_derivatives_on_a_cubic_have_the_known_errors():
+    rng = np.random.default_rng(12)
+    c0, c1, c2, c3 = rng.normal(size=(4, 3))
+    t = np.arange(10)[:, None] * DT
+    positions = c0 + c1 * t + c2 * t ** 2 + c3 * t ** 3
+    velocities, accelerations = knot_derivatives(positions, DT)
+    exact_velocity = c1 + 2 * c2 * t + 3 * c3 * t ** 2
+    exact_acceleration = 2 * c2 + 6 * c3 * t
+    # The central difference of t^3 is 3 t^2 + dt^2: velocity error c3 dt^2 exactly.
+    assert_allclose(velocities[1:-1], (exact_velocity + c3 * DT ** 2)[1:-1], rtol=0, atol=1e-10)
+    # Second differences and the four-point one-sided formulas are exact for cubics.
+    assert_allclose(accelerations, exact_acceleration, rtol=0, atol=1e-7)
+    # The one-sided second-order velocity of t^3 is off by -2 c3 dt^2 at the first knot.
+    assert_allclose(velocities[0], exact_velocity[0] - 2 * c3 * DT ** 2, rtol=0, atol=1e-10)
+
+
+def test_last_knot_rests_only_for_joints_whose_tail_is_held():
+    positions = np.array([[0.0, 0.0], [0.1, 0.2], [0.3, 0.5], [0.4, 0.9], [0.4, 1.2]])
+    velocities, accelerations = knot_derivatives(positions, DT)
+    assert velocities[-1, 0] == 0.0 and accelerations[-1, 0] == 0.0
+    expected_velocity = (3 * 1.2 - 4 * 0.9 + 0.5) / (2 * DT)
+    assert_allclose(velocities[-1, 1], expected_velocity, rtol=1e-12)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_exact_at_knots(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    times = knot_times(t0, len(positions))
+    q, _, _ = spline.evaluate_many(times)
+    assert_allclose(q, positions, rtol=0, atol=1e-12)
+    for time, sample in zip(times, positions):
+        assert_allclose(spline.evaluate(time)[0], sample, rtol=0, atol=1e-12)
+    _, qd, qdd = spline.evaluate_many(times[1:-1])
+    velocities, accelerations = knot_derivatives(positions, DT)
+    assert_allclose(qd, velocities[1:-1], rtol=1e-9, atol=1e-9)
+    assert_allclose(qdd, accelerations[1:-1], rtol=1e-9, atol=1e-7)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_c2_at_interior_knots(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    left, right = left_right(spline, knot_times(t0, len(positions))[1:-1])
+    assert_continuous(left, right)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_derivatives_match_finite_differences(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    times = rng.uniform(t0, spline.end_time_s - 1e-3, 200)
+    step = 1e-6
+    q_plus, qd_plus, _ = spline.evaluate_many(times + step)
+    q_minus, qd_minus, _ = spline.evaluate_many(times - step)
+    _, qd, qdd = spline.evaluate_many(times)
+    # Central differences: truncation step^2 * jerk / 6 < 1e-8, rounding ~1e-16 / step.
+    assert_allclose((q_plus - q_minus) / (2 * step), qd, rtol=0, atol=1e-7)
+    assert_allclose((qd_plus - qd_minus) / (2 * step), qdd, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_evaluate_many_equals_evaluate(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    spline = QuinticSpline.from_state(t0 + 0.1, rng.normal(size=positions.shape[1]),
+                                      rng.normal(size=positions.shape[1]),
+                                      rng.normal(size=positions.shape[1]), t0, DT, positions)
+    times = np.concatenate([rng.uniform(t0 - 0.5, spline.end_time_s + 0.5, 100),
+                            knot_times(t0, len(positions)), [spline.start_time_s]])
+    many = spline.evaluate_many(times)
+    single = [np.array([spline.evaluate(time)[k] for time in times]) for k in range(3)]
+    for batch, looped in zip(many, single):
+        assert batch.shape == (len(times), positions.shape[1])
+        assert_allclose(batch, looped, rtol=1e-12, atol=1e-9)
+
+
+def test_state_before_start_and_after_end():
+    rng = np.random.default_rng(3)
+    t0, positions = random_plan(rng, num_tail=0)
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    velocities, accelerations = knot_derivatives(positions, DT)
+    for time in (t0 - 10.0, t0 - 1e-9):
+        q, qd, qdd = spline.evaluate(time)
+        assert_allclose(q, positions[0], rtol=0, atol=1e-15)
+        assert_allclose(qd, velocities[0], rtol=0, atol=1e-15)
+        assert_allclose(qdd, accelerations[0], rtol=0, atol=1e-15)
+    assert spline.end_time_s == pytest.approx(t0 + (len(positions) - 1) * DT, abs=1e-12)
+    for time in (spline.end_time_s, spline.end_time_s + 1e3):
+        q, qd, qdd = spline.evaluate(time)
+        assert_allclose(q, positions[-1], rtol=0, atol=1e-15)
+        assert not qd.any() and not qdd.any()
+
+
+def test_hold_is_constant_everywhere():
+    q_hold = np.array([0.1, -0.2, 0.3])
+    spline = QuinticSpline.hold(2.0, q_hold)
+    assert spline.num_segments == 0 and spline.rest_time_s == 2.0
+    q, qd, qdd = spline.evaluate_many(np.array([-1.0, 2.0, 5.0]))
+    assert_allclose(q, np.tile(q_hold, (3, 1)), rtol=0, atol=0)
+    assert not qd.any() and not qdd.any()
+
+
+def test_rest_time_is_where_the_held_tail_begins():
+    rng = np.random.default_rng(4)
+    t0, positions = random_plan(rng, num_moving=20, num_tail=5, num_joints=3)
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    # Knot 20 is the first whose neighbours on both sides equal the final position.
+    assert spline.rest_time_s == pytest.approx(t0 + 20 * DT, abs=1e-12)
+    q, qd, qdd = spline.evaluate_many(np.linspace(spline.rest_time_s, spline.end_time_s, 20))
+    assert_allclose(q, np.tile(positions[-1], (20, 1)), rtol=0, atol=1e-15)
+    # At the rest time itself the previous segment may be picked (s = 1): round-off only.
+    assert np.abs(qd).max() < 1e-12 and np.abs(qdd).max() < 1e-9
+    _, qd_before, _ = spline.evaluate(spline.rest_time_s - 0.5 * DT)
+    assert np.abs(qd_before).max() > 1e-3
+
+
+def test_reproduces_a_global_quadratic():
+    # Every knot derivative is exact for a quadratic, so each segment's quintic is that
+    # quadratic (six end conditions fix it): the spline equals it everywhere, not just at knots.
+    rng = np.random.default_rng(5)
+    c0, c1, c2 = rng.normal(size=(3, 5))
+    t0 = 1.5
+    positions = c0 + c1 * (np.arange(25)[:, None] * DT) + c2 * (np.arange(25)[:, None] * DT) ** 2
+    spline = QuinticSpline.through_samples(t0, DT, positions)
+    # Up to, not at, the end: from end_time_s on the spline holds with zero velocity.
+    times = np.linspace(t0, spline.end_time_s, 301)[:-1]
+    tau = (times - t0)[:, None]
+    q, qd, qdd = spline.evaluate_many(times)
+    assert_allclose(q, c0 + c1 * tau + c2 * tau ** 2, rtol=0, atol=1e-11)
+    assert_allclose(qd, c1 + 2 * c2 * tau, rtol=0, atol=1e-9)
+    assert_allclose(qdd, np.broadcast_to(2 * c2, q.shape), rtol=0, atol=1e-6)
+
+
+def test_cubic_velocity_error_is_second_order():
+    # Not exact for cubics: the knot velocities are off by c3 dt^2, so the spline's velocity
+    # error should shrink four-fold when dt halves.
+    def max_velocity_error(dt):
+        c3 = 2.0
+        num = int(round(1.0 / dt)) + 1
+        grid = np.arange(num)[:, None] * dt
+        spline = QuinticSpline.through_samples(0.0, dt, c3 * grid ** 3)
+        times = np.linspace(3 * dt, 1.0 - 3 * dt, 500)   # away from the one-sided ends
+        _, qd, _ = spline.evaluate_many(times)
+        return np.abs(qd[:, 0] - 3 * c3 * times ** 2).max()
+
+    coarse = max_velocity_error(DT)
+    fine = max_velocity_error(DT / 2)
+    assert 0 < coarse < 2.0 * 2.0 * DT ** 2
+    assert 3.5 < coarse / fine < 4.5
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_from_state_starts_exactly_in_the_given_state_and_is_c2(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    num_joints = positions.shape[1]
+    t_start = t0 + 0.31
+    # Off the plan's own state by a few cm, dm/s, m/s^2 so the first segment's jerk (and with
+    # it what 1e-10 s can change) stays moderate.
+    on_plan = QuinticSpline.through_samples(t0, DT, positions).evaluate(t_start)
+    q, qd, qdd = (x + rng.uniform(-1, 1, num_joints) * scale
+                  for x, scale in zip(on_plan, (0.02, 0.2, 2.0)))
+    spline = QuinticSpline.from_state(t_start, q, qd, qdd, t0, DT, positions)
+    start = spline.evaluate(t_start)
+    for got, given in zip(start, (q, qd, qdd)):
+        assert_allclose(got, given, rtol=0, atol=1e-12)
+    # 0.31 s = 9.3 steps: knot 10 is 0.7 dt away (more than the 0.25 dt gap), so it comes first.
+    times = knot_times(t0, len(positions))
+    assert spline.start_time_s == t_start
+    first_kept = 10
+    assert_allclose(spline.evaluate_many(times[first_kept:])[0], positions[first_kept:],
+                    rtol=0, atol=1e-12)
+    left, right = left_right(spline, times[first_kept:-1])
+    assert_continuous(left, right)
+
+
+def test_from_state_skips_a_knot_closer_than_the_gap():
+    rng = np.random.default_rng(6)
+    t0, positions = random_plan(rng, num_joints=2)
+    t_start = t0 + 9.9 * DT   # knot 10 is 0.1 dt away
+    q, qd, qdd = np.array([5.0, 5.0]), np.zeros(2), np.zeros(2)
+    skipping = QuinticSpline.from_state(t_start, q, qd, qdd, t0, DT, positions)
+    assert np.abs(skipping.evaluate(t0 + 10 * DT)[0] - positions[10]).max() > 1e-3
+    assert_allclose(skipping.evaluate(t0 + 11 * DT)[0], positions[11], rtol=0, atol=1e-12)
+    no_gap = QuinticSpline.from_state(t_start, q, qd, qdd, t0, DT, positions, min_first_gap_s=0)
+    assert_allclose(no_gap.evaluate(t0 + 10 * DT)[0], positions[10], rtol=0, atol=1e-12)
+
+
+def test_from_state_after_the_plan_comes_to_rest_at_its_last_sample():
+    positions = np.array([[0.0], [0.2], [0.3], [0.3]])
+    t_start = 10 * DT
+    spline = QuinticSpline.from_state(t_start, [0.5], [1.0], [0.0], 0.0, DT, positions)
+    assert spline.end_time_s == pytest.approx(11 * DT, abs=1e-12)
+    q, qd, qdd = spline.evaluate(spline.end_time_s - 1e-9)
+    assert_allclose(q, [0.3], atol=1e-9)
+    assert_allclose(qd, [0.0], atol=1e-6)
+    assert_allclose(qdd, [0.0], atol=1e-3)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_from_state_equals_the_old_spline_on_the_shared_window(seed):
+    # LiPo's new plan starts later on the same grid and copies the old plan's frozen samples;
+    # past them it goes elsewhere. Started from the old spline's state, the new spline must be
+    # the old one on every segment whose four samples are shared, and differ after.
+    rng = np.random.default_rng(seed)
+    t0_old, old_positions = random_plan(rng, num_moving=40)
+    num_joints = old_positions.shape[1]
+    old = QuinticSpline.through_samples(t0_old, DT, old_positions)
+    offset, num_shared = 2, 10
+    new_positions = old_positions[offset:offset + 30].copy()
+    new_positions[num_shared:] += rng.uniform(0.2, 0.4, num_joints)
+    t0_new = t0_old + offset * DT
+    t_switch = t0_new + 1.4 * DT   # next knot 0.6 dt away, not skipped
+    new = QuinticSpline.from_state(t_switch, *old.evaluate(t_switch), t0_new, DT, new_positions)
+    shared_end = t0_new + (num_shared - 2) * DT
+    shared_times = np.linspace(t_switch, shared_end, 200)
+    for got, expected in zip(new.evaluate_many(shared_times), old.evaluate_many(shared_times)):
+        assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
+    later = np.linspace(shared_end + 0.2 * DT, shared_end + 3 * DT, 20)
+    assert np.abs(new.evaluate_many(later)[0] - old.evaluate_many(later)[0]).max() > 1e-3
+
+
+@pytest.mark.parametrize('num_samples', [1, 2, 3])
+def test_short_plans(num_samples):
+    positions = np.array([[0.0, 1.0], [0.5, 1.0], [0.7, 1.0]])[:num_samples]
+    spline = QuinticSpline.through_samples(0.0, DT, positions)
+    q, qd, qdd = spline.evaluate_many(knot_times(0.0, num_samples))
+    assert_allclose(q, positions, rtol=0, atol=1e-12)
+    assert np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
+    assert_allclose(spline.evaluate(10.0)[0], positions[-1], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize('bad', [np.zeros(3), np.zeros((0, 2)), np.zeros((3, 0)),
+                                 np.array([[0.0, np.nan]]), np.array([[np.inf]])])
+def test_invalid_positions_raise(bad):
+    with pytest.raises(ValueError):
+        QuinticSpline.through_samples(0.0, DT, bad)
+    with pytest.raises(ValueError):
+        QuinticSpline.from_state(0.0, [0.0], [0.0], [0.0], 0.0, DT, bad)
+
+
+def test_invalid_arguments_raise():
+    positions = np.zeros((4, 2))
+    for dt in (0.0, -DT, np.nan):
+        with pytest.raises(ValueError):
+            QuinticSpline.through_samples(0.0, dt, positions)
+    with pytest.raises(ValueError):
+        QuinticSpline.from_state(0.0, [0.0], [0.0, 0.0], [0.0, 0.0], 0.0, DT, positions)
+    with pytest.raises(ValueError):
+        QuinticSpline.from_state(0.0, [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], 0.0, DT, positions,
+                                 min_first_gap_s=-1.0)
+    with pytest.raises(ValueError):
+        QuinticSpline.hold(np.nan, [0.0])
