@@ -66,3 +66,4 @@
     array_command_topic: /forward_position_controller/commands
     point_time_from_start_s: 0.0    # JTC: stamp 0 + this lead per streamed point
     realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)
+    realtime_priority: 50           # SCHED_FIFO priority of that thread; 0 = normal

@@ -3,42 +3,42 @@
 from typing import Optional, Sequence, Tuple
 
 from builtin_interfaces.msg import Duration, Time
-import numpy as np
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
-
 from lipo_ros.core.chunk import (Chunk, ChunkShapeError, EmptyChunkError, map_joint_names,
                                  validate_chunk)
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.spline import knot_derivatives
+import numpy as np
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 NANOSECONDS = 1_000_000_000
 
 
 def time_to_seconds(stamp: Time) -> float:
-    """builtin_interfaces/Time (or Duration) to float seconds."""
+    """Convert builtin_interfaces/Time (or Duration) to float seconds."""
     return stamp.sec + stamp.nanosec * 1e-9
 
 
 def seconds_to_time(seconds: float) -> Time:
-    """Float seconds (>= 0) to builtin_interfaces/Time."""
+    """Convert float seconds (>= 0) to builtin_interfaces/Time."""
     total = int(round(seconds * NANOSECONDS))
     return Time(sec=total // NANOSECONDS, nanosec=total % NANOSECONDS)
 
 
 def seconds_to_duration(seconds: float) -> Duration:
-    """Float seconds to builtin_interfaces/Duration (negative values borrow from sec)."""
+    """Convert float seconds to builtin_interfaces/Duration (negative borrows from sec)."""
     total = int(round(seconds * NANOSECONDS))
     return Duration(sec=total // NANOSECONDS, nanosec=total % NANOSECONDS)
 
 
 def is_zero_stamp(stamp: Time) -> bool:
-    """True for an unset header stamp."""
+    """Return True for an unset header stamp."""
     return stamp.sec == 0 and stamp.nanosec == 0
 
 
 def trajectory_positions(msg: JointTrajectory, joint_names: Sequence[str]) -> np.ndarray:
-    """Return the positions of every point as (H, J) in ``joint_names`` order.
+    """
+    Return the positions of every point as (H, J) in ``joint_names`` order.
 
     Joints are mapped by name; extra joints are ignored, missing or duplicated ones raise
     JointNameError. Points whose positions do not match the message's joint_names raise
@@ -60,7 +60,8 @@ def trajectory_positions(msg: JointTrajectory, joint_names: Sequence[str]) -> np
 def chunk_from_joint_trajectory(msg: JointTrajectory, config: LipoConfig, arrival_s: float,
                                 unstamped_latency_s: Optional[float] = None
                                 ) -> Tuple[Chunk, bool]:
-    """Validate a JointTrajectory chunk; return it and whether the stamp was missing.
+    """
+    Validate a JointTrajectory chunk; return it and whether the stamp was missing.
 
     header.stamp is the observation time. With ``unstamped_latency_s`` given, a zero stamp
     is treated like an unstamped array chunk (observation = arrival - unstamped_latency_s).
@@ -74,7 +75,8 @@ def chunk_from_joint_trajectory(msg: JointTrajectory, config: LipoConfig, arriva
 
 def chunk_from_float64_array(msg: Float64MultiArray, config: LipoConfig, arrival_s: float,
                              latency_s: float) -> Chunk:
-    """Validate a Float64MultiArray chunk: layout dims [H, J], or flat H*J with J from config.
+    """
+    Validate a Float64MultiArray chunk: layout dims [H, J], or flat H*J with J from config.
 
     The message has no stamp: the observation time is arrival - latency_s.
     """
@@ -126,7 +128,8 @@ def array_to_float64_multiarray(positions: np.ndarray) -> Float64MultiArray:
 def plan_to_joint_trajectory(start_time_s: float, dt: float, samples: np.ndarray,
                              first_step_row: int, joint_names: Sequence[str],
                              frame_id: str = '') -> JointTrajectory:
-    """Encode a plan: stamp = plan start, points from step 0 with velocities/accelerations.
+    """
+    Encode a plan: stamp = plan start, points from step 0 with velocities/accelerations.
 
     ``samples`` may carry history rows before ``first_step_row``; they only serve the
     derivative estimate of the first points and are not sent.

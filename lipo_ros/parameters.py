@@ -1,4 +1,5 @@
-"""The one parameter table: names, types, defaults, ranges and descriptions for every node.
+"""
+The one parameter table: names, types, defaults, ranges and descriptions for every node.
 
 ROS-free on purpose: the nodes build ParameterDescriptors from it, and offline tools (replay,
 benchmarks) read the same YAML file into the same LipoConfig through it.
@@ -150,6 +151,9 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('realtime_thread', BOOL, True,
        'Run the loop in a dedicated thread with absolute-time scheduling (off with sim time).',
        read_only=True),
+    _S('realtime_priority', INT, 50,
+       'SCHED_FIFO priority of the loop thread (0 = normal scheduling); falls back with a '
+       'warning when not permitted.', 0, 99, read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')
@@ -165,12 +169,13 @@ def specs_by_name(*groups: Iterable[ParameterSpec]) -> Dict[str, ParameterSpec]:
 
 
 def default_values(*groups: Iterable[ParameterSpec]) -> Dict[str, Any]:
-    """Defaults of the given groups as a plain dict."""
+    """Return the defaults of the given groups as a plain dict."""
     return {name: spec.default for name, spec in specs_by_name(*groups).items()}
 
 
 def config_from_values(values: Dict[str, Any]) -> LipoConfig:
-    """Build a LipoConfig from parameter values (missing ones take their defaults).
+    """
+    Build a LipoConfig from parameter values (missing ones take their defaults).
 
     Raises ValueError naming the parameter and the rule broken.
     """
@@ -197,7 +202,8 @@ def config_from_values(values: Dict[str, Any]) -> LipoConfig:
 
 
 def load_parameters_yaml(path: str, node_name: str = '') -> Dict[str, Any]:
-    """Read ``ros__parameters`` from a ROS 2 params file for ``node_name``.
+    """
+    Read ``ros__parameters`` from a ROS 2 params file for ``node_name``.
 
     Wildcard sections (``/**``) apply to every node; a section for the node's own name
     overrides them, as rcl does.

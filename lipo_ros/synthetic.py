@@ -53,7 +53,6 @@ import math
 from typing import List, Optional, Sequence, Tuple
 
 from lipo_ros.core.spline import quintic_hermite_coefficients
-from lipo_ros.offline import RecordedChunk, TIME_TOLERANCE_S
 import numpy as np
 
 DEFAULT_NUM_JOINTS = 7
@@ -64,6 +63,8 @@ GRIPPER_CLOSED_RAD = 0.8
 # The random processes are tabulated on this grid (far finer than any query spacing that
 # matters: 30 Hz inference) and interpolated linearly in between.
 _PROCESS_GRID_S = 1.0 / 240.0
+# Arrivals this close after a query time count as due (float sums of simulated tick periods).
+TIME_TOLERANCE_S = 1e-9
 # Request times are rounded to this resolution for the per-inference seed, so float noise in a
 # simulated clock cannot change a chunk.
 _SEED_TIME_RESOLUTION_S = 1e-6
@@ -592,16 +593,23 @@ class LatencyModel:
 
 
 @dataclass(frozen=True)
-class PolicyChunk(RecordedChunk):
+class PolicyChunk:
     """
-    A chunk delivered by the source, as the offline runner takes it, plus its origin.
+    A chunk delivered by the source, with where it came from.
 
-    ``arrival_s``, ``obs_s`` and ``positions`` are the :class:`RecordedChunk` fields; the
+    It carries the fields of ``lipo_ros.offline.RecordedChunk`` that the offline runner reads
+    (``arrival_s``, ``obs_s``, ``positions``, ``joint_names``, ``time_from_start_s``), so the
+    runner takes it as is, without this module importing the timeline and solver stack. The
     observation is taken at the request, so ``obs_s == request_s``.
     """
 
-    request_s: float = 0.0
+    arrival_s: float
+    obs_s: float
+    positions: np.ndarray
+    request_s: float
     details: Optional[ChunkDetails] = field(default=None, repr=False, compare=False)
+    joint_names: Optional[Sequence[str]] = None
+    time_from_start_s: Optional[np.ndarray] = None
 
     @property
     def latency_s(self) -> float:

@@ -7,6 +7,10 @@ import pytest
 JOINTS = ('j1', 'j2', 'j3')
 
 
+def kw(**values):
+    return values
+
+
 def make(**changes):
     return LipoConfig(joint_names=JOINTS, **changes)
 
@@ -20,25 +24,25 @@ def test_defaults_follow_the_paper_step_counts():
 
 
 @pytest.mark.parametrize('changes, field, rule', [
-    (dict(blend_end_steps=5), 'blend_end_steps', 'must be > delay_steps'),
-    (dict(blend_end_steps=4), 'blend_end_steps', 'must be > delay_steps'),
-    (dict(chunk_length_steps=11), 'chunk_length_steps', 'too short for the blend zone'),
-    (dict(eps_blend_rad=-0.1), 'eps_blend_rad', 'must be >= 0'),
-    (dict(eps_path_rad=float('nan')), 'eps_path_rad', 'must be finite'),
-    (dict(eps_path_rad=(0.1, 0.2)), 'eps_path_rad', 'needs 3 values'),
-    (dict(eps_path_rad='abc'), 'eps_path_rad', 'one number per joint'),
-    (dict(delay_steps=-1), 'delay_steps', 'must be >= 0'),
-    (dict(delay_steps=2.5), 'delay_steps', 'must be an integer'),
-    (dict(action_period_s=0.0), 'action_period_s', 'must be > 0'),
-    (dict(action_period_s=float('inf')), 'action_period_s', 'finite number'),
-    (dict(passthrough_joints=('gripper',)), 'passthrough_joints', 'not in joint_names'),
-    (dict(passthrough_joints=JOINTS), 'passthrough_joints', 'at least one joint'),
-    (dict(position_lower_rad=(0, 0, 0)), 'position_lower_rad', 'or neither'),
-    (dict(position_lower_rad=(0, 1, 0), position_upper_rad=(1, 1, 1)), 'position_lower_rad',
+    (kw(blend_end_steps=5), 'blend_end_steps', 'must be > delay_steps'),
+    (kw(blend_end_steps=4), 'blend_end_steps', 'must be > delay_steps'),
+    (kw(chunk_length_steps=11), 'chunk_length_steps', 'too short for the blend zone'),
+    (kw(eps_blend_rad=-0.1), 'eps_blend_rad', 'must be >= 0'),
+    (kw(eps_path_rad=float('nan')), 'eps_path_rad', 'must be finite'),
+    (kw(eps_path_rad=(0.1, 0.2)), 'eps_path_rad', 'needs 3 values'),
+    (kw(eps_path_rad='abc'), 'eps_path_rad', 'one number per joint'),
+    (kw(delay_steps=-1), 'delay_steps', 'must be >= 0'),
+    (kw(delay_steps=2.5), 'delay_steps', 'must be an integer'),
+    (kw(action_period_s=0.0), 'action_period_s', 'must be > 0'),
+    (kw(action_period_s=float('inf')), 'action_period_s', 'finite number'),
+    (kw(passthrough_joints=('gripper',)), 'passthrough_joints', 'not in joint_names'),
+    (kw(passthrough_joints=JOINTS), 'passthrough_joints', 'at least one joint'),
+    (kw(position_lower_rad=(0, 0, 0)), 'position_lower_rad', 'or neither'),
+    (kw(position_lower_rad=(0, 1, 0), position_upper_rad=(1, 1, 1)), 'position_lower_rad',
      "must be < position_upper_rad, not for ['j2']"),
-    (dict(velocity_limit_rad_s=0.0), 'velocity_limit_rad_s', 'must be > 0'),
-    (dict(stop_tail_steps=2), 'stop_tail_steps', 'must be >= 3'),
-    (dict(execution_horizon_steps=51), 'execution_horizon_steps', 'in [1, chunk_length_steps]'),
+    (kw(velocity_limit_rad_s=0.0), 'velocity_limit_rad_s', 'must be > 0'),
+    (kw(stop_tail_steps=2), 'stop_tail_steps', 'must be >= 3'),
+    (kw(execution_horizon_steps=51), 'execution_horizon_steps', 'in [1, chunk_length_steps]'),
 ])
 def test_invalid_values_name_field_and_rule(changes, field, rule):
     with pytest.raises(ValueError) as error:

@@ -18,7 +18,7 @@ BOUND_ATOL = 1e-12
 
 
 def truth(t, joints=3):
-    """A smooth motion with a fast swing, like a throw."""
+    """Return a smooth motion with a fast swing, like a throw."""
     t = np.asarray(t, dtype=float)[..., None]
     phase = np.arange(joints) * 0.7
     return 0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)
@@ -216,7 +216,8 @@ def test_off_grid_observation_is_resampled_onto_the_plan_grid():
     chunk = validate_chunk(truth(t_obs + DT * np.arange(50)), t_obs, config)
     outcome = timeline.on_chunk(t_obs + 0.1, chunk)
     plan = outcome.plan
-    assert (plan.start_time_s / DT) == pytest.approx(round(plan.start_time_s / DT), abs=1e-9)
+    grid_steps = (plan.start_time_s - (t_obs - 0.2)) / DT
+    assert grid_steps == pytest.approx(round(grid_steps), abs=1e-9)
     assert 0 <= plan.start_time_s - t_obs < DT
     times = plan.start_time_s + DT * np.arange(outcome.q_new.shape[0])
     # Cubic resampling of a smooth motion: error well below the path bound.

@@ -1,116 +1,17 @@
-"""The three nodes over real topics, in sim time, with a fake policy answering requests.
+"""
+The three nodes over real topics, in sim time, with a fake policy answering requests.
 
-Time is driven by the test: /clock advances in 2.5 ms steps and every due callback runs
-before the next step (spin_pending), so the runs are deterministic and independent of load.
+Time is driven by the test (see node_harness.py), so the runs are deterministic.
 """
 
-import numpy as np
-import pytest
-from rclpy.parameter import Parameter
-from sensor_msgs.msg import JointState
-from trajectory_msgs.msg import JointTrajectory
-
-from lipo_ros.conversions import plan_from_joint_trajectory, seconds_to_time
+from lipo_ros.conversions import seconds_to_time
 from lipo_ros.core.spline import QuinticSpline
-from lipo_ros.nodes.bringup import make_chain
-from lipo_ros.nodes.simulation import PolicyStandIn
-from ros_helpers import SimClock, spin_pending, wait_for_matched
-
-JOINTS = ['j1', 'j2', 'j3']
-DT = 1.0 / 30.0
-TICK = 1.0 / 400.0
-START_S = 100.0
-
-
-def truth(t):
-    # Starts at rest (like a policy's first move), then swings on every joint.
-    t = np.asarray(t, dtype=float)[..., None]
-    scale = np.array([0.3, -0.2, 0.25])
-    return 0.1 * np.arange(len(JOINTS)) + scale * (1.0 - np.cos(1.5 * (t - START_S)))
-
-
-class Biased:
-    """The true motion plus a fresh offset per chunk: discontinuities at every boundary."""
-
-    def __init__(self, seed=0, bias=0.02, order=None):
-        self.rng = np.random.default_rng(seed)
-        self.bias = bias
-        self.order = order or list(range(len(JOINTS)))
-
-    def __call__(self, t_obs):
-        actions = truth(t_obs + DT * np.arange(50)) + self.rng.uniform(-1, 1, 3) * self.bias
-        return actions[:, self.order]
-
-
-class Recorder:
-    """Collects commands and plans with the sim time at which they arrived."""
-
-    def __init__(self, env, clock):
-        self.clock = clock
-        self.node = env.create_node('recorder')
-        self.commands, self.plans = [], []
-        self.command_sub = self.node.create_subscription(
-            JointTrajectory, '/arm_controller/joint_trajectory', self._on_command, 10)
-        self.plan_sub = self.node.create_subscription(JointTrajectory, '/lipo/plan',
-                                                      self._on_plan, 10)
-
-    def _on_command(self, msg):
-        point = msg.points[0]
-        self.commands.append((self.clock.now_s, list(msg.joint_names), np.array(point.positions),
-                              np.array(point.velocities), np.array(point.accelerations)))
-
-    def _on_plan(self, msg):
-        self.plans.append((self.clock.now_s, plan_from_joint_trajectory(msg, JOINTS)))
-
-
-def chain(env, extra=(), policy_kwargs=None, publish_state=True):
-    overrides = [Parameter('use_sim_time', value=True),
-                 Parameter('joint_names', value=JOINTS),
-                 Parameter('joint_state_timeout_s', value=1.0)] + list(extra)
-    receiver, smoother, interpolator = make_chain(context=env.context,
-                                                  parameter_overrides=overrides)
-    for node in (receiver, smoother, interpolator):
-        env.add_node(node)
-    policy_kwargs = dict(policy_kwargs or {})
-    infer = policy_kwargs.pop('infer', Biased())
-    policy = PolicyStandIn(infer, lambda: policy_kwargs.get('latency_s', 0.1),
-                           policy_kwargs.pop('joint_names', JOINTS), DT,
-                           as_array=policy_kwargs.pop('as_array', False),
-                           context=env.context,
-                           parameter_overrides=[Parameter('use_sim_time', value=True)])
-    env.add_node(policy)
-    clock = SimClock(env, start_s=START_S,
-                     followers=[receiver, smoother, interpolator, policy])
-    recorder = Recorder(env, clock)
-    assert wait_for_matched(env.executor, recorder.command_sub, 10.0)
-    assert wait_for_matched(env.executor, policy.chunk_publisher, 10.0)
-    assert wait_for_matched(env.executor, policy.request_subscription, 10.0)
-    if publish_state:
-        state_node = env.create_node('state_pub')
-        publisher = state_node.create_publisher(JointState, '/joint_states', 10)
-        assert wait_for_matched(env.executor, publisher, 10.0)
-        publisher.publish(JointState(name=JOINTS, position=truth(START_S).tolist()))
-        assert env.spin_until(lambda: smoother.timeline.started, 5.0)
-    return receiver, smoother, interpolator, policy, clock, recorder
-
-
-def run_for(env, clock, seconds):
-    for _ in range(int(round(seconds / TICK))):
-        clock.advance(TICK)
-        spin_pending(env.executor)
-
-
-def record_outcomes(smoother):
-    outcomes = []
-    original = smoother.timeline.on_chunk
-
-    def wrapped(t, chunk):
-        outcome = original(t, chunk)
-        outcomes.append(outcome)
-        return outcome
-
-    smoother.timeline.on_chunk = wrapped
-    return outcomes
+from node_harness import (Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S,
+                          TICK, truth)
+import numpy as np
+from rclpy.parameter import Parameter
+import pytest
+from ros_helpers import spin_pending
 
 
 def test_chain_streams_at_400hz_without_stalls_within_bounds(ros_env):
@@ -188,7 +89,7 @@ def test_joint_names_are_mapped_by_name(ros_env):
     order = [2, 0, 1]
     names = [JOINTS[i] for i in order]
     receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, policy_kwargs=dict(infer=Biased(bias=0.0, order=order), joint_names=names))
+        ros_env, policy_kwargs=kw(infer=Biased(bias=0.0, order=order), joint_names=names))
     run_for(ros_env, clock, 1.5)
     assert smoother.accepted >= 1
     t, _, q, _, _ = recorder.commands[-1]
@@ -199,7 +100,7 @@ def test_joint_names_are_mapped_by_name(ros_env):
 def test_float64_array_chunks(ros_env):
     receiver, smoother, interpolator, policy, clock, recorder = chain(
         ros_env, extra=[Parameter('array_latency_s', value=0.1)],
-        policy_kwargs=dict(as_array=True, infer=Biased(bias=0.0)))
+        policy_kwargs=kw(as_array=True, infer=Biased(bias=0.0)))
     outcomes = record_outcomes(smoother)
     run_for(ros_env, clock, 1.5)
     assert receiver.accepted >= 2 and smoother.accepted >= 2

@@ -94,7 +94,7 @@ class HoldingError(ChunkError):
 
 @dataclass(frozen=True)
 class Chunk:
-    """A validated chunk: action k (row k of ``positions``) is the target for obs_time_s + k*dt_s."""
+    """A validated chunk: action k (row k of ``positions``) is the target at obs + k*dt."""
 
     positions: np.ndarray
     obs_time_s: float
@@ -102,12 +102,13 @@ class Chunk:
 
     @property
     def num_steps(self) -> int:
-        """Number of actions H."""
+        """Return the number of actions H."""
         return self.positions.shape[0]
 
 
 def map_joint_names(names: Sequence[str], configured: Sequence[str]) -> np.ndarray:
-    """Return, for each configured joint, its column in a message with ``names``.
+    """
+    Return, for each configured joint, its column in a message with ``names``.
 
     Extra joints in the message are ignored; missing or duplicated names raise JointNameError.
     """
@@ -124,7 +125,8 @@ def map_joint_names(names: Sequence[str], configured: Sequence[str]) -> np.ndarr
 
 def validate_chunk(positions, obs_time_s: float, config: LipoConfig,
                    time_from_start_s: Optional[Sequence[float]] = None) -> Chunk:
-    """Check raw chunk data against the configuration and return a Chunk.
+    """
+    Check raw chunk data against the configuration and return a Chunk.
 
     ``positions`` must already be in the configured joint order (see map_joint_names).
     ``time_from_start_s``, when the message carries it, must be k * action_period_s.

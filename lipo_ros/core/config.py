@@ -15,7 +15,8 @@ def _is_number(value) -> bool:
 
 @dataclass(frozen=True)
 class LipoConfig:
-    """Everything the core needs to turn action chunks into a smooth plan.
+    """
+    Everything the core needs to turn action chunks into a smooth plan.
 
     Step counts are in action periods (``action_period_s``). Per-joint values accept a scalar
     (same for every joint) or one value per entry of ``joint_names``.
@@ -125,13 +126,15 @@ class LipoConfig:
 
         lower, upper = self.position_lower_rad, self.position_upper_rad
         if (lower is None) != (upper is None):
-            raise ValueError('position_lower_rad: give both position_lower_rad and position_upper_rad, or neither')
+            raise ValueError('position_lower_rad: give both position_lower_rad and '
+                             'position_upper_rad, or neither')
         if lower is not None:
             lower = self._per_joint('position_lower_rad', lower, allow_negative=True)
             upper = self._per_joint('position_upper_rad', upper, allow_negative=True)
             bad = [n for n, lo, hi in zip(names, lower, upper) if not lo < hi]
             if bad:
-                raise ValueError(f'position_lower_rad: must be < position_upper_rad, not for {bad}')
+                raise ValueError(f'position_lower_rad: must be < position_upper_rad, '
+                                 f'not for {bad}')
             object.__setattr__(self, 'position_lower_rad', lower)
             object.__setattr__(self, 'position_upper_rad', upper)
 
@@ -162,7 +165,7 @@ class LipoConfig:
     # Derived, read-only views used by the timeline.
     @property
     def num_joints(self) -> int:
-        """Number of joints in the configured order."""
+        """Return the number of joints in the configured order."""
         return len(self.joint_names)
 
     @property
@@ -172,7 +175,7 @@ class LipoConfig:
 
     @property
     def has_position_limits(self) -> bool:
-        """True when position limits are configured."""
+        """Return True when position limits are configured."""
         return self.position_lower_rad is not None
 
     def array(self, name: str) -> np.ndarray:

@@ -19,7 +19,8 @@ def third_difference_matrix(num_samples: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=16)
 def _stop_tail_operator(tail_steps: int) -> np.ndarray:
-    """Map the last three samples to a minimum-jerk tail that ends at rest.
+    """
+    Map the last three samples to a minimum-jerk tail that ends at rest.
 
     The tail x_1..x_K continues [a, b, c] and is followed by two more copies of x_K, so
     velocity and acceleration reach zero; the map is linear, and translation invariant.
@@ -37,7 +38,8 @@ def _stop_tail_operator(tail_steps: int) -> np.ndarray:
 
 def stop_tail(last_samples: np.ndarray, tail_steps: int, lower: Optional[np.ndarray] = None,
               upper: Optional[np.ndarray] = None) -> np.ndarray:
-    """Return tail_steps + 2 samples that bring the motion in ``last_samples`` to rest.
+    """
+    Return tail_steps + 2 samples that bring the motion in ``last_samples`` to rest.
 
     ``last_samples`` holds (at least) the final three samples, oldest first. The last three
     returned rows are equal (at rest). Limits, when given, clamp the tail: an overshoot toward
@@ -53,7 +55,8 @@ def stop_tail(last_samples: np.ndarray, tail_steps: int, lower: Optional[np.ndar
 
 @dataclass(frozen=True)
 class Plan:
-    """Samples at start_time_s + i * dt_s for i = -HISTORY_STEPS .. num_steps - 1.
+    """
+    Samples at start_time_s + i * dt_s for i = -HISTORY_STEPS .. num_steps - 1.
 
     Row ``HISTORY_STEPS + i`` of ``samples`` is step i. Steps [0, motion_steps) come from
     chunks; the rest is the stop tail and at least two at-rest samples. Beyond its last sample
@@ -86,36 +89,36 @@ class Plan:
 
     @property
     def num_steps(self) -> int:
-        """Steps from step 0 on, stop tail included."""
+        """Return the number of steps from step 0 on, stop tail included."""
         return self.samples.shape[0] - HISTORY_STEPS
 
     @property
     def num_joints(self) -> int:
-        """Number of joints."""
+        """Return the number of joints."""
         return self.samples.shape[1]
 
     @property
     def steps(self) -> np.ndarray:
-        """Samples from step 0 on (no history), read-only."""
+        """Return the samples from step 0 on (no history), read-only."""
         return self.samples[HISTORY_STEPS:]
 
     @property
     def motion_end_time_s(self) -> float:
-        """Time of the last chunk-derived sample (the stop tail starts after it)."""
+        """Return the time of the last chunk-derived sample (the stop tail follows)."""
         return self.start_time_s + (self.motion_steps - 1) * self.dt_s
 
     @property
     def rest_time_s(self) -> float:
-        """Time from which the plan holds its final position."""
+        """Return the time from which the plan holds its final position."""
         return self.start_time_s + (self.num_steps - 1) * self.dt_s
 
     @property
     def final_position(self) -> np.ndarray:
-        """Where the plan comes to rest."""
+        """Return where the plan comes to rest."""
         return self.samples[-1]
 
     def step_at(self, t: float) -> float:
-        """Fractional step index of time t."""
+        """Return the fractional step index of time t."""
         return (t - self.start_time_s) / self.dt_s
 
     def positions_at_steps(self, first_step: int, count: int) -> np.ndarray:

@@ -15,7 +15,8 @@ def blend_weights(num_steps: int, delay_steps: int, blend_end_steps: int) -> np.
 
 def build_reference(q_past: np.ndarray, q_new: np.ndarray, delay_steps: int,
                     blend_end_steps: int) -> np.ndarray:
-    """Blend the past plan into a new chunk on the same time grid.
+    """
+    Blend the past plan into a new chunk on the same time grid.
 
     ``q_new`` is (N, J); ``q_past`` must cover at least steps 0..blend_end_steps (rows past
     that are not used). Rows 0..delay_steps of the result are copies of ``q_past``, bit for

@@ -1,4 +1,5 @@
-"""The LiPo timeline: chunk scheduling, delay windows, blending, the QP and starvation handling.
+"""
+The LiPo timeline: chunk scheduling, delay windows, blending, the QP and starvation handling.
 
 The timeline never reads a clock. The smoother node calls ``tick(t)`` from its timer and
 ``on_chunk(t_arrival, chunk)`` when a chunk arrives; offline replay calls the same methods in
@@ -63,7 +64,7 @@ class ChunkOutcome:
 
     @property
     def max_abs_eps(self) -> np.ndarray:
-        """Largest |eps| per joint."""
+        """Return the largest |eps| per joint."""
         return np.max(np.abs(self.eps), axis=0)
 
 
@@ -88,14 +89,14 @@ class LatencyEstimator:
 
     @property
     def estimate_s(self) -> float:
-        """Latency the scheduler plans with."""
+        """Return the latency the scheduler plans with."""
         if not self._samples:
             return self.initial_s
         return float(np.percentile(self._samples, self.percentile))
 
     @property
     def num_samples(self) -> int:
-        """Latencies in the window."""
+        """Return the number of latencies in the window."""
         return len(self._samples)
 
 
@@ -122,24 +123,24 @@ class Timeline:
     # ----------------------------------------------------------------------------- state
     @property
     def config(self) -> LipoConfig:
-        """The configuration in force."""
+        """Return the configuration in force."""
         return self._config
 
     @property
     def plan(self) -> Plan:
-        """The plan the arm follows now."""
+        """Return the plan the arm follows now."""
         if self._plan is None:
             raise RuntimeError('Timeline.reset(t, q) must be called before use')
         return self._plan
 
     @property
     def started(self) -> bool:
-        """True once reset() gave the timeline a starting state."""
+        """Return True once reset() gave the timeline a starting state."""
         return self._plan is not None
 
     @property
     def holding(self) -> bool:
-        """True while the operator hold is on."""
+        """Return True while the operator hold is on."""
         return self._operator_hold
 
     def set_config(self, config: LipoConfig) -> None:
@@ -263,7 +264,8 @@ class Timeline:
 
     # ----------------------------------------------------------------------------- chunks
     def on_chunk(self, t_arrival: float, chunk: Chunk) -> ChunkOutcome:
-        """Turn a validated chunk that arrived at t_arrival into the new plan.
+        """
+        Turn a validated chunk that arrived at t_arrival into the new plan.
 
         Raises a ChunkError subclass (the running plan is kept) when the chunk cannot be used.
         """
@@ -378,7 +380,8 @@ class Timeline:
         self.latency.add(latency_s)
 
     def _startup_ramp(self, t_arrival, t_obs, grid_index, q_new, latency_s) -> ChunkOutcome:
-        """Move from rest to the chunk's first action with bounded velocity, then wait.
+        """
+        Move from rest to the chunk's first action with bounded velocity, then wait.
 
         The chunk's timing cannot be honoured from this far away; the arm goes to where the
         policy wants to start and a fresh chunk (inferred near the arm) continues from there.

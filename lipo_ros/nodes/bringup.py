@@ -1,16 +1,16 @@
-"""The ``smoother`` executable: the whole chain (receiver, smoother, interpolator) in one process.
+"""
+The ``smoother`` executable: the whole chain (receiver, smoother, interpolator) in one process.
 
 ``ros2 run lipo_ros smoother`` is the one command users type. ``--standalone`` (before
 ``--ros-args``) runs the smoother node alone, for split deployments where ``chunk_receiver``
 and ``interpolator`` run on other hosts.
 """
 
-from rclpy.utilities import remove_ros_args
-
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
 from lipo_ros.nodes.common import spin_node_main
 from lipo_ros.nodes.interpolator import Interpolator
 from lipo_ros.nodes.smoother import Smoother
+from rclpy.utilities import remove_ros_args
 
 
 def make_chain(**kwargs):

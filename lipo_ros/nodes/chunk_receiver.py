@@ -1,4 +1,5 @@
-"""Chunk receiver: policy chunks in (JointTrajectory or Float64MultiArray), validated chunks out.
+"""
+Chunk receiver: policy chunks in (JointTrajectory or Float64MultiArray), validated chunks out.
 
 Validation (joint mapping by name, shape, NaN/inf, timing, limits) happens here so that a bad
 policy message is rejected with its reason before it reaches the smoother, which may run on
@@ -6,16 +7,15 @@ another host.
 """
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.node import Node
-from std_msgs.msg import Float64MultiArray
-from trajectory_msgs.msg import JointTrajectory
-
 from lipo_ros.conversions import (chunk_from_float64_array, chunk_from_joint_trajectory,
                                   chunk_to_joint_trajectory)
 from lipo_ros.core.chunk import ChunkError
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, LipoParameters, RejectCounter,
-                                   diagnostic_status, spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, diagnostic_status, DIAGNOSTICS_QOS, LipoParameters,
+                                   RejectCounter, spin_node_main)
 from lipo_ros.parameters import RECEIVER_PARAMETERS
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+from trajectory_msgs.msg import JointTrajectory
 
 NODE_NAME = 'lipo_chunk_receiver'
 

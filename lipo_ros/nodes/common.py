@@ -5,6 +5,8 @@ import time
 from typing import Callable, Dict, Iterable, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
+                                 LIPO_PARAMETERS, ParameterSpec, STRING, STRING_ARRAY)
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
@@ -12,11 +14,8 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                       qos_profile_sensor_data)
-
-from lipo_ros.parameters import (BOOL, DOUBLE, DOUBLE_ARRAY, INT, LIPO_PARAMETERS,
-                                 ParameterSpec, STRING, STRING_ARRAY, config_from_values)
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
+                       ReliabilityPolicy)
 
 # Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
 # are worth queueing (a backlog of old chunks would only be rejected as stale).
@@ -74,7 +73,7 @@ def declare_specs(node: Node, specs: Iterable[ParameterSpec]) -> None:
 
 def parameter_values(node: Node, specs: Iterable[ParameterSpec],
                      overrides: Optional[Dict[str, object]] = None) -> Dict[str, object]:
-    """Current values of the specs' parameters, with proposed overrides applied."""
+    """Return the specs' parameter values, with proposed overrides applied."""
     values = {}
     for spec in specs:
         try:
@@ -104,7 +103,8 @@ def check_array_ranges(specs: Dict[str, ParameterSpec], values: Dict[str, object
 
 
 class LipoParameters:
-    """Declares the shared LiPo parameters on a node and validates every change as a whole.
+    """
+    Declares the shared LiPo parameters on a node and validates every change as a whole.
 
     Cross-field rules live in LipoConfig; a proposed change is rejected with its reason
     (SetParametersResult) before it takes effect, and ``on_config`` runs after it did.
@@ -128,7 +128,7 @@ class LipoParameters:
         node.add_post_set_parameters_callback(self._apply)
 
     def value(self, name: str):
-        """Current value of one parameter (arrays as lists, unset arrays as [])."""
+        """Return the value of one parameter (arrays as lists, unset arrays as [])."""
         return parameter_values(self._node, [self._specs[name]])[name]
 
     def _validate(self, parameters: List[Parameter]) -> SetParametersResult:
@@ -175,7 +175,7 @@ class RejectCounter:
 
     @property
     def total(self) -> int:
-        """All rejects so far."""
+        """Return the number of rejects so far."""
         return sum(self.counts.values())
 
 

@@ -1,4 +1,5 @@
-"""Interpolator node: samples the quintic spline of the current plan at 400 Hz.
+"""
+Interpolator node: samples the quintic spline of the current plan at 400 Hz.
 
 Every tick samples the spline at the current clock time (a late tick is still on the
 trajectory) and publishes one JointTrajectory point with positions, velocities and
@@ -19,19 +20,17 @@ import time
 from typing import Deque, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from lipo_ros.conversions import command_point, plan_from_joint_trajectory, seconds_to_duration
+from lipo_ros.core.chunk import ChunkError
+from lipo_ros.core.follower import PlanFollower
+from lipo_ros.nodes.common import (COMMAND_QOS, diagnostic_status, DIAGNOSTICS_QOS, LipoParameters,
+                                   PLAN_QOS, spin_node_main)
+from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
-
-from lipo_ros.conversions import (command_point, plan_from_joint_trajectory,
-                                  seconds_to_duration)
-from lipo_ros.core.chunk import ChunkError
-from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
-                                   diagnostic_status, spin_node_main)
-from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
 
 NODE_NAME = 'lipo_interpolator'
 # The GIL is handed over at least this often, so a busy executor thread delays a tick by at
@@ -62,7 +61,7 @@ class TickStatistics:
         self.ticks += 1
 
     def summary(self) -> dict:
-        """Rate, period percentiles, gaps and CPU per tick."""
+        """Return rate, period percentiles, gaps and CPU per tick."""
         periods = np.array(self.periods)
         cpu = np.array(self.cpu)
         if periods.size == 0:
@@ -178,7 +177,21 @@ class Interpolator(Node):
             self._array_publisher.publish(self._array_msg)
         self.statistics.record(wall, time.thread_time() - cpu)
 
+    def _enable_realtime_priority(self) -> None:
+        priority = self.parameters.value('realtime_priority')
+        if priority <= 0:
+            return
+        try:
+            # Applies to the calling thread only (Linux threads are scheduled as tasks).
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError) as error:
+            self.get_logger().warning(
+                f'could not enable SCHED_FIFO priority {priority} for the 400 Hz loop '
+                f'({error}); running with normal scheduling (grant CAP_SYS_NICE or set '
+                'rtprio in /etc/security/limits.conf for lower jitter)')
+
     def _run_loop(self) -> None:
+        self._enable_realtime_priority()
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
         while not self._stop.is_set():

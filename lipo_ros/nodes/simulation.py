@@ -1,4 +1,5 @@
-"""Stand-ins for the outside world: a policy that answers chunk requests, a position-controlled arm.
+"""
+Stand-ins for the world: a policy answering chunk requests, a position-controlled arm.
 
 Used by the demo and by the node tests, so both exercise the real nodes over real topics.
 """
@@ -6,29 +7,28 @@ Used by the demo and by the node tests, so both exercise the real nodes over rea
 from collections import deque
 from typing import Callable, Deque, Optional, Sequence, Tuple
 
+from lipo_ros.conversions import array_to_float64_multiarray, seconds_to_duration, seconds_to_time
+from lipo_ros.nodes.common import CHUNK_QOS, COMMAND_QOS, REQUEST_QOS
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from lipo_ros.conversions import (array_to_float64_multiarray, seconds_to_duration,
-                                  seconds_to_time)
-from lipo_ros.nodes.common import CHUNK_QOS, COMMAND_QOS, REQUEST_QOS
-
 Inference = Callable[[float], np.ndarray]
 
 
 class PolicyStandIn(Node):
-    """Answers each /policy/chunk_request after a latency with a chunk from ``infer(t_obs)``.
+    """
+    Answers each /policy/chunk_request after a latency with a chunk from ``infer(t_obs)``.
 
     The chunk is stamped with the request time (the observation it was "inferred" from).
-    ``latency`` returns the latency of the next inference in seconds. ``joint_names`` is the
+    ``latency`` is the inference latency in seconds, or a callable returning the next one. ``joint_names`` is the
     order the policy publishes in (it may differ from the controller's: the receiver maps by
     name). With ``as_array`` the chunk goes out as Float64MultiArray (no stamp).
     """
 
-    def __init__(self, infer: Inference, latency: Callable[[], float],
+    def __init__(self, infer: Inference, latency,
                  joint_names: Sequence[str], dt: float, *, as_array: bool = False,
                  check_period_s: float = 0.0025, node_name: str = 'policy_stand_in',
                  request_topic: str = '/policy/chunk_request',
@@ -36,7 +36,7 @@ class PolicyStandIn(Node):
                  array_topic: str = '/policy/action_chunk_array', **kwargs):
         super().__init__(node_name, **kwargs)
         self._infer = infer
-        self._latency = latency
+        self.latency = latency
         self.joint_names = list(joint_names)
         self.dt = dt
         self.as_array = as_array
@@ -54,7 +54,7 @@ class PolicyStandIn(Node):
 
     @property
     def chunk_publisher(self):
-        """The publisher chunks go out on (for matched-subscriber waits)."""
+        """Return the publisher chunks go out on (for matched-subscriber waits)."""
         return self._array_publisher if self.as_array else self._trajectory_publisher
 
     def _now_s(self) -> float:
@@ -66,7 +66,8 @@ class PolicyStandIn(Node):
         t_obs = msg.stamp.sec + msg.stamp.nanosec * 1e-9
         self.requests.append(t_obs)
         actions = np.asarray(self._infer(t_obs), dtype=float)
-        self._due.append((t_obs + float(self._latency()), t_obs, actions))
+        latency = self.latency() if callable(self.latency) else self.latency
+        self._due.append((t_obs + float(latency), t_obs, actions))
 
     def _deliver_due(self) -> None:
         now = self._now_s()
@@ -91,7 +92,8 @@ class PolicyStandIn(Node):
 
 
 class SimulatedArm(Node):
-    """A position-controlled arm: follows streamed commands with a first-order lag.
+    """
+    A position-controlled arm: follows streamed commands with a first-order lag.
 
     Publishes /joint_states at ``rate_hz``; reads single-point JointTrajectory commands.
     """

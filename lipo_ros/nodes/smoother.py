@@ -1,4 +1,5 @@
-"""Smoother node: drives the core Timeline from a timer at the action rate.
+"""
+Smoother node: drives the core Timeline from a timer at the action rate.
 
 Validated chunks in, plans out (for the interpolator), chunk requests out (for the policy).
 All bookkeeping (delay windows, blending, the QP, starvation) lives in the core timeline; this
@@ -11,6 +12,14 @@ import time
 from typing import Deque, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from lipo_ros.conversions import chunk_from_joint_trajectory, plan_to_joint_trajectory
+from lipo_ros.core.chunk import ChunkError, map_joint_names
+from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
+from lipo_ros.nodes.common import (CHUNK_QOS, diagnostic_status, DIAGNOSTICS_QOS, JOINT_STATE_QOS,
+                                   LipoParameters, PLAN_QOS, RejectCounter, REQUEST_QOS,
+                                   spin_node_main)
+from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
@@ -18,15 +27,6 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
-
-from lipo_ros.conversions import chunk_from_joint_trajectory, plan_to_joint_trajectory
-from lipo_ros.core.chunk import ChunkError, map_joint_names
-from lipo_ros.core.qp import HISTORY_STEPS
-from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
-                                   PLAN_QOS, REQUEST_QOS, RejectCounter, diagnostic_status,
-                                   spin_node_main)
-from lipo_ros.parameters import SMOOTHER_PARAMETERS
 
 NODE_NAME = 'lipo_smoother'
 METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps',
@@ -36,7 +36,7 @@ ON_BOUND_RATIO = 0.99
 
 
 def seconds(stamp: Time) -> float:
-    """An rclpy Time as float seconds."""
+    """Return an rclpy Time as float seconds."""
     return stamp.nanoseconds * 1e-9
 
 
@@ -255,7 +255,7 @@ class Smoother(Node):
 
     # ----------------------------------------------------------------------- diagnostics
     def diagnostics_values(self):
-        """Key values reported on /diagnostics."""
+        """Return the key values reported on /diagnostics."""
         latency = self.timeline.latency
         solve_ms = np.array(self._solve_times) * 1e3
         process_ms = np.array(self._process_times) * 1e3

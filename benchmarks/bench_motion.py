@@ -1,0 +1,678 @@
+#!/usr/bin/env python3
+"""
+Motion quality at the 400 Hz output: LiPo against the usual ways of executing action chunks.
+
+Every method runs on the same synthetic task streams (``lipo_ros.synthetic``: pick-and-place,
+reaches and fast throws; per-chunk bias and drift, mode switches, noise; lognormal latency with
+a cold start), each seed giving the same policy and latency model to every method, and each
+method is measured on what it would send to the arm at 400 Hz:
+
+(a) ``stop_and_go``: request, wait for the chunk, execute all H actions, request again.
+(b) ``naive_switch``: LiPo's scheduler (a request every ``execution_horizon_steps``), each new
+    chunk replaces the old one at the first step not yet committed; no blend, no QP, no jump
+    limit (the timeline's bypass with the jump check out of the way).
+(c) ``temporal_ensemble``: ACT temporal ensembling as LeRobot's ACTTemporalEnsembler: an
+    inference at every action step, every action step the weighted mean of all predictions
+    for it, weights exp(-0.01 i), i = 0 for the oldest.
+(d) ``lerobot_async``: LeRobot async inference: an observation is sent when the action queue
+    holds at most 0.5 H actions, and the new chunk's overlap with the queue is merged as
+    0.3 old + 0.7 new (the default ``weighted_average``).
+(e) ``linear_blend``: LiPo with the QP's bounds at zero: freeze, linear blend, new chunk.
+(f) ``lipo_linear``: LiPo's plan, joined linearly between action samples at 400 Hz.
+(g) ``lipo_quintic``: LiPo as the package runs it (``OfflineRunner``: Timeline + PlanFollower).
+
+How the 400 Hz stream is made is kept apart from how chunks are stitched: (a)-(e) and (g) all
+use the package's C2 quintic (``QuinticSpline`` through the stitched action sequence for the
+methods implemented here, ``PlanFollower`` inside ``OfflineRunner`` for (b), (e), (g); both
+give the same spline between plan switches), (f) is linear on purpose. Every method obeys the
+same commit rule: a chunk arriving at t can change only action steps after
+``floor((t + commit_lookahead_s) / dt) + 2``, the samples a quintic interpolator may already
+have used, so each stream is one that a causal 400 Hz interpolator could have produced.
+
+Latency, modelled honestly for each method:
+
+- (a) blocks: the arm holds while each inference runs, and the task waits for it (the policy
+  is asked at the task phase the arm reached: a real scene waits for a stopped arm), so its
+  tracking error is taken against the true motion at its own phase, and its stall shows as
+  time stalled and a later completion.
+- (c) cannot run an inference per 33 ms step with ~0.1 s inference unless the server runs them
+  in parallel. It is given exactly that (the most favourable reading): one inference starts at
+  every action step and its prediction joins the ensemble when it arrives, a latency later;
+  actions for steps already committed are dropped. A single sequential GPU would give it one
+  prediction per latency instead.
+- (d) has one inference in flight at a time (LeRobot's server keeps only the newest pending
+  observation); duplicate inferences while the queue is below the threshold are not charged.
+
+Metrics (per stream; the table shows the median over streams, ratios are to naive switching):
+RMS and peak jerk (third differences at 400 Hz, rad/s^3); acceleration discontinuity at seams
+(the largest change of 400 Hz acceleration between two ticks within two action periods of the
+step where a new chunk takes effect, rad/s^2, median over seams and the worst); max deviation
+from the policy's actions (at action times, from the newest chunk that arrived at least
+``blend_end_steps`` action periods earlier: what the latest policy output asked for once a
+method has had LiPo's blend time to follow it); tracking error against the true motion (RMS
+and max over samples and joints); time stalled (arm slower than 0.02 rad/s on every joint
+while the true motion at its phase moves faster); inference calls per second.
+
+Run ``python benchmarks/bench_motion.py --out results.json --plot fig.png``; ``--quick`` is
+the smoke version for CI (two short streams, a few seconds).
+"""
+
+import argparse
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import platform
+import sys
+import time
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+from lipo_ros import metrics
+from lipo_ros.core.config import LipoConfig
+from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.offline import OfflineResult, OfflineRunner, STALL_SPEED_RAD_S
+from lipo_ros.synthetic import (ClosedLoopPolicySource, joint_names, LatencyModel, make_policy,
+                                PolicyErrors, swing_joints, SyntheticPolicy)
+import numpy as np
+
+OUTPUT_RATE_HZ = 400.0
+TEMPORAL_ENSEMBLE_COEFF = 0.01
+LEROBOT_QUEUE_THRESHOLD = 0.5
+LEROBOT_OLD_WEIGHT = 0.3
+# Float sums of simulated periods: times this close count as equal.
+TIME_TOLERANCE_S = 1e-9
+# The seam window: two action periods either side of the first step a new chunk changed.
+SEAM_WINDOW_STEPS = 2
+
+METHODS: Tuple[Tuple[str, str], ...] = (
+    ('stop_and_go', '(a) sync stop-and-go'),
+    ('naive_switch', '(b) naive switch'),
+    ('temporal_ensemble', '(c) ACT temporal ens.'),
+    ('lerobot_async', '(d) LeRobot async avg'),
+    ('linear_blend', '(e) linear blend only'),
+    ('lipo_linear', '(f) LiPo + linear'),
+    ('lipo_quintic', '(g) LiPo + quintic'),
+)
+
+# (key, column title, format) of the printed table; every key is also in the JSON.
+TABLE_COLUMNS = (
+    ('rms_jerk', 'RMS jerk', '{:.4g}'),
+    ('peak_jerk', 'peak jerk', '{:.4g}'),
+    ('seam_accel_jump_median', 'seam dA med', '{:.3g}'),
+    ('seam_accel_jump_max', 'seam dA max', '{:.3g}'),
+    ('max_policy_deviation', 'max dev pol', '{:.3f}'),
+    ('tracking_rms', 'track RMS', '{:.4f}'),
+    ('tracking_max', 'track max', '{:.3f}'),
+    ('stalled_s', 'stalled s', '{:.2f}'),
+    ('calls_per_s', 'calls/s', '{:.2f}'),
+)
+
+
+@dataclass
+class UsedChunk:
+    """A chunk a method took in: action k is meant for ``start_s + k * dt``."""
+
+    start_s: float
+    arrival_s: float
+    positions: np.ndarray
+
+
+@dataclass
+class MethodRun:
+    """What one method sent to the arm at 400 Hz, and what it needed to know to do it."""
+
+    t_s: np.ndarray
+    q: np.ndarray
+    phase_s: np.ndarray
+    seam_times_s: List[float]
+    used: List[UsedChunk]
+    inference_calls: int
+    completion_s: float
+    extra: Dict[str, object] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Setup:
+    """One stream: its policy and latency model, and the shared timing parameters."""
+
+    policy: SyntheticPolicy
+    latency: LatencyModel
+    config: LipoConfig
+    end_s: float
+
+    @property
+    def dt(self) -> float:
+        """Return the action period."""
+        return self.config.action_period_s
+
+    @property
+    def horizon(self) -> int:
+        """Return the chunk length H."""
+        return self.config.chunk_length_steps
+
+    @property
+    def q0(self) -> np.ndarray:
+        """Return where every method starts: the true motion's start."""
+        return self.policy.true_positions([0.0])[0]
+
+    def first_free_step(self, arrival_s: float) -> int:
+        """Return the first action step a chunk arriving at ``arrival_s`` may change."""
+        lookahead = self.config.commit_lookahead_s
+        return int(math.floor((arrival_s + lookahead) / self.dt + 1e-7)) + 3
+
+    def output_times(self, end_s: Optional[float] = None) -> np.ndarray:
+        """Return the 400 Hz tick times from 0 to ``end_s`` (default the stream's end)."""
+        end = self.end_s if end_s is None else end_s
+        return np.arange(int(math.floor(end * OUTPUT_RATE_HZ + 1e-6)) + 1) / OUTPUT_RATE_HZ
+
+
+def spline_output(setup: Setup, actions: np.ndarray, end_s: float) -> Tuple[np.ndarray, ...]:
+    """Return (t, q) of the C2 quintic through an action sequence on the grid k * dt."""
+    times = setup.output_times(end_s)
+    spline = QuinticSpline.through_samples(0.0, setup.dt, actions)
+    return times, spline.evaluate_many(times)[0]
+
+
+# --------------------------------------------------------------------------------- methods
+def run_stop_and_go(setup: Setup) -> MethodRun:
+    """(a) Request, wait (holding), execute the whole chunk, request again."""
+    dt, horizon = setup.dt, setup.horizon
+    phase = {'now': 0.0}
+    source = ClosedLoopPolicySource(setup.policy, setup.latency, phase_of=lambda t: phase['now'])
+    actions: List[np.ndarray] = []
+    phases: List[float] = []
+    held, held_phase = setup.q0, 0.0
+    task_phase = 0.0
+    used, seams = [], []
+    motion_end = setup.policy.motion.duration_s
+    while task_phase < motion_end:
+        request_step = len(actions)
+        phase['now'] = task_phase
+        answer = source.on_request(request_step * dt)
+        source.arrivals_until(answer.arrival_s)
+        first = max(request_step, setup.first_free_step(answer.arrival_s))
+        while len(actions) < first:
+            actions.append(held)
+            phases.append(held_phase)
+        for k in range(horizon):
+            actions.append(answer.positions[k])
+            phases.append(task_phase + k * dt)
+        used.append(UsedChunk(first * dt, answer.arrival_s, answer.positions))
+        seams.append(first * dt)
+        held, held_phase = answer.positions[-1], task_phase + (horizon - 1) * dt
+        task_phase += horizon * dt
+    completion_s = (len(actions) - 1) * dt
+    settle_steps = int(math.ceil(0.5 / dt))
+    actions.extend([held] * settle_steps)
+    phases.extend([held_phase] * settle_steps)
+    end_s = (len(actions) - 1) * dt
+    times, q = spline_output(setup, np.array(actions), end_s)
+    phase_s = np.interp(times, dt * np.arange(len(phases)), phases)
+    return MethodRun(times, q, phase_s, seams, used, source.num_requests, completion_s)
+
+
+def run_temporal_ensemble(setup: Setup) -> MethodRun:
+    """(c) One inference per action step, pipelined; each step the weighted mean of all."""
+    dt, horizon = setup.dt, setup.horizon
+    source = ClosedLoopPolicySource(setup.policy, setup.latency)
+    num_steps = int(math.floor(setup.end_s / dt + 1e-7)) + 1
+    predictions = []
+    for step in range(num_steps):
+        answer = source.on_request(step * dt)
+        predictions.append((setup.first_free_step(answer.arrival_s), answer))
+    weights = np.exp(-TEMPORAL_ENSEMBLE_COEFF * np.arange(horizon))
+    actions = np.empty((num_steps, setup.q0.size))
+    last = setup.q0
+    for step in range(num_steps):
+        # Oldest observation first: i = 0 gets weight 1 (the ensembler's order).
+        rows = [answer.positions[step - origin]
+                for origin in range(max(0, step - horizon + 1), step + 1)
+                for first, answer in (predictions[origin],) if first <= step]
+        if rows:
+            last = weights[:len(rows)] @ np.array(rows) / weights[:len(rows)].sum()
+        actions[step] = last
+    source.arrivals_until(math.inf)
+    seams = sorted({first * dt for first, _ in predictions if first < num_steps})
+    used = [UsedChunk(origin * dt, answer.arrival_s, answer.positions)
+            for origin, (_, answer) in enumerate(predictions)]
+    times, q = spline_output(setup, actions, setup.end_s)
+    return MethodRun(times, q, times.copy(), seams, used, source.num_requests, setup.end_s)
+
+
+def run_lerobot_async(setup: Setup) -> MethodRun:
+    """(d) Queue-threshold requests; overlaps merged as 0.3 old + 0.7 new."""
+    dt, horizon = setup.dt, setup.horizon
+    source = ClosedLoopPolicySource(setup.policy, setup.latency)
+    num_steps = int(math.floor(setup.end_s / dt + 1e-7)) + 1
+    queue: Dict[int, np.ndarray] = {}
+    actions = np.empty((num_steps, setup.q0.size))
+    last = setup.q0
+    used, seams = [], []
+    for step in range(num_steps):
+        for answer in source.arrivals_until(step * dt):
+            origin = int(round(answer.obs_s / dt))
+            first = max(step, setup.first_free_step(answer.arrival_s))
+            for k in range(max(0, first - origin), horizon):
+                target = origin + k
+                new = answer.positions[k]
+                queue[target] = (LEROBOT_OLD_WEIGHT * queue[target]
+                                 + (1 - LEROBOT_OLD_WEIGHT) * new) if target in queue else new
+            used.append(UsedChunk(origin * dt, answer.arrival_s, answer.positions))
+            seams.append(first * dt)
+        if step in queue:
+            last = queue.pop(step)
+        actions[step] = last
+        waiting = sum(1 for target in queue if target > step)
+        if source.outstanding == 0 and waiting / horizon <= LEROBOT_QUEUE_THRESHOLD:
+            source.on_request(step * dt)
+    times, q = spline_output(setup, actions, setup.end_s)
+    return MethodRun(times, q, times.copy(), seams, used, source.num_requests, setup.end_s)
+
+
+def run_package(setup: Setup, config: LipoConfig, smoothing_enabled: bool,
+                interpolation: str = 'quintic') -> MethodRun:
+    """(b), (e), (f), (g): the package's OfflineRunner with the given configuration."""
+    source = ClosedLoopPolicySource(setup.policy, setup.latency)
+    runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=smoothing_enabled)
+    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
+    return method_run_from_result(setup, result, source, interpolation)
+
+
+def method_run_from_result(setup: Setup, result: OfflineResult, source: ClosedLoopPolicySource,
+                           interpolation: str) -> MethodRun:
+    """Turn an OfflineResult into a MethodRun (the plan joined linearly for 'linear')."""
+    dt = setup.dt
+    if interpolation == 'linear':
+        times = result.t_s
+        q = np.column_stack([np.interp(times, result.action_t_s, result.action_q[:, j])
+                             for j in range(result.action_q.shape[1])])
+    else:
+        times, q = result.t_s, result.q
+    used, seams = [], []
+    for accepted in result.accepted:
+        plan = accepted.outcome.plan
+        used.append(UsedChunk(plan.start_time_s, accepted.arrival_s, accepted.outcome.q_new))
+        seams.append(plan.start_time_s + (accepted.outcome.delay_steps + 1) * dt)
+    extra = {'accepted': len(result.accepted), 'rejected': result.rejects_by_reason,
+             'starvation_events': result.starvation_events,
+             'solver_statuses': sorted(set(result.status.tolist())),
+             'fallbacks': int(sum(a.used_fallback for a in result.accepted))}
+    return MethodRun(times, q, times.copy(), seams, used, int(result.request_times_s.size),
+                     setup.end_s, extra)
+
+
+def lipo_runs(setup: Setup) -> Dict[str, MethodRun]:
+    """Run (b), (e), (f), (g) through the package; (f) and (g) share one run."""
+    config = setup.config
+    runs = {}
+    # No jump limit: a naive executor takes whatever chunk comes.
+    naive = config.replace(max_chunk_jump_rad=1e6)
+    runs['naive_switch'] = run_package(setup, naive, smoothing_enabled=False)
+    blend_only = config.replace(eps_blend_rad=0.0, eps_path_rad=0.0)
+    runs['linear_blend'] = run_package(setup, blend_only, smoothing_enabled=True)
+    source = ClosedLoopPolicySource(setup.policy, setup.latency)
+    runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=True)
+    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
+    runs['lipo_quintic'] = method_run_from_result(setup, result, source, 'quintic')
+    runs['lipo_linear'] = method_run_from_result(setup, result, source, 'linear')
+    solve_ms = 1e3 * result.solve_time_s
+    runs['lipo_quintic'].extra['solve_ms_p50_p99'] = (
+        [float(v) for v in np.percentile(solve_ms, [50, 99])] if solve_ms.size else [])
+    return runs
+
+
+RUNNERS: Dict[str, Callable[[Setup], MethodRun]] = {
+    'stop_and_go': run_stop_and_go,
+    'temporal_ensemble': run_temporal_ensemble,
+    'lerobot_async': run_lerobot_async,
+}
+
+
+# --------------------------------------------------------------------------------- metrics
+def seam_acceleration_jumps(run: MethodRun, dt: float) -> np.ndarray:
+    """Return, per seam, the largest tick-to-tick acceleration change near it (rad/s^2)."""
+    tick = 1.0 / OUTPUT_RATE_HZ
+    jumps = []
+    for seam_s in run.seam_times_s:
+        first = int(math.floor((seam_s - SEAM_WINDOW_STEPS * dt) / tick))
+        last = int(math.ceil((seam_s + SEAM_WINDOW_STEPS * dt) / tick))
+        indices = np.arange(max(first, 2), min(last, run.q.shape[0] - 2) + 1)
+        if indices.size == 0:
+            continue
+        window = metrics.acceleration_seam_jumps(run.q, tick, indices)
+        jumps.append(float(np.nanmax(window)))
+    return np.array(jumps)
+
+
+def policy_deviation(run: MethodRun, dt: float) -> float:
+    """
+    Return the largest distance from the output to what any arrived chunk asked for (rad).
+
+    At every action time t the output is compared with each chunk that had arrived by t and
+    has an action for t; the nearest one counts (max over joints). Following any one policy
+    output exactly scores 0; blending two outputs scores up to half their gap; an average of
+    two modes that neither asked for scores the distance to the nearer mode.
+    """
+    num_steps = int(math.floor(run.t_s[-1] / dt + 1e-7)) + 1
+    action_times = dt * np.arange(num_steps)
+    output = np.column_stack([np.interp(action_times, run.t_s, run.q[:, j])
+                              for j in range(run.q.shape[1])])
+    nearest = np.full(num_steps, np.inf)
+    for chunk in run.used:
+        origin = int(round(chunk.start_s / dt))
+        first = max(origin, int(math.ceil(chunk.arrival_s / dt - 1e-7)), 0)
+        last = min(origin + chunk.positions.shape[0] - 1, num_steps - 1)
+        if last < first:
+            continue
+        steps = np.arange(first, last + 1)
+        distance = np.max(np.abs(output[steps] - chunk.positions[steps - origin]), axis=1)
+        nearest[steps] = np.minimum(nearest[steps], distance)
+    covered = np.isfinite(nearest)
+    return float(np.max(nearest[covered])) if np.any(covered) else math.nan
+
+
+def measure(run: MethodRun, setup: Setup) -> Dict[str, float]:
+    """Return every metric of one method on one stream (see the module docstring)."""
+    tick = 1.0 / OUTPUT_RATE_HZ
+    jerk = metrics.jerk_stats(run.q, tick)
+    seams = seam_acceleration_jumps(run, setup.dt)
+    truth, truth_velocity = setup.policy.motion.evaluate(run.phase_s, derivatives=1)
+    error = np.abs(run.q - truth)
+    output_speed = np.max(np.abs(metrics.velocity(run.q, tick)), axis=1)
+    # The true motion's speed at the phase each output interval is in.
+    true_speed = np.max(np.abs(0.5 * (truth_velocity[1:] + truth_velocity[:-1])), axis=1)
+    stalled = (output_speed < STALL_SPEED_RAD_S) & (true_speed >= STALL_SPEED_RAD_S)
+    duration = float(run.t_s[-1] - run.t_s[0])
+    return {
+        'rms_jerk': jerk['rms'],
+        'peak_jerk': jerk['peak'],
+        'seam_accel_jump_median': float(np.median(seams)) if seams.size else math.nan,
+        'seam_accel_jump_max': float(np.max(seams)) if seams.size else math.nan,
+        'num_seams': int(len(run.seam_times_s)),
+        'max_policy_deviation': policy_deviation(run, setup.dt),
+        'tracking_rms': float(np.sqrt(np.mean(error ** 2))),
+        'tracking_max': float(np.max(error)),
+        'stalled_s': float(np.count_nonzero(stalled) * tick),
+        'inference_calls': int(run.inference_calls),
+        'calls_per_s': run.inference_calls / duration,
+        'duration_s': duration,
+        'completion_s': float(run.completion_s),
+    }
+
+
+def truth_reference(setup: Setup) -> Dict[str, float]:
+    """Return the true motion's own jerk at 400 Hz (the floor no method can beat by much)."""
+    times = setup.output_times()
+    jerk = metrics.jerk_stats(setup.policy.true_positions(times), 1.0 / OUTPUT_RATE_HZ)
+    return {'rms_jerk': jerk['rms'], 'peak_jerk': jerk['peak']}
+
+
+# ---------------------------------------------------------------------------------- driver
+def make_setup(seed: int, duration_s: float, num_joints: int) -> Setup:
+    """Return the stream for ``seed``: default policy errors, default latency, LiPo defaults."""
+    config = LipoConfig(joint_names=tuple(joint_names(num_joints)))
+    policy = make_policy(seed, duration_s, num_joints, errors=PolicyErrors(),
+                         horizon_steps=config.chunk_length_steps,
+                         action_period_s=config.action_period_s)
+    return Setup(policy=policy, latency=LatencyModel(), config=config,
+                 end_s=policy.motion.duration_s)
+
+
+def run_stream(setup: Setup) -> Tuple[Dict[str, MethodRun], Dict[str, Dict[str, float]]]:
+    """Run every method on one stream; return the runs and their metrics."""
+    runs: Dict[str, MethodRun] = {}
+    wall: Dict[str, float] = {}
+    for name, runner in RUNNERS.items():
+        start = time.perf_counter()
+        runs[name] = runner(setup)
+        wall[name] = time.perf_counter() - start
+    start = time.perf_counter()
+    runs.update(lipo_runs(setup))
+    wall['package_runs'] = time.perf_counter() - start
+    results = {}
+    for name, _ in METHODS:
+        results[name] = measure(runs[name], setup)
+        results[name].update({k: v for k, v in runs[name].extra.items()})
+    results['_wall_s'] = wall
+    results['_truth'] = truth_reference(setup)
+    results['_episodes'] = len(setup.policy.episodes)
+    return runs, results
+
+
+def median_table(per_stream: List[Dict]) -> Dict[str, Dict[str, float]]:
+    """Return the median over streams of every numeric metric, per method."""
+    table = {}
+    for name, _ in METHODS:
+        table[name] = {}
+        for key in per_stream[0][name]:
+            values = [stream[name][key] for stream in per_stream]
+            if all(isinstance(v, (int, float)) for v in values):
+                table[name][key] = float(np.nanmedian(np.array(values, dtype=float)))
+    table['true_motion'] = {key: float(np.median([s['_truth'][key] for s in per_stream]))
+                            for key in per_stream[0]['_truth']}
+    return table
+
+
+def ratios_to_naive(table: Dict[str, Dict[str, float]]) -> Dict[str, Dict[str, float]]:
+    """Return each method's median metrics divided by naive switching's."""
+    naive = table['naive_switch']
+    ratios = {}
+    for name, _ in METHODS:
+        ratios[name] = {}
+        for key, _, _ in TABLE_COLUMNS:
+            base = naive.get(key, math.nan)
+            value = table[name].get(key, math.nan)
+            ratios[name][key] = value / base if base not in (0.0,) and np.isfinite(base) \
+                else math.nan
+    return ratios
+
+
+def check_targets(table: Dict, per_stream: List[Dict]) -> List[Dict]:
+    """Return the issue's targets with the measured values and whether each was met."""
+    lipo, naive = table['lipo_quintic'], table['naive_switch']
+    ensemble = table['temporal_ensemble']
+    per_stream_jerk_ratio = [s['lipo_quintic']['rms_jerk'] / s['naive_switch']['rms_jerk']
+                             for s in per_stream]
+    targets = [
+        {'name': 'LiPo + quintic RMS jerk <= 1/5 of naive switching',
+         'value': lipo['rms_jerk'] / naive['rms_jerk'], 'limit': 0.2,
+         'streams_met': int(sum(r <= 0.2 for r in per_stream_jerk_ratio))},
+        {'name': 'LiPo + quintic RMS jerk lower than temporal ensembling',
+         'value': lipo['rms_jerk'] / ensemble['rms_jerk'], 'limit': 1.0,
+         'streams_met': int(sum(s['lipo_quintic']['rms_jerk'] < s['temporal_ensemble']['rms_jerk']
+                                for s in per_stream))},
+        {'name': 'LiPo inference calls <= 1/20 of temporal ensembling',
+         'value': lipo['calls_per_s'] / ensemble['calls_per_s'], 'limit': 0.05,
+         'streams_met': int(sum(s['lipo_quintic']['calls_per_s']
+                                <= 0.05 * s['temporal_ensemble']['calls_per_s']
+                                for s in per_stream))},
+    ]
+    for target in targets:
+        strict = target['limit'] == 1.0
+        value = target['value']
+        target['met'] = bool(value < target['limit'] if strict else value <= target['limit'])
+        target['streams'] = len(per_stream)
+    return targets
+
+
+def machine_description() -> Dict[str, object]:
+    """Return what the numbers were measured on."""
+    cpu = platform.processor() or 'unknown'
+    try:
+        with open('/proc/cpuinfo') as cpuinfo:
+            names = [line.split(':', 1)[1].strip() for line in cpuinfo
+                     if line.startswith('model name')]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    import osqp
+    import scipy
+    return {
+        'platform': platform.platform(), 'cpu': cpu, 'cpus': os.cpu_count(),
+        'python': platform.python_version(), 'numpy': np.__version__,
+        'scipy': scipy.__version__, 'osqp': getattr(osqp, '__version__', 'unknown'),
+        'load_average': [round(v, 2) for v in os.getloadavg()],
+    }
+
+
+def format_table(table: Dict, ratios: Dict) -> str:
+    """Return the medians (with ratios to naive switching) as a fixed-width table."""
+    header = f'{"method":24}' + ''.join(f'{title:>13}' for _, title, _ in TABLE_COLUMNS)
+    lines = [header]
+    for name, label in METHODS:
+        row = f'{label:24}'
+        ratio_row = f'{"  x naive":24}'
+        for key, _, style in TABLE_COLUMNS:
+            value = table[name].get(key, math.nan)
+            row += f'{style.format(value):>13}'
+            ratio = ratios[name].get(key, math.nan)
+            ratio_row += f'{"" if not np.isfinite(ratio) else f"{ratio:.3g}":>13}'
+        lines += [row, ratio_row]
+    truth = table['true_motion']
+    lines.append(f'{"true motion":24}{truth["rms_jerk"]:>13.4g}{truth["peak_jerk"]:>13.4g}')
+    return '\n'.join(lines)
+
+
+def plot_stream(runs: Dict[str, MethodRun], setup: Setup, path: str) -> None:
+    """Save position / velocity / acceleration / jerk of one joint around the first throw."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    joint = swing_joints(setup.policy.num_arm_joints)[2]
+    times = setup.output_times()
+    _, truth_velocity = setup.policy.motion.evaluate(times, derivatives=1)
+    fast = np.flatnonzero(np.abs(truth_velocity[:, joint]) > 2.0)
+    centre = times[fast[0]] if fast.size else 0.5 * setup.end_s
+    start, end = centre - 2.0, centre + 2.0
+    tick = 1.0 / OUTPUT_RATE_HZ
+    figure, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
+    labels = ('position (rad)', 'velocity (rad/s)', 'acceleration (rad/s^2)',
+              'jerk (rad/s^3, symlog)')
+
+    def derivatives(q):
+        velocity = np.gradient(q, tick)
+        acceleration = np.gradient(velocity, tick)
+        return q, velocity, acceleration, np.gradient(acceleration, tick)
+
+    window = (times >= start) & (times <= end)
+    truth = derivatives(setup.policy.true_positions(times)[:, joint])
+    for axis, values in zip(axes, truth):
+        axis.plot(times[window], values[window], color='black', linewidth=2.2, alpha=0.35,
+                  label='true motion')
+    colours = plt.get_cmap('tab10')
+    for index, (name, label) in enumerate(METHODS):
+        run = runs[name]
+        inside = (run.t_s >= start) & (run.t_s <= end)
+        for axis, values in zip(axes, derivatives(run.q[:, joint])):
+            axis.plot(run.t_s[inside], values[inside], color=colours(index), linewidth=1.0,
+                      label=label)
+    for axis, label in zip(axes, labels):
+        axis.set_ylabel(label)
+        axis.grid(alpha=0.3)
+    axes[3].set_yscale('symlog', linthresh=100.0)
+    axes[3].set_xlabel('time (s)')
+    axes[0].legend(ncol=4, fontsize=8, loc='upper left')
+    figure.suptitle(f'seed {setup.policy.seed}, joint {joint + 1} (wrist pitch), around the '
+                    f'first throw; 400 Hz output, derivatives by finite differences')
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def to_json(value):
+    """Return value with numpy scalars and arrays turned into plain Python."""
+    if isinstance(value, dict):
+        return {str(k): to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return to_json(value.tolist())
+    if isinstance(value, (np.floating, float)):
+        return None if not math.isfinite(float(value)) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the benchmark; return 0 (missed targets are printed, not an error)."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0].strip())
+    parser.add_argument('--quick', action='store_true',
+                        help='CI smoke run: 2 short streams (a few seconds)')
+    parser.add_argument('--seeds', type=int, default=None,
+                        help='number of streams (default 8, quick 2)')
+    parser.add_argument('--duration', type=float, default=None,
+                        help='task time per stream in s (default 30, quick 8)')
+    parser.add_argument('--num-joints', type=int, default=7, choices=(6, 7))
+    parser.add_argument('--out', help='write the results as JSON here')
+    parser.add_argument('--plot', help='write the figure (PNG) of the first stream here')
+    args = parser.parse_args(argv)
+    num_seeds = args.seeds or (2 if args.quick else 8)
+    duration_s = args.duration or (8.0 if args.quick else 30.0)
+
+    machine = machine_description()
+    print(f'machine: {machine["cpu"]}, {machine["cpus"]} CPUs, {machine["platform"]}, '
+          f'Python {machine["python"]}, numpy {machine["numpy"]}, osqp {machine["osqp"]}, '
+          f'load average {machine["load_average"]}')
+    print(f'{num_seeds} streams of >= {duration_s:.0f} s task time, {args.num_joints} joints, '
+          f'H = 50, dt = 1/30 s, output {OUTPUT_RATE_HZ:.0f} Hz; latency '
+          f'{LatencyModel()}')
+
+    started = time.perf_counter()
+    per_stream, first_runs, first_setup = [], None, None
+    for seed in range(num_seeds):
+        setup = make_setup(seed, duration_s, args.num_joints)
+        runs, results = run_stream(setup)
+        results['_seed'] = seed
+        results['_duration_s'] = setup.end_s
+        per_stream.append(results)
+        if first_runs is None:
+            first_runs, first_setup = runs, setup
+        print(f'  stream {seed}: {setup.end_s:.1f} s, {results["_episodes"]} mode episodes, '
+              f'LiPo RMS jerk {results["lipo_quintic"]["rms_jerk"]:.4g} vs naive '
+              f'{results["naive_switch"]["rms_jerk"]:.4g}, rejected '
+              f'{results["lipo_quintic"]["rejected"] or 0}')
+    elapsed = time.perf_counter() - started
+
+    table = median_table(per_stream)
+    ratios = ratios_to_naive(table)
+    targets = check_targets(table, per_stream)
+    print('\nmedians over streams (jerk rad/s^3, seam dA rad/s^2, deviation/tracking rad):')
+    print(format_table(table, ratios))
+    print('\ntargets:')
+    for target in targets:
+        verdict = 'met' if target['met'] else 'MISSED'
+        print(f'  {verdict:6} {target["name"]}: {target["value"]:.3g} (limit '
+              f'{target["limit"]:g}; met on {target["streams_met"]}/{target["streams"]} '
+              f'streams)')
+    print(f'\nbenchmark time {elapsed:.1f} s')
+
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot_stream(first_runs, first_setup, args.plot)
+        print(f'figure: {args.plot}')
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        report = {
+            'benchmark': 'motion', 'quick': bool(args.quick), 'machine': machine,
+            'settings': {'streams': num_seeds, 'duration_s': duration_s,
+                         'num_joints': args.num_joints, 'output_rate_hz': OUTPUT_RATE_HZ,
+                         'latency': vars(LatencyModel()) if hasattr(LatencyModel(), '__dict__')
+                         else str(LatencyModel()),
+                         'policy_errors': str(PolicyErrors()),
+                         'temporal_ensemble_coeff': TEMPORAL_ENSEMBLE_COEFF,
+                         'lerobot_threshold': LEROBOT_QUEUE_THRESHOLD,
+                         'lerobot_old_weight': LEROBOT_OLD_WEIGHT},
+            'methods': dict(METHODS), 'medians': table, 'ratios_to_naive': ratios,
+            'targets': targets, 'per_stream': per_stream, 'elapsed_s': elapsed,
+        }
+        with open(args.out, 'w') as handle:
+            json.dump(to_json(report), handle, indent=1)
+        print(f'results: {args.out}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,301 @@
+"""
+The LiPo jerk QP: the smallest-jerk perturbation of a reference inside a box, on OSQP.
+
+Problem (per joint j, the joints are independent)::
+
+    minimise    sum_k (third difference of x_ref[:, j] + eps[:, j] at row k)^2
+    subject to  eps[i, j] = 0                                for i < free_from
+                eps_lower[i, j] <= eps[i, j] <= eps_upper[i, j]  for i >= free_from
+
+Rows ``0 .. HISTORY_STEPS - 1`` of ``x_ref`` are samples that already ran, so the cost also
+penalises the seam with them. ``eps = 0`` is always feasible.
+
+How it is solved, and why (numbers measured on the 2-core development machine, 50 x 7):
+
+* The frozen rows are eliminated. Only the third-difference rows that touch a free sample
+  depend on ``eps``; there are exactly as many of them as free samples, so per joint the cost is
+  ``|L e + r|^2`` with ``L`` unit lower triangular (n x n) and ``r`` the reference's jerk on those
+  rows. All joints go into one block-diagonal OSQP problem (one call instead of J).
+* ``H = L^T L`` is badly conditioned (about n^6), which makes ADMM slow to pin the active set.
+  What helped most is choosing OSQP's step size ``rho`` per instance: the best ``rho`` grows with
+  how hard the box fights the reference, and ``rho = 0.0168 * s^1.15`` with ``s`` = RMS jerk of the
+  reference over the RMS half-width of the box fits the best grid value within a factor of 1.7
+  on bounds from 0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps.
+  It is rounded to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation.
+  With it, 40 to 60 iterations leave an objective gap of about 1e-4 (at most a few 1e-3)
+  against an exact solver; with OSQP's adaptive rho the same budget leaves up to 10 %.
+* Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
+  different reference and different bounds, turned a 40-iteration solve into 18x the optimal
+  jerk on one instance out of 40; starting from zero never did.
+* Neither OSQP's polish nor an active-set polish of our own (primal-dual active set, projected
+  Newton) helps: the iterate's active set is wrong on a few samples per joint, and fixing a
+  wrong set on this conditioning moves the answer far away. So the answer is OSQP's iterate,
+  projected onto the box (the bounds then hold exactly) and checked: if it is not finite, or its
+  jerk is larger than the reference's own, the reference is used instead.
+
+The iteration budget (``max_iter``) is part of the method: reaching it is not a failure, the
+iterate is accepted after the checks above. Pass OSQP settings to ``JerkSmoother`` to trade
+speed for accuracy (e.g. ``max_iter=4000, eps_abs=1e-7, eps_rel=1e-7`` for a near-exact answer).
+"""
+
+from collections import OrderedDict
+from dataclasses import dataclass
+import math
+import time
+from typing import Optional
+
+import numpy as np
+import osqp
+from scipy import sparse
+
+HISTORY_STEPS = 3  # already-executed samples before the chunk start that the jerk cost spans
+
+# Third-difference stencil: jerk at row k is x[k+3] - 3 x[k+2] + 3 x[k+1] - x[k].
+_STENCIL = np.array([-1.0, 3.0, -3.0, 1.0])
+
+# OSQP settings that reach the speed/accuracy target (see the module docstring).
+DEFAULT_OSQP_SETTINGS = {
+    'verbose': False,
+    'alpha': 1.8,
+    'adaptive_rho': False,
+    'max_iter': 60,
+    'check_termination': 10,
+    'eps_abs': 3e-3,
+    'eps_rel': 3e-3,
+    'polishing': False,
+    'warm_starting': False,
+    'scaling': 10,
+}
+
+# rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
+RHO_GAIN = 0.0168
+RHO_POWER = 1.15
+RHO_GRID_RATIO = math.sqrt(2.0)
+RHO_RANGE = (1e-5, 1e2)
+
+# Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
+MAX_CACHED_SHAPES = 32
+
+# OSQP statuses whose iterate is used: converged, converged loosely, or the budget is spent.
+_ACCEPTED_STATUSES = frozenset({
+    osqp.SolverStatus.OSQP_SOLVED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+})
+
+
+@dataclass(frozen=True)
+class SmoothResult:
+    """Outcome of one ``JerkSmoother.solve`` call."""
+
+    eps: np.ndarray          # (M, J) perturbation; exactly 0 on rows < free_from; in the box
+    status: str              # 'solved' or 'fallback_<reason>'
+    used_fallback: bool      # True -> eps is all zeros (q_ref is used)
+    solve_time_s: float      # wall time of the whole solve() call, for metrics only
+    iterations: int
+    objective: float         # sum of squared third differences of x_ref + eps over all rows
+
+
+def third_difference_matrix(num_rows: int) -> np.ndarray:
+    """Return the dense (num_rows - 3) x num_rows third-difference operator D3."""
+    operator = np.zeros((max(num_rows - 3, 0), num_rows))
+    for row in range(num_rows - 3):
+        operator[row, row:row + 4] = _STENCIL
+    return operator
+
+
+def jerk_objective(x: np.ndarray) -> float:
+    """Return the sum over rows and joints of the squared third differences of x (N, J)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape[0] < 4:
+        return 0.0
+    return float(np.sum(np.diff(x, 3, axis=0) ** 2))
+
+
+class _ShapeProblem:
+    """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
+
+    def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict):
+        num_free = num_rows - free_from
+        jerk_rows = third_difference_matrix(num_rows)[free_from - 3:]   # rows touching a free x
+        free_block = jerk_rows[:, free_from:]                           # L: unit lower triangular
+        # x_ref.T @ data_map gives, per joint, [q | r]: the linear term L^T r and the jerk r.
+        self.data_map = np.hstack([(free_block.T @ jerk_rows).T, jerk_rows.T])
+        self.jerk_map = third_difference_matrix(num_rows).T             # x.T @ jerk_map = jerk
+        self.num_free = num_free
+        block = sparse.csc_matrix(free_block)
+        hessian = sparse.block_diag([block.T @ block] * num_joints, format='csc')
+        size = num_free * num_joints
+        self.solver = osqp.OSQP()
+        self.rho = None
+        self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size),
+                          sparse.identity(size, format='csc'), -np.ones(size), np.ones(size),
+                          **settings)
+
+    def set_rho(self, rho: float) -> None:
+        """Change OSQP's step size (a refactorisation) only when it differs from the current."""
+        if rho != self.rho:
+            self.solver.update_settings(rho=rho)
+            self.rho = rho
+
+
+class JerkSmoother:
+    """
+    The jerk QP behind one adapter: set up once per problem shape, then update and solve.
+
+    ``time_limit_s`` bounds the wall time of a ``solve`` call (OSQP's ``time_limit`` plus a check
+    of the whole call): past it the reference is used. Other keyword arguments are OSQP settings
+    that override ``DEFAULT_OSQP_SETTINGS``; passing ``rho`` fixes the step size instead of
+    choosing it per instance.
+    """
+
+    def __init__(self, *, time_limit_s: Optional[float] = None, **osqp_overrides):
+        if time_limit_s is not None and not (math.isfinite(time_limit_s) and time_limit_s > 0):
+            raise ValueError(f'time_limit_s must be a positive finite number or None, '
+                             f'got {time_limit_s!r}')
+        self.time_limit_s = time_limit_s
+        self._fixed_rho = osqp_overrides.pop('rho', None)
+        settings = dict(DEFAULT_OSQP_SETTINGS)
+        settings.update(osqp_overrides)
+        if time_limit_s is not None:
+            settings['time_limit'] = float(time_limit_s)
+        if self._fixed_rho is not None:
+            settings['rho'] = float(self._fixed_rho)
+        _check_settings(settings)
+        self._settings = settings
+        self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
+
+    def prepare(self, num_rows: int, free_from: int, num_joints: int) -> None:
+        """Set up the OSQP workspace for a shape ahead of time (the first solve pays otherwise)."""
+        if num_rows - free_from > 0 and num_joints > 0 and num_rows >= 4:
+            self._problem(num_rows, free_from, num_joints)
+
+    def solve(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
+              eps_upper: np.ndarray) -> SmoothResult:
+        """
+        Return the perturbation of x_ref (M, J) with the least jerk inside the box.
+
+        Rows ``< free_from`` are frozen (eps = 0); rows from ``free_from`` on satisfy
+        ``eps_lower <= eps <= eps_upper`` exactly. Raises ValueError for inconsistent input
+        (shapes, NaN/inf, ``free_from`` out of range, a box that does not contain 0); a solver
+        problem never raises, it returns eps = 0 with a ``fallback_<reason>`` status.
+        """
+        start = time.perf_counter()
+        x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
+        num_rows, num_joints = x_ref.shape
+        num_free = num_rows - free_from
+        eps = np.zeros((num_rows, num_joints))
+        if num_free == 0 or num_joints == 0 or num_rows < 4:
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+
+        lower_free = np.ascontiguousarray(lower[free_from:].T)   # (J, n): OSQP's variable order
+        upper_free = np.ascontiguousarray(upper[free_from:].T)
+        half_width_rms = math.sqrt(float(np.mean((upper_free - lower_free) ** 2)) / 4.0)
+        if half_width_rms == 0.0:
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+
+        try:
+            problem = self._problem(num_rows, free_from, num_joints)
+            data = x_ref.T @ problem.data_map
+            linear = data[:, :num_free]
+            reference_jerk = data[:, num_free:]
+            # Scaling eps by the box size leaves ADMM's iterates unchanged but makes OSQP's
+            # absolute tolerances mean the same for any bound size.
+            scale = 1.0 / half_width_rms
+            if self._fixed_rho is None:
+                stiffness = math.sqrt(float(np.mean(reference_jerk ** 2))) * scale
+                problem.set_rho(_rho_for(stiffness))
+            problem.solver.update(q=(linear * scale).ravel(), l=(lower_free * scale).ravel(),
+                                  u=(upper_free * scale).ravel())
+            solution = problem.solver.solve(raise_error=False)
+        except Exception:  # OSQP raises several types; none may escape into a control loop
+            return self._fallback(start, x_ref, 'fallback_solver_error', 0)
+
+        info = solution.info
+        iterations = int(info.iter)
+        if info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
+            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+        if info.status_val not in _ACCEPTED_STATUSES:
+            return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+        x = solution.x
+        if x is None or x.shape != (num_free * num_joints,) or not np.all(np.isfinite(x)):
+            return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
+
+        eps_free = np.clip(x.reshape(num_joints, num_free) * half_width_rms, lower_free,
+                           upper_free)
+        eps[free_from:] = eps_free.T
+        jerk_map = problem.jerk_map
+        reference_objective = float(np.sum((x_ref.T @ jerk_map) ** 2))
+        objective = float(np.sum(((x_ref + eps).T @ jerk_map) ** 2))
+        if not objective <= reference_objective:
+            # Only an iterate far from converged can be jerkier than doing nothing.
+            return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
+        if self.time_limit_s is not None and time.perf_counter() - start > self.time_limit_s:
+            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+        return self._result(start, eps, 'solved', iterations, objective)
+
+    def _problem(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeProblem:
+        key = (num_rows, free_from, num_joints)
+        problem = self._problems.get(key)
+        if problem is None:
+            problem = _ShapeProblem(num_rows, free_from, num_joints, self._settings)
+            self._problems[key] = problem
+            if len(self._problems) > MAX_CACHED_SHAPES:
+                self._problems.popitem(last=False)
+        else:
+            self._problems.move_to_end(key)
+        return problem
+
+    @staticmethod
+    def _result(start, eps, status, iterations, objective) -> SmoothResult:
+        return SmoothResult(eps=eps, status=status, used_fallback=status != 'solved',
+                            solve_time_s=time.perf_counter() - start, iterations=iterations,
+                            objective=objective)
+
+    def _fallback(self, start, x_ref, status, iterations) -> SmoothResult:
+        return self._result(start, np.zeros(x_ref.shape), status, iterations,
+                            jerk_objective(x_ref))
+
+
+def _rho_for(stiffness: float) -> float:
+    """Return OSQP's rho for a problem whose reference jerk is ``stiffness`` box widths."""
+    raw = RHO_GAIN * max(stiffness, 1e-12) ** RHO_POWER
+    snapped = RHO_GRID_RATIO ** round(math.log(raw) / math.log(RHO_GRID_RATIO))
+    return min(max(snapped, RHO_RANGE[0]), RHO_RANGE[1])
+
+
+def _check_settings(settings: dict) -> None:
+    """Raise ValueError now, not at the first solve, for an unknown or invalid OSQP setting."""
+    probe = osqp.OSQP()
+    try:
+        probe.setup(sparse.csc_matrix(np.ones((1, 1))), np.zeros(1),
+                    sparse.csc_matrix(np.ones((1, 1))), -np.ones(1), np.ones(1), **settings)
+    except (ValueError, TypeError, osqp.OSQPException) as error:
+        raise ValueError(f'invalid OSQP settings {settings}: {error}') from error
+
+
+def _validated(x_ref, free_from, eps_lower, eps_upper):
+    """Return float arrays (x_ref, lower, upper) or raise ValueError naming the problem."""
+    x_ref = np.asarray(x_ref, dtype=float)
+    lower = np.asarray(eps_lower, dtype=float)
+    upper = np.asarray(eps_upper, dtype=float)
+    if x_ref.ndim != 2:
+        raise ValueError(f'x_ref must be 2-D (rows, joints), got shape {x_ref.shape}')
+    if lower.shape != x_ref.shape or upper.shape != x_ref.shape:
+        raise ValueError(f'eps_lower {lower.shape} and eps_upper {upper.shape} must have the '
+                         f'shape of x_ref {x_ref.shape}')
+    if isinstance(free_from, bool) or not isinstance(free_from, (int, np.integer)):
+        raise ValueError(f'free_from must be an integer, got {free_from!r}')
+    num_rows = x_ref.shape[0]
+    if not HISTORY_STEPS <= free_from <= num_rows:
+        raise ValueError(f'free_from must be in [{HISTORY_STEPS}, {num_rows}] (the history rows '
+                         f'are always frozen), got {free_from}')
+    if not np.all(np.isfinite(x_ref)):
+        raise ValueError('x_ref contains NaN or inf')
+    lower_free, upper_free = lower[free_from:], upper[free_from:]
+    if not (np.all(np.isfinite(lower_free)) and np.all(np.isfinite(upper_free))):
+        raise ValueError('eps_lower / eps_upper contain NaN or inf on free rows')
+    if not (np.all(lower_free <= 0.0) and np.all(upper_free >= 0.0)):
+        raise ValueError('need eps_lower <= 0 <= eps_upper on free rows (eps = 0 must be '
+                         'feasible)')
+    return x_ref, lower, upper
