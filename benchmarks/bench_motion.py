@@ -47,11 +47,12 @@ Metrics (per stream; the table shows the median over streams, ratios are to naiv
 RMS and peak jerk (third differences at 400 Hz, rad/s^3); acceleration discontinuity at seams
 (the largest change of 400 Hz acceleration between two ticks within two action periods of the
 step where a new chunk takes effect, rad/s^2, median over seams and the worst); max deviation
-from the policy's actions (at action times, from the newest chunk that arrived at least
-``blend_end_steps`` action periods earlier: what the latest policy output asked for once a
-method has had LiPo's blend time to follow it); tracking error against the true motion (RMS
-and max over samples and joints); time stalled (arm slower than 0.02 rad/s on every joint
-while the true motion at its phase moves faster); inference calls per second.
+from the policy's actions (at each action step, the distance to the nearest action for that
+step among the chunks that arrived in time to change it: 0 for following some policy output
+exactly, half the gap in the middle of a blend, more for an average of modes that no
+inference asked for); tracking error against the true motion (RMS and max over samples and
+joints); time stalled (arm slower than 0.02 rad/s on every joint while the true motion at its
+phase moves faster); inference calls per second.
 
 Run ``python benchmarks/bench_motion.py --out results.json --plot fig.png``; ``--quick`` is
 the smoke version for CI (two short streams, a few seconds).
@@ -107,6 +108,11 @@ TABLE_COLUMNS = (
     ('stalled_s', 'stalled s', '{:.2f}'),
     ('calls_per_s', 'calls/s', '{:.2f}'),
 )
+
+# Ratios to naive switching are printed for these; naive switching follows the policy's
+# actions exactly (deviation ~0) and never stalls, so a ratio would say nothing there.
+RATIO_KEYS = ('rms_jerk', 'peak_jerk', 'seam_accel_jump_median', 'seam_accel_jump_max',
+              'tracking_rms', 'tracking_max', 'calls_per_s')
 
 
 @dataclass
@@ -176,7 +182,7 @@ def spline_output(setup: Setup, actions: np.ndarray, end_s: float) -> Tuple[np.n
 
 # --------------------------------------------------------------------------------- methods
 def run_stop_and_go(setup: Setup) -> MethodRun:
-    """(a) Request, wait (holding), execute the whole chunk, request again."""
+    """Run (a): request, wait (holding), execute the whole chunk, request again."""
     dt, horizon = setup.dt, setup.horizon
     phase = {'now': 0.0}
     source = ClosedLoopPolicySource(setup.policy, setup.latency, phase_of=lambda t: phase['now'])
@@ -213,7 +219,7 @@ def run_stop_and_go(setup: Setup) -> MethodRun:
 
 
 def run_temporal_ensemble(setup: Setup) -> MethodRun:
-    """(c) One inference per action step, pipelined; each step the weighted mean of all."""
+    """Run (c): an inference per action step, pipelined; each step the weighted mean."""
     dt, horizon = setup.dt, setup.horizon
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     num_steps = int(math.floor(setup.end_s / dt + 1e-7)) + 1
@@ -241,7 +247,7 @@ def run_temporal_ensemble(setup: Setup) -> MethodRun:
 
 
 def run_lerobot_async(setup: Setup) -> MethodRun:
-    """(d) Queue-threshold requests; overlaps merged as 0.3 old + 0.7 new."""
+    """Run (d): queue-threshold requests; overlaps merged as 0.3 old + 0.7 new."""
     dt, horizon = setup.dt, setup.horizon
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     num_steps = int(math.floor(setup.end_s / dt + 1e-7)) + 1
@@ -272,7 +278,7 @@ def run_lerobot_async(setup: Setup) -> MethodRun:
 
 def run_package(setup: Setup, config: LipoConfig, smoothing_enabled: bool,
                 interpolation: str = 'quintic') -> MethodRun:
-    """(b), (e), (f), (g): the package's OfflineRunner with the given configuration."""
+    """Run the package's OfflineRunner with the given configuration ((b), (e), (f), (g))."""
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=smoothing_enabled)
     result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
@@ -345,15 +351,17 @@ def seam_acceleration_jumps(run: MethodRun, dt: float) -> np.ndarray:
     return np.array(jumps)
 
 
-def policy_deviation(run: MethodRun, dt: float) -> float:
+def policy_deviation(run: MethodRun, setup: 'Setup') -> float:
     """
     Return the largest distance from the output to what any arrived chunk asked for (rad).
 
-    At every action time t the output is compared with each chunk that had arrived by t and
-    has an action for t; the nearest one counts (max over joints). Following any one policy
+    At every action step the output is compared with each chunk that had arrived early enough
+    to change that step (the commit rule) and has an action for it; the nearest one counts
+    (max over joints). Following any one policy
     output exactly scores 0; blending two outputs scores up to half their gap; an average of
     two modes that neither asked for scores the distance to the nearer mode.
     """
+    dt = setup.dt
     num_steps = int(math.floor(run.t_s[-1] / dt + 1e-7)) + 1
     action_times = dt * np.arange(num_steps)
     output = np.column_stack([np.interp(action_times, run.t_s, run.q[:, j])
@@ -361,7 +369,7 @@ def policy_deviation(run: MethodRun, dt: float) -> float:
     nearest = np.full(num_steps, np.inf)
     for chunk in run.used:
         origin = int(round(chunk.start_s / dt))
-        first = max(origin, int(math.ceil(chunk.arrival_s / dt - 1e-7)), 0)
+        first = max(origin, setup.first_free_step(chunk.arrival_s), 0)
         last = min(origin + chunk.positions.shape[0] - 1, num_steps - 1)
         if last < first:
             continue
@@ -390,7 +398,7 @@ def measure(run: MethodRun, setup: Setup) -> Dict[str, float]:
         'seam_accel_jump_median': float(np.median(seams)) if seams.size else math.nan,
         'seam_accel_jump_max': float(np.max(seams)) if seams.size else math.nan,
         'num_seams': int(len(run.seam_times_s)),
-        'max_policy_deviation': policy_deviation(run, setup.dt),
+        'max_policy_deviation': policy_deviation(run, setup),
         'tracking_rms': float(np.sqrt(np.mean(error ** 2))),
         'tracking_max': float(np.max(error)),
         'stalled_s': float(np.count_nonzero(stalled) * tick),
@@ -433,7 +441,7 @@ def run_stream(setup: Setup) -> Tuple[Dict[str, MethodRun], Dict[str, Dict[str, 
     results = {}
     for name, _ in METHODS:
         results[name] = measure(runs[name], setup)
-        results[name].update({k: v for k, v in runs[name].extra.items()})
+        results[name].update(runs[name].extra)
     results['_wall_s'] = wall
     results['_truth'] = truth_reference(setup)
     results['_episodes'] = len(setup.policy.episodes)
@@ -461,6 +469,8 @@ def ratios_to_naive(table: Dict[str, Dict[str, float]]) -> Dict[str, Dict[str, f
     for name, _ in METHODS:
         ratios[name] = {}
         for key, _, _ in TABLE_COLUMNS:
+            if key not in RATIO_KEYS:
+                continue
             base = naive.get(key, math.nan)
             value = table[name].get(key, math.nan)
             ratios[name][key] = value / base if base not in (0.0,) and np.isfinite(base) \
@@ -535,7 +545,12 @@ def format_table(table: Dict, ratios: Dict) -> str:
 
 
 def plot_stream(runs: Dict[str, MethodRun], setup: Setup, path: str) -> None:
-    """Save position / velocity / acceleration / jerk of one joint around the first throw."""
+    """
+    Save position / velocity / acceleration / jerk of one joint around the first throw.
+
+    One column per method, the true motion in grey behind each; rows share their y range,
+    set by the quintic methods, so (f)'s linear spikes are clipped (their size is in the table).
+    """
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
@@ -545,39 +560,50 @@ def plot_stream(runs: Dict[str, MethodRun], setup: Setup, path: str) -> None:
     _, truth_velocity = setup.policy.motion.evaluate(times, derivatives=1)
     fast = np.flatnonzero(np.abs(truth_velocity[:, joint]) > 2.0)
     centre = times[fast[0]] if fast.size else 0.5 * setup.end_s
-    start, end = centre - 2.0, centre + 2.0
+    start, end = centre - 1.5, centre + 1.5
     tick = 1.0 / OUTPUT_RATE_HZ
-    figure, axes = plt.subplots(4, 1, figsize=(11, 11), sharex=True)
-    labels = ('position (rad)', 'velocity (rad/s)', 'acceleration (rad/s^2)',
-              'jerk (rad/s^3, symlog)')
 
-    def derivatives(q):
+    def derivatives(t, q):
+        inside = (t >= start) & (t <= end)
         velocity = np.gradient(q, tick)
         acceleration = np.gradient(velocity, tick)
-        return q, velocity, acceleration, np.gradient(acceleration, tick)
+        jerk = np.gradient(acceleration, tick)
+        return t[inside], [x[inside] for x in (q, velocity, acceleration, jerk)]
 
-    window = (times >= start) & (times <= end)
-    truth = derivatives(setup.policy.true_positions(times)[:, joint])
-    for axis, values in zip(axes, truth):
-        axis.plot(times[window], values[window], color='black', linewidth=2.2, alpha=0.35,
-                  label='true motion')
+    series = {name: derivatives(runs[name].t_s, runs[name].q[:, joint]) for name, _ in METHODS}
+    # Each method against the true motion at its own task phase (stop-and-go falls behind).
+    truths = {name: derivatives(runs[name].t_s,
+                                setup.policy.true_positions(runs[name].phase_s)[:, joint])
+              for name, _ in METHODS}
+    figure, axes = plt.subplots(4, len(METHODS), figsize=(26, 11), sharex=True, sharey='row')
     colours = plt.get_cmap('tab10')
-    for index, (name, label) in enumerate(METHODS):
-        run = runs[name]
-        inside = (run.t_s >= start) & (run.t_s <= end)
-        for axis, values in zip(axes, derivatives(run.q[:, joint])):
-            axis.plot(run.t_s[inside], values[inside], color=colours(index), linewidth=1.0,
-                      label=label)
-    for axis, label in zip(axes, labels):
-        axis.set_ylabel(label)
-        axis.grid(alpha=0.3)
-    axes[3].set_yscale('symlog', linthresh=100.0)
-    axes[3].set_xlabel('time (s)')
-    axes[0].legend(ncol=4, fontsize=8, loc='upper left')
-    figure.suptitle(f'seed {setup.policy.seed}, joint {joint + 1} (wrist pitch), around the '
-                    f'first throw; 400 Hz output, derivatives by finite differences')
+    for column, (name, label) in enumerate(METHODS):
+        t, values = series[name]
+        truth_t, truth = truths[name]
+        for row in range(4):
+            axis = axes[row, column]
+            axis.plot(truth_t, truth[row], color='black', linewidth=2.5, alpha=0.25)
+            axis.plot(t, values[row], color=colours(column), linewidth=0.9)
+            axis.grid(alpha=0.3)
+        axes[0, column].set_title(label, fontsize=10)
+        axes[3, column].set_xlabel('time (s)')
+    for row in range(4):
+        bound = max(np.max(np.abs(series[name][1][row])) for name, _ in METHODS
+                    if name != 'lipo_linear')
+        axes[row, 0].set_ylim(-0.05 * bound if row == 0 else -1.05 * bound, 1.05 * bound)
+        if row == 0:
+            low = min(np.min(series[name][1][0]) for name, _ in METHODS)
+            high = max(np.max(series[name][1][0]) for name, _ in METHODS)
+            margin = 0.05 * (high - low)
+            axes[0, 0].set_ylim(low - margin, high + margin)
+    for row, label in enumerate(('position (rad)', 'velocity (rad/s)',
+                                 'acceleration (rad/s$^2$)', 'jerk (rad/s$^3$)')):
+        axes[row, 0].set_ylabel(label)
+    figure.suptitle(f'stream (seed) {setup.policy.seed}, joint {joint + 1} (wrist pitch) '
+                    'around the first throw: 400 Hz output of each method (colour), true motion '
+                    'at its task phase (grey); derivatives by finite differences; (f) clipped')
     figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=80)
     plt.close(figure)
 
 

@@ -50,7 +50,7 @@ def machine_description():
 
 
 def motion(t):
-    """Return a smooth 7-joint motion (rad) at times t."""
+    """Return a smooth 7-joint motion in rad at the given times."""
     t = np.asarray(t, dtype=float)[..., None]
     phase = np.arange(len(JOINTS)) * 0.6
     return 0.4 * np.sin(1.2 * t + phase)
@@ -122,10 +122,9 @@ def run_scenario(name, seconds, latency_s, horizon_steps):
 
     def publish_plan(plan):
         original_publish(plan)
-        outcome = smoother.last_outcome
-        if outcome is None:
+        if plan.source not in ('chunk', 'ramp'):
             return
-        stamp_s = outcome.plan.start_time_s
+        stamp_s = plan.start_time_s
         # The plan of a chunk is published inside _process_pending, right after on_chunk.
         for stamp, started in list(arrivals.items()):
             if abs(stamp[0] + stamp[1] * 1e-9 - stamp_s) < DT + 1e-6:
@@ -217,7 +216,8 @@ def main(argv=None):
         result = run_scenario(name, seconds, latency, horizon)
         results.append(result)
         print(f"\n[{name}] {seconds:.0f} s: rate {result.get('rate_hz', 0):.2f} Hz, period "
-              f"p50 {result.get('period_p50_ms', 0):.3f} / p99 {result.get('period_p99_ms', 0):.3f}"
+              f"p50 {result.get('period_p50_ms', 0):.3f} / p99 "
+              f"{result.get('period_p99_ms', 0):.3f}"
               f" / p99.9 {result.get('period_p999_ms') or 0:.3f} / max "
               f"{result.get('period_max_ms', 0):.3f} ms, gaps>5ms {result.get('gaps_over_5ms')}, "
               f"CPU/tick mean {result.get('cpu_per_tick_mean_us', 0):.1f} us "

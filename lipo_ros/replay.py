@@ -31,6 +31,9 @@ TRAJECTORY_TYPE = 'trajectory_msgs/msg/JointTrajectory'
 SMOOTHER_NODE = 'lipo_smoother'
 INTERPOLATOR_NODE = 'lipo_interpolator'
 DEFAULT_RATE_HZ = 400.0
+DEFAULT_UNSTAMPED_LATENCY_S = 0.1
+# Arrival minus observation beyond this means the two come from different clocks.
+MAX_PLAUSIBLE_LATENCY_S = 60.0
 EXIT_INPUT_ERROR = 2
 NANOSECONDS = 1_000_000_000
 BAG_SUFFIXES = ('.db3', '.mcap')
@@ -72,12 +75,12 @@ def load_npz(path: str) -> ChunkStream:
             obs = np.asarray(archive['obs_time_s'], dtype=float)
             arrival = np.asarray(archive['arrival_time_s'], dtype=float)
             dt_array = np.asarray(archive['dt_s'], dtype=float)
+            names = None
+            if 'joint_names' in archive.files:
+                names = [str(n) for n in np.asarray(archive['joint_names']).reshape(-1)]
         except Exception as error:  # object arrays (pickle refused), damaged members
-            raise ReplayInputError(f'{path}: an array cannot be read as numbers '
-                                   f'({_first_line(error)})') from None
-        names = None
-        if 'joint_names' in archive.files:
-            names = [str(n) for n in np.asarray(archive['joint_names']).reshape(-1)]
+            raise ReplayInputError(f'{path}: an array cannot be read ({_first_line(error)})'
+                                   ) from None
     if chunks.ndim != 3 or 0 in chunks.shape:
         raise ReplayInputError(f'{path}: chunks must have shape (K, H, J), got {chunks.shape}')
     count, _, num_joints = chunks.shape
@@ -87,7 +90,7 @@ def load_npz(path: str) -> ChunkStream:
                                    f'got {values.shape}')
         if not np.all(np.isfinite(values)):
             raise ReplayInputError(f'{path}: {name} contains NaN or inf')
-    if dt_array.size != 1 or not np.isfinite(dt_array.reshape(-1)[0]) or dt_array.item() <= 0:
+    if dt_array.size != 1 or not (np.isfinite(dt_array.item()) and dt_array.item() > 0):
         raise ReplayInputError(f'{path}: dt_s must be one positive number, got '
                                f'{dt_array.reshape(-1)[:3].tolist()}')
     if names is not None and len(names) != num_joints:
@@ -101,8 +104,14 @@ def load_npz(path: str) -> ChunkStream:
 
 
 # ------------------------------------------------------------------------------- bag input
-def load_bag(path: str, topic: str) -> ChunkStream:
-    """Read JointTrajectory chunks on ``topic`` from a rosbag2 (sqlite3 or mcap storage)."""
+def load_bag(path: str, topic: str,
+             unstamped_latency_s: float = DEFAULT_UNSTAMPED_LATENCY_S) -> ChunkStream:
+    """
+    Read JointTrajectory chunks on ``topic`` from a rosbag2 (sqlite3 or mcap storage).
+
+    As in the chunk receiver, a zero header.stamp means 'unstamped': the observation time is
+    the arrival minus ``unstamped_latency_s`` (the array_latency_s parameter).
+    """
     try:
         from rosbags.rosbag2 import Reader
         from rosbags.typesys import get_typestore, Stores
@@ -133,13 +142,17 @@ def load_bag(path: str, topic: str) -> ChunkStream:
                                f'{error})') from None
     if not messages:
         raise ReplayInputError(f'{path}: topic {topic} has no messages')
-    return _stream_from_messages(messages, path)
+    return _stream_from_messages(messages, path, unstamped_latency_s)
 
 
-def _stream_from_messages(messages, path: str) -> ChunkStream:
+def _stream_from_messages(messages, path: str, unstamped_latency_s: float) -> ChunkStream:
     """Turn (log time ns, JointTrajectory) pairs into recorded chunks with relative times."""
     messages.sort(key=lambda item: item[0])
-    stamps_ns = [m.header.stamp.sec * NANOSECONDS + m.header.stamp.nanosec for _, m in messages]
+    latency_ns = int(round(unstamped_latency_s * NANOSECONDS))
+    stamps_ns = []
+    for log_time_ns, msg in messages:
+        stamp_ns = msg.header.stamp.sec * NANOSECONDS + msg.header.stamp.nanosec
+        stamps_ns.append(stamp_ns if stamp_ns else log_time_ns - latency_ns)
     origin_ns = (min(stamps_ns) // NANOSECONDS) * NANOSECONDS
     recorded, dt_s, names = [], None, None
     for (log_time_ns, msg), stamp_ns in zip(messages, stamps_ns):
@@ -148,15 +161,12 @@ def _stream_from_messages(messages, path: str) -> ChunkStream:
         positions = np.array(rows) if len(lengths) == 1 else rows
         offsets_ns = [p.time_from_start.sec * NANOSECONDS + p.time_from_start.nanosec
                       for p in msg.points]
-        # A publisher that leaves time_from_start unset means 'one action period apart'.
-        offsets = None
-        if any(offsets_ns):
-            offsets = np.array(offsets_ns, dtype=float) / NANOSECONDS
-            if dt_s is None and len(offsets) > 1 and np.all(np.diff(offsets) > 0):
-                # Nanosecond offsets cannot hold 1/30 s exactly; the rate, rounded to 1 uHz,
-                # is what the publisher meant (a ns error would shift the grid over a run).
-                rate_hz = round(1.0 / float(np.mean(np.diff(offsets))), 6)
-                dt_s = 1.0 / rate_hz
+        # Checked by validate_chunk exactly as the receiver checks them (unset ones reject).
+        offsets = np.array(offsets_ns, dtype=float) / NANOSECONDS
+        if dt_s is None and len(offsets) > 1 and np.all(np.diff(offsets) > 0):
+            # Nanosecond offsets cannot hold 1/30 s exactly; the rate, rounded to 1 uHz, is
+            # what the publisher meant (a ns error would shift the grid over a long run).
+            dt_s = 1.0 / round(1.0 / float(np.mean(np.diff(offsets))), 6)
         if names is None:
             names = [str(n) for n in msg.joint_names]
         recorded.append(RecordedChunk(
@@ -167,38 +177,51 @@ def _stream_from_messages(messages, path: str) -> ChunkStream:
                        time_origin_s=origin_ns / NANOSECONDS, source=path)
 
 
-def load_input(path: str, topic: str) -> ChunkStream:
+def load_input(path: str, topic: str = DEFAULT_TOPIC,
+               unstamped_latency_s: float = DEFAULT_UNSTAMPED_LATENCY_S) -> ChunkStream:
     """Read INPUT: an .npz recording, or a rosbag2 directory / .db3 / .mcap file."""
     if not os.path.exists(path):
         raise ReplayInputError(f'{path}: no such file or directory')
     if os.path.isdir(path) or path.endswith(BAG_SUFFIXES):
-        return load_bag(path, topic)
+        return load_bag(path, topic, unstamped_latency_s)
     if path.endswith('.npz'):
         return load_npz(path)
     raise ReplayInputError(f'{path}: not a rosbag2 directory, .db3, .mcap or .npz file')
 
 
 # ------------------------------------------------------------------------------ parameters
-def load_config(params_path: Optional[str], stream: ChunkStream):
+def read_parameters(params_path: Optional[str]):
     """
-    Return (LipoConfig, interpolator rate in Hz) from the YAML file and the recording.
+    Return (smoother values, interpolator values) from a ROS 2 parameters file.
 
-    Values the YAML leaves out come from the recording where it knows them (joint names,
+    Wildcard sections apply to both; the ``lipo_smoother`` / ``lipo_interpolator`` sections
+    override them, as for the nodes. No file gives two empty dicts.
+    """
+    if params_path is None:
+        return {}, {}
+    if not os.path.isfile(params_path):
+        raise ReplayInputError(f'--params {params_path}: no such file')
+    try:
+        values = load_parameters_yaml(params_path, SMOOTHER_NODE)
+    except Exception as error:  # yaml errors, OSError, ValueError
+        raise ReplayInputError(f'--params {params_path}: bad parameters file '
+                               f'({_first_line(error)})') from None
+    try:
+        interpolator_values = load_parameters_yaml(params_path, INTERPOLATOR_NODE)
+    except ValueError:
+        interpolator_values = {}  # a file with only a smoother section is fine
+    return values, interpolator_values
+
+
+def make_config(values: dict, interpolator_values: dict, stream: ChunkStream,
+                params_path: Optional[str] = None):
+    """
+    Return (LipoConfig, interpolator rate in Hz) for the parameter values and the recording.
+
+    Values the file leaves out come from the recording where it knows them (joint names,
     action rate) and from the parameter defaults otherwise.
     """
-    values, interpolator_values = {}, {}
-    if params_path is not None:
-        if not os.path.isfile(params_path):
-            raise ReplayInputError(f'--params {params_path}: no such file')
-        try:
-            values = load_parameters_yaml(params_path, SMOOTHER_NODE)
-        except Exception as error:  # yaml errors, OSError, ValueError
-            raise ReplayInputError(f'--params {params_path}: bad parameters file '
-                                   f'({_first_line(error)})') from None
-        try:
-            interpolator_values = load_parameters_yaml(params_path, INTERPOLATOR_NODE)
-        except ValueError:
-            interpolator_values = {}  # a file with only a smoother section is fine
+    values = dict(values)
     if 'joint_names' not in values:
         if stream.joint_names is not None:
             values['joint_names'] = list(stream.joint_names)
@@ -206,24 +229,41 @@ def load_config(params_path: Optional[str], stream: ChunkStream):
             num_joints = _num_columns(stream)
             values['joint_names'] = (list(DEFAULT_JOINTS) if num_joints == len(DEFAULT_JOINTS)
                                      else [f'joint{i + 1}' for i in range(num_joints)])
+    where = f'--params {params_path}' if params_path else 'parameters'
     if stream.dt_s is not None:
         if 'action_rate_hz' not in values:
             values['action_rate_hz'] = 1.0 / stream.dt_s
-        elif abs(1.0 / float(values['action_rate_hz']) - stream.dt_s) > 1e-6:
-            raise ReplayInputError(
-                f'the recording has dt {stream.dt_s:.6f} s but --params sets action_rate_hz '
-                f'{values["action_rate_hz"]} (dt {1.0 / float(values["action_rate_hz"]):.6f} s)')
+        else:
+            try:
+                file_dt = 1.0 / float(values['action_rate_hz'])
+            except (TypeError, ValueError, ZeroDivisionError):
+                raise ReplayInputError(f'{where}: action_rate_hz must be a number > 0') from None
+            if abs(file_dt - stream.dt_s) > 1e-6:
+                raise ReplayInputError(
+                    f'the recording has dt {stream.dt_s:.6f} s but {where} sets '
+                    f'action_rate_hz {values["action_rate_hz"]} (dt {file_dt:.6f} s)')
     try:
         config = config_from_values(values)
-    except (ValueError, TypeError) as error:
-        where = f'--params {params_path}' if params_path else 'parameters'
+    except (ValueError, TypeError, ZeroDivisionError) as error:
         raise ReplayInputError(f'{where}: {error}') from None
     rate = interpolator_values.get('rate_hz', values.get('rate_hz', DEFAULT_RATE_HZ))
     try:
         rate = float(rate)
     except (TypeError, ValueError):
-        raise ReplayInputError(f'--params {params_path}: rate_hz must be a number') from None
+        raise ReplayInputError(f'{where}: rate_hz must be a number') from None
+    if not (np.isfinite(rate) and rate > 0):
+        raise ReplayInputError(f'{where}: rate_hz must be > 0, got {rate}')
     return config, rate
+
+
+def check_clocks(stream: ChunkStream) -> None:
+    """Refuse a recording whose arrival times and stamps cannot share one clock."""
+    latencies = np.array([c.arrival_s - c.obs_s for c in stream.chunks], dtype=float)
+    if latencies.size and abs(float(np.median(latencies))) > MAX_PLAUSIBLE_LATENCY_S:
+        raise ReplayInputError(
+            f'{stream.source}: arrival minus observation time is {np.median(latencies):.1f} s '
+            f'(median): the stamps and the arrival (bag log) times are not on one clock '
+            f'(sim time stamps in a wall-clock recording?)')
 
 
 def _num_columns(stream: ChunkStream) -> int:
@@ -259,8 +299,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def replay(input_path: str, params_path: Optional[str] = None, topic: str = DEFAULT_TOPIC):
     """Load INPUT and parameters, run LiPo offline; return (result, stream)."""
-    stream = load_input(input_path, topic)
-    config, rate_hz = load_config(params_path, stream)
+    values, interpolator_values = read_parameters(params_path)
+    try:
+        unstamped_latency_s = float(values.get('array_latency_s', DEFAULT_UNSTAMPED_LATENCY_S))
+    except (TypeError, ValueError):
+        raise ReplayInputError(f'--params {params_path}: array_latency_s must be a '
+                               'number') from None
+    stream = load_input(input_path, topic, unstamped_latency_s)
+    check_clocks(stream)
+    config, rate_hz = make_config(values, interpolator_values, stream, params_path)
     runner = OfflineRunner(config, rate_hz=rate_hz)
     try:
         result = runner.run_recorded(stream.chunks)

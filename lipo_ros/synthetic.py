@@ -425,9 +425,10 @@ class _PhaseProcess:
                  num_joints: int):
         count = int(math.ceil(end_s / _PROCESS_GRID_S)) + 2
         decay = math.exp(-_PROCESS_GRID_S / tau_s)
-        innovations = rng.standard_normal((count, num_joints)) * std * math.sqrt(1 - decay ** 2)
         values = np.empty((count, num_joints))
+        # Drawn in time order, so a longer stream of the same seed extends a shorter one.
         values[0] = rng.standard_normal(num_joints) * std
+        innovations = rng.standard_normal((count, num_joints)) * std * math.sqrt(1 - decay ** 2)
         for i in range(1, count):
             values[i] = decay * values[i - 1] + innovations[i]
         self._values = values
@@ -482,13 +483,15 @@ class SyntheticPolicy:
         self.action_period_s = float(action_period_s)
         self.num_columns = motion.num_joints
         self.num_arm_joints = self.num_columns if num_arm_joints is None else int(num_arm_joints)
-        rng = np.random.default_rng([self.seed, 1])
         end_s = motion.duration_s + self.horizon_steps * self.action_period_s + 5.0
         tau = errors.error_correlation_time_s
-        self._bias = _PhaseProcess(rng, end_s, errors.bias_std_rad, tau, self.num_arm_joints)
-        self._drift = _PhaseProcess(rng, end_s, errors.drift_std_rad_s, tau,
-                                    self.num_arm_joints)
-        self.episodes = self._draw_episodes(rng, end_s)
+        # One generator per process: the same seed gives the same errors over the common part
+        # of a short and a long stream.
+        self._bias = _PhaseProcess(np.random.default_rng([self.seed, 1, 0]), end_s,
+                                   errors.bias_std_rad, tau, self.num_arm_joints)
+        self._drift = _PhaseProcess(np.random.default_rng([self.seed, 1, 1]), end_s,
+                                    errors.drift_std_rad_s, tau, self.num_arm_joints)
+        self.episodes = self._draw_episodes(np.random.default_rng([self.seed, 1, 2]), end_s)
 
     def _draw_episodes(self, rng: np.random.Generator, end_s: float) -> Tuple[ModeEpisode, ...]:
         errors = self.errors

@@ -7,7 +7,8 @@ from lipo_ros.core.chunk import validate_chunk
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.plan import third_difference_matrix
 from lipo_ros.core.qp import HISTORY_STEPS
-from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, STATE_WAITING, Timeline
+from lipo_ros.core.timeline import (resample_by_fraction, STATE_MOVING, STATE_STOPPING,
+                                    STATE_WAITING, Timeline)
 import numpy as np
 import pytest
 
@@ -268,3 +269,15 @@ def test_bypass_uses_the_raw_chunk_after_the_frozen_window():
         np.testing.assert_array_equal(outcome.plan.steps[d + 1:outcome.plan.motion_steps],
                                       outcome.q_new[d + 1:])
         assert outcome.smooth is None
+
+
+def test_fractional_resampling_is_exact_for_cubics_inside():
+    steps = np.arange(20.0)[:, None]
+    cubic = 0.01 * steps ** 3 - 0.2 * steps ** 2 + steps + np.array([0.0, 1.0])
+    fraction = 0.37
+    resampled = resample_by_fraction(cubic, fraction)
+    times = np.arange(19.0)[:, None] + fraction
+    expected = 0.01 * times ** 3 - 0.2 * times ** 2 + times + np.array([0.0, 1.0])
+    assert resampled.shape == (19, 2)
+    # Interior intervals use four true samples: exact up to rounding.
+    np.testing.assert_allclose(resampled[1:-1], expected[1:-1], atol=1e-12)

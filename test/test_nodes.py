@@ -9,8 +9,8 @@ from lipo_ros.core.spline import QuinticSpline
 from node_harness import (Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S,
                           TICK, truth)
 import numpy as np
-from rclpy.parameter import Parameter
 import pytest
+from rclpy.parameter import Parameter
 from ros_helpers import spin_pending
 
 

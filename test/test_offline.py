@@ -1,4 +1,4 @@
-"""The offline runner: node semantics in simulated time (timeline, hand-over, follower, rejects)."""
+"""The offline runner: node semantics in simulated time (timeline, hand-over, rejects)."""
 
 import math
 
@@ -22,7 +22,7 @@ BOUND_ATOL = 1e-12
 
 
 def truth(t, joints=3):
-    """A smooth motion with a fast swing, like a throw."""
+    """Return a smooth motion with a fast swing, like a throw."""
     t = np.asarray(t, dtype=float)[..., None]
     phase = np.arange(joints) * 0.7
     return 0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)

@@ -57,15 +57,21 @@ def trajectory_message(stamp_ns, names, positions, with_offsets=True):
     return types[TRAJECTORY](header=header, joint_names=list(names), points=points)
 
 
-def write_bag(path, storage, stream, topic=TOPIC, names=JOINTS, columns=None, extra=()):
-    """Write the stream as JointTrajectory messages (log time = arrival) plus extra topics."""
+def write_bag(path, storage, stream, topic=TOPIC, names=JOINTS, columns=None, extra=(),
+              stamp_epoch_ns=EPOCH_NS):
+    """
+    Write the stream as JointTrajectory messages (log time = arrival) plus extra topics.
+
+    ``stamp_epoch_ns=None`` leaves header.stamp zero (an unstamped publisher).
+    """
     obs_ns, arrival_ns, chunks = stream
     plugin = {'sqlite3': StoragePlugin.SQLITE3, 'mcap': StoragePlugin.MCAP}[storage]
     with Writer(path, version=9, storage_plugin=plugin) as writer:
         connection = writer.add_connection(topic, TRAJECTORY, typestore=TYPESTORE)
         for stamp, arrival, chunk in zip(obs_ns, arrival_ns, chunks):
             positions = chunk if columns is None else columns(chunk)
-            msg = trajectory_message(EPOCH_NS + stamp, names, positions)
+            stamp_ns = 0 if stamp_epoch_ns is None else stamp_epoch_ns + stamp
+            msg = trajectory_message(stamp_ns, names, positions)
             writer.write(connection, EPOCH_NS + arrival,
                          TYPESTORE.serialize_cdr(msg, TRAJECTORY))
         for extra_topic, msgtype, msg in extra:
@@ -138,8 +144,8 @@ def test_bag_replay_writes_the_output_contract(tmp_path, storage, stream, params
         np.testing.assert_array_equal(result[key], npz_replay[key], err_msg=key)
 
 
-def test_a_single_mcap_file_and_joints_mapped_by_name(tmp_path, stream, params_file,
-                                                       npz_replay, capsys):
+def test_a_single_mcap_file_and_joints_mapped_by_name(tmp_path, stream, params_file, npz_replay,
+                                                      capsys):
     # Columns in another order plus a joint the configuration does not know.
     names = ['j3', 'gripper', 'j1', 'j2']
 
@@ -153,6 +159,23 @@ def test_a_single_mcap_file_and_joints_mapped_by_name(tmp_path, stream, params_f
                              '--out', out], capsys)
     assert code == 0, err
     np.testing.assert_array_equal(np.load(out)['action_q'], npz_replay['action_q'])
+
+
+def test_unstamped_chunks_are_observed_array_latency_before_arrival(tmp_path, stream, capsys):
+    bag = write_bag(tmp_path / 'bag', 'sqlite3', stream, stamp_epoch_ns=None)
+    params = tmp_path / 'p.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    array_latency_s: 0.12\n'
+                      '    solver_time_limit_s: 1.0\n')
+    result, _ = replay.replay(bag, str(params))
+    assert len(result.accepted) == 6
+    np.testing.assert_allclose(result.latency_s, 0.12, atol=1e-9)
+
+
+def test_stamps_on_another_clock_are_refused(tmp_path, stream, capsys):
+    # Stamps from a simulation clock near zero, log times from the wall clock.
+    bag = write_bag(tmp_path / 'bag', 'mcap', stream, stamp_epoch_ns=0)
+    code, _, err = run_main([bag], capsys)
+    assert code == 2 and 'not on one clock' in err
 
 
 def test_output_keeps_the_bounds_and_is_smoother_than_raw(tmp_path, stream, params_file):
@@ -271,7 +294,7 @@ def test_bad_parameters_name_the_problem(tmp_path, stream, capsys):
         'rule.yaml': ('/**:\n  ros__parameters:\n    delay_steps: 12\n',
                       'blend_end_steps: must be > delay_steps'),
         'rate.yaml': ('/**:\n  ros__parameters:\n    action_rate_hz: 50.0\n',
-                      'the recording has dt 0.033333 s but --params sets action_rate_hz'),
+                      'sets action_rate_hz 50.0 (dt 0.020000 s)'),
         'joints.yaml': ('/**:\n  ros__parameters:\n    joint_names: [a, b, c]\n',
                         'no valid chunk'),
     }

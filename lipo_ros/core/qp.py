@@ -58,10 +58,10 @@ DEFAULT_OSQP_SETTINGS = {
     'verbose': False,
     'alpha': 1.8,
     'adaptive_rho': False,
-    'max_iter': 60,
-    'check_termination': 10,
-    'eps_abs': 3e-3,
-    'eps_rel': 3e-3,
+    'max_iter': 40,
+    'check_termination': 40,   # checking costs as much as a few iterations: once, at the end
+    'eps_abs': 1e-3,
+    'eps_rel': 1e-3,
     'polishing': False,
     'warm_starting': False,
     'scaling': 10,
@@ -116,18 +116,22 @@ class _ShapeProblem:
     """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
 
     def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict):
+        jerk = third_difference_matrix(num_rows)
+        jerk_rows = jerk[free_from - 3:]              # the rows that touch a free sample
+        free_block = jerk_rows[:, free_from:]         # L: n x n, unit lower triangular
         num_free = num_rows - free_from
-        jerk_rows = third_difference_matrix(num_rows)[free_from - 3:]   # rows touching a free x
-        free_block = jerk_rows[:, free_from:]                           # L: unit lower triangular
-        # x_ref.T @ data_map gives, per joint, [q | r]: the linear term L^T r and the jerk r.
-        self.data_map = np.hstack([(free_block.T @ jerk_rows).T, jerk_rows.T])
-        self.jerk_map = third_difference_matrix(num_rows).T             # x.T @ jerk_map = jerk
+        # data_map @ x_ref stacks the linear term L^T r (n, J) on the reference jerk r (n, J).
+        self.data_map = np.vstack([free_block.T @ jerk_rows, jerk_rows])
+        self.jerk = jerk
+        self.jerk_free = np.ascontiguousarray(jerk[:, free_from:])
         self.num_free = num_free
+        # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
+        # row-major (n, J) arrays as they are: no transposes per solve.
         block = sparse.csc_matrix(free_block)
-        hessian = sparse.block_diag([block.T @ block] * num_joints, format='csc')
+        hessian = sparse.kron(block.T @ block, sparse.identity(num_joints), format='csc')
         size = num_free * num_joints
         self.solver = osqp.OSQP()
-        self.rho = None
+        self.rho = settings.get('rho')
         self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size),
                           sparse.identity(size, format='csc'), -np.ones(size), np.ones(size),
                           **settings)
@@ -187,26 +191,26 @@ class JerkSmoother:
         eps = np.zeros((num_rows, num_joints))
         if num_free == 0 or num_joints == 0 or num_rows < 4:
             return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
-
-        lower_free = np.ascontiguousarray(lower[free_from:].T)   # (J, n): OSQP's variable order
-        upper_free = np.ascontiguousarray(upper[free_from:].T)
-        half_width_rms = math.sqrt(float(np.mean((upper_free - lower_free) ** 2)) / 4.0)
-        if half_width_rms == 0.0:
+        lower_free = lower[free_from:]
+        upper_free = upper[free_from:]
+        width = (upper_free - lower_free).ravel()
+        # Half-widths' RMS: scaling eps by it leaves ADMM's iterates unchanged but gives OSQP's
+        # absolute tolerances the same meaning for any bound size.
+        half_width = 0.5 * math.sqrt(float(width @ width) / width.size)
+        if half_width == 0.0:
             return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+        scale = 1.0 / half_width
 
         try:
             problem = self._problem(num_rows, free_from, num_joints)
-            data = x_ref.T @ problem.data_map
-            linear = data[:, :num_free]
-            reference_jerk = data[:, num_free:]
-            # Scaling eps by the box size leaves ADMM's iterates unchanged but makes OSQP's
-            # absolute tolerances mean the same for any bound size.
-            scale = 1.0 / half_width_rms
+            data = problem.data_map @ x_ref
             if self._fixed_rho is None:
-                stiffness = math.sqrt(float(np.mean(reference_jerk ** 2))) * scale
+                reference_jerk = data[num_free:].ravel()
+                stiffness = math.sqrt(float(reference_jerk @ reference_jerk)
+                                      / reference_jerk.size) * scale
                 problem.set_rho(_rho_for(stiffness))
-            problem.solver.update(q=(linear * scale).ravel(), l=(lower_free * scale).ravel(),
-                                  u=(upper_free * scale).ravel())
+            problem.solver.update(q=data[:num_free].ravel() * scale,
+                                  l=lower_free.ravel() * scale, u=upper_free.ravel() * scale)
             solution = problem.solver.solve(raise_error=False)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
@@ -218,16 +222,16 @@ class JerkSmoother:
         if info.status_val not in _ACCEPTED_STATUSES:
             return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
         x = solution.x
-        if x is None or x.shape != (num_free * num_joints,) or not np.all(np.isfinite(x)):
+        if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
             return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
 
-        eps_free = np.clip(x.reshape(num_joints, num_free) * half_width_rms, lower_free,
-                           upper_free)
-        eps[free_from:] = eps_free.T
-        jerk_map = problem.jerk_map
-        reference_objective = float(np.sum((x_ref.T @ jerk_map) ** 2))
-        objective = float(np.sum(((x_ref + eps).T @ jerk_map) ** 2))
-        if not objective <= reference_objective:
+        eps_free = eps[free_from:]
+        np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
+                out=eps_free)
+        reference_jerk = (problem.jerk @ x_ref).ravel()
+        jerk = reference_jerk + (problem.jerk_free @ eps_free).ravel()
+        objective = float(jerk @ jerk)
+        if not objective <= float(reference_jerk @ reference_jerk):
             # Only an iterate far from converged can be jerkier than doing nothing.
             return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
         if self.time_limit_s is not None and time.perf_counter() - start > self.time_limit_s:
@@ -290,12 +294,15 @@ def _validated(x_ref, free_from, eps_lower, eps_upper):
     if not HISTORY_STEPS <= free_from <= num_rows:
         raise ValueError(f'free_from must be in [{HISTORY_STEPS}, {num_rows}] (the history rows '
                          f'are always frozen), got {free_from}')
-    if not np.all(np.isfinite(x_ref)):
+    # A sum is NaN or inf exactly when an element is (short of overflowing near 1e308),
+    # and is much cheaper than np.isfinite on every element.
+    if not math.isfinite(float(x_ref.sum())):
         raise ValueError('x_ref contains NaN or inf')
     lower_free, upper_free = lower[free_from:], upper[free_from:]
-    if not (np.all(np.isfinite(lower_free)) and np.all(np.isfinite(upper_free))):
-        raise ValueError('eps_lower / eps_upper contain NaN or inf on free rows')
-    if not (np.all(lower_free <= 0.0) and np.all(upper_free >= 0.0)):
-        raise ValueError('need eps_lower <= 0 <= eps_upper on free rows (eps = 0 must be '
-                         'feasible)')
+    if lower_free.size:
+        if not math.isfinite(float(lower_free.sum()) + float(upper_free.sum())):
+            raise ValueError('eps_lower / eps_upper contain NaN or inf on free rows')
+        if not (lower_free.max() <= 0.0 <= upper_free.min()):
+            raise ValueError('need eps_lower <= 0 <= eps_upper on free rows (eps = 0 must be '
+                             'feasible)')
     return x_ref, lower, upper

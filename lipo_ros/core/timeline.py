@@ -18,7 +18,6 @@ import math
 from typing import Deque, Optional
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from .chunk import (Chunk, ChunkJumpError, FutureChunkError, HoldingError, OutOfOrderChunkError,
                     StaleChunkError)
@@ -35,6 +34,22 @@ STATE_MOVING = 'moving'        # following chunk-derived samples
 STATE_RAMPING = 'ramping'      # start-up ramp from the measured state toward the first chunk
 STATE_STOPPING = 'stopping'    # in the stop tail: a chunk was late or the operator asked to hold
 STATE_HOLDING = 'holding'      # operator hold: chunks are ignored until resume
+
+
+def resample_by_fraction(samples: np.ndarray, fraction: float) -> np.ndarray:
+    """
+    Return samples at i + fraction (0 < fraction < 1) for i = 0 .. N-2, by cubic Lagrange.
+
+    Four-point interpolation is exact for cubics and local (no global spline solve, which
+    matters on the chunk-to-plan path); the ends are padded by linear extrapolation.
+    """
+    f = float(fraction)
+    padded = np.vstack([2 * samples[:1] - samples[1:2], samples,
+                        2 * samples[-1:] - samples[-2:-1]])
+    weights = (-f * (f - 1) * (f - 2) / 6, (f + 1) * (f - 1) * (f - 2) / 2,
+               -(f + 1) * f * (f - 2) / 2, (f + 1) * f * (f - 1) / 6)
+    count = samples.shape[0] - 1
+    return sum(w * padded[k:k + count] for k, w in enumerate(weights))
 
 
 @dataclass(frozen=True)
@@ -364,13 +379,9 @@ class Timeline:
 
     def _chunk_on_grid(self, chunk: Chunk, offset_s: float) -> np.ndarray:
         """Return the chunk's targets at start + i * dt, where start = obs time + offset_s."""
-        dt = chunk.dt_s
         if offset_s <= GRID_TOLERANCE_S:
             return np.array(chunk.positions)
-        num_steps = chunk.num_steps
-        times = offset_s + dt * np.arange(num_steps - 1)
-        spline = CubicSpline(dt * np.arange(num_steps), chunk.positions, axis=0)
-        return spline(times)
+        return resample_by_fraction(chunk.positions, offset_s / chunk.dt_s)
 
     def _accept(self, plan: Plan, grid_index: int, t_obs: float, latency_s: float) -> None:
         self._plan = plan

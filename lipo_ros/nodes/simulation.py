@@ -23,9 +23,10 @@ class PolicyStandIn(Node):
     Answers each /policy/chunk_request after a latency with a chunk from ``infer(t_obs)``.
 
     The chunk is stamped with the request time (the observation it was "inferred" from).
-    ``latency`` is the inference latency in seconds, or a callable returning the next one. ``joint_names`` is the
-    order the policy publishes in (it may differ from the controller's: the receiver maps by
-    name). With ``as_array`` the chunk goes out as Float64MultiArray (no stamp).
+    ``latency`` is the inference latency in seconds, or a callable returning the next one.
+    ``joint_names`` is the order the policy publishes in (it may differ from the
+    controller's: the receiver maps by name). With ``as_array`` the chunk goes out as
+    Float64MultiArray (no stamp).
     """
 
     def __init__(self, infer: Inference, latency,

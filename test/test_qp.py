@@ -1,0 +1,329 @@
+"""
+The jerk QP: exact box and frozen rows, near-optimal against an exact solver, safe fallbacks.
+
+The exact reference is Clarabel (an interior-point solver, test-only dependency) on the *full*
+problem: every row is a variable, the frozen rows are equality constraints. It therefore also
+checks the smoother's elimination of the frozen rows, not only its solver.
+"""
+
+from types import SimpleNamespace
+
+import clarabel
+from hypothesis import given, HealthCheck, settings, strategies as st
+from lipo_ros.core import qp
+from lipo_ros.core.qp import HISTORY_STEPS, JerkSmoother, jerk_objective
+import numpy as np
+import osqp
+import pytest
+from scipy import sparse
+
+DT_S = 1.0 / 30.0
+EPS_BLEND_RAD = 0.02
+EPS_PATH_RAD = 0.003
+BLEND_ROWS = 5
+
+
+def lipo_instance(rng, chunk_steps=50, num_joints=7, delay_steps=None):
+    """
+    Return (x_ref, free_from, eps_lower, eps_upper) shaped like a LiPo chunk switch.
+
+    A smooth past plan, a new chunk that jumps by 0.01-0.1 rad per joint and carries policy
+    jitter, linearly blended over the blend zone as the paper does; blend bound on the 5 rows
+    after the frozen ones, path bound after that.
+    """
+    if delay_steps is None:
+        delay_steps = int(rng.integers(0, 11))
+    num_rows = HISTORY_STEPS + chunk_steps
+    t = (np.arange(num_rows) - HISTORY_STEPS) * DT_S
+    amplitude = rng.uniform(0.05, 0.5, (3, num_joints))
+    frequency = rng.uniform(0.1, 1.5, (3, num_joints))
+    phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
+    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
+    jump = rng.uniform(0.01, 0.1, num_joints) * rng.choice([-1.0, 1.0], num_joints)
+    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
+    new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
+    free_from = HISTORY_STEPS + delay_steps + 1
+    alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
+    x_ref = (1.0 - alpha) * past + alpha * new
+    bound = np.zeros((num_rows, num_joints))
+    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
+    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
+    return x_ref, free_from, -bound, bound
+
+
+def exact_eps(x_ref, free_from, eps_lower, eps_upper):
+    """Solve the full QP (all rows variables, frozen rows as equalities) with Clarabel."""
+    num_rows, num_joints = x_ref.shape
+    jerk = sparse.csc_matrix(np.diff(np.eye(num_rows), 3, axis=0))
+    hessian = (jerk.T @ jerk).tocsc()
+    P = sparse.kron(sparse.identity(num_joints), hessian, format='csc')   # joint-major order
+    q = np.concatenate([hessian @ x_ref[:, j] for j in range(num_joints)])
+    frozen = np.zeros((num_rows, num_joints), dtype=bool)
+    frozen[:free_from] = True
+    frozen_idx = np.flatnonzero(frozen.T.ravel())
+    free_idx = np.flatnonzero(~frozen.T.ravel())
+    identity = sparse.identity(num_rows * num_joints, format='csr')
+    A = sparse.vstack([identity[frozen_idx], identity[free_idx], -identity[free_idx]]).tocsc()
+    b = np.concatenate([np.zeros(frozen_idx.size), eps_upper.T.ravel()[free_idx],
+                        -eps_lower.T.ravel()[free_idx]])
+    options = clarabel.DefaultSettings()
+    options.verbose = False
+    options.tol_gap_abs = options.tol_gap_rel = options.tol_feas = 1e-10
+    options.max_iter = 500
+    cones = [clarabel.ZeroConeT(frozen_idx.size), clarabel.NonnegativeConeT(2 * free_idx.size)]
+    solution = clarabel.DefaultSolver(sparse.triu(P, format='csc'), q, A, b, cones,
+                                      options).solve()
+    assert str(solution.status) == 'Solved'
+    eps = np.array(solution.x).reshape(num_joints, num_rows).T
+    eps[:free_from] = 0.0
+    return np.clip(eps, eps_lower, eps_upper)
+
+
+def assert_box_and_frozen(result, free_from, eps_lower, eps_upper):
+    """Check frozen rows are exactly 0 and the box holds exactly (no tolerance)."""
+    assert np.all(result.eps[:free_from] == 0.0)
+    assert np.all(result.eps[free_from:] >= eps_lower[free_from:])
+    assert np.all(result.eps[free_from:] <= eps_upper[free_from:])
+
+
+@pytest.fixture(scope='module')
+def smoother():
+    return JerkSmoother()
+
+
+def test_objective_within_one_percent_of_exact_on_lipo_instances(smoother):
+    rng = np.random.default_rng(20240601)
+    gaps = []
+    for index in range(220):
+        chunk_steps = 50 if index < 200 else 100
+        num_joints = int(rng.choice([6, 7])) if index < 200 else 7
+        x_ref, free_from, lower, upper = lipo_instance(rng, chunk_steps, num_joints)
+        result = smoother.solve(x_ref, free_from, lower, upper)
+        assert result.status == 'solved' and not result.used_fallback
+        assert_box_and_frozen(result, free_from, lower, upper)
+        optimum = jerk_objective(x_ref + exact_eps(x_ref, free_from, lower, upper))
+        gaps.append((result.objective - optimum) / optimum)
+    gaps = np.array(gaps)
+    # The exact solver's own tolerance lets the smoother come out a hair below it.
+    assert gaps.min() > -1e-6
+    assert gaps.max() <= 0.01, f'worst gap {gaps.max():.2e}'
+    # Far inside the 1 % target on a typical instance (measured: median ~1e-4).
+    assert np.median(gaps) <= 1e-3
+
+
+def test_reported_objective_is_the_jerk_of_the_result(smoother):
+    rng = np.random.default_rng(3)
+    x_ref, free_from, lower, upper = lipo_instance(rng)
+    result = smoother.solve(x_ref, free_from, lower, upper)
+    np.testing.assert_allclose(result.objective, jerk_objective(x_ref + result.eps), rtol=1e-12)
+    assert result.iterations > 0
+    assert result.solve_time_s > 0.0
+
+
+def test_smoothed_jerk_never_exceeds_the_reference_jerk(smoother):
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        x_ref, free_from, lower, upper = lipo_instance(rng)
+        result = smoother.solve(x_ref, free_from, lower, upper)
+        assert result.objective <= jerk_objective(x_ref)
+    # The seam with the history rows is what LiPo smooths: the gain there is large.
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(5), delay_steps=0)
+    result = smoother.solve(x_ref, free_from, lower, upper)
+    assert result.objective < 0.7 * jerk_objective(x_ref)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), chunk_steps=st.integers(1, 80),
+       num_joints=st.integers(1, 8), free_offset=st.integers(0, 80),
+       bound_scale=st.floats(1e-4, 0.5), asymmetric=st.booleans())
+def test_box_and_frozen_rows_hold_exactly(smoother, seed, chunk_steps, num_joints, free_offset,
+                                          bound_scale, asymmetric):
+    rng = np.random.default_rng(seed)
+    num_rows = HISTORY_STEPS + chunk_steps
+    free_from = min(HISTORY_STEPS + free_offset, num_rows)
+    x_ref = np.cumsum(rng.normal(0.0, 0.05, (num_rows, num_joints)), axis=0)
+    x_ref[rng.random(num_rows) < 0.1] += rng.normal(0.0, 0.1, num_joints)   # chunk-like jumps
+    upper = rng.uniform(0.0, bound_scale, (num_rows, num_joints))
+    lower = -rng.uniform(0.0, bound_scale, (num_rows, num_joints)) if asymmetric else -upper
+    # Some rows pinned (zero width) and some one-sided, as joint limits make them.
+    upper[rng.random((num_rows, num_joints)) < 0.05] = 0.0
+    lower[rng.random((num_rows, num_joints)) < 0.05] = 0.0
+    # Rows before free_from are ignored, even when they would be invalid.
+    lower[:free_from] = np.nan
+    result = smoother.solve(x_ref, free_from, lower, upper)
+    assert result.eps.shape == x_ref.shape
+    assert not result.used_fallback
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert result.objective <= jerk_objective(x_ref)
+
+
+def test_large_problem_and_single_joint(smoother):
+    rng = np.random.default_rng(6)
+    for chunk_steps, num_joints in ((200, 7), (50, 1)):
+        x_ref, free_from, lower, upper = lipo_instance(rng, chunk_steps, num_joints)
+        result = smoother.solve(x_ref, free_from, lower, upper)
+        assert result.status == 'solved'
+        assert_box_and_frozen(result, free_from, lower, upper)
+        optimum = jerk_objective(x_ref + exact_eps(x_ref, free_from, lower, upper))
+        assert result.objective <= 1.01 * optimum
+
+
+def test_joint_with_zero_bounds_is_left_alone(smoother):
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(7))
+    lower[:, 2] = upper[:, 2] = 0.0       # e.g. a gripper passed through
+    result = smoother.solve(x_ref, free_from, lower, upper)
+    assert np.all(result.eps[:, 2] == 0.0)
+    assert np.any(result.eps[:, 0] != 0.0)
+
+
+def test_nothing_free_returns_zeros():
+    smoother = JerkSmoother()
+    x_ref, _, lower, upper = lipo_instance(np.random.default_rng(8))
+    everything_frozen = smoother.solve(x_ref, x_ref.shape[0], lower, upper)
+    assert everything_frozen.status == 'solved'
+    assert np.all(everything_frozen.eps == 0.0)
+    np.testing.assert_allclose(everything_frozen.objective, jerk_objective(x_ref), rtol=1e-12)
+    no_room = smoother.solve(x_ref, 9, np.zeros_like(x_ref), np.zeros_like(x_ref))
+    assert no_room.status == 'solved' and np.all(no_room.eps == 0.0)
+
+
+def test_set_up_once_per_shape_then_only_updated(monkeypatch):
+    setups = []
+    original_setup = osqp.OSQP.setup
+
+    def counting_setup(self, *args, **kwargs):
+        setups.append(args[0].shape)
+        return original_setup(self, *args, **kwargs)
+
+    smoother = JerkSmoother()
+    monkeypatch.setattr(osqp.OSQP, 'setup', counting_setup)
+    rng = np.random.default_rng(9)
+    for _ in range(5):
+        smoother.solve(*lipo_instance(rng, delay_steps=5))
+    assert len(setups) == 1
+    smoother.solve(*lipo_instance(rng, delay_steps=6))
+    assert len(setups) == 2
+
+
+def test_same_input_gives_the_same_answer():
+    # Every solve starts cold, so a result never depends on what was solved before.
+    smoother = JerkSmoother()
+    rng = np.random.default_rng(10)
+    instance = lipo_instance(rng, delay_steps=5)
+    first = smoother.solve(*instance)
+    smoother.solve(*lipo_instance(rng, delay_steps=5))
+    again = smoother.solve(*instance)
+    np.testing.assert_array_equal(first.eps, again.eps)
+
+
+def test_tiny_time_limit_falls_back_to_the_reference():
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(11))
+    result = JerkSmoother(time_limit_s=1e-9).solve(x_ref, free_from, lower, upper)
+    assert result.status == 'fallback_time_limit'
+    assert result.used_fallback
+    assert np.all(result.eps == 0.0)
+    np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
+
+
+def _fake_solve(x=None, status=osqp.SolverStatus.OSQP_SOLVED, error=None):
+    def solve(self, raise_error=None):
+        if error is not None:
+            raise error
+        size = self.n
+        return SimpleNamespace(x=np.zeros(size) if x is None else x(size),
+                               info=SimpleNamespace(status_val=status, iter=7))
+    return solve
+
+
+@pytest.mark.parametrize('fake, expected_status', [
+    (_fake_solve(error=osqp.OSQPException(1)), 'fallback_solver_error'),
+    (_fake_solve(error=RuntimeError('boom')), 'fallback_solver_error'),
+    (_fake_solve(status=osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE), 'fallback_not_converged'),
+    (_fake_solve(status=osqp.SolverStatus.OSQP_UNSOLVED), 'fallback_not_converged'),
+    (_fake_solve(status=osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED), 'fallback_time_limit'),
+    (_fake_solve(x=lambda size: np.full(size, np.nan)), 'fallback_nonfinite'),
+    (_fake_solve(x=lambda size: np.full(size, np.inf)), 'fallback_nonfinite'),
+    # A wildly oscillating iterate is clipped into the box but is jerkier than the reference.
+    (_fake_solve(x=lambda size: 1e3 * (-1.0) ** np.arange(size)), 'fallback_no_improvement'),
+])
+def test_solver_problems_fall_back_to_the_reference(monkeypatch, fake, expected_status):
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(12), num_joints=1)
+    smoother = JerkSmoother()
+    monkeypatch.setattr(osqp.OSQP, 'solve', fake)
+    result = smoother.solve(x_ref, free_from, lower, upper)
+    assert result.status == expected_status
+    assert result.used_fallback
+    assert np.all(result.eps == 0.0)
+    np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
+
+
+def test_setup_failure_falls_back(monkeypatch):
+    smoother = JerkSmoother()
+
+    def failing_setup(self, *args, **kwargs):
+        raise osqp.OSQPException(3)
+
+    monkeypatch.setattr(osqp.OSQP, 'setup', failing_setup)
+    result = smoother.solve(*lipo_instance(np.random.default_rng(13)))
+    assert result.status == 'fallback_solver_error' and np.all(result.eps == 0.0)
+
+
+def test_default_settings_reach_the_iteration_budget_status_is_still_solved(smoother):
+    # The iteration budget is the method (see the module docstring): reaching it is accepted.
+    assert osqp.SolverStatus.OSQP_MAX_ITER_REACHED in qp._ACCEPTED_STATUSES
+    result = smoother.solve(*lipo_instance(np.random.default_rng(14)))
+    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert result.status == 'solved'
+
+
+def _valid_input():
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(15), num_joints=3)
+    return x_ref, free_from, lower, upper
+
+
+@pytest.mark.parametrize('mutate, message', [
+    (lambda x, f, lo, up: (x[0], f, lo, up), 'must be 2-D'),
+    (lambda x, f, lo, up: (x, f, lo[:-1], up), 'must have the shape'),
+    (lambda x, f, lo, up: (x, f, lo, up[:, :2]), 'must have the shape'),
+    (lambda x, f, lo, up: (x, HISTORY_STEPS - 1, lo, up), 'free_from must be in'),
+    (lambda x, f, lo, up: (x, x.shape[0] + 1, lo, up), 'free_from must be in'),
+    (lambda x, f, lo, up: (x, 9.0, lo, up), 'free_from must be an integer'),
+    (lambda x, f, lo, up: (x, True, lo, up), 'free_from must be an integer'),
+    (lambda x, f, lo, up: (np.where(np.arange(x.size).reshape(x.shape) == 5, np.nan, x), f, lo,
+                           up), 'x_ref contains NaN or inf'),
+    (lambda x, f, lo, up: (x + np.where(np.arange(x.size).reshape(x.shape) == 7, np.inf, 0.0),
+                           f, lo, up), 'x_ref contains NaN or inf'),
+    (lambda x, f, lo, up: (x, f, np.where(np.arange(lo.size).reshape(lo.shape) == lo.size - 1,
+                                          np.nan, lo), up), 'NaN or inf on free rows'),
+    (lambda x, f, lo, up: (x, f, lo, up + np.inf), 'NaN or inf on free rows'),
+    (lambda x, f, lo, up: (x, f, lo + 0.01, up), 'eps_lower <= 0 <= eps_upper'),
+    (lambda x, f, lo, up: (x, f, lo, up - 0.03), 'eps_lower <= 0 <= eps_upper'),
+])
+def test_invalid_input_raises_value_error(smoother, mutate, message):
+    with pytest.raises(ValueError, match=message):
+        smoother.solve(*mutate(*_valid_input()))
+
+
+@pytest.mark.parametrize('kwargs, message', [
+    ({'time_limit_s': 0.0}, 'time_limit_s'),
+    ({'time_limit_s': float('nan')}, 'time_limit_s'),
+    ({'time_limit_s': -1.0}, 'time_limit_s'),
+    ({'no_such_setting': 1}, 'invalid OSQP settings'),
+])
+def test_invalid_construction_raises_value_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        JerkSmoother(**kwargs)
+
+
+def test_osqp_overrides_trade_speed_for_accuracy():
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(16))
+    optimum = jerk_objective(x_ref + exact_eps(x_ref, free_from, lower, upper))
+    fast = JerkSmoother().solve(x_ref, free_from, lower, upper)
+    precise = JerkSmoother(max_iter=4000, check_termination=25, eps_abs=1e-7,
+                           eps_rel=1e-7).solve(x_ref, free_from, lower, upper)
+    assert precise.status == 'solved'
+    assert precise.iterations > fast.iterations
+    assert (precise.objective - optimum) / optimum <= 1e-4
+    fixed_rho = JerkSmoother(rho=0.02).solve(x_ref, free_from, lower, upper)
+    assert fixed_rho.status == 'solved'
+    assert_box_and_frozen(fixed_rho, free_from, lower, upper)
