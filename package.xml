@@ -21,6 +21,11 @@
   <exec_depend>trajectory_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- Only for launch/lipo.launch.py on a full ROS install. -->
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!--
     OSQP (the QP solver, 1.x API) has no rosdep key, so rosdep cannot install it.
     On a ROS system install it with pip into the Python that runs the nodes:

@@ -43,6 +43,8 @@ TIME_TOLERANCE_S = 1e-9
 DEFAULT_SETTLE_S = 0.2
 # ... and never simulates more than this past the last arrival (a plan always ends at rest).
 MAX_RUN_AFTER_LAST_ARRIVAL_S = 120.0
+# The smoother node runs at most one QP per this many action periods (newest chunk wins).
+MIN_PROCESS_GAP_PERIODS = 0.5
 # Below this joint speed (every joint) the arm counts as standing still in the summary.
 STALL_SPEED_RAD_S = 0.02
 
@@ -117,13 +119,19 @@ class RecordedStream:
 
 @dataclass(frozen=True)
 class AcceptedChunk:
-    """A chunk the timeline turned into a plan, with when the interpolator switched to it."""
+    """
+    A chunk the timeline turned into a plan, with when the interpolator switched to it.
+
+    ``processed_s`` is when the smoother handed it to the timeline: its arrival, or the next
+    timer tick when it came less than half an action period after the previous chunk.
+    """
 
     arrival_s: float
     obs_s: float
     switch_time_s: float
     outcome: ChunkOutcome
     previous_plan: Plan
+    processed_s: Optional[float] = None
 
     @property
     def status(self) -> str:
@@ -165,8 +173,9 @@ class OfflineResult:
     ran). ``raw_t_s, raw_q``: naive stitching of the same validated chunks on the same grid
     (each step takes the newest arrived chunk, held at its last action; the start position
     before the first arrival). ``valid_chunks``: every chunk that passed validation, in
-    arrival order, whether or not the timeline used it; ``states``: the timeline state at
-    each action step.
+    arrival order, whether or not the timeline used it; ``superseded``: chunks a newer one
+    replaced before the smoother got to them (the node drops those silently); ``states``: the
+    timeline state at each action step.
     """
 
     config: LipoConfig
@@ -186,6 +195,7 @@ class OfflineResult:
     starvation_times_s: np.ndarray
     states: List[str] = field(default_factory=list)
     valid_chunks: List[Chunk] = field(default_factory=list)
+    superseded: List[RecordedChunk] = field(default_factory=list)
     num_clamped_samples: int = 0
 
     @property
@@ -378,136 +388,171 @@ class OfflineRunner:
         after its last chunk arrived and the plan came to rest. ``timeline`` lets a caller
         supply a prepared Timeline (e.g. with its own smoother); it is reset here.
         """
-        config = self.config
-        dt = config.action_period_s
-        tick_period = 1.0 / self.rate_hz
         if end_s is None and not isinstance(source, RecordedStream):
             raise ValueError('end_s is required for a closed-loop source')
-        q0 = np.array(q0, dtype=float).reshape(-1)
-
-        timeline = timeline or Timeline(config)
-        timeline.smoothing_enabled = self.smoothing_enabled
-        timeline.reset(t_start_s, q0)
-        follower = PlanFollower(config.num_joints)
-        follower.reset(t_start_s, timeline.plan.steps[0])
-        raw = _RawStitcher(timeline.plan.steps[0], dt)
-
-        t_s, q_out, qd_out, qdd_out = [], [], [], []
-        action_t, action_q, raw_q, states = [], [], [], []
-        accepted: List[AcceptedChunk] = []
-        rejected: List[RejectedChunk] = []
-        valid_chunks: List[Chunk] = []
-        requests: List[float] = []
-        starvations: List[float] = []
-        pending_plans: List[tuple] = []   # (switch time, plan), in order of acceptance
-        last_q = q0.copy()
-
-        def handle_arrivals(until_s: float) -> None:
-            arrivals = sorted(source.arrivals_until(until_s), key=lambda c: c.arrival_s)
-            for recorded in arrivals:
-                self._handle_chunk(recorded, timeline, raw, accepted, rejected, valid_chunks,
-                                   pending_plans, tick_period, t_start_s)
-
-        sample_index, action_index = 0, 0
+        state = _Simulation(self, source, timeline or Timeline(self.config), float(t_start_s),
+                            np.array(q0, dtype=float).reshape(-1))
+        dt = self.config.action_period_s
+        tick_period = 1.0 / self.rate_hz
+        sample_index = action_index = 0
         while True:
             t_sample = t_start_s + sample_index * tick_period
             t_action = t_start_s + action_index * dt
             if end_s is not None:
-                if t_sample > end_s + TIME_TOLERANCE_S and t_action > end_s + TIME_TOLERANCE_S:
+                if min(t_sample, t_action) > end_s + TIME_TOLERANCE_S:
                     break
-            elif self._recorded_run_done(source, timeline, t_sample, t_action):
+            elif self._recorded_run_done(source, state.timeline, min(t_sample, t_action)):
                 break
-
             if t_action <= t_sample + TIME_TOLERANCE_S:
-                # The smoother's timer tick (a chunk arriving at the same time goes first).
-                handle_arrivals(t_action)
-                tick = timeline.tick(t_action)
-                plan = timeline.plan
-                step = int(round((t_action - plan.start_time_s) / dt))
-                action_t.append(t_action)
-                action_q.append(plan.positions_at_steps(step, 1)[0])
-                raw_q.append(raw.sample(t_action))
-                states.append(tick.state)
-                if tick.starvation_started:
-                    starvations.append(t_action)
-                if tick.request_chunk:
-                    requests.append(t_action)
-                    observe = getattr(source, 'observe', None)
-                    if observe is not None:
-                        observe(t_action, last_q.copy())
-                    source.on_request(t_action)
+                state.smoother_tick(t_action)
                 action_index += 1
-                continue
-
-            # The interpolator's tick: switch to plans handed over by now, then sample.
-            handle_arrivals(t_sample)
-            while pending_plans and pending_plans[0][0] <= t_sample + TIME_TOLERANCE_S:
-                _, plan = pending_plans.pop(0)
-                follower.set_plan(t_sample, plan.start_time_s, plan.dt_s, plan.steps)
-            q, qd, qdd = follower.sample(t_sample)
-            last_q = q
-            t_s.append(t_sample)
-            q_out.append(q)
-            qd_out.append(qd)
-            qdd_out.append(qdd)
-            sample_index += 1
-
-        num_joints = config.num_joints
-
-        def stack(rows):
-            return np.array(rows, dtype=float).reshape(-1, num_joints)
-
-        return OfflineResult(
-            config=config, rate_hz=self.rate_hz, smoothing_enabled=self.smoothing_enabled,
-            t_s=np.array(t_s, dtype=float), q=stack(q_out), qd=stack(qd_out),
-            qdd=stack(qdd_out), action_t_s=np.array(action_t, dtype=float),
-            action_q=stack(action_q), raw_t_s=np.array(action_t, dtype=float),
-            raw_q=stack(raw_q), accepted=accepted, rejected=rejected,
-            request_times_s=np.array(requests, dtype=float),
-            starvation_times_s=np.array(starvations, dtype=float), states=states,
-            valid_chunks=valid_chunks, num_clamped_samples=follower.num_clamped_samples)
+            else:
+                state.interpolator_tick(t_sample)
+                sample_index += 1
+        return state.result()
 
     @staticmethod
-    def _recorded_run_done(source: RecordedStream, timeline: Timeline, t_sample: float,
-                           t_action: float) -> bool:
-        now = min(t_sample, t_action)
+    def _recorded_run_done(source: RecordedStream, timeline: Timeline, now: float) -> bool:
         if now > source.last_arrival_s + MAX_RUN_AFTER_LAST_ARRIVAL_S:
             return True
         return (now > source.last_arrival_s + TIME_TOLERANCE_S and source.exhausted
                 and now > timeline.plan.rest_time_s + DEFAULT_SETTLE_S)
 
-    def _handle_chunk(self, recorded: RecordedChunk, timeline: Timeline, raw: _RawStitcher,
-                      accepted: List[AcceptedChunk], rejected: List[RejectedChunk],
-                      valid_chunks: List[Chunk], pending_plans: List[tuple],
-                      tick_period: float, t_start_s: float) -> None:
-        """Validate one chunk and feed it to the timeline, as the receiver and smoother do."""
+
+class _Simulation:
+    """The mutable state of one run: the smoother node's and the interpolator node's."""
+
+    def __init__(self, runner: OfflineRunner, source: ChunkSource, timeline: Timeline,
+                 t_start_s: float, q0: np.ndarray):
+        self.runner = runner
+        self.config = runner.config
+        self.source = source
+        self.timeline = timeline
+        self.t_start_s = t_start_s
+        self.tick_period_s = 1.0 / runner.rate_hz
+        timeline.smoothing_enabled = runner.smoothing_enabled
+        timeline.reset(t_start_s, q0)
+        start_q = timeline.plan.steps[0]
+        lower = upper = None
+        if self.config.has_position_limits:
+            lower = self.config.array('position_lower_rad')
+            upper = self.config.array('position_upper_rad')
+        self.follower = PlanFollower(self.config.num_joints, lower_limits=lower,
+                                     upper_limits=upper)
+        self.follower.reset(t_start_s, start_q)
+        self.raw = _RawStitcher(start_q, self.config.action_period_s)
+        self.last_q = start_q.copy()
+        # The smoother node keeps only the newest unprocessed chunk and runs at most one QP
+        # per half action period; a chunk that comes sooner waits for the next timer tick.
+        self.pending: Optional[RecordedChunk] = None
+        self.last_processed_s = -math.inf
+        self.pending_plans: List[tuple] = []   # (switch time, plan), oldest first
+        self.samples: List[tuple] = []          # (t, q, qd, qdd) at the interpolator rate
+        self.actions: List[tuple] = []          # (t, executed q, raw q) at the action rate
+        self.states: List[str] = []
+        self.accepted: List[AcceptedChunk] = []
+        self.rejected: List[RejectedChunk] = []
+        self.superseded: List[RecordedChunk] = []
+        self.valid_chunks: List[Chunk] = []
+        self.requests: List[float] = []
+        self.starvations: List[float] = []
+
+    # ------------------------------------------------------------------------ events
+    def deliver_until(self, t: float) -> None:
+        """Handle every chunk that arrived by t, at its own arrival time."""
+        for recorded in sorted(self.source.arrivals_until(t), key=lambda c: c.arrival_s):
+            self.arrive(recorded)
+
+    def arrive(self, recorded: RecordedChunk) -> None:
         arrival_s = float(recorded.arrival_s)
-        obs_s = float(recorded.obs_s)
+        try:
+            # The naive baseline executes every valid chunk on arrival, whatever LiPo does.
+            chunk = chunk_from_recorded(recorded, self.config)
+            self.raw.add(chunk)
+            self.valid_chunks.append(chunk)
+        except ChunkError:
+            pass
+        if self.pending is not None:
+            self.superseded.append(self.pending)
+        self.pending = recorded
+        if arrival_s - self.last_processed_s >= MIN_PROCESS_GAP_PERIODS * (
+                self.config.action_period_s):
+            self.process_pending(arrival_s)
+
+    def process_pending(self, now_s: float) -> None:
+        """Validate the pending chunk and hand it to the timeline at now_s, as the node does."""
+        recorded, self.pending = self.pending, None
+        if recorded is None:
+            return
+        self.last_processed_s = now_s
+        arrival_s, obs_s = float(recorded.arrival_s), float(recorded.obs_s)
+        previous = self.timeline.plan
         try:
             chunk = chunk_from_recorded(recorded, self.config)
+            outcome = self.timeline.on_chunk(now_s, chunk)
         except ChunkError as error:
-            rejected.append(RejectedChunk(arrival_s, obs_s, error.reason,
-                                          str(error)))
+            self.rejected.append(RejectedChunk(arrival_s, obs_s, error.reason, str(error)))
             return
-        # The naive baseline executes every valid chunk, whatever the timeline makes of it.
-        raw.add(chunk)
-        valid_chunks.append(chunk)
-        previous = timeline.plan
-        try:
-            outcome = timeline.on_chunk(arrival_s, chunk)
-        except ChunkError as error:
-            rejected.append(RejectedChunk(arrival_s, obs_s, error.reason,
-                                          str(error)))
-            return
-        handoff_s = arrival_s + self.handoff_delay_s
-        # The interpolator's first tick strictly after the plan reached it.
-        tick_index = math.floor((handoff_s - t_start_s) / tick_period + TIME_TOLERANCE_S) + 1
-        switch_s = t_start_s + tick_index * tick_period
-        pending_plans.append((switch_s, outcome.plan))
-        accepted.append(AcceptedChunk(arrival_s=arrival_s,
-                                      obs_s=chunk.obs_time_s, switch_time_s=switch_s,
-                                      outcome=outcome,
-                                      previous_plan=previous))
+        handoff_s = now_s + self.runner.handoff_delay_s
+        # The plan reaches the interpolator, which takes it over at its next tick.
+        index = math.floor((handoff_s - self.t_start_s) / self.tick_period_s
+                           + TIME_TOLERANCE_S) + 1
+        switch_s = self.t_start_s + index * self.tick_period_s
+        self.pending_plans.append((switch_s, outcome.plan))
+        self.accepted.append(AcceptedChunk(
+            arrival_s=arrival_s, obs_s=chunk.obs_time_s, switch_time_s=switch_s,
+            outcome=outcome, previous_plan=previous, processed_s=now_s))
+
+    def smoother_tick(self, t: float) -> None:
+        """Run the smoother's action-rate timer: late chunk work, then the timeline tick."""
+        self.deliver_until(t)
+        if self.pending is not None:
+            self.process_pending(t)
+        tick = self.timeline.tick(t)
+        plan = self.timeline.plan
+        step = int(round((t - plan.start_time_s) / self.config.action_period_s))
+        self.actions.append((t, plan.positions_at_steps(step, 1)[0], self.raw.sample(t)))
+        self.states.append(tick.state)
+        if tick.starvation_started:
+            self.starvations.append(t)
+        if tick.request_chunk:
+            self.requests.append(t)
+            observe = getattr(self.source, 'observe', None)
+            if observe is not None:
+                observe(t, self.last_q.copy())
+            self.source.on_request(t)
+
+    def interpolator_tick(self, t: float) -> None:
+        """Run the interpolator's tick: take over the plans that reached it, then sample."""
+        self.deliver_until(t)
+        while self.pending_plans and self.pending_plans[0][0] <= t + TIME_TOLERANCE_S:
+            _, plan = self.pending_plans.pop(0)
+            self.follower.set_plan(t, plan.start_time_s, plan.dt_s, plan.steps)
+        q, qd, qdd = self.follower.sample(t)
+        self.last_q = q
+        self.samples.append((t, q, qd, qdd))
+
+    # ------------------------------------------------------------------------ result
+    def result(self) -> OfflineResult:
+        num_joints = self.config.num_joints
+
+        def column(rows, index, joints=True):
+            values = np.array([row[index] for row in rows], dtype=float)
+            return values.reshape(-1, num_joints) if joints else values.reshape(-1)
+
+        action_t = column(self.actions, 0, joints=False)
+        return OfflineResult(
+            config=self.config, rate_hz=self.runner.rate_hz,
+            smoothing_enabled=self.runner.smoothing_enabled,
+            t_s=column(self.samples, 0, joints=False), q=column(self.samples, 1),
+            qd=column(self.samples, 2), qdd=column(self.samples, 3),
+            action_t_s=action_t, action_q=column(self.actions, 1),
+            raw_t_s=action_t.copy(), raw_q=column(self.actions, 2),
+            accepted=self.accepted, rejected=self.rejected,
+            request_times_s=np.array(self.requests, dtype=float),
+            starvation_times_s=np.array(self.starvations, dtype=float), states=self.states,
+            valid_chunks=self.valid_chunks, superseded=self.superseded,
+            num_clamped_samples=self.follower.num_clamped_samples)
 
 
 def chunk_from_recorded(recorded: RecordedChunk, config: LipoConfig) -> Chunk:
@@ -579,6 +624,8 @@ def summarize(result: OfflineResult, stall_speed_rad_s: float = STALL_SPEED_RAD_
         'max_eps_blend_rad': zones['blend'], 'max_eps_path_rad': zones['path'],
         'eps_blend_bound_rad': config.array('eps_blend_rad'),
         'eps_path_bound_rad': config.array('eps_path_rad'),
+        'eps_blend_fraction': _fraction_of_bound(zones['blend'], config.array('eps_blend_rad')),
+        'eps_path_fraction': _fraction_of_bound(zones['path'], config.array('eps_path_rad')),
         'max_bound_excess_rad': result.max_bound_excess_rad(),
         'solve_time_p50_s': float(solve_p50), 'solve_time_p99_s': float(solve_p99),
         'solve_time_max_s': float(np.max(result.solve_time_s)) if result.accepted else math.nan,
@@ -588,10 +635,19 @@ def summarize(result: OfflineResult, stall_speed_rad_s: float = STALL_SPEED_RAD_
         'stall_speed_rad_s': float(stall_speed_rad_s),
         'max_qdd_step_rad_s2': metrics.max_step_change(result.qdd),
         'accepted': len(result.accepted), 'rejects': result.rejects_by_reason,
+        'superseded': len(result.superseded),
         'requests': int(result.request_times_s.size),
         'starvation_events': result.starvation_events,
         'smoothing_enabled': result.smoothing_enabled,
     }
+
+
+def _fraction_of_bound(values: np.ndarray, bounds: np.ndarray) -> float:
+    """Return the largest value / bound over joints with a bound > 0 (NaN if none)."""
+    bounded = bounds > 0
+    if not np.any(bounded):
+        return math.nan
+    return float(np.max(values[bounded] / bounds[bounded]))
 
 
 def format_summary(summary: Dict) -> str:
@@ -614,11 +670,13 @@ def format_summary(summary: Dict) -> str:
         f'{"":>13}',
         f'RMS jerk raw / LiPo plan: {number(summary["jerk_rms_ratio"], digits=1)}x '
         f'(raw and plan at the action rate, stream at the interpolator rate)',
-        f'max |eps| blend zone (rad): {number(np.max(summary["max_eps_blend_rad"]), digits=4)}'
-        f' (bound {number(np.max(summary["eps_blend_bound_rad"]), digits=4)})',
-        f'max |eps| path (rad):       {number(np.max(summary["max_eps_path_rad"]), digits=4)}'
-        f' (bound {number(np.max(summary["eps_path_bound_rad"]), digits=4)}); '
-        f'worst excess over bound {summary["max_bound_excess_rad"]:.1e} rad',
+        f'max |eps| blend zone: {number(np.max(summary["max_eps_blend_rad"]), digits=4)} rad '
+        f'(bound {number(np.max(summary["eps_blend_bound_rad"]), digits=4)}; worst joint at '
+        f'{number(summary["eps_blend_fraction"], 100, 0)}% of its bound)',
+        f'max |eps| path:       {number(np.max(summary["max_eps_path_rad"]), digits=4)} rad '
+        f'(bound {number(np.max(summary["eps_path_bound_rad"]), digits=4)}; worst joint at '
+        f'{number(summary["eps_path_fraction"], 100, 0)}%); largest excess over a bound '
+        f'{summary["max_bound_excess_rad"]:.1e} rad',
         f'solve time p50 / p99 / max (ms): {number(summary["solve_time_p50_s"], 1e3)} / '
         f'{number(summary["solve_time_p99_s"], 1e3)} / '
         f'{number(summary["solve_time_max_s"], 1e3)}  statuses {summary["statuses"]}',
@@ -626,6 +684,7 @@ def format_summary(summary: Dict) -> str:
         f'{number(summary["max_qdd_step_rad_s2"], digits=2)}',
         f'chunks accepted {summary["accepted"]}, rejected '
         f'{sum(summary["rejects"].values())} {summary["rejects"] or ""}'.rstrip()
+        + (f', superseded {summary["superseded"]}' if summary.get('superseded') else '')
         + f'; requests {summary["requests"]}; starvation events '
           f'{summary["starvation_events"]}',
     ]

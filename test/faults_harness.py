@@ -8,6 +8,7 @@ the safety of the output (the interpolator's commands stay continuous and within
 
 from diagnostic_msgs.msg import DiagnosticArray
 from lipo_ros.conversions import seconds_to_duration, seconds_to_time
+from lipo_ros.nodes.common import CHUNK_QOS
 from node_harness import DT, JOINTS, TICK, truth
 import numpy as np
 from ros_helpers import spin_pending, wait_for_matched
@@ -154,7 +155,6 @@ class ChunkInjector:
         self.env = env
         self.node = env.create_node('bad_policy')
         # Same QoS as a real policy (reliable, keep last 2): nothing is lost on the wire.
-        from lipo_ros.nodes.common import CHUNK_QOS
         self.trajectory = self.node.create_publisher(JointTrajectory, '/policy/action_chunk',
                                                      CHUNK_QOS)
         self.array = self.node.create_publisher(Float64MultiArray, '/policy/action_chunk_array',

@@ -231,6 +231,25 @@ def test_rejects_are_counted_by_reason_and_the_run_goes_on(config):
     assert 'elbow' in messages['joint_names'] or 'j3' in messages['joint_names']
 
 
+def test_chunks_closer_than_half_a_period_wait_for_the_tick_and_newest_wins(config):
+    chunks = recorded_stream(count=4)
+    second = chunks[1]
+    tick_grid = chunks[0].obs_s - DT        # the smoother's timer is on the reset grid
+    arrival = tick_grid + (math.floor((second.arrival_s - tick_grid) / DT) + 0.2) * DT
+    early = RecordedChunk(arrival, second.obs_s, second.positions)
+    soon = RecordedChunk(arrival + 0.004, second.obs_s + DT, second.positions)
+    newest = RecordedChunk(arrival + 0.008, second.obs_s + 2 * DT, second.positions)
+    result = OfflineRunner(config).run_recorded([chunks[0], early, soon, newest] + chunks[2:])
+    assert result.superseded == [soon]
+    by_obs = {a.obs_s: a for a in result.accepted}
+    assert by_obs[early.obs_s].processed_s == early.arrival_s
+    next_tick = tick_grid + math.ceil((newest.arrival_s - tick_grid) / DT) * DT
+    np.testing.assert_allclose(by_obs[newest.obs_s].processed_s, next_tick, atol=1e-9)
+    np.testing.assert_allclose(by_obs[newest.obs_s].outcome.latency_s,
+                               next_tick - newest.obs_s, atol=1e-9)
+    assert len(result.accepted) == 5 and not result.rejected
+
+
 def test_joint_names_map_columns_and_ignore_extra_joints(config):
     chunks = recorded_stream(count=4)
     order = [2, 0, 1]

@@ -11,7 +11,7 @@ from types import SimpleNamespace
 import clarabel
 from hypothesis import given, HealthCheck, settings, strategies as st
 from lipo_ros.core import qp
-from lipo_ros.core.qp import HISTORY_STEPS, JerkSmoother, jerk_objective
+from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 import numpy as np
 import osqp
 import pytest
@@ -185,6 +185,17 @@ def test_nothing_free_returns_zeros():
     np.testing.assert_allclose(everything_frozen.objective, jerk_objective(x_ref), rtol=1e-12)
     no_room = smoother.solve(x_ref, 9, np.zeros_like(x_ref), np.zeros_like(x_ref))
     assert no_room.status == 'solved' and np.all(no_room.eps == 0.0)
+
+
+def test_reference_already_optimal_returns_zero_as_solved(smoother):
+    # The jerk wants eps < 0 at the one free sample but the box only allows eps >= 0.
+    x_ref = np.array([[0.0], [0.03], [-0.07], [0.16]])
+    lower = np.array([[0.0], [0.0], [0.0], [0.0]])
+    upper = np.array([[0.0], [0.0], [0.0], [0.01]])
+    result = smoother.solve(x_ref, HISTORY_STEPS, lower, upper)
+    assert result.status == 'solved'
+    assert np.all(result.eps == 0.0)
+    assert result.objective == jerk_objective(x_ref)
 
 
 def test_set_up_once_per_shape_then_only_updated(monkeypatch):

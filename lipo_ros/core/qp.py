@@ -31,7 +31,8 @@ How it is solved, and why (numbers measured on the 2-core development machine, 5
   Newton) helps: the iterate's active set is wrong on a few samples per joint, and fixing a
   wrong set on this conditioning moves the answer far away. So the answer is OSQP's iterate,
   projected onto the box (the bounds then hold exactly) and checked: if it is not finite, or its
-  jerk is larger than the reference's own, the reference is used instead.
+  jerk is larger than the reference's own, the reference is used instead (as the solution when
+  it is at most 1 % larger: the reference is then about optimal; as a fallback beyond that).
 
 The iteration budget (``max_iter``) is part of the method: reaching it is not a failure, the
 iterate is accepted after the checks above. Pass OSQP settings to ``JerkSmoother`` to trade
@@ -73,6 +74,10 @@ RHO_POWER = 1.15
 RHO_GRID_RATIO = math.sqrt(2.0)
 RHO_RANGE = (1e-5, 1e2)
 
+# An iterate up to this much (relative) jerkier than the reference means the reference is about
+# optimal: eps = 0 is returned as the solution. Beyond it the solver has failed.
+NO_GAIN_TOLERANCE = 0.01
+
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
 
@@ -109,21 +114,19 @@ def jerk_objective(x: np.ndarray) -> float:
     x = np.asarray(x, dtype=float)
     if x.shape[0] < 4:
         return 0.0
-    return float(np.sum(np.diff(x, 3, axis=0) ** 2))
+    jerk = (x[3:] - x[:-3] + 3.0 * (x[1:-2] - x[2:-1])).ravel()
+    return float(jerk @ jerk)
 
 
 class _ShapeProblem:
     """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
 
     def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict):
-        jerk = third_difference_matrix(num_rows)
-        jerk_rows = jerk[free_from - 3:]              # the rows that touch a free sample
-        free_block = jerk_rows[:, free_from:]         # L: n x n, unit lower triangular
+        jerk_rows = third_difference_matrix(num_rows)[free_from - 3:]   # rows touching a free x
+        free_block = jerk_rows[:, free_from:]                           # L: n x n, unit lower
         num_free = num_rows - free_from
         # data_map @ x_ref stacks the linear term L^T r (n, J) on the reference jerk r (n, J).
         self.data_map = np.vstack([free_block.T @ jerk_rows, jerk_rows])
-        self.jerk = jerk
-        self.jerk_free = np.ascontiguousarray(jerk[:, free_from:])
         self.num_free = num_free
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
@@ -228,12 +231,16 @@ class JerkSmoother:
         eps_free = eps[free_from:]
         np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
                 out=eps_free)
-        reference_jerk = (problem.jerk @ x_ref).ravel()
-        jerk = reference_jerk + (problem.jerk_free @ eps_free).ravel()
-        objective = float(jerk @ jerk)
-        if not objective <= float(reference_jerk @ reference_jerk):
-            # Only an iterate far from converged can be jerkier than doing nothing.
-            return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
+        objective = jerk_objective(x_ref + eps)
+        reference_objective = jerk_objective(x_ref)
+        if not objective <= reference_objective:
+            if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
+                # Only an iterate far from converged is clearly jerkier than doing nothing.
+                return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
+            # The reference is already (nearly) optimal, e.g. when the box only lets eps move
+            # the wrong way; the iterate stopped short of it. Zero is the better answer.
+            eps[free_from:] = 0.0
+            objective = reference_objective
         if self.time_limit_s is not None and time.perf_counter() - start > self.time_limit_s:
             return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
         return self._result(start, eps, 'solved', iterations, objective)

@@ -51,6 +51,8 @@ class Smoother(Node):
         self.timeline = Timeline(config)
         self.rejects = RejectCounter(self)
         self.accepted = 0
+        self.chunks_received = 0
+        self.chunks_superseded = 0
         self.qp_fallbacks = 0
         self.ramps = 0
         self.requests_sent = 0
@@ -124,6 +126,9 @@ class Smoother(Node):
     def _on_chunk_message(self, msg: JointTrajectory) -> None:
         # Latest wins: a flood costs one decode per message, but at most one QP per half
         # action period; the rest of the work waits for the timer tick.
+        self.chunks_received += 1
+        if self._pending_chunk is not None:
+            self.chunks_superseded += 1
         self._pending_chunk = msg
         now_s = seconds(self.get_clock().now())
         if now_s - self._last_processed_s >= 0.5 * self.timeline.config.action_period_s:
@@ -261,6 +266,8 @@ class Smoother(Node):
         process_ms = np.array(self._process_times) * 1e3
         values = {
             'state': self.last_state or 'waiting_for_joint_state',
+            'chunks_received': self.chunks_received,
+            'chunks_superseded': self.chunks_superseded,
             'chunks_accepted': self.accepted,
             'chunks_rejected': self.rejects.total,
             'requests_sent': self.requests_sent,
