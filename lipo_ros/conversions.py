@@ -134,17 +134,47 @@ def plan_to_joint_trajectory(start_time_s: float, dt: float, samples: np.ndarray
     ``samples`` may carry history rows before ``first_step_row``; they only serve the
     derivative estimate of the first points and are not sent.
     """
-    velocities, accelerations = knot_derivatives(samples, dt)
-    msg = JointTrajectory()
-    msg.header.stamp = seconds_to_time(start_time_s)
-    msg.header.frame_id = frame_id
-    msg.joint_names = list(joint_names)
-    for i in range(first_step_row, samples.shape[0]):
-        msg.points.append(JointTrajectoryPoint(
-            positions=samples[i].tolist(), velocities=velocities[i].tolist(),
-            accelerations=accelerations[i].tolist(),
-            time_from_start=seconds_to_duration((i - first_step_row) * dt)))
-    return msg
+    return PlanEncoder().encode(start_time_s, dt, samples, first_step_row, joint_names,
+                                frame_id)
+
+
+class PlanEncoder:
+    """
+    Encodes plans into one reused JointTrajectory (the chunk-to-plan path is latency-bound).
+
+    rclpy serialises a message when it is published, so reusing it afterwards is safe.
+    Point objects and their time_from_start values are built once and kept.
+    """
+
+    def __init__(self):
+        self._msg = JointTrajectory()
+        self._dt = None
+
+    def encode(self, start_time_s: float, dt: float, samples: np.ndarray, first_step_row: int,
+               joint_names: Sequence[str], frame_id: str = '') -> JointTrajectory:
+        """Fill the message with the plan and return it."""
+        velocities, accelerations = knot_derivatives(samples, dt)
+        msg = self._msg
+        count = samples.shape[0] - first_step_row
+        if dt != self._dt:
+            msg.points = []
+            self._dt = dt
+        while len(msg.points) < count:
+            msg.points.append(JointTrajectoryPoint(
+                time_from_start=seconds_to_duration(len(msg.points) * dt)))
+        if len(msg.points) > count:
+            msg.points = msg.points[:count]
+        msg.header.stamp = seconds_to_time(start_time_s)
+        msg.header.frame_id = frame_id
+        msg.joint_names = list(joint_names)
+        rows = samples[first_step_row:].tolist()
+        rows_v = velocities[first_step_row:].tolist()
+        rows_a = accelerations[first_step_row:].tolist()
+        for point, q, v, a in zip(msg.points, rows, rows_v, rows_a):
+            point.positions = q
+            point.velocities = v
+            point.accelerations = a
+        return msg
 
 
 def plan_from_joint_trajectory(msg: JointTrajectory,

@@ -14,8 +14,16 @@ from rclpy.utilities import remove_ros_args
 
 
 def make_chain(**kwargs):
-    """Create the three nodes (kwargs such as context= go to every node)."""
-    return [ChunkReceiver(**kwargs), Smoother(**kwargs), Interpolator(**kwargs)]
+    """
+    Create the three nodes (kwargs such as context= go to every node).
+
+    In one process the receiver hands validated chunks straight to the smoother (no DDS hop
+    on the latency-critical path); it still publishes them on /lipo/chunk for observers.
+    """
+    receiver = ChunkReceiver(**kwargs)
+    smoother = Smoother(subscribe_validated_chunks=False, **kwargs)
+    receiver.chunk_listeners.append(smoother.submit_chunk)
+    return [receiver, smoother, Interpolator(**kwargs)]
 
 
 def smoother_main(args=None):

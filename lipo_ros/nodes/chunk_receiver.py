@@ -28,6 +28,8 @@ class ChunkReceiver(Node):
         self.parameters = LipoParameters(self, RECEIVER_PARAMETERS, on_config=lambda _: None)
         self.rejects = RejectCounter(self)
         self.accepted = 0
+        # In-process consumers (the one-process chain): called before the chunk is published.
+        self.chunk_listeners = []
         self.unstamped = 0
         value = self.parameters.value
         self._publisher = self.create_publisher(JointTrajectory, value('validated_chunk_topic'),
@@ -71,6 +73,8 @@ class ChunkReceiver(Node):
 
     def _forward(self, chunk) -> None:
         self.accepted += 1
+        for listener in self.chunk_listeners:
+            listener(chunk)
         self._publisher.publish(chunk_to_joint_trajectory(chunk,
                                                           self.parameters.config.joint_names))
 

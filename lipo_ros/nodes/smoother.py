@@ -12,8 +12,8 @@ import time
 from typing import Deque, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from lipo_ros.conversions import chunk_from_joint_trajectory, plan_to_joint_trajectory
-from lipo_ros.core.chunk import ChunkError, map_joint_names
+from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
+from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, diagnostic_status, DIAGNOSTICS_QOS, JOINT_STATE_QOS,
@@ -43,7 +43,7 @@ def seconds(stamp: Time) -> float:
 class Smoother(Node):
     """The LiPo smoother: timer-driven timeline, QP per chunk, requests, diagnostics."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, subscribe_validated_chunks: bool = True, **kwargs):
         super().__init__(kwargs.pop('node_name', NODE_NAME), **kwargs)
         self.parameters = LipoParameters(self, SMOOTHER_PARAMETERS, on_config=self._on_config,
                                          extra_check=self._check_initial_positions)
@@ -62,6 +62,7 @@ class Smoother(Node):
         self._process_times: Deque[float] = deque(maxlen=500)
         self._on_bound: Deque[float] = deque(maxlen=200)
         self._pending_chunk: Optional[JointTrajectory] = None
+        self._plan_encoder = PlanEncoder()
         self._last_processed_s = -math.inf
         self._started_s: Optional[float] = None
         self._joint_state_warned = False
@@ -76,8 +77,9 @@ class Smoother(Node):
         self._metrics_publisher = self.create_publisher(Float64MultiArray, '/lipo/metrics', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
-        self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
-                                 self._on_chunk_message, CHUNK_QOS)
+        if subscribe_validated_chunks:
+            self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
+                                     self._on_chunk_message, CHUNK_QOS)
         self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
                                  JOINT_STATE_QOS)
         self.create_service(Trigger, '~/hold', self._on_hold)
@@ -123,7 +125,11 @@ class Smoother(Node):
         self.get_logger().info(f'holding at the {source}; requesting chunks')
         self._publish_plan(plan)
 
-    def _on_chunk_message(self, msg: JointTrajectory) -> None:
+    def submit_chunk(self, chunk: Chunk) -> None:
+        """Take a chunk validated in this process (the one-process chain skips a DDS hop)."""
+        self._on_chunk_message(chunk)
+
+    def _on_chunk_message(self, msg) -> None:
         # Latest wins: a flood costs one decode per message, but at most one QP per half
         # action period; the rest of the work waits for the timer tick.
         self.chunks_received += 1
@@ -146,7 +152,8 @@ class Smoother(Node):
             return
         config = self.timeline.config
         try:
-            chunk, _ = chunk_from_joint_trajectory(msg, config, now_s)
+            chunk = msg if isinstance(msg, Chunk) else chunk_from_joint_trajectory(
+                msg, config, now_s)[0]
             outcome = self.timeline.on_chunk(now_s, chunk)
         except ChunkError as error:
             self.rejects.reject(error.reason, str(error))
@@ -186,7 +193,7 @@ class Smoother(Node):
         self._metrics_publisher.publish(metrics)
 
     def _publish_plan(self, plan) -> None:
-        self._plan_publisher.publish(plan_to_joint_trajectory(
+        self._plan_publisher.publish(self._plan_encoder.encode(
             plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
             self.timeline.config.joint_names))
 
