@@ -59,7 +59,7 @@ the smoke version for CI (two short streams, a few seconds).
 """
 
 import argparse
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 import json
 import math
 import os
@@ -71,7 +71,9 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 from lipo_ros import metrics
 from lipo_ros.core.config import LipoConfig
+from lipo_ros.core.qp import JerkSmoother
 from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.core.timeline import Timeline
 from lipo_ros.offline import OfflineResult, OfflineRunner, STALL_SPEED_RAD_S
 from lipo_ros.synthetic import (ClosedLoopPolicySource, joint_names, LatencyModel, make_policy,
                                 PolicyErrors, swing_joints, SyntheticPolicy)
@@ -276,13 +278,22 @@ def run_lerobot_async(setup: Setup) -> MethodRun:
     return MethodRun(times, q, times.copy(), seams, used, source.num_requests, setup.end_s)
 
 
-def run_package(setup: Setup, config: LipoConfig, smoothing_enabled: bool,
-                interpolation: str = 'quintic') -> MethodRun:
-    """Run the package's OfflineRunner with the given configuration ((b), (e), (f), (g))."""
+def run_offline(setup: Setup, config: LipoConfig, smoothing_enabled: bool
+                ) -> Tuple[OfflineResult, ClosedLoopPolicySource]:
+    """
+    Run the package's OfflineRunner on the stream with ``config``.
+
+    The QP runs without its wall-clock time limit: simulated time stands still while it
+    solves, and a limit would make the motion depend on how busy this machine is (a solve
+    past the limit falls back to the blended reference). How many solves took longer than the
+    node's limit is reported instead (``slow_solves``); real-time behaviour is bench_runtime's.
+    """
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=smoothing_enabled)
-    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
-    return method_run_from_result(setup, result, source, interpolation)
+    timeline = Timeline(config, smoother=JerkSmoother(time_limit_s=None))
+    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s,
+                        timeline=timeline)
+    return result, source
 
 
 def method_run_from_result(setup: Setup, result: OfflineResult, source: ClosedLoopPolicySource,
@@ -303,7 +314,9 @@ def method_run_from_result(setup: Setup, result: OfflineResult, source: ClosedLo
     extra = {'accepted': len(result.accepted), 'rejected': result.rejects_by_reason,
              'starvation_events': result.starvation_events,
              'solver_statuses': sorted(set(result.status.tolist())),
-             'fallbacks': int(sum(a.used_fallback for a in result.accepted))}
+             'fallbacks': int(sum(a.used_fallback for a in result.accepted)),
+             'slow_solves': int(np.count_nonzero(
+                 result.solve_time_s > setup.config.solver_time_limit_s))}
     return MethodRun(times, q, times.copy(), seams, used, int(result.request_times_s.size),
                      setup.end_s, extra)
 
@@ -314,12 +327,12 @@ def lipo_runs(setup: Setup) -> Dict[str, MethodRun]:
     runs = {}
     # No jump limit: a naive executor takes whatever chunk comes.
     naive = config.replace(max_chunk_jump_rad=1e6)
-    runs['naive_switch'] = run_package(setup, naive, smoothing_enabled=False)
+    result, source = run_offline(setup, naive, smoothing_enabled=False)
+    runs['naive_switch'] = method_run_from_result(setup, result, source, 'quintic')
     blend_only = config.replace(eps_blend_rad=0.0, eps_path_rad=0.0)
-    runs['linear_blend'] = run_package(setup, blend_only, smoothing_enabled=True)
-    source = ClosedLoopPolicySource(setup.policy, setup.latency)
-    runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=True)
-    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
+    result, source = run_offline(setup, blend_only, smoothing_enabled=True)
+    runs['linear_blend'] = method_run_from_result(setup, result, source, 'quintic')
+    result, source = run_offline(setup, config, smoothing_enabled=True)
     runs['lipo_quintic'] = method_run_from_result(setup, result, source, 'quintic')
     runs['lipo_linear'] = method_run_from_result(setup, result, source, 'linear')
     solve_ms = 1e3 * result.solve_time_s
@@ -417,14 +430,58 @@ def truth_reference(setup: Setup) -> Dict[str, float]:
 
 
 # ---------------------------------------------------------------------------------- driver
-def make_setup(seed: int, duration_s: float, num_joints: int) -> Setup:
-    """Return the stream for ``seed``: default policy errors, default latency, LiPo defaults."""
+def make_setup(seed: int, duration_s: float, num_joints: int,
+               errors: PolicyErrors = PolicyErrors(),
+               latency: LatencyModel = LatencyModel()) -> Setup:
+    """Return the stream for ``seed`` (default errors and latency) with LiPo's defaults."""
     config = LipoConfig(joint_names=tuple(joint_names(num_joints)))
-    policy = make_policy(seed, duration_s, num_joints, errors=PolicyErrors(),
+    policy = make_policy(seed, duration_s, num_joints, errors=errors,
                          horizon_steps=config.chunk_length_steps,
                          action_period_s=config.action_period_s)
-    return Setup(policy=policy, latency=LatencyModel(), config=config,
-                 end_s=policy.motion.duration_s)
+    return Setup(policy=policy, latency=latency, config=config, end_s=policy.motion.duration_s)
+
+
+# The generator's choices the comparison could hinge on, each changed alone (--sensitivity).
+SENSITIVITY_VARIANTS: Tuple[Tuple[str, PolicyErrors, LatencyModel], ...] = (
+    ('defaults', PolicyErrors(), LatencyModel()),
+    ('no per-action noise', PolicyErrors(noise_std_rad=0.0), LatencyModel()),
+    ('noise 3 mrad', PolicyErrors(noise_std_rad=0.003), LatencyModel()),
+    ('errors independent per inference (tau 0.01 s)',
+     PolicyErrors(error_correlation_time_s=0.01), LatencyModel()),
+    ('errors slow (tau 2 s)', PolicyErrors(error_correlation_time_s=2.0), LatencyModel()),
+    ('bias 0.03 rad', PolicyErrors(bias_std_rad=0.03), LatencyModel()),
+    ('no mode switches', PolicyErrors(mode_rate_per_s=0.0), LatencyModel()),
+    ('latency median 0.3 s', PolicyErrors(), LatencyModel(median_s=0.3)),
+)
+SENSITIVITY_METHODS = ('naive_switch', 'temporal_ensemble', 'lerobot_async', 'linear_blend',
+                       'lipo_quintic')
+
+
+def run_sensitivity(num_seeds: int, duration_s: float, num_joints: int) -> List[Dict]:
+    """Return, per variant, median RMS jerk and tracking per method and LiPo's two ratios."""
+    rows = []
+    for label, errors, latency in SENSITIVITY_VARIANTS:
+        per_stream = [run_stream(make_setup(seed, duration_s, num_joints, errors, latency))[1]
+                      for seed in range(num_seeds)]
+        table = median_table(per_stream)
+        row = {'variant': label,
+               'rms_jerk': {m: table[m]['rms_jerk'] for m in SENSITIVITY_METHODS},
+               'tracking_rms': {m: table[m]['tracking_rms'] for m in SENSITIVITY_METHODS},
+               'rejected': int(sum(sum(s['lipo_quintic']['rejected'].values())
+                                   for s in per_stream)),
+               'starvation_events': int(sum(s['lipo_quintic']['starvation_events']
+                                            for s in per_stream))}
+        jerk = row['rms_jerk']
+        row['lipo_over_naive'] = jerk['lipo_quintic'] / jerk['naive_switch']
+        row['lipo_over_ensemble'] = jerk['lipo_quintic'] / jerk['temporal_ensemble']
+        rows.append(row)
+        print(f'  {label:46}{jerk["naive_switch"]:>8.0f}{jerk["temporal_ensemble"]:>8.0f}'
+              f'{jerk["lerobot_async"]:>8.0f}{jerk["linear_blend"]:>8.0f}'
+              f'{jerk["lipo_quintic"]:>8.0f}{row["lipo_over_naive"]:>10.3f}'
+              f'{row["lipo_over_ensemble"]:>9.2f}{row["tracking_rms"]["temporal_ensemble"]:>10.4f}'
+              f'{row["tracking_rms"]["lipo_quintic"]:>10.4f}{row["rejected"]:>5}'
+              f'{row["starvation_events"]:>5}', flush=True)
+    return rows
 
 
 def run_stream(setup: Setup) -> Tuple[Dict[str, MethodRun], Dict[str, Dict[str, float]]]:
@@ -628,14 +685,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--quick', action='store_true',
                         help='CI smoke run: 2 short streams (a few seconds)')
     parser.add_argument('--seeds', type=int, default=None,
-                        help='number of streams (default 8, quick 2)')
+                        help='number of streams (default 12, quick 2)')
     parser.add_argument('--duration', type=float, default=None,
                         help='task time per stream in s (default 30, quick 8)')
     parser.add_argument('--num-joints', type=int, default=7, choices=(6, 7))
     parser.add_argument('--out', help='write the results as JSON here')
     parser.add_argument('--plot', help='write the figure (PNG) of the first stream here')
+    parser.add_argument('--sensitivity', action='store_true',
+                        help='also rerun 6 streams of 20 s with each generator choice changed '
+                             'alone (about a minute)')
     args = parser.parse_args(argv)
-    num_seeds = args.seeds or (2 if args.quick else 8)
+    num_seeds = args.seeds or (2 if args.quick else 12)
     duration_s = args.duration or (8.0 if args.quick else 30.0)
 
     machine = machine_description()
@@ -656,11 +716,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         per_stream.append(results)
         if first_runs is None:
             first_runs, first_setup = runs, setup
-        print(f'  stream {seed}: {setup.end_s:.1f} s, {results["_episodes"]} mode episodes, '
-              f'LiPo RMS jerk {results["lipo_quintic"]["rms_jerk"]:.4g} vs naive '
-              f'{results["naive_switch"]["rms_jerk"]:.4g}, rejected '
-              f'{results["lipo_quintic"]["rejected"] or 0}')
-    elapsed = time.perf_counter() - started
+        lipo, naive = results['lipo_quintic'], results['naive_switch']
+        solve_ms = '/'.join(f'{v:.2f}' for v in lipo['solve_ms_p50_p99'])
+        limit_ms = 1e3 * setup.config.solver_time_limit_s
+        print(f'  stream {seed}: {setup.end_s:.1f} s, {results["_episodes"]} mode episodes; '
+              f'LiPo RMS jerk {lipo["rms_jerk"]:.4g} (naive {naive["rms_jerk"]:.4g}), '
+              f'chunks {lipo["accepted"]} accepted, rejected {lipo["rejected"] or 0}, '
+              f'starvation {lipo["starvation_events"]}, QP p50/p99 {solve_ms} ms, '
+              f'{lipo["slow_solves"]} over the node\'s {limit_ms:g} ms limit')
 
     table = median_table(per_stream)
     ratios = ratios_to_naive(table)
@@ -673,6 +736,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f'  {verdict:6} {target["name"]}: {target["value"]:.3g} (limit '
               f'{target["limit"]:g}; met on {target["streams_met"]}/{target["streams"]} '
               f'streams)')
+
+    sensitivity = None
+    if args.sensitivity:
+        print('\nsensitivity (6 streams of 20 s each; median RMS jerk in rad/s^3, tracking '
+              'RMS in rad; rej / stv: LiPo chunks rejected / starvation events, all streams):')
+        print(f'  {"variant":46}{"naive":>8}{"TE":>8}{"LeRobot":>8}{"blend":>8}{"LiPo":>8}'
+              f'{"LiPo/nv":>10}{"LiPo/TE":>9}{"trk TE":>10}{"trk LiPo":>10}{"rej":>5}'
+              f'{"stv":>5}')
+        sensitivity = run_sensitivity(6, 20.0, args.num_joints)
+    elapsed = time.perf_counter() - started
     print(f'\nbenchmark time {elapsed:.1f} s')
 
     if args.plot:
@@ -685,14 +758,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             'benchmark': 'motion', 'quick': bool(args.quick), 'machine': machine,
             'settings': {'streams': num_seeds, 'duration_s': duration_s,
                          'num_joints': args.num_joints, 'output_rate_hz': OUTPUT_RATE_HZ,
-                         'latency': vars(LatencyModel()) if hasattr(LatencyModel(), '__dict__')
-                         else str(LatencyModel()),
-                         'policy_errors': str(PolicyErrors()),
+                         'latency': asdict(LatencyModel()),
+                         'policy_errors': asdict(PolicyErrors()),
                          'temporal_ensemble_coeff': TEMPORAL_ENSEMBLE_COEFF,
                          'lerobot_threshold': LEROBOT_QUEUE_THRESHOLD,
                          'lerobot_old_weight': LEROBOT_OLD_WEIGHT},
             'methods': dict(METHODS), 'medians': table, 'ratios_to_naive': ratios,
-            'targets': targets, 'per_stream': per_stream, 'elapsed_s': elapsed,
+            'targets': targets, 'per_stream': per_stream, 'sensitivity': sensitivity,
+            'elapsed_s': elapsed,
         }
         with open(args.out, 'w') as handle:
             json.dump(to_json(report), handle, indent=1)

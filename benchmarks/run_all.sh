@@ -76,7 +76,8 @@ if [[ ${#failed[@]} -gt 0 ]]; then
     echo "FAILED:  ${failed[*]}"
     exit 1
 fi
-if [[ ${#logs[@]} -gt 0 ]]; then
-    grep -h "MISSED" "${logs[@]}" | sed 's/^ */target missed: /' || true
+if [[ ${#logs[@]} -gt 0 ]] && grep -q "MISSED" "${logs[@]}"; then
+    echo "missed targets (see each log for why):"
+    grep -h "MISSED" "${logs[@]}" | sed 's/^ */  /'
 fi
 exit 0

@@ -172,10 +172,10 @@ class OfflineResult:
     executed plan on the action grid (for each step, the sample of the plan in force when it
     ran). ``raw_t_s, raw_q``: naive stitching of the same validated chunks on the same grid
     (each step takes the newest arrived chunk, held at its last action; the start position
-    before the first arrival). ``valid_chunks``: every chunk that passed validation, in
-    arrival order, whether or not the timeline used it; ``superseded``: chunks a newer one
-    replaced before the smoother got to them (the node drops those silently); ``states``: the
-    timeline state at each action step.
+    before the first arrival; ``raw_held`` marks those holds). ``valid_chunks``: every chunk
+    that passed validation, in arrival order, whether or not the timeline used it;
+    ``superseded``: chunks a newer one replaced before the smoother got to them (the node
+    drops those silently); ``states``: the timeline state at each action step.
     """
 
     config: LipoConfig
@@ -196,6 +196,7 @@ class OfflineResult:
     states: List[str] = field(default_factory=list)
     valid_chunks: List[Chunk] = field(default_factory=list)
     superseded: List[RecordedChunk] = field(default_factory=list)
+    raw_held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     num_clamped_samples: int = 0
 
     @property
@@ -298,24 +299,35 @@ class OfflineResult:
         }
 
 
-class _RawStitcher:
-    """Naive chunk execution: each step takes the newest arrived chunk, held at its end."""
+class RawStitcher:
+    """
+    Naive chunk execution, the baseline: each step takes the newest arrived chunk.
+
+    A chunk is held at its last action when it runs out; before the first chunk the start
+    position is held. ``held`` tells, after each ``sample``, whether the value was such a hold.
+    """
 
     def __init__(self, q0: np.ndarray, dt: float):
+        """Start holding q0; chunks are sampled every dt from their observation time."""
         self._current: Optional[np.ndarray] = None
         self._obs_s = 0.0
         self._q0 = np.array(q0, dtype=float)
         self._dt = dt
+        self.held = True
 
     def add(self, chunk: Chunk) -> None:
+        """Execute ``chunk`` from now on (it replaces the previous one)."""
         self._current = chunk.positions
         self._obs_s = chunk.obs_time_s
 
     def sample(self, t: float) -> np.ndarray:
+        """Return the stitched target at t; ``held`` says whether it is a hold (no data)."""
+        self.held = True
         if self._current is None:
             return self._q0.copy()
         index = (t - self._obs_s) / self._dt
         last = self._current.shape[0] - 1
+        self.held = index > last + TIME_TOLERANCE_S
         index = min(max(index, 0.0), float(last))
         lower = int(math.floor(index + TIME_TOLERANCE_S))
         lower = min(lower, last)
@@ -330,18 +342,23 @@ class OfflineRunner:
     """Run the smoother's timeline and the interpolator's follower in simulated time."""
 
     def __init__(self, config: LipoConfig, rate_hz: float = 400.0, smoothing_enabled: bool = True,
-                 handoff_delay_s: float = 0.0):
+                 handoff_delay_s: float = 0.0, solver_time_limit_s: Optional[float] = None):
         """
         Prepare a runner for ``config``.
 
         ``rate_hz`` is the interpolator rate. ``smoothing_enabled=False`` is the timeline's
         A/B bypass (no blend, no QP). ``handoff_delay_s`` delays when a plan reaches the
         interpolator after its chunk arrived (transport and solve time; 0 = its next tick).
+        ``solver_time_limit_s`` replaces the config's QP budget: the budget is wall time, so a
+        loaded machine falls back to the blended reference where the robot would not; a
+        generous budget makes a run independent of the machine.
         """
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f'rate_hz must be a finite number > 0, got {rate_hz}')
         if not (math.isfinite(handoff_delay_s) and handoff_delay_s >= 0):
             raise ValueError(f'handoff_delay_s must be finite and >= 0, got {handoff_delay_s}')
+        if solver_time_limit_s is not None:
+            config = config.replace(solver_time_limit_s=solver_time_limit_s)
         self.config = config
         self.rate_hz = float(rate_hz)
         self.smoothing_enabled = bool(smoothing_enabled)
@@ -440,7 +457,7 @@ class _Simulation:
         self.follower = PlanFollower(self.config.num_joints, lower_limits=lower,
                                      upper_limits=upper)
         self.follower.reset(t_start_s, start_q)
-        self.raw = _RawStitcher(start_q, self.config.action_period_s)
+        self.raw = RawStitcher(start_q, self.config.action_period_s)
         self.last_q = start_q.copy()
         # The smoother node keeps only the newest unprocessed chunk and runs at most one QP
         # per half action period; a chunk that comes sooner waits for the next timer tick.
@@ -450,6 +467,7 @@ class _Simulation:
         self.samples: List[tuple] = []          # (t, q, qd, qdd) at the interpolator rate
         self.actions: List[tuple] = []          # (t, executed q, raw q) at the action rate
         self.states: List[str] = []
+        self.raw_held: List[bool] = []
         self.accepted: List[AcceptedChunk] = []
         self.rejected: List[RejectedChunk] = []
         self.superseded: List[RecordedChunk] = []
@@ -512,6 +530,7 @@ class _Simulation:
         plan = self.timeline.plan
         step = int(round((t - plan.start_time_s) / self.config.action_period_s))
         self.actions.append((t, plan.positions_at_steps(step, 1)[0], self.raw.sample(t)))
+        self.raw_held.append(self.raw.held)
         self.states.append(tick.state)
         if tick.starvation_started:
             self.starvations.append(t)
@@ -552,7 +571,12 @@ class _Simulation:
             request_times_s=np.array(self.requests, dtype=float),
             starvation_times_s=np.array(self.starvations, dtype=float), states=self.states,
             valid_chunks=self.valid_chunks, superseded=self.superseded,
+            raw_held=np.array(self.raw_held, dtype=bool),
             num_clamped_samples=self.follower.num_clamped_samples)
+
+
+# The demo imported the class under its first, private name.
+_RawStitcher = RawStitcher
 
 
 def chunk_from_recorded(recorded: RecordedChunk, config: LipoConfig) -> Chunk:
@@ -630,8 +654,13 @@ def summarize(result: OfflineResult, stall_speed_rad_s: float = STALL_SPEED_RAD_
         'solve_time_p50_s': float(solve_p50), 'solve_time_p99_s': float(solve_p99),
         'solve_time_max_s': float(np.max(result.solve_time_s)) if result.accepted else math.nan,
         'statuses': dict(sorted(statuses.items())),
-        'raw_stalled_s': metrics.stalled_time_s(raw_q, dt, stall_speed_rad_s),
-        'plan_stalled_s': metrics.stalled_time_s(plan_q, dt, stall_speed_rad_s),
+        'raw_stopped_s': metrics.stalled_time_s(raw_q, dt, stall_speed_rad_s),
+        'plan_stopped_s': metrics.stalled_time_s(plan_q, dt, stall_speed_rad_s),
+        # Raw execution stalls when it holds the end of a chunk with no newer one; LiPo when
+        # it stands still while the raw chunks still move.
+        'raw_stalled_s': float(np.count_nonzero(result.raw_held[in_window]) * dt),
+        'plan_stalled_s': metrics.stalled_time_s(plan_q, dt, stall_speed_rad_s,
+                                                 reference=raw_q),
         'stall_speed_rad_s': float(stall_speed_rad_s),
         'max_qdd_step_rad_s2': metrics.max_step_change(result.qdd),
         'accepted': len(result.accepted), 'rejects': result.rejects_by_reason,
@@ -665,9 +694,11 @@ def format_summary(summary: Dict) -> str:
         f'{number(plan["rms"], digits=1):>12}{number(stream["rms"], digits=1):>13}',
         f'{"peak jerk (rad/s^3)":34}{number(raw["peak"], digits=1):>12}'
         f'{number(plan["peak"], digits=1):>12}{number(stream["peak"], digits=1):>13}',
-        f'{"time stalled (s, < %.2f rad/s)" % summary["stall_speed_rad_s"]:34}'
-        f'{number(summary["raw_stalled_s"]):>12}{number(summary["plan_stalled_s"]):>12}'
-        f'{"":>13}',
+        f'{"time stopped (s, < %.2f rad/s)" % summary["stall_speed_rad_s"]:34}'
+        f'{number(summary["raw_stopped_s"]):>12}{number(summary["plan_stopped_s"]):>12}',
+        f'{"time stalled (s)":34}'
+        f'{number(summary["raw_stalled_s"]):>12}{number(summary["plan_stalled_s"]):>12}',
+        '  (raw: holding a finished chunk, no newer one; LiPo: still while raw moves)',
         f'RMS jerk raw / LiPo plan: {number(summary["jerk_rms_ratio"], digits=1)}x '
         f'(raw and plan at the action rate, stream at the interpolator rate)',
         f'max |eps| blend zone: {number(np.max(summary["max_eps_blend_rad"]), digits=4)} rad '
@@ -691,6 +722,6 @@ def format_summary(summary: Dict) -> str:
     return '\n'.join(lines)
 
 
-__all__ = ['AcceptedChunk', 'ChunkSource', 'OfflineResult', 'OfflineRunner', 'RecordedChunk',
-           'RecordedStream', 'RejectedChunk', 'active_window', 'chunk_from_recorded',
+__all__ = ['AcceptedChunk', 'ChunkSource', 'OfflineResult', 'OfflineRunner', 'RawStitcher',
+           'RecordedChunk', 'RecordedStream', 'RejectedChunk', 'active_window', 'chunk_from_recorded',
            'format_summary', 'summarize']

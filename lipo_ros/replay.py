@@ -37,6 +37,7 @@ MAX_PLAUSIBLE_LATENCY_S = 60.0
 EXIT_INPUT_ERROR = 2
 NANOSECONDS = 1_000_000_000
 BAG_SUFFIXES = ('.db3', '.mcap')
+TIME_LIMIT_STATUS = 'fallback_time_limit'
 
 
 class ReplayInputError(Exception):
@@ -336,6 +337,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if not result.accepted:
         print('warning: no chunk was accepted; the output only holds the start position',
               file=sys.stderr)
+    over_budget = int(np.count_nonzero(result.status == TIME_LIMIT_STATUS))
+    if over_budget:
+        print(f'note: {over_budget} QP solve(s) exceeded solver_time_limit_s '
+              f'({result.config.solver_time_limit_s * 1e3:g} ms of wall time on this machine) '
+              f'and used the blended reference; raise solver_time_limit_s in the YAML for a '
+              f'replay that does not depend on machine load', file=sys.stderr)
     if args.out:
         arrays = result.to_npz_dict()
         arrays['time_origin_s'] = np.float64(stream.time_origin_s)

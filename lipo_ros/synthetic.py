@@ -520,6 +520,10 @@ class SyntheticPolicy:
                 return episode
         return None
 
+    def errors_at(self, phase_s: float) -> Tuple[np.ndarray, np.ndarray]:
+        """Return (bias, drift) of a chunk inferred at task phase ``phase_s``, each (J_arm,)."""
+        return self._bias(phase_s), self._drift(phase_s)
+
     def inference_rng(self, t_obs: float, stream: int = 0) -> np.random.Generator:
         """Return the generator for one inference at ``t_obs`` (same time, same draws)."""
         ticks = int(round(t_obs / _SEED_TIME_RESOLUTION_S))
@@ -538,7 +542,7 @@ class SyntheticPolicy:
         shift = episode.time_shift_s if in_mode else 0.0
         actions = self.motion.positions(phase + shift + steps)
         arm = slice(0, self.num_arm_joints)
-        bias, drift = self._bias(phase), self._drift(phase)
+        bias, drift = self.errors_at(phase)
         actions[:, arm] += bias + steps[:, None] * drift
         if in_mode:
             actions[:, arm] += episode.offset_rad

@@ -11,6 +11,7 @@ from lipo_ros.conversions import seconds_to_duration, seconds_to_time
 from lipo_ros.nodes.common import CHUNK_QOS
 from node_harness import DT, JOINTS, TICK, truth
 import numpy as np
+from rclpy.parameter import Parameter
 from ros_helpers import spin_pending, wait_for_matched
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -20,6 +21,10 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 Q_STEP_RAD = 0.01
 QD_STEP_RAD_S = 0.05
 QDD_STEP_RAD_S2 = 3.0
+
+# The QP's default budget (5 ms of wall time) is met or not depending on the machine's load;
+# tests not about the budget give it room, so that what they assert never depends on timing.
+UNHURRIED = (Parameter('solver_time_limit_s', value=0.5),)
 
 
 class OutputProbe:
@@ -94,22 +99,25 @@ def assert_within_eps(outcomes, atol=1e-12):
 
 
 class LogCapture:
-    """Records what a node logs (every level) while still logging it."""
+    """
+    Records what a node logs, every call of every level, before any throttling.
+
+    The lines are captured instead of logged: rclpy keys its throttle state by call site, and a
+    forwarding wrapper would make every line of the node one call site.
+    """
 
     def __init__(self, node):
         self.lines = []
         logger = node.get_logger()  # rclpy returns the node's one logger object
         for level in ('debug', 'info', 'warning', 'error', 'fatal'):
-            self._wrap(logger, level)
+            setattr(logger, level, self._capture(level))
 
-    def _wrap(self, logger, level):
-        original = getattr(logger, level)
-
+    def _capture(self, level):
         def log(message, **kwargs):
             self.lines.append((level, str(message)))
-            return original(message, **kwargs)
+            return True
 
-        setattr(logger, level, log)
+        return log
 
     def having(self, level, text):
         """Return the lines of ``level`` that contain ``text``."""

@@ -9,10 +9,16 @@ leave the 400 Hz output continuous and within the eps bounds of the plans that w
 from collections import Counter
 
 from faults_harness import (assert_continuous, assert_within_eps, ChunkInjector, float64_array,
-                            good_actions, LogCapture, OutputProbe, run_until, trajectory)
+                            good_actions, LogCapture, OutputProbe, run_until, trajectory,
+                            UNHURRIED)
 from node_harness import Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S, TICK
 import numpy as np
 from ros_helpers import spin_pending
+
+
+# Half a second of sim time at 1 kHz: 500 chunks of 50 x 3 through the receiver, several
+# times the ~30 it would process a second at the normal rate.
+FLOOD_S = 0.5
 
 
 def settle_after_good_chunk(env, clock, smoother, count):
@@ -24,12 +30,19 @@ def settle_after_good_chunk(env, clock, smoother, count):
 def inject_and_count(env, clock, injector, msg, node):
     """Publish msg and return how the node's reject counts changed because of it."""
     before = Counter(node.rejects.counts)
+    arrivals = getattr(node, 'chunks_received', None)
+
+    def counted():
+        return node.rejects.total > sum(before.values())
+
+    def arrived():
+        return counted() or (arrivals is not None and node.chunks_received > arrivals)
+
     injector.publish(msg)
-    # Sim time stands still until the node counted it: nothing else can interleave.
-    env.spin_until(lambda: node.rejects.total > sum(before.values()), 5.0)
-    if node.rejects.total == sum(before.values()):
-        # The smoother may defer a chunk to its next tick (latest-wins pacing).
-        run_until(env, clock, lambda: node.rejects.total > sum(before.values()), 2 * DT)
+    # Sim time stands still until the node has it: nothing else can interleave.
+    assert env.spin_until(arrived, 5.0)
+    # The smoother may defer a chunk to its next tick (latest-wins pacing).
+    run_until(env, clock, counted, 2 * DT)
     delta = Counter(node.rejects.counts)
     delta.subtract(before)
     return +delta
@@ -72,7 +85,7 @@ def trajectory_cases(t_obs):
 
 
 def test_invalid_trajectory_chunks_are_dropped_by_reason_and_the_plan_runs_on(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -115,7 +128,7 @@ def test_invalid_trajectory_chunks_are_dropped_by_reason_and_the_plan_runs_on(ro
 
 
 def test_invalid_float64_array_chunks_are_dropped_by_reason(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -150,7 +163,7 @@ def test_invalid_float64_array_chunks_are_dropped_by_reason(ros_env):
 
 
 def test_chunks_the_timeline_cannot_use_are_dropped_by_reason_and_the_plan_runs_on(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -202,7 +215,7 @@ def test_chunks_the_timeline_cannot_use_are_dropped_by_reason_and_the_plan_runs_
 
 def test_a_1khz_chunk_flood_neither_starves_the_output_nor_the_cpu(ros_env):
     receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, policy_kwargs=kw(infer=Biased(bias=0.005)))
+        ros_env, extra=UNHURRIED, policy_kwargs=kw(infer=Biased(bias=0.005)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     observed = []
@@ -220,7 +233,7 @@ def test_a_1khz_chunk_flood_neither_starves_the_output_nor_the_cpu(ros_env):
     received, processed = smoother.chunks_received, smoother.accepted + smoother.rejects.total
     published = 0
     last_obs = None
-    while clock.now_s < flood_start + 1.0 - 1e-9:
+    while clock.now_s < flood_start + FLOOD_S - 1e-9:
         clock.advance(0.001)
         last_obs = clock.now_s - 0.1
         policy.publish_chunk(last_obs, flood(last_obs))

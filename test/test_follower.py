@@ -172,7 +172,8 @@ def test_plan_end_time_is_when_the_plan_comes_to_rest():
     follower = PlanFollower(3)
     follower.reset(0.0, positions[0])
     follower.set_plan(0.0, 0.0, DT, positions)
-    assert follower.plan_end_time_s == pytest.approx(20 * DT, abs=1e-12)
+    # Knot 21 is the first whose two neighbours on each side all equal the final sample.
+    assert follower.plan_end_time_s == pytest.approx(21 * DT, abs=1e-12)
     q, qd, qdd = follower.sample(follower.plan_end_time_s + 0.5 * DT)
     assert_allclose(q, positions[-1], rtol=0, atol=1e-15)
     assert np.abs(qd).max() < 1e-12 and np.abs(qdd).max() < 1e-9

@@ -66,7 +66,8 @@ class ClosedLoopPolicy:
 
 @pytest.fixture(scope='module')
 def config():
-    return LipoConfig(joint_names=JOINTS)
+    # The QP budget is wall time: a generous one keeps runs identical on a loaded machine.
+    return LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0)
 
 
 @pytest.fixture(scope='module')
@@ -283,6 +284,15 @@ def test_raw_stitching_takes_the_newest_chunk_held_at_its_end(config):
     assert np.all(np.abs(expected / 0.01 % 1.0 - 0.5) < 1e-6)  # really between two actions
 
 
+def test_position_limits_hold_at_the_output(config):
+    limited = config.replace(position_lower_rad=(-0.55,) * 3, position_upper_rad=(0.55,) * 3)
+    chunks = [RecordedChunk(c.arrival_s, c.obs_s, np.clip(c.positions, -0.55, 0.55))
+              for c in recorded_stream(count=6)]
+    result = OfflineRunner(limited).run_recorded(chunks)
+    assert len(result.accepted) == 6
+    assert np.all(np.abs(result.q) <= 0.55) and np.all(np.abs(result.action_q) <= 0.55)
+
+
 def test_bypass_runs_the_raw_chunk_after_the_frozen_window(config):
     chunks = recorded_stream(count=6)
     smooth = OfflineRunner(config).run_recorded(chunks)
@@ -292,6 +302,12 @@ def test_bypass_runs_the_raw_chunk_after_the_frozen_window(config):
     assert not bypass.smoothing_enabled
     assert (metrics.jerk_stats(bypass.action_q, DT)['rms']
             > 3.0 * metrics.jerk_stats(smooth.action_q, DT)['rms'])
+
+
+def test_solver_budget_can_be_replaced_for_a_run(config):
+    runner = OfflineRunner(config, solver_time_limit_s=0.25)
+    assert runner.config.solver_time_limit_s == 0.25
+    assert runner.config.replace(solver_time_limit_s=1.0) == config
 
 
 def test_handoff_delay_moves_the_switch(config):

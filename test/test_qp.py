@@ -216,6 +216,16 @@ def test_set_up_once_per_shape_then_only_updated(monkeypatch):
     assert len(setups) == 2
 
 
+def test_prepare_moves_the_set_up_out_of_the_first_solve(monkeypatch):
+    smoother = JerkSmoother()
+    instance = lipo_instance(np.random.default_rng(17), delay_steps=5)
+    smoother.prepare(instance[0].shape[0], instance[1], instance[0].shape[1])
+    setups = []
+    monkeypatch.setattr(osqp.OSQP, 'setup', lambda self, *args, **kwargs: setups.append(1))
+    assert smoother.solve(*instance).status == 'solved'
+    assert setups == []
+
+
 def test_same_input_gives_the_same_answer():
     # Every solve starts cold, so a result never depends on what was solved before.
     smoother = JerkSmoother()

@@ -80,12 +80,42 @@ def test_knot_derivatives_on_a_cubic_have_the_known_errors():
     velocities, accelerations = knot_derivatives(positions, DT)
     exact_velocity = c1 + 2 * c2 * t + 3 * c3 * t ** 2
     exact_acceleration = 2 * c2 + 6 * c3 * t
-    # The central difference of t^3 is 3 t^2 + dt^2: velocity error c3 dt^2 exactly.
-    assert_allclose(velocities[1:-1], (exact_velocity + c3 * DT ** 2)[1:-1], rtol=0, atol=1e-10)
+    # Five-point central differences (knots 2..N-3) are exact for cubics.
+    assert_allclose(velocities[2:-2], exact_velocity[2:-2], rtol=0, atol=1e-9)
+    # The three-point ones next to the ends: velocity error c3 dt^2 exactly.
+    for knot in (1, -2):
+        assert_allclose(velocities[knot], exact_velocity[knot] + c3 * DT ** 2, rtol=0,
+                        atol=1e-10)
     # Second differences and the four-point one-sided formulas are exact for cubics.
     assert_allclose(accelerations, exact_acceleration, rtol=0, atol=1e-7)
     # The one-sided second-order velocity of t^3 is off by -2 c3 dt^2 at the first knot.
     assert_allclose(velocities[0], exact_velocity[0] - 2 * c3 * DT ** 2, rtol=0, atol=1e-10)
+
+
+def test_five_point_derivatives_are_exact_for_quartics_and_quintics():
+    t = np.arange(12)[:, None] * DT
+    positions = 0.3 * t ** 5 - t ** 4 + 2 * t ** 3
+    velocities, accelerations = knot_derivatives(positions, DT)
+    # Velocity: exact for quartics, so only the t^5 term leaves an error, -4 * 0.3 dt^4.
+    exact_velocity = 1.5 * t ** 4 - 4 * t ** 3 + 6 * t ** 2
+    assert_allclose(velocities[2:-2], (exact_velocity - 1.2 * DT ** 4)[2:-2], rtol=0,
+                    atol=1e-10)
+    exact_acceleration = 6 * t ** 3 - 12 * t ** 2 + 12 * t
+    assert_allclose(accelerations[2:-2], exact_acceleration[2:-2], rtol=0, atol=1e-8)
+
+
+def test_spline_jerk_matches_a_smooth_motion():
+    # Why five points: the 400 Hz jerk of a sampled sinusoid stays close to the true jerk
+    # (three-point knot derivatives gave about 4.5 times the true RMS jerk).
+    omega = 3.0
+    grid = np.arange(0.0, 3.0, DT)
+    spline = QuinticSpline.through_samples(0.0, DT, np.sin(omega * grid)[:, None])
+    times = np.arange(0.5, 2.5, 1.0 / 400.0)
+    _, _, qdd = spline.evaluate_many(times)
+    jerk = np.diff(qdd[:, 0]) * 400.0
+    rms_ratio = np.sqrt(np.mean(jerk ** 2)) / (omega ** 3 / np.sqrt(2.0))
+    assert 0.8 < rms_ratio < 1.25
+    assert_allclose(qdd[:, 0], -omega ** 2 * np.sin(omega * times), rtol=0, atol=0.01)
 
 
 def test_last_knot_rests_only_for_joints_whose_tail_is_held():
@@ -182,8 +212,8 @@ def test_rest_time_is_where_the_held_tail_begins():
     rng = np.random.default_rng(4)
     t0, positions = random_plan(rng, num_moving=20, num_tail=5, num_joints=3)
     spline = QuinticSpline.through_samples(t0, DT, positions)
-    # Knot 20 is the first whose neighbours on both sides equal the final position.
-    assert spline.rest_time_s == pytest.approx(t0 + 20 * DT, abs=1e-12)
+    # The first knot whose two neighbours on each side equal the final position.
+    assert spline.rest_time_s == pytest.approx(t0 + 21 * DT, abs=1e-12)
     q, qd, qdd = spline.evaluate_many(np.linspace(spline.rest_time_s, spline.end_time_s, 20))
     assert_allclose(q, np.tile(positions[-1], (20, 1)), rtol=0, atol=1e-15)
     # At the rest time itself the previous segment may be picked (s = 1): round-off only.
@@ -209,22 +239,22 @@ def test_reproduces_a_global_quadratic():
     assert_allclose(qdd, np.broadcast_to(2 * c2, q.shape), rtol=0, atol=1e-6)
 
 
-def test_cubic_velocity_error_is_second_order():
-    # Not exact for cubics: the knot velocities are off by c3 dt^2, so the spline's velocity
-    # error should shrink four-fold when dt halves.
+def test_quintic_velocity_error_is_fourth_order():
+    # Not exact for quintics: the five-point knot velocities are off by O(dt^4), so the
+    # spline's velocity error should shrink about sixteen-fold when dt halves.
     def max_velocity_error(dt):
-        c3 = 2.0
+        c5 = 2.0
         num = int(round(1.0 / dt)) + 1
         grid = np.arange(num)[:, None] * dt
-        spline = QuinticSpline.through_samples(0.0, dt, c3 * grid ** 3)
-        times = np.linspace(3 * dt, 1.0 - 3 * dt, 500)   # away from the one-sided ends
+        spline = QuinticSpline.through_samples(0.0, dt, c5 * grid ** 5)
+        times = np.linspace(4 * dt, 1.0 - 4 * dt, 500)   # away from the lower-order ends
         _, qd, _ = spline.evaluate_many(times)
-        return np.abs(qd[:, 0] - 3 * c3 * times ** 2).max()
+        return np.abs(qd[:, 0] - 5 * c5 * times ** 4).max()
 
     coarse = max_velocity_error(DT)
     fine = max_velocity_error(DT / 2)
-    assert 0 < coarse < 2.0 * 2.0 * DT ** 2
-    assert 3.5 < coarse / fine < 4.5
+    assert 0 < coarse < 10.0 * DT ** 4
+    assert 12.0 < coarse / fine < 20.0
 
 
 @pytest.mark.parametrize('seed', SEEDS)
@@ -279,7 +309,7 @@ def test_from_state_after_the_plan_comes_to_rest_at_its_last_sample():
 def test_from_state_equals_the_old_spline_on_the_shared_window(seed):
     # LiPo's new plan starts later on the same grid and copies the old plan's frozen samples;
     # past them it goes elsewhere. Started from the old spline's state, the new spline must be
-    # the old one on every segment whose four samples are shared, and differ after.
+    # the old one on every segment whose six samples are shared, and differ after.
     rng = np.random.default_rng(seed)
     t0_old, old_positions = random_plan(rng, num_moving=40)
     num_joints = old_positions.shape[1]
@@ -290,7 +320,8 @@ def test_from_state_equals_the_old_spline_on_the_shared_window(seed):
     t0_new = t0_old + offset * DT
     t_switch = t0_new + 1.4 * DT   # next knot 0.6 dt away, not skipped
     new = QuinticSpline.from_state(t_switch, *old.evaluate(t_switch), t0_new, DT, new_positions)
-    shared_end = t0_new + (num_shared - 2) * DT
+    # A segment [k, k+1] depends on samples k-2 .. k+3 (five-point knot derivatives).
+    shared_end = t0_new + (num_shared - 4) * DT
     shared_times = np.linspace(t_switch, shared_end, 200)
     for got, expected in zip(new.evaluate_many(shared_times), old.evaluate_many(shared_times)):
         assert_allclose(got, expected, rtol=1e-12, atol=1e-9)

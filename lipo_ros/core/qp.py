@@ -122,16 +122,21 @@ class _ShapeProblem:
     """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
 
     def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict):
-        jerk_rows = third_difference_matrix(num_rows)[free_from - 3:]   # rows touching a free x
-        free_block = jerk_rows[:, free_from:]                           # L: n x n, unit lower
         num_free = num_rows - free_from
+        # The third-difference rows that touch a free sample, and their free columns: L is
+        # n x n, unit lower triangular.
+        stencil_rows = sparse.diags(_STENCIL, [0, 1, 2, 3], shape=(num_free, num_free + 3))
+        jerk_rows = sparse.hstack([sparse.csr_matrix((num_free, free_from - 3)), stencil_rows],
+                                  format='csr')
+        free_block = jerk_rows[:, free_from:].tocsc()
         # data_map @ x_ref stacks the linear term L^T r (n, J) on the reference jerk r (n, J).
-        self.data_map = np.vstack([free_block.T @ jerk_rows, jerk_rows])
+        data_map = sparse.vstack([free_block.T @ jerk_rows, jerk_rows], format='csr')
+        # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
+        self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
         self.num_free = num_free
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
-        block = sparse.csc_matrix(free_block)
-        hessian = sparse.kron(block.T @ block, sparse.identity(num_joints), format='csc')
+        hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
         size = num_free * num_joints
         self.solver = osqp.OSQP()
         self.rho = settings.get('rho')

@@ -60,8 +60,11 @@ def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     """
     Return (velocities, accelerations), each (N, J), at the knots of a uniform sampling.
 
-    Interior knots use central differences (velocity exact for quadratics, acceleration exact
-    for cubics). The first knot uses one-sided second-order formulas (exact for quadratics and
+    Interior knots use five-point central differences (velocity exact for quartics,
+    acceleration exact for quintics); the knots next to the ends use three-point central
+    differences. Fourth-order accuracy matters: a quintic Hermite segment's jerk depends on its
+    end velocities through 1/dt**2, so three-point estimates (error ~dt**2) make the 400 Hz jerk
+    several times the true one, five-point estimates (error ~dt**4) reproduce it. The first knot uses one-sided second-order formulas (exact for quadratics and
     cubics respectively). At the last knot a joint whose last two samples are equal is at rest
     (v = a = 0: the plan's stop tail); otherwise the mirrored one-sided formulas are used. With
     fewer than four samples the one-sided formulas fall back to the highest order available.
@@ -76,6 +79,13 @@ def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     if num_samples >= 3:
         velocities[1:-1] = (p[2:] - p[:-2]) / (2.0 * dt)
         accelerations[1:-1] = (p[2:] - 2.0 * p[1:-1] + p[:-2]) / (dt * dt)
+    if num_samples >= 5:
+        velocities[2:-2] = (8.0 * (p[3:-1] - p[1:-3]) - (p[4:] - p[:-4])) / (12.0 * dt)
+        # Written in differences from the centre sample so that a held (constant) stretch
+        # gives exactly zero, which is what marks the spline's rest time.
+        centre = p[2:-2]
+        accelerations[2:-2] = (16.0 * ((p[3:-1] - centre) + (p[1:-3] - centre))
+                               - ((p[4:] - centre) + (p[:-4] - centre))) / (12.0 * dt * dt)
 
     def one_sided(first, second, third, fourth):
         """Return (v, a) at sample `first` from it and the next samples (reversed for the end)."""

@@ -226,6 +226,7 @@ class Timeline:
         plan = self.plan
         step = int(math.floor(plan.step_at(t) + GRID_TOLERANCE_S))
         state = self.state_at(t)
+        self._prepare_solver()
 
         starvation_started = False
         if (plan.source == 'chunk' and t > plan.motion_end_time_s
@@ -255,6 +256,30 @@ class Timeline:
             self._request_time_s = t
         return TickResult(step=step, state=state, request_chunk=request,
                           starvation_started=starvation_started)
+
+    def _prepare_solver(self) -> None:
+        """
+        Set up the QP for the shapes the next chunk will likely have, outside the chunk path.
+
+        One OSQP set-up costs about as much as the default time budget: paid inside on_chunk,
+        the first chunk of every new shape (delay window, resampled or not) would fall back to
+        q_ref. Shapes already set up cost a dictionary look-up here.
+        """
+        prepare = getattr(self._smoother, 'prepare', None)
+        if prepare is None:
+            return
+        config = self._config
+        latency = self.latency.last_s if self.latency.last_s is not None else (
+            self.latency.estimate_s)
+        # The chunk's grid start lies up to one step after its observation: two delays.
+        commit = int(math.floor((latency + config.commit_lookahead_s)
+                                / config.action_period_s)) + 2
+        joints = int(np.count_nonzero(config.smoothed_joint_mask))
+        delays = sorted({max(config.delay_steps, commit - 1), max(config.delay_steps, commit)})
+        for delay in delays:
+            # On the grid the chunk keeps its length; resampled onto it, it loses one step.
+            for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
+                prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
 
     # ---------------------------------------------------------------------- operator hold
     def hold(self, t: float) -> Plan:

@@ -1,0 +1,323 @@
+#!/usr/bin/env python3
+"""
+Benchmark the LiPo jerk QP: lipo_ros's JerkSmoother against Clarabel, an exact solver, a floor.
+
+    python benchmarks/bench_qp.py [--quick] [--out results.json] [--instances N]
+
+Solvers, all on the same random LiPo-like instances (smooth motion, a chunk switch that jumps by
+0.01-0.1 rad per joint plus policy jitter, blended over 5 steps; the paper's delay window of 5
+steps, blend bound 0.02 rad, path bound 0.003 rad):
+
+* ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP).
+* ``clarabel``: the paper's solver at its default settings on the paper's form of the QP (every
+  step a variable, the delay window as equality constraints), set up once per shape and then
+  only updated, as a fair deployment would.
+* ``exact``: piqp on the reduced QP at 1e-10 tolerances (also set up once, then updated): the
+  reference that objective gaps are measured against.
+* ``floor``: a prefactored banded Cholesky solve of the unconstrained problem (bounds ignored),
+  i.e. the least work any method needs; its gap and violation are not meaningful.
+
+Timing is interleaved: every instance is solved by every solver, in an order that rotates from
+instance to instance, so that background load affects all solvers alike. Times are wall times
+of one call from Python (``time.perf_counter``), including each method's own data preparation.
+"""
+
+import argparse
+import json
+import math
+import os
+from pathlib import Path
+import platform
+import sys
+import time
+
+import clarabel
+import numpy as np
+import piqp
+from scipy import linalg, sparse
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother  # noqa: E402, I100
+
+DT_S = 1.0 / 30.0
+DELAY_STEPS = 5
+BLEND_ROWS = 5
+EPS_BLEND_RAD = 0.02
+EPS_PATH_RAD = 0.003
+SIZES = [(50, 6), (50, 7), (100, 6), (100, 7), (200, 6), (200, 7)]
+QUICK_SIZES = [(50, 7), (100, 6)]
+TARGET_SIZE = (50, 7)
+TARGETS = {'median_ms': 0.4, 'p99_ms': 1.0, 'speedup_vs_clarabel': 5.0, 'max_gap': 0.01,
+           'max_violation_rad': 0.0}
+SOLVERS = ('lipo_ros', 'clarabel', 'exact', 'floor')
+
+
+def lipo_instance(rng, chunk_steps, num_joints):
+    """Return (x_ref, free_from, eps_lower, eps_upper) for one random LiPo chunk switch."""
+    num_rows = HISTORY_STEPS + chunk_steps
+    t = (np.arange(num_rows) - HISTORY_STEPS) * DT_S
+    amplitude = rng.uniform(0.05, 0.5, (3, num_joints))
+    frequency = rng.uniform(0.1, 1.5, (3, num_joints))
+    phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
+    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
+    jump = rng.uniform(0.01, 0.1, num_joints) * rng.choice([-1.0, 1.0], num_joints)
+    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
+    new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
+    free_from = HISTORY_STEPS + DELAY_STEPS + 1
+    alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
+    x_ref = (1.0 - alpha) * past + alpha * new
+    bound = np.zeros((num_rows, num_joints))
+    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
+    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
+    return x_ref, free_from, -bound, bound
+
+
+def third_difference(num_rows):
+    """Return the dense third-difference operator, (num_rows - 3) x num_rows."""
+    return np.diff(np.eye(num_rows), 3, axis=0)
+
+
+class LipoSolver:
+    """The package's smoother; also recovers OSQP's iterate before the projection."""
+
+    def __init__(self):
+        self.smoother = JerkSmoother()
+
+    def solve(self, x_ref, free_from, lower, upper):
+        return self.smoother.solve(x_ref, free_from, lower, upper).eps
+
+    def unclipped(self, x_ref, free_from, lower, upper):
+        """Re-run OSQP's last solve (deterministic: cold start) and undo the box scaling."""
+        rows, joints = x_ref.shape
+        problem = self.smoother._problems[(rows, free_from, joints)]
+        width = (upper[free_from:] - lower[free_from:]).ravel()
+        half_width = 0.5 * math.sqrt(float(width @ width) / width.size)
+        x = problem.solver.solve(raise_error=False).x
+        eps = np.zeros_like(x_ref)
+        eps[free_from:] = x.reshape(rows - free_from, joints) * half_width
+        return eps
+
+
+class ClarabelSolver:
+    """Clarabel at its defaults on the paper's QP: all steps variables, frozen ones equal 0."""
+
+    def __init__(self, rows, free_from, joints):
+        jerk = sparse.csc_matrix(third_difference(rows))
+        self.hessian = (jerk.T @ jerk).tocsc()
+        frozen = np.zeros((rows, joints), dtype=bool)
+        frozen[:free_from] = True
+        self.frozen_idx = np.flatnonzero(frozen.T.ravel())
+        self.free_idx = np.flatnonzero(~frozen.T.ravel())
+        identity = sparse.identity(rows * joints, format='csr')
+        A = sparse.vstack([identity[self.frozen_idx], identity[self.free_idx],
+                           -identity[self.free_idx]]).tocsc()
+        P = sparse.triu(sparse.kron(sparse.identity(joints), self.hessian), format='csc')
+        self.cones = [clarabel.ZeroConeT(self.frozen_idx.size),
+                      clarabel.NonnegativeConeT(2 * self.free_idx.size)]
+        options = clarabel.DefaultSettings()
+        options.verbose = False
+        size = rows * joints
+        self.solver = clarabel.DefaultSolver(P, np.zeros(size), A, self._b(
+            np.zeros(size), np.zeros(size)), self.cones, options)
+        self.rows, self.joints, self.free_from = rows, joints, free_from
+
+    def _b(self, lower_flat, upper_flat):
+        return np.concatenate([np.zeros(self.frozen_idx.size), upper_flat[self.free_idx],
+                               -lower_flat[self.free_idx]])
+
+    def solve(self, x_ref, free_from, lower, upper):
+        q = (self.hessian @ x_ref).T.ravel()
+        self.solver.update(q=q, b=self._b(lower.T.ravel(), upper.T.ravel()))
+        solution = self.solver.solve()
+        eps = np.array(solution.x).reshape(self.joints, self.rows).T
+        eps[:free_from] = 0.0
+        return eps
+
+
+class ExactSolver:
+    """piqp on the reduced QP (frozen rows eliminated) at 1e-10 tolerances."""
+
+    def __init__(self, rows, free_from, joints):
+        jerk_rows = third_difference(rows)[free_from - 3:]
+        free_block = jerk_rows[:, free_from:]
+        self.linear_map = free_block.T @ jerk_rows
+        size = (rows - free_from) * joints
+        P = sparse.kron(sparse.identity(joints), sparse.csc_matrix(free_block.T @ free_block))
+        self.solver = piqp.SparseSolver()
+        options = self.solver.settings
+        options.eps_abs = options.eps_rel = 1e-10
+        options.eps_duality_gap_abs = options.eps_duality_gap_rel = 1e-10
+        options.max_iter = 500
+        self.solver.setup(sparse.triu(P, format='csc'), np.zeros(size), x_l=-np.ones(size),
+                          x_u=np.ones(size))
+        self.rows, self.joints = rows, joints
+
+    def solve(self, x_ref, free_from, lower, upper):
+        self.solver.update(c=(self.linear_map @ x_ref).T.ravel(),
+                           x_l=lower[free_from:].T.ravel(), x_u=upper[free_from:].T.ravel())
+        status = self.solver.solve()
+        if status != piqp.PIQP_SOLVED:
+            raise RuntimeError(f'exact reference failed: {status}')
+        eps = np.zeros((self.rows, self.joints))
+        eps[free_from:] = self.solver.result.x.reshape(self.joints, -1).T
+        return eps
+
+
+class FloorSolver:
+    """Unconstrained minimiser with a prefactored banded Cholesky factor (bounds ignored)."""
+
+    def __init__(self, rows, free_from, joints):
+        jerk_rows = third_difference(rows)[free_from - 3:]
+        free_block = jerk_rows[:, free_from:]
+        hessian = free_block.T @ free_block
+        num_free = rows - free_from
+        banded = np.zeros((4, num_free))
+        for offset in range(4):
+            banded[3 - offset, offset:] = np.diagonal(hessian, offset)
+        self.factor = linalg.cholesky_banded(banded)
+        self.linear_map = free_block.T @ jerk_rows
+
+    def solve(self, x_ref, free_from, lower, upper):
+        eps = np.zeros_like(x_ref)
+        eps[free_from:] = linalg.cho_solve_banded((self.factor, False),
+                                                  -(self.linear_map @ x_ref),
+                                                  check_finite=False)
+        return eps
+
+
+def violation(eps, free_from, lower, upper):
+    """Return the largest bound or frozen-row violation of eps, rad."""
+    frozen = float(np.max(np.abs(eps[:free_from]), initial=0.0))
+    over = np.maximum(eps[free_from:] - upper[free_from:], lower[free_from:] - eps[free_from:])
+    return max(frozen, float(np.max(over, initial=0.0)), 0.0)
+
+
+def run_size(chunk_steps, num_joints, num_instances, seed):
+    """Solve num_instances random instances with every solver, interleaved; return the stats."""
+    rng = np.random.default_rng(seed)
+    instances = [lipo_instance(rng, chunk_steps, num_joints) for _ in range(num_instances)]
+    rows, free_from = instances[0][0].shape[0], instances[0][1]
+    solvers = {'lipo_ros': LipoSolver(), 'clarabel': ClarabelSolver(rows, free_from, num_joints),
+               'exact': ExactSolver(rows, free_from, num_joints),
+               'floor': FloorSolver(rows, free_from, num_joints)}
+    for name in SOLVERS:       # set-up and first-call costs are not what is measured
+        solvers[name].solve(*instances[0])
+    times = {name: [] for name in SOLVERS}
+    objectives = {name: [] for name in SOLVERS}
+    violations = {name: [] for name in SOLVERS}
+    raw_violations = []
+    for index, instance in enumerate(instances):
+        order = SOLVERS[index % len(SOLVERS):] + SOLVERS[:index % len(SOLVERS)]
+        for name in order:
+            start = time.perf_counter()
+            eps = solvers[name].solve(*instance)
+            times[name].append(time.perf_counter() - start)
+            objectives[name].append(jerk_objective(instance[0] + eps))
+            violations[name].append(violation(eps, *instance[1:]))
+        raw_violations.append(violation(solvers['lipo_ros'].unclipped(*instance), *instance[1:]))
+    optimum = np.array(objectives['exact'])
+    stats = {}
+    for name in SOLVERS:
+        t_ms = 1e3 * np.array(times[name])
+        gaps = (np.array(objectives[name]) - optimum) / optimum
+        stats[name] = {'median_ms': float(np.median(t_ms)),
+                       'p99_ms': float(np.percentile(t_ms, 99)),
+                       'median_gap': float(np.median(gaps)), 'max_gap': float(np.max(gaps)),
+                       'max_violation_rad': float(np.max(violations[name]))}
+    stats['lipo_ros']['max_violation_before_clip_rad'] = float(np.max(raw_violations))
+    for name in SOLVERS:
+        stats[name]['speedup_vs_clarabel'] = (stats['clarabel']['median_ms']
+                                              / stats[name]['median_ms'])
+    return stats
+
+
+def machine_description():
+    """Return CPU model, core count and load average, as far as the OS tells."""
+    model = platform.processor() or 'unknown'
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                model = line.split(':', 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = [round(value, 2) for value in os.getloadavg()]
+    except OSError:
+        load = None
+    return {'cpu': model, 'cores': os.cpu_count(), 'load_average_1_5_15_min': load,
+            'python': platform.python_version(), 'platform': platform.platform()}
+
+
+def missed_targets(stats):
+    """Return the names of the TARGET_SIZE targets that the package solver misses."""
+    ours = stats['lipo_ros']
+    missed = []
+    for key, limit in TARGETS.items():
+        value = ours[key]
+        ok = value >= limit if key == 'speedup_vs_clarabel' else value <= limit
+        if not ok:
+            missed.append(key)
+    return missed
+
+
+def print_table(results, machine):
+    """Print one row per size and solver, with MISSED next to missed targets."""
+    print(f"machine: {machine['cpu']}, {machine['cores']} cores, load average "
+          f"{machine['load_average_1_5_15_min']} (1/5/15 min), Python {machine['python']}")
+    print('caveat: wall times from Python on a shared machine; other processes add noise, '
+          'mostly to the p99. Solvers are interleaved so that load affects all alike.')
+    header = (f"{'size':>7} {'solver':>9} {'median ms':>10} {'p99 ms':>8} {'vs clarabel':>12} "
+              f"{'median gap':>11} {'max gap':>9} {'max viol rad':>13}")
+    print(header)
+    print('-' * len(header))
+    for key, stats in results.items():
+        missed = missed_targets(stats) if key == '%dx%d' % TARGET_SIZE else []
+        for name in SOLVERS:
+            row = stats[name]
+            meaningful = name != 'floor'
+            gap_text = (f"{row['median_gap']:>11.1e} {row['max_gap']:>9.1e}" if meaningful
+                        else f"{'-':>11} {'-':>9}")
+            line = (f"{key:>7} {name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
+                    f"{row['speedup_vs_clarabel']:>11.1f}x {gap_text} "
+                    f"{row['max_violation_rad']:>13.1e}")
+            if name == 'lipo_ros':
+                line += f"  (before clipping {row['max_violation_before_clip_rad']:.1e})"
+                if missed:
+                    line += '  MISSED: ' + ', '.join(missed)
+            print(line)
+    print(f"targets at {'%dx%d' % TARGET_SIZE}: median <= {TARGETS['median_ms']} ms, p99 <= "
+          f"{TARGETS['p99_ms']} ms, >= {TARGETS['speedup_vs_clarabel']:.0f}x faster than "
+          f"Clarabel, max gap <= {TARGETS['max_gap']:.0%}, violation 0")
+
+
+def main(argv=None):
+    """Run the benchmark; return 0 (targets are reported, not enforced)."""
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--quick', action='store_true', help='few sizes and instances (CI smoke)')
+    parser.add_argument('--out', type=Path, help='write the numbers to this JSON file')
+    parser.add_argument('--instances', type=int, help='instances per size (default 300, quick 20)')
+    parser.add_argument('--seed', type=int, default=0)
+    args = parser.parse_args(argv)
+    sizes = QUICK_SIZES if args.quick else SIZES
+    num_instances = args.instances or (20 if args.quick else 300)
+    machine = machine_description()
+    results = {}
+    for chunk_steps, num_joints in sizes:
+        results['%dx%d' % (chunk_steps, num_joints)] = run_size(chunk_steps, num_joints,
+                                                                num_instances, args.seed)
+    machine['load_average_after'] = machine_description()['load_average_1_5_15_min']
+    print_table(results, machine)
+    if args.out is not None:
+        payload = {'machine': machine, 'instances_per_size': num_instances, 'seed': args.seed,
+                   'targets': {'size': '%dx%d' % TARGET_SIZE, **TARGETS},
+                   'missed': {key: missed_targets(stats) for key, stats in results.items()
+                              if key == '%dx%d' % TARGET_SIZE},
+                   'results': results}
+        args.out.write_text(json.dumps(payload, indent=2) + '\n')
+        print(f'wrote {args.out}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
