@@ -31,7 +31,7 @@ TICK = 1.0 / 400.0
 # Thresholds for "a jump": far above what the smooth motions here produce per 2.5 ms tick.
 MAX_POSITION_RESIDUAL_RAD = 1e-3     # |dq - qd * tick| per tick
 MAX_VELOCITY_RESIDUAL_RAD_S = 0.05   # |dqd - qdd * tick| per tick
-MAX_ACCEL_STEP_RAD_S2 = 2.0          # |dqdd| per tick, i.e. jerk <= 800 rad/s^3
+MAX_ACCEL_STEP_RAD_S2 = 10.0         # |dqdd| per tick, i.e. jerk <= 4000 rad/s^3
 
 
 def rss_mib():

@@ -20,7 +20,7 @@
     min_blend_steps: 3              # blend steps kept when latency eats the blend zone
     eps_blend_rad: [0.02]           # |eps| bound in the blend zone; 1 value or 1 per joint
     eps_path_rad: [0.003]           # |eps| bound after the blend zone; 1 value or 1 per joint
-    solver_time_limit_s: 0.005      # QP budget; on overrun the blended reference is used
+    solver_time_limit_s: 0.02       # QP budget; on overrun the blended reference is used
 
     # --- limits (optional) --------------------------------------------------------------
     # Joint position limits, one per joint; they always hold at the output. Uncomment:
@@ -38,7 +38,8 @@
     initial_latency_s: 0.1          # latency assumed before any was measured
     latency_window: 20              # chunks in the latency estimate
     latency_percentile: 90.0        # percentile of recent latencies planned with
-    commit_lookahead_s: 0.01        # how far ahead the interpolator may have sampled
+    commit_lookahead_s: 0.03        # how far ahead the interpolator may have sampled when a
+                                    # new plan reaches it (>= solver_time_limit_s)
 
     # --- safety -------------------------------------------------------------------------
     stop_tail_steps: 15             # smooth stop appended to every plan (0.5 s at 30 Hz)

@@ -44,6 +44,8 @@ FALLBACK_DOMAIN_ID = 77
 # Discovery inside one process takes well under a second; this only bounds a broken setup.
 DISCOVERY_TIMEOUT_S = 10.0
 SPIN_SLICE_S = 0.02
+# The policy stand-in checks for due answers this often (adds half of it to the latency).
+POLICY_CHECK_PERIOD_S = 0.005
 # The synthetic task is built a little longer than the run, so the policy never runs out.
 TASK_MARGIN_S = 5.0
 # Plans received by the interpolator are matched to the smoother's outcomes by start time.
@@ -176,21 +178,34 @@ def reserved_domain():
         reservation.__exit__(None, None, None)
 
 
-def _spin_until(executor, predicate, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        executor.spin_once(timeout_sec=SPIN_SLICE_S)
-    return True
+class _SpinThread:
+    """Spins an executor in a background thread until stopped."""
+
+    def __init__(self, executor, name: str):
+        self._executor = executor
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name=name, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while not self._stop.is_set() and self._executor.context.ok():
+            self._executor.spin_once(timeout_sec=SPIN_SLICE_S)
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
 
 
 def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
     """
     Run the chain, the policy stand-in and the simulated arm for ``duration_s`` of wall time.
 
-    Fills ``recording`` as it goes (so a Ctrl-C keeps what was recorded) and shuts everything
-    down cleanly, also on KeyboardInterrupt, which it re-raises after the cleanup.
+    The chain (receiver, smoother; the interpolator's loop has its own thread) is spun by one
+    executor in this thread, as ``ros2 run lipo_ros smoother`` spins it; the world (policy
+    stand-in, arm, recorder) by a second one in a background thread, as other processes would
+    on a robot, so the arm's 400 Hz command traffic does not queue in front of the chain's
+    callbacks. Fills ``recording`` as it goes (so a Ctrl-C keeps what was recorded) and shuts
+    everything down cleanly, also on KeyboardInterrupt, which it re-raises after the cleanup.
     """
     # rcl reads these at init: discovery stays on this machine.
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
@@ -208,13 +223,13 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
         recording.domain_id = domain_id
         context = Context()
         rclpy.init(args=[], context=context, domain_id=domain_id)
-        executor = SingleThreadedExecutor(context=context)
-        nodes = []
-        interpolator = None
+        chain_executor = SingleThreadedExecutor(context=context)
+        world_executor = SingleThreadedExecutor(context=context)
+        chain, world, world_thread, interpolator = [], [], None, None
         try:
-            nodes = make_chain(context=context, parameter_overrides=[
+            chain = make_chain(context=context, parameter_overrides=[
                 Parameter('joint_names', value=joint_names)])
-            receiver, smoother, interpolator = nodes
+            receiver, smoother, interpolator = chain
             config = recording.config = smoother.timeline.config
             recording.rate_hz = float(interpolator.rate_hz)
             _tap_timeline(smoother.timeline, recording)
@@ -224,33 +239,37 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
                 horizon_steps=config.chunk_length_steps, action_period_s=config.action_period_s)
             server = PolicyServer(policy)
             stand_in = PolicyStandIn(server.infer, server.latency, joint_names,
-                                     config.action_period_s, context=context)
+                                     config.action_period_s, context=context,
+                                     check_period_s=POLICY_CHECK_PERIOD_S)
             recorder = _make_recorder(context, joint_names, recording)
             arm = SimulatedArm(joint_names, synthetic.home_position(len(joint_names)),
                                context=context)
-            nodes += [stand_in, recorder, arm]
-            for node in nodes:
+            world = [stand_in, recorder, arm]
+            for node in chain + world:
                 # Warnings (starvation, rejects, fallbacks) stay visible; state changes do not
                 # drown the summary.
                 node.get_logger().set_level(LoggingSeverity.WARN)
-            for node in nodes[:-1]:
-                executor.add_node(node)
-            if not _spin_until(executor, lambda: _all_matched(stand_in, recorder, arm),
-                               DISCOVERY_TIMEOUT_S):
-                raise RuntimeError(f'the demo nodes did not discover each other within '
-                                   f'{DISCOVERY_TIMEOUT_S:.0f} s (ROS domain {domain_id})')
-            # The arm joins last: its first joint state starts the smoother, at task time 0.
+                (chain_executor if node in chain else world_executor).add_node(node)
+            # Discovery runs in the middleware; nothing needs to spin meanwhile. The arm's
+            # first joint state starts the smoother, so nothing moves before everyone listens.
+            deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
+            while not _all_matched(stand_in, recorder, arm):
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f'the demo nodes did not discover each other within '
+                                       f'{DISCOVERY_TIMEOUT_S:.0f} s (ROS domain {domain_id})')
+                time.sleep(SPIN_SLICE_S)
             recording.origin_s = smoother.get_clock().now().nanoseconds * 1e-9
             server.origin_s = recording.origin_s
-            executor.add_node(arm)
+            world_thread = _SpinThread(world_executor, 'lipo_demo_world')
             deadline = time.monotonic() + duration_s
             try:
                 while time.monotonic() < deadline:
-                    executor.spin_once(timeout_sec=SPIN_SLICE_S)
+                    chain_executor.spin_once(timeout_sec=SPIN_SLICE_S)
             except KeyboardInterrupt:
                 recording.interrupted = True
             recording.end_s = smoother.get_clock().now().nanoseconds * 1e-9
             interpolator.shutdown()
+            world_thread.stop()
             recording.interpolator_statistics = interpolator.statistics.summary()
             recording.clamped_samples = interpolator.follower.num_clamped_samples
             recording.smoother_diagnostics = smoother.diagnostics_values()
@@ -261,11 +280,14 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
         finally:
             if interpolator is not None:
                 interpolator.shutdown()
-            for node in reversed(nodes):
-                with contextlib.suppress(Exception):
-                    executor.remove_node(node)
-                node.destroy_node()
-            executor.shutdown(timeout_sec=1.0)
+            if world_thread is not None:
+                world_thread.stop()
+            for executor, nodes in ((world_executor, world), (chain_executor, chain)):
+                for node in reversed(nodes):
+                    with contextlib.suppress(Exception):
+                        executor.remove_node(node)
+                    node.destroy_node()
+                executor.shutdown(timeout_sec=1.0)
             rclpy.try_shutdown(context=context)
             context.destroy()
     if recording.interrupted:

@@ -86,8 +86,9 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='latency_window'),
     _S('latency_percentile', DOUBLE, 90.0, 'Percentile of recent latencies planned with.',
        1.0, 100.0, config_field='latency_percentile'),
-    _S('commit_lookahead_s', DOUBLE, 0.01,
-       'How far ahead of now the interpolator may have used the plan, s.', 0.0, 1.0,
+    _S('commit_lookahead_s', DOUBLE, 0.03,
+       'How far ahead of now the interpolator may have used the plan when a new one reaches '
+       'it (>= solver_time_limit_s), s.', 0.0, 1.0,
        config_field='commit_lookahead_s'),
     _S('stop_tail_steps', INT, 15, 'Steps of the smooth stop appended to every plan.', 3, 1000,
        config_field='stop_tail_steps'),
@@ -100,7 +101,7 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('startup_max_velocity_rad_s', DOUBLE, 0.5,
        'Peak joint speed of the start-up ramp to a far first chunk, rad/s.', 0.001, 100.0,
        config_field='startup_max_velocity_rad_s'),
-    _S('solver_time_limit_s', DOUBLE, 0.005,
+    _S('solver_time_limit_s', DOUBLE, 0.02,
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
 )

@@ -48,13 +48,14 @@ class LipoConfig:
     initial_latency_s: float = 0.1
     latency_window: int = 20
     latency_percentile: float = 90.0
-    # How far ahead of the chunk's arrival the interpolator may already have sampled the plan.
-    commit_lookahead_s: float = 0.01
+    # How far ahead of the chunk's arrival the interpolator may already have sampled the plan
+    # when the new plan reaches it: the solve budget, transport and one 400 Hz tick.
+    commit_lookahead_s: float = 0.03
     stop_tail_steps: int = 15
     max_future_stamp_s: float = 0.05
     max_chunk_jump_rad: float = 0.35
     startup_max_velocity_rad_s: float = 0.5
-    solver_time_limit_s: float = 0.005
+    solver_time_limit_s: float = 0.02
 
     def __post_init__(self):
         object.__setattr__(self, 'joint_names', tuple(str(n) for n in self.joint_names))
@@ -112,6 +113,9 @@ class LipoConfig:
         self._require(self.startup_max_velocity_rad_s > 0, 'startup_max_velocity_rad_s',
                       'must be > 0')
         self._require(self.solver_time_limit_s > 0, 'solver_time_limit_s', 'must be > 0')
+        self._require(self.commit_lookahead_s >= self.solver_time_limit_s, 'commit_lookahead_s',
+                      f'must be >= solver_time_limit_s ({self.solver_time_limit_s}): a plan that '
+                      'takes the whole solve budget must still switch inside the frozen window')
 
         object.__setattr__(self, 'eps_blend_rad', self._per_joint('eps_blend_rad',
                                                                   self.eps_blend_rad))

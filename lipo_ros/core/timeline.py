@@ -190,7 +190,16 @@ class Timeline:
         self._last_obs_s = None
         self._request_time_s = None
         self._plan = Plan.hold(t, self._config.action_period_s, q, sequence=self._next_sequence())
+        self._prepare_solver()
         return self._plan
+
+    def _prepare_solver(self) -> None:
+        """Set up the QP for the shapes the first chunks will have (setup is the slow part)."""
+        config = self._config
+        joints = int(np.count_nonzero(config.smoothed_joint_mask))
+        for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
+            for delay in range(config.delay_steps, config.delay_steps + 3):
+                self._smoother.prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
 
     def _next_sequence(self) -> int:
         self._sequence += 1

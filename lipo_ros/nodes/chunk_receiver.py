@@ -28,6 +28,7 @@ class ChunkReceiver(Node):
         self.parameters = LipoParameters(self, RECEIVER_PARAMETERS, on_config=lambda _: None)
         self.rejects = RejectCounter(self)
         self.accepted = 0
+        self._rejects_reported = 0
         # In-process consumers (the one-process chain): called before the chunk is published.
         self.chunk_listeners = []
         self.unstamped = 0
@@ -81,10 +82,15 @@ class ChunkReceiver(Node):
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK
         message = 'receiving chunks' if self.accepted else 'no valid chunk yet'
-        if self.rejects.total:
+        # WARN for the period that had rejects, like the smoother: one bad chunk an hour ago
+        # must not leave the receiver flagged for good (the totals stay in the values).
+        new_rejects = self.rejects.total - self._rejects_reported
+        self._rejects_reported = self.rejects.total
+        if new_rejects:
             level = DiagnosticStatus.WARN
-            message = f'{self.rejects.total} chunks rejected'
-        values = {'accepted': self.accepted, 'unstamped': self.unstamped}
+            message = f'{new_rejects} chunks rejected'
+        values = {'accepted': self.accepted, 'unstamped': self.unstamped,
+                  'rejected': self.rejects.total}
         values.update({f'rejected_{k}': v for k, v in sorted(self.rejects.counts.items())})
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
