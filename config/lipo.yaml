@@ -38,13 +38,13 @@
     initial_latency_s: 0.1          # latency assumed before any was measured
     latency_window: 20              # chunks in the latency estimate
     latency_percentile: 90.0        # percentile of recent latencies planned with
-    commit_lookahead_s: 0.03        # how far ahead the interpolator may have sampled when a
-                                    # new plan reaches it (>= solver_time_limit_s)
+    commit_lookahead_s: 0.01        # how far ahead the interpolator may have sampled when a
+                                    # new plan reaches it (raised to the measured delay)
 
     # --- safety -------------------------------------------------------------------------
     stop_tail_steps: 15             # smooth stop appended to every plan (0.5 s at 30 Hz)
     max_future_stamp_s: 0.05        # reject chunks stamped further in the future
-    max_chunk_jump_rad: 0.35        # reject a chunk this far from the running plan
+    max_chunk_jump_rad: 0.5         # reject a chunk this far from the running plan
     startup_max_velocity_rad_s: 0.5 # peak speed of the start-up ramp to a far first chunk
     joint_state_timeout_s: 5.0      # ERROR diagnostic when no joint state came by then
     # Start without joint states (simulation only) from here. Uncomment:

@@ -123,6 +123,8 @@ class PolicyServer:
 
 def _tap(owner, name: str, on_call) -> None:
     """Wrap ``owner.name`` so ``on_call(args, result)`` sees every successful call."""
+    # The nodes have no recording hooks; an instance attribute shadows the method for this
+    # object only (as test/node_harness.py's record_outcomes does), the classes stay as shipped.
     original = getattr(owner, name)
 
     def wrapper(*args):
@@ -139,10 +141,10 @@ def _tap_timeline(timeline, recording: Recording) -> None:
     _tap(timeline, 'tick', lambda args, result: recording.ticks.append((args[0], result)))
     original_on_chunk = timeline.on_chunk
 
-    def on_chunk(t_arrival, chunk):
+    def on_chunk(t_arrival, chunk, *args):
         previous = timeline.plan
         try:
-            outcome = original_on_chunk(t_arrival, chunk)
+            outcome = original_on_chunk(t_arrival, chunk, *args)
         except ChunkError as error:
             recording.timeline_rejects.append((t_arrival, chunk.obs_time_s, error))
             raise
@@ -418,9 +420,15 @@ def analyse(recording: Recording, config, rate_hz: float) -> DemoAnalysis:
     command_t = command_t[keep]
     command_q, command_qd, command_qdd = (np.array([c[k] for c in commands])[keep]
                                           for k in (1, 2, 3))
+    reset_t, hold_plan = recording.resets[0]
+    q0 = hold_plan.steps[0].copy()
+    # The smoother's action grid, and the 400 Hz grid inside it: past the last action sample
+    # the raw spline would hold still, which is no motion of the raw stitching.
+    anchor = reset_t - origin
+    action_t = anchor + dt * np.arange(int(math.floor((command_t[-1] - anchor) / dt)) + 1)
     period = 1.0 / rate_hz
     stream_t = command_t[0] + period * np.arange(
-        int(math.floor((command_t[-1] - command_t[0]) / period)) + 1)
+        int(math.floor((action_t[-1] - command_t[0]) / period)) + 1)
     q, qd, qdd = resample_stream(command_t, command_q, command_qd, command_qdd, stream_t)
 
     recorded = [RecordedChunk(arrival_s=arrival - origin, obs_s=obs - origin,
@@ -432,12 +440,8 @@ def analyse(recording: Recording, config, rate_hz: float) -> DemoAnalysis:
             valid.append((chunk.arrival_s, chunk_from_recorded(chunk, config), chunk))
         except ChunkError:
             continue  # rejected by the receiver too; counted there
-    reset_t, hold_plan = recording.resets[0]
-    q0 = hold_plan.steps[0].copy()
 
-    # The executed plan and the naive stitching on the smoother's action grid.
-    anchor = reset_t - origin
-    action_t = anchor + dt * np.arange(int(math.floor((command_t[-1] - anchor) / dt)) + 1)
+    # The executed plan and the naive stitching on the action grid.
     outcomes = [(t_arrival - origin, chunk, dataclasses.replace(
         previous, start_time_s=previous.start_time_s - origin), _shift_outcome(outcome, origin))
         for t_arrival, chunk, previous, outcome in recording.outcomes]
@@ -517,6 +521,27 @@ def stream_comparison(analysis: DemoAnalysis) -> Dict[str, Dict[str, float]]:
     return comparison
 
 
+def late_switches(result: OfflineResult) -> List[AcceptedChunk]:
+    """
+    Return the chunks whose plan reached the interpolator after its frozen window.
+
+    The spline segment in force at the switch depends on the plan's samples up to two steps
+    ahead; if one of them is past the frozen window (delay_steps), the new plan differs there
+    and the follower's C2 join onto it adds a jerk spike that a timely switch would not have.
+    The smoother's commit_lookahead_s is the budget for arrival -> switch that prevents this.
+    """
+    dt = result.action_period_s
+    late = []
+    for accepted in result.accepted:
+        outcome = accepted.outcome
+        if outcome.ramp:
+            continue  # a ramp starts from rest at its own start time
+        step = math.floor((accepted.switch_time_s - outcome.plan.start_time_s) / dt + 1e-9)
+        if step + 2 > outcome.delay_steps:
+            late.append(accepted)
+    return late
+
+
 def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
     """Return the replay summary plus the 400 Hz comparison and the nodes' own numbers."""
     result = analysis.result
@@ -527,6 +552,7 @@ def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
     diagnostics = recording.smoother_diagnostics
     latencies = np.array([a.latency_s for a in recording.policy_answers])
     handoff_ms = np.array([a.switch_time_s - a.arrival_s for a in result.accepted]) * 1e3
+    late = late_switches(result)
     lines = [
         format_summary(summarize(result)),
         '',
@@ -545,7 +571,8 @@ def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
         f' (QP p50 / p99 {diagnostics.get("solve_time_p50_ms", math.nan):.2f} / '
         f'{diagnostics.get("solve_time_p99_ms", math.nan):.2f} ms); chunk arrival -> '
         f'interpolator switch p50 / max {_percentile(handoff_ms, 50):.1f} / '
-        f'{_max(handoff_ms):.1f} ms; latency estimate '
+        f'{_max(handoff_ms):.1f} ms; plans switched to after their frozen window '
+        f'{len(late)} of {len(result.accepted)}; latency estimate '
         f'{diagnostics.get("latency_estimate_s", math.nan):.3f} s',
         f'policy: {recording.requests_answered} requests answered (smoother sent '
         f'{diagnostics.get("requests_sent", 0)}), inference latency p50 / p99 / max '
@@ -557,6 +584,12 @@ def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
         + f'; starvation events {diagnostics.get("starvation_events", 0)}; QP fallbacks '
           f'{diagnostics.get("qp_fallbacks", 0)}',
     ]
+    if late:
+        lines.append(
+            f'note: {len(late)} plan(s) reached the interpolator after their frozen window '
+            f'(chunk arrival -> switch up to {_max(handoff_ms):.0f} ms against '
+            f'commit_lookahead_s = {result.config.commit_lookahead_s:g} s: this machine was '
+            'busy); each such switch adds a jerk spike to the LiPo stream')
     return '\n'.join(lines)
 
 
@@ -728,8 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
                     'and write plots. Headless: no robot, no network, no GPU.')
     parser.add_argument('--duration', type=_positive_duration, default=DEFAULT_DURATION_S,
                         metavar='SECONDS',
-                        help=f'wall time to run (default {DEFAULT_DURATION_S:g}; the throw '
-                             'starts about 6 s in)')
+                        help=f'wall time to run (default {DEFAULT_DURATION_S:g}; with seed 0 '
+                             'the throw comes about 6 s in)')
     parser.add_argument('--out', default=DEFAULT_OUT_DIR, metavar='DIR',
                         help=f'folder for the plots and the recording (default '
                              f'./{DEFAULT_OUT_DIR})')
@@ -740,6 +773,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Run the demo; return 0 on success, 1 when the run failed, 130 on Ctrl-C."""
+    if argv is None:
+        from rclpy.utilities import remove_ros_args
+        # ros2 run may append --ros-args ...; the demo sets up its own ROS context.
+        argv = remove_ros_args(args=sys.argv)[1:]
     args = build_parser().parse_args(argv)
     # A SIGTERM (a launch file stopping us, a CI timeout) cleans up like Ctrl-C does.
     previous_sigterm = None
@@ -759,6 +796,11 @@ def _raise_keyboard_interrupt(signum, frame):
 
 
 def _run(args) -> int:
+    try:
+        os.makedirs(args.out, exist_ok=True)  # fail now rather than after the run
+    except OSError as error:
+        print(f'demo: error: --out {args.out}: {error}', file=sys.stderr)
+        return EXIT_FAILED
     print(f'lipo_ros demo: receiver, smoother and interpolator (400 Hz, real-time thread) in '
           f'this process, synthetic policy (seed {args.seed}) and simulated arm, '
           f'{args.duration:g} s of wall time ...', flush=True)

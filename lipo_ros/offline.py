@@ -34,6 +34,7 @@ from lipo_ros.core.chunk import (Chunk, ChunkError, ChunkShapeError, map_joint_n
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.core.plan import Plan
+from lipo_ros.core.qp import JerkSmoother
 from lipo_ros.core.timeline import ChunkOutcome, Timeline
 import numpy as np
 
@@ -349,9 +350,9 @@ class OfflineRunner:
         ``rate_hz`` is the interpolator rate. ``smoothing_enabled=False`` is the timeline's
         A/B bypass (no blend, no QP). ``handoff_delay_s`` delays when a plan reaches the
         interpolator after its chunk arrived (transport and solve time; 0 = its next tick).
-        ``solver_time_limit_s`` replaces the config's QP budget: the budget is wall time, so a
-        loaded machine falls back to the blended reference where the robot would not; a
-        generous budget makes a run independent of the machine.
+        The QP's time budget is wall time: by default the runner solves without one, so a run
+        does not depend on how loaded the machine is (the one place offline differs from the
+        nodes). ``solver_time_limit_s`` imposes a budget, e.g. to study fallbacks.
         """
         if not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f'rate_hz must be a finite number > 0, got {rate_hz}')
@@ -359,6 +360,7 @@ class OfflineRunner:
             raise ValueError(f'handoff_delay_s must be finite and >= 0, got {handoff_delay_s}')
         if solver_time_limit_s is not None:
             config = config.replace(solver_time_limit_s=solver_time_limit_s)
+        self._solver_time_limit_s = solver_time_limit_s
         self.config = config
         self.rate_hz = float(rate_hz)
         self.smoothing_enabled = bool(smoothing_enabled)
@@ -407,7 +409,10 @@ class OfflineRunner:
         """
         if end_s is None and not isinstance(source, RecordedStream):
             raise ValueError('end_s is required for a closed-loop source')
-        state = _Simulation(self, source, timeline or Timeline(self.config), float(t_start_s),
+        if timeline is None:
+            timeline = Timeline(self.config,
+                                JerkSmoother(time_limit_s=self._solver_time_limit_s))
+        state = _Simulation(self, source, timeline, float(t_start_s),
                             np.array(q0, dtype=float).reshape(-1))
         dt = self.config.action_period_s
         tick_period = 1.0 / self.rate_hz
@@ -723,5 +728,5 @@ def format_summary(summary: Dict) -> str:
 
 
 __all__ = ['AcceptedChunk', 'ChunkSource', 'OfflineResult', 'OfflineRunner', 'RawStitcher',
-           'RecordedChunk', 'RecordedStream', 'RejectedChunk', 'active_window', 'chunk_from_recorded',
-           'format_summary', 'summarize']
+           'RecordedChunk', 'RecordedStream', 'RejectedChunk', 'active_window',
+           'chunk_from_recorded', 'format_summary', 'summarize']

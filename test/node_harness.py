@@ -107,8 +107,8 @@ def record_outcomes(smoother):
     outcomes = []
     original = smoother.timeline.on_chunk
 
-    def wrapped(t, chunk):
-        outcome = original(t, chunk)
+    def wrapped(t, chunk, *args):
+        outcome = original(t, chunk, *args)
         outcomes.append(outcome)
         return outcome
 

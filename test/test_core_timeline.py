@@ -281,3 +281,23 @@ def test_fractional_resampling_is_exact_for_cubics_inside():
     assert resampled.shape == (19, 2)
     # Interior intervals use four true samples: exact up to rounding.
     np.testing.assert_allclose(resampled[1:-1], expected[1:-1], atol=1e-12)
+
+
+def test_a_rejected_answer_frees_the_request_at_once():
+    config = LipoConfig(joint_names=JOINTS, request_timeout_s=5.0)
+    timeline = started_timeline(config)
+    policy = FakePolicy(config, latency_s=0.1, bias_rad=0.0)
+    run(timeline, policy, 0.0, 1.0)
+    t = 1.0
+    while not timeline.tick(t).request_chunk:
+        t += 1.0 / 400.0
+    assert not timeline.tick(t + 0.01).request_chunk      # outstanding
+    far = validate_chunk(truth(t + DT * np.arange(50)) + 1.0, t, config)
+    with pytest.raises(chunk_errors.ChunkJumpError):
+        timeline.on_chunk(t + 0.1, far)
+    assert timeline.tick(t + 0.11).request_chunk          # asked again without the timeout
+    # An old chunk (not an answer to the request) does not free it.
+    assert not timeline.tick(t + 0.12).request_chunk
+    with pytest.raises(chunk_errors.OutOfOrderChunkError):
+        timeline.on_chunk(t + 0.13, validate_chunk(truth(DT * np.arange(50)), 0.2, config))
+    assert not timeline.tick(t + 0.14).request_chunk

@@ -10,8 +10,8 @@ from collections import Counter
 
 from faults_harness import (assert_continuous, assert_within_eps, ChunkInjector, float64_array,
                             good_actions, LogCapture, OutputProbe, run_until, trajectory,
-                            UNHURRIED)
-from node_harness import Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S, TICK
+                            unhurried_chain)
+from node_harness import Biased, DT, JOINTS, kw, record_outcomes, run_for, START_S, TICK
 import numpy as np
 from ros_helpers import spin_pending
 
@@ -84,8 +84,8 @@ def trajectory_cases(t_obs):
     ]
 
 
-def test_invalid_trajectory_chunks_are_dropped_by_reason_and_the_plan_runs_on(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
+def test_bad_trajectory_chunks_are_dropped_by_reason_other_dt_rejected_not_resampled(ros_env):
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(ros_env)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -128,7 +128,7 @@ def test_invalid_trajectory_chunks_are_dropped_by_reason_and_the_plan_runs_on(ro
 
 
 def test_invalid_float64_array_chunks_are_dropped_by_reason(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(ros_env)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -163,7 +163,7 @@ def test_invalid_float64_array_chunks_are_dropped_by_reason(ros_env):
 
 
 def test_chunks_the_timeline_cannot_use_are_dropped_by_reason_and_the_plan_runs_on(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(ros_env)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -214,16 +214,16 @@ def test_chunks_the_timeline_cannot_use_are_dropped_by_reason_and_the_plan_runs_
 
 
 def test_a_1khz_chunk_flood_neither_starves_the_output_nor_the_cpu(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=UNHURRIED, policy_kwargs=kw(infer=Biased(bias=0.005)))
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, policy_kwargs=kw(infer=Biased(bias=0.005)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     observed = []
     on_chunk = smoother.timeline.on_chunk
 
-    def recording_on_chunk(t, chunk):
+    def recording_on_chunk(t, chunk, *args):
         observed.append(chunk.obs_time_s)
-        return on_chunk(t, chunk)
+        return on_chunk(t, chunk, *args)
 
     smoother.timeline.on_chunk = recording_on_chunk
     settle_after_good_chunk(ros_env, clock, smoother, 1)

@@ -177,3 +177,33 @@ def test_plan_end_time_is_when_the_plan_comes_to_rest():
     q, qd, qdd = follower.sample(follower.plan_end_time_s + 0.5 * DT)
     assert_allclose(q, positions[-1], rtol=0, atol=1e-15)
     assert np.abs(qd).max() < 1e-12 and np.abs(qdd).max() < 1e-9
+
+
+def test_a_late_plan_that_disagrees_is_joined_over_a_full_step():
+    # A plan that reaches the interpolator after its frozen window no longer matches the
+    # running trajectory at the next knot; joining it within a quarter step would need a
+    # huge acceleration, over at least one step it stays moderate (and C2 at the switch).
+    rng = np.random.default_rng(5)
+    positions = random_plan(rng, 2, num_moving=40)
+    follower = PlanFollower(2)
+    follower.reset(0.0, positions[0])
+    follower.set_plan(0.0, 0.0, DT, positions)
+    t_switch = 10.6 * DT                       # next knot 0.4 dt away
+    state = follower.sample(t_switch)
+    late = positions.copy()
+    late[11:] += 0.01                          # differs from the knot right after the switch
+    follower.set_plan(t_switch, 0.0, DT, late)
+    assert_same_state(follower.sample(t_switch), state)
+    times = t_switch + np.arange(1, 40) * (DT / 13.0)
+    accelerations = np.array([follower.sample(t)[2] for t in times])
+    assert np.max(np.abs(accelerations - state[2])) < 80.0
+    # Without the rule (quarter-step join) the same switch needs far more.
+    quick = QuinticSpline.from_state(t_switch, *state, 0.0, DT, late, min_first_gap_s=0.25 * DT)
+    _, _, quick_acc = quick.evaluate_many(times)
+    assert np.max(np.abs(quick_acc - state[2])) > 3 * np.max(np.abs(accelerations - state[2]))
+    # A plan that agrees keeps the quarter-step rule and reproduces the running spline.
+    follower.set_plan(t_switch + DT, 0.0, DT, late)
+    np.testing.assert_allclose(follower.sample(t_switch + 1.5 * DT)[0],
+                               QuinticSpline.from_state(t_switch, *state, 0.0, DT, late,
+                                                        min_first_gap_s=DT).evaluate(
+                                   t_switch + 1.5 * DT)[0], atol=1e-9)

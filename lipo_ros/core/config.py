@@ -49,11 +49,12 @@ class LipoConfig:
     latency_window: int = 20
     latency_percentile: float = 90.0
     # How far ahead of the chunk's arrival the interpolator may already have sampled the plan
-    # when the new plan reaches it: the solve budget, transport and one 400 Hz tick.
-    commit_lookahead_s: float = 0.03
+    # when the new plan reaches it (processing, transport, one 400 Hz tick). The smoother node
+    # raises it on the fly to its measured chunk-to-plan time when that is longer.
+    commit_lookahead_s: float = 0.01
     stop_tail_steps: int = 15
     max_future_stamp_s: float = 0.05
-    max_chunk_jump_rad: float = 0.35
+    max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
 
@@ -113,9 +114,6 @@ class LipoConfig:
         self._require(self.startup_max_velocity_rad_s > 0, 'startup_max_velocity_rad_s',
                       'must be > 0')
         self._require(self.solver_time_limit_s > 0, 'solver_time_limit_s', 'must be > 0')
-        self._require(self.commit_lookahead_s >= self.solver_time_limit_s, 'commit_lookahead_s',
-                      f'must be >= solver_time_limit_s ({self.solver_time_limit_s}): a plan that '
-                      'takes the whole solve budget must still switch inside the frozen window')
 
         object.__setattr__(self, 'eps_blend_rad', self._per_joint('eps_blend_rad',
                                                                   self.eps_blend_rad))

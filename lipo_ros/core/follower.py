@@ -6,6 +6,9 @@ import numpy as np
 
 from .spline import QuinticSpline
 
+# Knots closer than this to the running trajectory count as "the same plan" at a switch.
+SWITCH_AGREEMENT_RAD = 1e-6
+
 
 class PlanFollower:
     """
@@ -98,13 +101,31 @@ class PlanFollower:
         else:
             old_spline = self._active_spline(t_switch)
             q, qd, qdd = old_spline.evaluate(t_switch)
+            gap = self._min_switch_gap_s
+            if not self._agrees_ahead(old_spline, t_switch, t0, dt, positions):
+                # The new plan differs from the running trajectory right after the switch (it
+                # arrived after its frozen window, or it is unrelated): connect over at least
+                # one full step, so the mismatch costs a gentle curve, not a jerk spike.
+                gap = max(gap if gap is not None else 0.0, dt)
             new_spline = QuinticSpline.from_state(t_switch, q, qd, qdd, t0, dt, positions,
-                                                  min_first_gap_s=self._min_switch_gap_s)
+                                                  min_first_gap_s=gap)
         self._previous_spline = old_spline
         self._switch_time_s = t_switch if old_spline is not None else -math.inf
         self._spline = new_spline
         self._has_plan = True
         self._num_switches += 1
+
+    @staticmethod
+    def _agrees_ahead(old_spline: QuinticSpline, t_switch: float, t0: float, dt: float,
+                      positions: np.ndarray) -> bool:
+        """Return True if the new plan's next two knots lie on the running trajectory."""
+        first = max(int(math.floor((t_switch - t0) / dt)) + 1, 0)
+        knots = positions[first:first + 2]
+        if knots.shape[0] == 0:
+            return True
+        times = t0 + dt * np.arange(first, first + knots.shape[0])
+        expected, _, _ = old_spline.evaluate_many(times)
+        return bool(np.max(np.abs(expected - knots)) <= SWITCH_AGREEMENT_RAD)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """

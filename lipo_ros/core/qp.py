@@ -10,33 +10,47 @@ Problem (per joint j, the joints are independent)::
 Rows ``0 .. HISTORY_STEPS - 1`` of ``x_ref`` are samples that already ran, so the cost also
 penalises the seam with them. ``eps = 0`` is always feasible.
 
-How it is solved, and why (numbers measured on the 2-core development machine, 50 x 7):
+How it is solved, and why (measured on the 2-core development machine, 50 x 7 unless said):
 
 * The frozen rows are eliminated. Only the third-difference rows that touch a free sample
   depend on ``eps``; there are exactly as many of them as free samples, so per joint the cost is
   ``|L e + r|^2`` with ``L`` unit lower triangular (n x n) and ``r`` the reference's jerk on those
-  rows. All joints go into one block-diagonal OSQP problem (one call instead of J).
-* ``H = L^T L`` is badly conditioned (about n^6), which makes ADMM slow to pin the active set.
-  What helped most is choosing OSQP's step size ``rho`` per instance: the best ``rho`` grows with
-  how hard the box fights the reference, and ``rho = 0.0168 * s^1.15`` with ``s`` = RMS jerk of the
-  reference over the RMS half-width of the box fits the best grid value within a factor of 1.7
-  on bounds from 0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps.
-  It is rounded to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation.
-  With it, 40 to 60 iterations leave an objective gap of about 1e-4 (at most a few 1e-3)
-  against an exact solver; with OSQP's adaptive rho the same budget leaves up to 10 %.
+  rows. All joints go into one OSQP problem (one call instead of J), variables sample-major so
+  that the (n, J) arrays are OSQP's vectors as they are.
+* ``H = L^T L`` is badly conditioned (about n^6), which makes ADMM slow. What helped most is
+  choosing OSQP's step size ``rho`` per instance: the best ``rho`` grows with how hard the box
+  fights the reference, and ``rho = 0.0168 * s^1.15``, ``s`` = RMS jerk of the reference over the
+  RMS half-width of the box, fits the best grid value within a factor of 1.7 on bounds from
+  0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps. It is rounded
+  to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation (~15 us).
+  OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
+* Rounds of 40 iterations, one termination check at the end of each (a check costs about as
+  much as two iterations): ~0.25 ms of OSQP plus ~0.07 ms of Python per round. On chunk
+  switches like the issue's (smooth motion, jumps of 0.01-0.1 rad, policy jitter; bounds 0.02 /
+  0.003 rad) one round leaves an objective gap to an exact solver of median 9e-5, worst 2.6e-3
+  in 1500 instances. When the optimum removes nearly all of the reference's jerk (closed-loop
+  runs of ``lipo_ros.synthetic``'s policy: the optimum keeps ~1 % of it) the gap is relative to
+  a tiny number and ADMM's slow smooth modes show: after one round median 3e-3, worst 3.8e-2,
+  11 % of the QPs above 1 %; even the best rho per instance leaves 5e-3. So a second round,
+  continuing from the iterate with rho halved, runs when the answer keeps less than 10 % of
+  the reference's jerk: then median 5e-4, worst 5.8e-3 on 120 such QPs, for ~0.3 ms more.
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
-  jerk on one instance out of 40; starting from zero never did.
-* Neither OSQP's polish nor an active-set polish of our own (primal-dual active set, projected
-  Newton) helps: the iterate's active set is wrong on a few samples per joint, and fixing a
-  wrong set on this conditioning moves the answer far away. So the answer is OSQP's iterate,
-  projected onto the box (the bounds then hold exactly) and checked: if it is not finite, or its
-  jerk is larger than the reference's own, the reference is used instead (as the solution when
-  it is at most 1 % larger: the reference is then about optimal; as a fallback beyond that).
+  jerk on one instance out of 40; starting from zero never did. Same input, same answer.
+* Polishing does not pay: OSQP's polish failed on 35 of 40 instances and our own active-set
+  polishes (primal-dual active set, projected Newton, primal and dual active-set steps with
+  range-space solves) either rarely certified an exact answer or needed 20-40 steps, because the
+  iterate's active set is wrong on a few samples per joint and a wrong set on this conditioning
+  moves the answer far away. So the answer is OSQP's iterate, projected onto the box (the
+  bounds then hold exactly) and checked: if it is not finite, or its jerk is larger than the
+  reference's own, the reference is used instead (as the solution when it is at most 1 %
+  larger, the reference then being about optimal; as a fallback beyond that).
 
-The iteration budget (``max_iter``) is part of the method: reaching it is not a failure, the
-iterate is accepted after the checks above. Pass OSQP settings to ``JerkSmoother`` to trade
-speed for accuracy (e.g. ``max_iter=4000, eps_abs=1e-7, eps_rel=1e-7`` for a near-exact answer).
+The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
+is not a failure, the iterate is accepted after the checks above. ``JerkSmoother(max_rounds=1)``
+is a fixed 40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
+accuracy: ``max_iter=4000, check_termination=25, eps_abs=1e-7, eps_rel=1e-7`` gives a near-exact
+answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 """
 
 from collections import OrderedDict
@@ -64,9 +78,16 @@ DEFAULT_OSQP_SETTINGS = {
     'eps_abs': 1e-3,
     'eps_rel': 1e-3,
     'polishing': False,
-    'warm_starting': False,
     'scaling': 10,
 }
+
+# OSQP runs in rounds of max_iter iterations. Another round, continuing from the iterate, follows
+# while the answer keeps less than this fraction of the reference's jerk: the optimum is then
+# small, and so must be the absolute error for the same relative gap. What is left then are
+# slow, smooth modes, which a smaller rho moves faster.
+CONTINUE_BELOW_JERK_RATIO = 0.1
+CONTINUE_RHO_FACTOR = 0.5
+DEFAULT_MAX_ROUNDS = 2
 
 # rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
 RHO_GAIN = 0.0168
@@ -101,14 +122,6 @@ class SmoothResult:
     objective: float         # sum of squared third differences of x_ref + eps over all rows
 
 
-def third_difference_matrix(num_rows: int) -> np.ndarray:
-    """Return the dense (num_rows - 3) x num_rows third-difference operator D3."""
-    operator = np.zeros((max(num_rows - 3, 0), num_rows))
-    for row in range(num_rows - 3):
-        operator[row, row:row + 4] = _STENCIL
-    return operator
-
-
 def jerk_objective(x: np.ndarray) -> float:
     """Return the sum over rows and joints of the squared third differences of x (N, J)."""
     x = np.asarray(x, dtype=float)
@@ -138,6 +151,7 @@ class _ShapeProblem:
         # row-major (n, J) arrays as they are: no transposes per solve.
         hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
         size = num_free * num_joints
+        self.zeros = np.zeros(size)
         self.solver = osqp.OSQP()
         self.rho = settings.get('rho')
         self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size),
@@ -156,19 +170,26 @@ class JerkSmoother:
     The jerk QP behind one adapter: set up once per problem shape, then update and solve.
 
     ``time_limit_s`` bounds the wall time of a ``solve`` call (OSQP's ``time_limit`` plus a check
-    of the whole call): past it the reference is used. Other keyword arguments are OSQP settings
-    that override ``DEFAULT_OSQP_SETTINGS``; passing ``rho`` fixes the step size instead of
-    choosing it per instance.
+    of the whole call): past it the reference is used. ``max_rounds`` caps the rounds of
+    ``max_iter`` iterations (see ``CONTINUE_BELOW_JERK_RATIO``; 1 = a fixed budget). Other keyword
+    arguments are OSQP settings that override ``DEFAULT_OSQP_SETTINGS``; passing ``rho`` fixes
+    the step size instead of choosing it per instance.
     """
 
-    def __init__(self, *, time_limit_s: Optional[float] = None, **osqp_overrides):
+    def __init__(self, *, time_limit_s: Optional[float] = None,
+                 max_rounds: int = DEFAULT_MAX_ROUNDS, **osqp_overrides):
         if time_limit_s is not None and not (math.isfinite(time_limit_s) and time_limit_s > 0):
             raise ValueError(f'time_limit_s must be a positive finite number or None, '
                              f'got {time_limit_s!r}')
+        if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
+            raise ValueError(f'max_rounds must be an integer >= 1, got {max_rounds!r}')
         self.time_limit_s = time_limit_s
+        self.max_rounds = max_rounds
         self._fixed_rho = osqp_overrides.pop('rho', None)
         settings = dict(DEFAULT_OSQP_SETTINGS)
         settings.update(osqp_overrides)
+        # Rounds continue from OSQP's iterate; each new problem is reset to zero explicitly.
+        settings['warm_starting'] = True
         if time_limit_s is not None:
             settings['time_limit'] = float(time_limit_s)
         if self._fixed_rho is not None:
@@ -178,9 +199,16 @@ class JerkSmoother:
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
 
     def prepare(self, num_rows: int, free_from: int, num_joints: int) -> None:
-        """Set up the OSQP workspace for a shape ahead of time (the first solve pays otherwise)."""
+        """
+        Set up the OSQP workspace for a shape ahead of time (the first solve pays otherwise).
+
+        A shape with nothing to solve (no free row, no joint) needs nothing and is ignored.
+        """
+        if free_from < HISTORY_STEPS:
+            raise ValueError(f'cannot prepare free_from={free_from}: the {HISTORY_STEPS} history '
+                             f'rows are always frozen')
         if num_rows - free_from > 0 and num_joints > 0 and num_rows >= 4:
-            self._problem(num_rows, free_from, num_joints)
+            self._problem(int(num_rows), int(free_from), int(num_joints))
 
     def solve(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
               eps_upper: np.ndarray) -> SmoothResult:
@@ -194,6 +222,7 @@ class JerkSmoother:
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
+        free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
         eps = np.zeros((num_rows, num_joints))
@@ -212,43 +241,62 @@ class JerkSmoother:
         try:
             problem = self._problem(num_rows, free_from, num_joints)
             data = problem.data_map @ x_ref
-            if self._fixed_rho is None:
+            rho = self._fixed_rho
+            if rho is None:
                 reference_jerk = data[num_free:].ravel()
                 stiffness = math.sqrt(float(reference_jerk @ reference_jerk)
                                       / reference_jerk.size) * scale
-                problem.set_rho(_rho_for(stiffness))
+                rho = _rho_for(stiffness)
+                problem.set_rho(rho)
             problem.solver.update(q=data[:num_free].ravel() * scale,
                                   l=lower_free.ravel() * scale, u=upper_free.ravel() * scale)
-            solution = problem.solver.solve(raise_error=False)
+            problem.solver.warm_start(x=problem.zeros, y=problem.zeros)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
 
-        info = solution.info
-        iterations = int(info.iter)
-        if info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        if info.status_val not in _ACCEPTED_STATUSES:
-            return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
-        x = solution.x
-        if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
-            return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
-
-        eps_free = eps[free_from:]
-        np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
-                out=eps_free)
-        objective = jerk_objective(x_ref + eps)
         reference_objective = jerk_objective(x_ref)
+        eps_free = eps[free_from:]
+        iterations = 0
+        for round_index in range(self.max_rounds):
+            try:
+                if round_index == 1 and self._fixed_rho is None:
+                    problem.set_rho(rho * CONTINUE_RHO_FACTOR)
+                solution = problem.solver.solve(raise_error=False)
+            except Exception:  # as above
+                return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
+            info = solution.info
+            iterations += int(info.iter)
+            if info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
+                return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+            if info.status_val not in _ACCEPTED_STATUSES:
+                return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+            x = solution.x
+            if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
+                return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
+            np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
+                    out=eps_free)
+            objective = jerk_objective(x_ref + eps)
+            stopped_early = info.iter < self._settings['max_iter']   # OSQP saw convergence
+            if (stopped_early or objective >= CONTINUE_BELOW_JERK_RATIO * reference_objective
+                    or not self._time_left(start, 0.5)):
+                break
+
         if not objective <= reference_objective:
             if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
                 # Only an iterate far from converged is clearly jerkier than doing nothing.
                 return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
             # The reference is already (nearly) optimal, e.g. when the box only lets eps move
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
-            eps[free_from:] = 0.0
+            eps_free[:] = 0.0
             objective = reference_objective
-        if self.time_limit_s is not None and time.perf_counter() - start > self.time_limit_s:
+        if not self._time_left(start, 1.0):
             return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
         return self._result(start, eps, 'solved', iterations, objective)
+
+    def _time_left(self, start: float, fraction: float) -> bool:
+        """Tell whether less than ``fraction`` of the time budget has been used."""
+        return (self.time_limit_s is None
+                or time.perf_counter() - start <= fraction * self.time_limit_s)
 
     def _problem(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeProblem:
         key = (num_rows, free_from, num_joints)

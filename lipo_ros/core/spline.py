@@ -64,8 +64,9 @@ def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     acceleration exact for quintics); the knots next to the ends use three-point central
     differences. Fourth-order accuracy matters: a quintic Hermite segment's jerk depends on its
     end velocities through 1/dt**2, so three-point estimates (error ~dt**2) make the 400 Hz jerk
-    several times the true one, five-point estimates (error ~dt**4) reproduce it. The first knot uses one-sided second-order formulas (exact for quadratics and
-    cubics respectively). At the last knot a joint whose last two samples are equal is at rest
+    several times the true one, five-point estimates (error ~dt**4) reproduce it. The first
+    knot uses one-sided second-order formulas (exact for quadratics and cubics
+    respectively). At the last knot a joint whose last two samples are equal is at rest
     (v = a = 0: the plan's stop tail); otherwise the mirrored one-sided formulas are used. With
     fewer than four samples the one-sided formulas fall back to the highest order available.
     """

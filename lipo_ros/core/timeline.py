@@ -19,8 +19,8 @@ from typing import Deque, Optional
 
 import numpy as np
 
-from .chunk import (Chunk, ChunkJumpError, FutureChunkError, HoldingError, OutOfOrderChunkError,
-                    StaleChunkError)
+from .chunk import (Chunk, ChunkError, ChunkJumpError, FutureChunkError, HoldingError,
+                    OutOfOrderChunkError, StaleChunkError)
 from .config import LipoConfig
 from .plan import Plan, stop_tail
 from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
@@ -28,6 +28,11 @@ from .reference import build_reference
 
 # Grid times closer than this to an observation time count as equal (float rounding of stamps).
 GRID_TOLERANCE_S = 1e-7
+# Samples beyond the one executing that count as committed: the interpolator's segment
+# [k, k+1] needs knots k and k+1 (frozen this way). Its five-point knot derivatives also touch
+# sample k+3 with weight 1/12; freezing that one too would cost a step of every blend zone,
+# and the switch is C2 by construction either way (core/follower.py).
+SPLINE_SUPPORT_STEPS = 2
 
 STATE_WAITING = 'waiting'      # holding still, no chunk yet (start-up) or at rest after a stop
 STATE_MOVING = 'moving'        # following chunk-derived samples
@@ -208,12 +213,12 @@ class Timeline:
     def _grid_time(self, index: int) -> float:
         return self._anchor_s + index * self._config.action_period_s
 
-    def _commit_step(self, t: float) -> int:
+    def _commit_step(self, t: float, handoff_s: float = 0.0) -> int:
         """First step of the current plan that the interpolator cannot have used yet."""
         dt = self._config.action_period_s
-        t_commit = t + self._config.commit_lookahead_s
-        # A quintic Hermite segment at time t depends on the samples up to two steps ahead.
-        return int(math.floor((t_commit - self.plan.start_time_s) / dt + GRID_TOLERANCE_S)) + 2
+        t_commit = t + max(self._config.commit_lookahead_s, handoff_s)
+        return int(math.floor((t_commit - self.plan.start_time_s) / dt + GRID_TOLERANCE_S)) + (
+            SPLINE_SUPPORT_STEPS)
 
     def state_at(self, t: float) -> str:
         """Describe what the arm is doing at time t."""
@@ -235,7 +240,7 @@ class Timeline:
         plan = self.plan
         step = int(math.floor(plan.step_at(t) + GRID_TOLERANCE_S))
         state = self.state_at(t)
-        self._prepare_solver()
+        self._prepare_next_shapes()
 
         starvation_started = False
         if (plan.source == 'chunk' and t > plan.motion_end_time_s
@@ -266,13 +271,13 @@ class Timeline:
         return TickResult(step=step, state=state, request_chunk=request,
                           starvation_started=starvation_started)
 
-    def _prepare_solver(self) -> None:
+    def _prepare_next_shapes(self) -> None:
         """
         Set up the QP for the shapes the next chunk will likely have, outside the chunk path.
 
-        One OSQP set-up costs about as much as the default time budget: paid inside on_chunk,
-        the first chunk of every new shape (delay window, resampled or not) would fall back to
-        q_ref. Shapes already set up cost a dictionary look-up here.
+        reset() prepares the delays of a fast policy; a slower one (or a latency that grew)
+        needs longer delay windows, whose OSQP set-up, paid inside on_chunk, would cost about
+        the whole time budget. Shapes already set up cost a dictionary look-up here.
         """
         prepare = getattr(self._smoother, 'prepare', None)
         if prepare is None:
@@ -282,7 +287,7 @@ class Timeline:
             self.latency.estimate_s)
         # The chunk's grid start lies up to one step after its observation: two delays.
         commit = int(math.floor((latency + config.commit_lookahead_s)
-                                / config.action_period_s)) + 2
+                                / config.action_period_s)) + SPLINE_SUPPORT_STEPS
         joints = int(np.count_nonzero(config.smoothed_joint_mask))
         delays = sorted({max(config.delay_steps, commit - 1), max(config.delay_steps, commit)})
         for delay in delays:
@@ -301,7 +306,10 @@ class Timeline:
         return self._plan
 
     def resume(self, t: float) -> None:
-        """Accept chunks again; the next tick requests one."""
+        """Accept chunks again; the next tick requests one. Without a hold, nothing changes."""
+        if not self._operator_hold:
+            # Moving the origin would turn the chunk in flight into a stale one.
+            return
         self._operator_hold = False
         self._origin_s = float(t)
         self._request_time_s = None
@@ -312,12 +320,28 @@ class Timeline:
         return self._config.array('position_lower_rad'), self._config.array('position_upper_rad')
 
     # ----------------------------------------------------------------------------- chunks
-    def on_chunk(self, t_arrival: float, chunk: Chunk) -> ChunkOutcome:
+    def on_chunk(self, t_arrival: float, chunk: Chunk, handoff_s: float = 0.0) -> ChunkOutcome:
         """
         Turn a validated chunk that arrived at t_arrival into the new plan.
 
         Raises a ChunkError subclass (the running plan is kept) when the chunk cannot be used.
+        A rejected chunk that answers the outstanding request frees it, so the next tick asks
+        again at once instead of waiting for request_timeout_s with the plan running out.
+        ``handoff_s`` is the caller's estimate of how long until the interpolator switches to
+        the new plan (its measured processing time); the frozen window covers
+        max(commit_lookahead_s, handoff_s), so a slow machine freezes more, never too little.
         """
+        try:
+            return self._plan_from_chunk(t_arrival, chunk, handoff_s)
+        except ChunkError as error:
+            answers_request = (self._request_time_s is not None and chunk.obs_time_s
+                               >= self._request_time_s - self._config.action_period_s)
+            if answers_request and not isinstance(error, HoldingError):
+                self._request_time_s = None
+            raise
+
+    def _plan_from_chunk(self, t_arrival: float, chunk: Chunk,
+                         handoff_s: float) -> ChunkOutcome:
         config = self._config
         plan = self.plan
         dt = config.action_period_s
@@ -344,7 +368,7 @@ class Timeline:
         latency_s = t_arrival - t_obs
 
         shift = grid_index - self._plan_grid_index
-        t_commit_step_new = self._commit_step(t_arrival) - shift
+        t_commit_step_new = self._commit_step(t_arrival, handoff_s) - shift
         delay = max(config.delay_steps, t_commit_step_new)
         blend_end = max(config.blend_end_steps, delay + config.min_blend_steps)
         if blend_end > num_steps - 2:

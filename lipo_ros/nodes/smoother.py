@@ -31,6 +31,8 @@ from trajectory_msgs.msg import JointTrajectory
 NODE_NAME = 'lipo_smoother'
 METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps',
                 'blend_end_steps', 'max_eps_ratio', 'qp_fallback', 'qp_iterations')
+# One 400 Hz tick plus transport to the interpolator, added to the measured processing time.
+HANDOFF_MARGIN_S = 0.005
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
 
@@ -49,6 +51,7 @@ class Smoother(Node):
                                          extra_check=self._check_initial_positions)
         config = self.parameters.config
         self.timeline = Timeline(config)
+        self._warn_unenforced_limits(config)
         self.rejects = RejectCounter(self)
         self.accepted = 0
         self.chunks_received = 0
@@ -101,6 +104,17 @@ class Smoother(Node):
         # respect to chunk processing, and the running plan is kept (no jump).
         self.timeline.set_config(config)
         self.get_logger().info('parameters updated; they apply from the next chunk')
+        self._warn_unenforced_limits(config)
+
+    def _warn_unenforced_limits(self, config) -> None:
+        # Declared for the QP's planned velocity/acceleration constraints, which JerkSmoother
+        # does not have yet: whoever sets them must not believe they hold.
+        unenforced = [name for name in ('velocity_limit_rad_s', 'acceleration_limit_rad_s2')
+                      if getattr(config, name) is not None]
+        if unenforced:
+            self.get_logger().warning(
+                f'{" and ".join(unenforced)} set but not enforced: the QP has no velocity or '
+                'acceleration constraints yet (position limits are enforced)')
 
     # ---------------------------------------------------------------------------- inputs
     def _on_joint_state(self, msg: JointState) -> None:
@@ -154,13 +168,21 @@ class Smoother(Node):
         try:
             chunk = msg if isinstance(msg, Chunk) else chunk_from_joint_trajectory(
                 msg, config, now_s)[0]
-            outcome = self.timeline.on_chunk(now_s, chunk)
+            outcome = self.timeline.on_chunk(now_s, chunk, self._handoff_estimate_s())
         except ChunkError as error:
             self.rejects.reject(error.reason, str(error))
             return
         self._publish_plan(outcome.plan)
         self._process_times.append(time.perf_counter() - started)
         self._record(outcome)
+
+    def _handoff_estimate_s(self) -> float:
+        """Return how long a new plan may take to reach the interpolator, from measurements."""
+        if len(self._process_times) < 5:
+            return 0.0
+        # A high percentile of the recent chunk-to-plan times, plus one 400 Hz tick and
+        # transport: on a loaded machine the frozen window grows with the measured delay.
+        return float(np.percentile(self._process_times, 95)) + HANDOFF_MARGIN_S
 
     def _record(self, outcome) -> None:
         self.accepted += 1
