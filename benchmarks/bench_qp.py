@@ -17,6 +17,11 @@ steps, blend bound 0.02 rad, path bound 0.003 rad):
 * ``floor``: a prefactored banded Cholesky solve of the unconstrained problem (bounds ignored),
   i.e. the least work any method needs; its gap and violation are not meaningful.
 
+A last row, ``policy``, repeats the comparison on the QPs that the timeline actually poses
+while following ``lipo_ros.synthetic``'s closed-loop policy (run through
+``lipo_ros.offline.OfflineRunner``): smooth chunks whose optimum removes nearly all of the
+reference's jerk, the hardest case for a relative objective gap.
+
 Timing is interleaved: every instance is solved by every solver, in an order that rotates from
 instance to instance, so that background load affects all solvers alike. Times are wall times
 of one call from Python (``time.perf_counter``), including each method's own data preparation.
@@ -50,6 +55,7 @@ TARGET_SIZE = (50, 7)
 TARGETS = {'median_ms': 0.4, 'p99_ms': 1.0, 'speedup_vs_clarabel': 5.0, 'max_gap': 0.01,
            'max_violation_rad': 0.0}
 SOLVERS = ('lipo_ros', 'clarabel', 'exact', 'floor')
+CLOSED_LOOP = 'policy'   # QPs posed while following lipo_ros.synthetic's policy, 50 x 7
 
 
 def lipo_instance(rng, chunk_steps, num_joints):
@@ -192,21 +198,25 @@ def violation(eps, free_from, lower, upper):
     return max(frozen, float(np.max(over, initial=0.0)), 0.0)
 
 
-def run_size(chunk_steps, num_joints, num_instances, seed):
-    """Solve num_instances random instances with every solver, interleaved; return the stats."""
-    rng = np.random.default_rng(seed)
-    instances = [lipo_instance(rng, chunk_steps, num_joints) for _ in range(num_instances)]
-    rows, free_from = instances[0][0].shape[0], instances[0][1]
-    solvers = {'lipo_ros': LipoSolver(), 'clarabel': ClarabelSolver(rows, free_from, num_joints),
-               'exact': ExactSolver(rows, free_from, num_joints),
-               'floor': FloorSolver(rows, free_from, num_joints)}
-    for name in SOLVERS:       # set-up and first-call costs are not what is measured
-        solvers[name].solve(*instances[0])
+def run_instances(instances):
+    """Solve every instance with every solver, interleaved; return the stats per solver."""
+    lipo = LipoSolver()
+    per_shape = {}
+    for instance in instances:
+        rows, joints = instance[0].shape
+        key = (rows, instance[1], joints)
+        if key not in per_shape:
+            per_shape[key] = {'lipo_ros': lipo, 'clarabel': ClarabelSolver(*key),
+                              'exact': ExactSolver(*key), 'floor': FloorSolver(*key)}
+            for solver in per_shape[key].values():   # set-up and first calls are not measured
+                solver.solve(*instance)
     times = {name: [] for name in SOLVERS}
     objectives = {name: [] for name in SOLVERS}
     violations = {name: [] for name in SOLVERS}
     raw_violations = []
     for index, instance in enumerate(instances):
+        rows, joints = instance[0].shape
+        solvers = per_shape[(rows, instance[1], joints)]
         order = SOLVERS[index % len(SOLVERS):] + SOLVERS[:index % len(SOLVERS)]
         for name in order:
             start = time.perf_counter()
@@ -214,8 +224,9 @@ def run_size(chunk_steps, num_joints, num_instances, seed):
             times[name].append(time.perf_counter() - start)
             objectives[name].append(jerk_objective(instance[0] + eps))
             violations[name].append(violation(eps, *instance[1:]))
-        raw_violations.append(violation(solvers['lipo_ros'].unclipped(*instance), *instance[1:]))
+        raw_violations.append(violation(lipo.unclipped(*instance), *instance[1:]))
     optimum = np.array(objectives['exact'])
+    reference = np.array([jerk_objective(instance[0]) for instance in instances])
     stats = {}
     for name in SOLVERS:
         t_ms = 1e3 * np.array(times[name])
@@ -225,10 +236,52 @@ def run_size(chunk_steps, num_joints, num_instances, seed):
                        'median_gap': float(np.median(gaps)), 'max_gap': float(np.max(gaps)),
                        'max_violation_rad': float(np.max(violations[name]))}
     stats['lipo_ros']['max_violation_before_clip_rad'] = float(np.max(raw_violations))
+    stats['lipo_ros']['median_optimum_over_reference_jerk'] = float(np.median(optimum / reference))
     for name in SOLVERS:
         stats[name]['speedup_vs_clarabel'] = (stats['clarabel']['median_ms']
                                               / stats[name]['median_ms'])
     return stats
+
+
+def random_instances(chunk_steps, num_joints, num_instances, seed):
+    """Return num_instances random LiPo chunk switches of one size."""
+    rng = np.random.default_rng(seed)
+    return [lipo_instance(rng, chunk_steps, num_joints) for _ in range(num_instances)]
+
+
+def closed_loop_instances(num_runs, duration_s):
+    """
+    Return the QPs that the timeline poses while following lipo_ros.synthetic's policy.
+
+    The synthetic policy's chunks are smooth with a per-chunk bias and drift, so the optimum
+    removes nearly all of the reference's jerk; relative gaps are then measured against a
+    very small optimum, which is the hardest case for a first-order solver.
+    """
+    from lipo_ros.core.config import LipoConfig
+    from lipo_ros.core.timeline import Timeline
+    from lipo_ros.offline import OfflineRunner
+    from lipo_ros.synthetic import (ClosedLoopPolicySource, home_position, joint_names,
+                                    make_policy)
+
+    class RecordingSmoother(JerkSmoother):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            self.problems = []
+
+        def solve(self, x_ref, free_from, eps_lower, eps_upper):
+            self.problems.append((np.array(x_ref), free_from, np.array(eps_lower),
+                                  np.array(eps_upper)))
+            return super().solve(x_ref, free_from, eps_lower, eps_upper)
+
+    instances = []
+    for seed in range(num_runs):
+        config = LipoConfig(joint_names=tuple(joint_names(7)))
+        recorder = RecordingSmoother()
+        source = ClosedLoopPolicySource(make_policy(seed, duration_s, 7))
+        OfflineRunner(config).run(source, t_start_s=0.0, q0=home_position(7), end_s=duration_s,
+                                  timeline=Timeline(config, smoother=recorder))
+        instances.extend(recorder.problems)
+    return instances
 
 
 def machine_description():
@@ -286,6 +339,11 @@ def print_table(results, machine):
                 if missed:
                     line += '  MISSED: ' + ', '.join(missed)
             print(line)
+    if CLOSED_LOOP in results:
+        ratio = results[CLOSED_LOOP]['lipo_ros']['median_optimum_over_reference_jerk']
+        print(f'{CLOSED_LOOP}: the QPs of 20 s closed-loop runs with lipo_ros.synthetic policy '
+              f'(50 x 7, delay from the measured latency); the optimum keeps a median '
+              f'{ratio:.1%} of the reference jerk, so gaps are relative to a small number.')
     print(f"targets at {'%dx%d' % TARGET_SIZE}: median <= {TARGETS['median_ms']} ms, p99 <= "
           f"{TARGETS['p99_ms']} ms, >= {TARGETS['speedup_vs_clarabel']:.0f}x faster than "
           f"Clarabel, max gap <= {TARGETS['max_gap']:.0%}, violation 0")
@@ -304,8 +362,14 @@ def main(argv=None):
     machine = machine_description()
     results = {}
     for chunk_steps, num_joints in sizes:
-        results['%dx%d' % (chunk_steps, num_joints)] = run_size(chunk_steps, num_joints,
-                                                                num_instances, args.seed)
+        instances = random_instances(chunk_steps, num_joints, num_instances, args.seed)
+        results['%dx%d' % (chunk_steps, num_joints)] = run_instances(instances)
+    try:
+        instances = closed_loop_instances(1 if args.quick else 5, 20.0)
+    except Exception as error:  # the offline tools are optional for this benchmark
+        print(f'closed-loop scenario skipped: {error!r}')
+    else:
+        results[CLOSED_LOOP] = run_instances(instances)
     machine['load_average_after'] = machine_description()['load_average_1_5_15_min']
     print_table(results, machine)
     if args.out is not None:

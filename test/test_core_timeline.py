@@ -301,3 +301,38 @@ def test_a_rejected_answer_frees_the_request_at_once():
     with pytest.raises(chunk_errors.OutOfOrderChunkError):
         timeline.on_chunk(t + 0.13, validate_chunk(truth(DT * np.arange(50)), 0.2, config))
     assert not timeline.tick(t + 0.14).request_chunk
+
+
+def test_velocity_and_acceleration_limits_inside_the_qp():
+    # Limits a little below what the blended stream needs: the QP must honour them on every
+    # free step (within the solver's tolerance), using the eps box to do it.
+    base = LipoConfig(joint_names=JOINTS, eps_blend_rad=0.05, eps_path_rad=0.01)
+    free = started_timeline(base)
+    outcomes, _ = run(free, FakePolicy(base, latency_s=0.1, bias_rad=0.03), 0.0, 2.0)
+    needed = max(np.max(np.abs(np.diff(o.plan.steps[o.delay_steps:o.plan.motion_steps],
+                                       axis=0))) / DT for _, _, o in outcomes[1:])
+    limit = 0.97 * needed
+    config = base.replace(velocity_limit_rad_s=limit, acceleration_limit_rad_s2=40.0)
+    limited = started_timeline(config)
+    outcomes, _ = run(limited, FakePolicy(config, latency_s=0.1, bias_rad=0.03), 0.0, 2.0)
+    assert len(outcomes) >= 2
+    for _, _, outcome in outcomes[1:]:
+        assert outcome.smooth.status == 'solved'
+        d = outcome.delay_steps
+        steps = outcome.plan.steps[d:outcome.plan.motion_steps]
+        assert np.max(np.abs(np.diff(steps, axis=0))) / DT <= limit * (1 + 1e-4)
+        assert np.max(np.abs(np.diff(steps, 2, axis=0))) / DT ** 2 <= 40.0 * (1 + 1e-3)
+        deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
+        assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
+
+
+def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05)
+    timeline = started_timeline(config)
+    outcomes, _ = run(timeline, FakePolicy(config, latency_s=0.1), 0.0, 1.5)
+    statuses = {o.smooth.status for _, _, o in outcomes if o.smooth is not None}
+    # The motion itself moves faster than 0.05 rad/s: no eps within the box can fix that.
+    assert statuses == {'solved_without_rate_limits'}
+    for _, _, outcome in outcomes:
+        deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
+        assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)

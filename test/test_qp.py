@@ -23,7 +23,8 @@ EPS_PATH_RAD = 0.003
 BLEND_ROWS = 5
 
 
-def lipo_instance(rng, chunk_steps=50, num_joints=7, delay_steps=None):
+def lipo_instance(rng, chunk_steps=50, num_joints=7, delay_steps=None, jump_rad=(0.01, 0.1),
+                  jitter=True):
     """
     Return (x_ref, free_from, eps_lower, eps_upper) shaped like a LiPo chunk switch.
 
@@ -39,9 +40,36 @@ def lipo_instance(rng, chunk_steps=50, num_joints=7, delay_steps=None):
     frequency = rng.uniform(0.1, 1.5, (3, num_joints))
     phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
     past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
-    jump = rng.uniform(0.01, 0.1, num_joints) * rng.choice([-1.0, 1.0], num_joints)
+    jump = rng.uniform(*jump_rad, num_joints) * rng.choice([-1.0, 1.0], num_joints)
     new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
-    new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
+    if jitter:
+        new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
+    free_from = HISTORY_STEPS + delay_steps + 1
+    alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
+    x_ref = (1.0 - alpha) * past + alpha * new
+    bound = np.zeros((num_rows, num_joints))
+    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
+    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
+    return x_ref, free_from, -bound, bound
+
+
+def smooth_instance(rng, chunk_steps=50, num_joints=7):
+    """
+    Return a chunk switch like the ones a closed-loop policy produces: the hard case.
+
+    Slow motion, a per-chunk bias of 2-20 mrad and a drift: the box can absorb nearly all of
+    the reference's jerk, so the optimum is tiny (a few % of the reference's jerk) and a
+    relative gap asks for a small absolute error.
+    """
+    delay_steps = int(rng.integers(0, 11))
+    num_rows = HISTORY_STEPS + chunk_steps
+    t = (np.arange(num_rows) - HISTORY_STEPS) * DT_S
+    amplitude = rng.uniform(0.1, 0.6, (2, num_joints))
+    frequency = rng.uniform(0.05, 0.4, (2, num_joints))
+    phase = rng.uniform(0.0, 2 * np.pi, (2, num_joints))
+    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
+    bias = rng.uniform(0.002, 0.02, num_joints) * rng.choice([-1.0, 1.0], num_joints)
+    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + bias
     free_from = HISTORY_STEPS + delay_steps + 1
     alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
     x_ref = (1.0 - alpha) * past + alpha * new
@@ -73,7 +101,8 @@ def exact_eps(x_ref, free_from, eps_lower, eps_upper):
     cones = [clarabel.ZeroConeT(frozen_idx.size), clarabel.NonnegativeConeT(2 * free_idx.size)]
     solution = clarabel.DefaultSolver(sparse.triu(P, format='csc'), q, A, b, cones,
                                       options).solve()
-    assert str(solution.status) == 'Solved'
+    # 'AlmostSolved' (reduced accuracy, ~1e-6 here) is still exact enough to measure 1e-2 gaps.
+    assert str(solution.status) in ('Solved', 'AlmostSolved')
     eps = np.array(solution.x).reshape(num_joints, num_rows).T
     eps[:free_from] = 0.0
     return np.clip(eps, eps_lower, eps_upper)
@@ -109,6 +138,32 @@ def test_objective_within_one_percent_of_exact_on_lipo_instances(smoother):
     assert gaps.max() <= 0.01, f'worst gap {gaps.max():.2e}'
     # Far inside the 1 % target on a typical instance (measured: median ~1e-4).
     assert np.median(gaps) <= 1e-3
+
+
+def test_objective_within_one_percent_when_the_optimum_is_tiny(smoother):
+    rng = np.random.default_rng(20240602)
+    gaps, kept = [], []
+    for _ in range(100):
+        x_ref, free_from, lower, upper = smooth_instance(rng)
+        result = smoother.solve(x_ref, free_from, lower, upper)
+        assert result.status == 'solved'
+        assert_box_and_frozen(result, free_from, lower, upper)
+        optimum = jerk_objective(x_ref + exact_eps(x_ref, free_from, lower, upper))
+        gaps.append((result.objective - optimum) / optimum)
+        kept.append(optimum / jerk_objective(x_ref))
+    assert np.median(kept) < 0.1      # the regime this test is about
+    assert max(gaps) <= 0.01, f'worst gap {max(gaps):.2e}'
+
+
+def test_more_rounds_only_when_the_optimum_is_small():
+    rng = np.random.default_rng(18)
+    hard = smooth_instance(rng)
+    easy = lipo_instance(rng)
+    budget = qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert JerkSmoother().solve(*easy).iterations == budget
+    assert JerkSmoother().solve(*hard).iterations > budget
+    assert JerkSmoother(max_rounds=1).solve(*hard).iterations == budget
+    assert JerkSmoother(max_rounds=2).solve(*hard).iterations <= 2 * budget
 
 
 def test_reported_objective_is_the_jerk_of_the_result(smoother):
@@ -293,7 +348,7 @@ def test_default_settings_reach_the_iteration_budget_status_is_still_solved(smoo
     # The iteration budget is the method (see the module docstring): reaching it is accepted.
     assert osqp.SolverStatus.OSQP_MAX_ITER_REACHED in qp._ACCEPTED_STATUSES
     result = smoother.solve(*lipo_instance(np.random.default_rng(14)))
-    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert result.iterations % qp.DEFAULT_OSQP_SETTINGS['max_iter'] == 0
     assert result.status == 'solved'
 
 
@@ -330,10 +385,21 @@ def test_invalid_input_raises_value_error(smoother, mutate, message):
     ({'time_limit_s': float('nan')}, 'time_limit_s'),
     ({'time_limit_s': -1.0}, 'time_limit_s'),
     ({'no_such_setting': 1}, 'invalid OSQP settings'),
+    ({'max_rounds': 0}, 'max_rounds'),
+    ({'max_rounds': 1.5}, 'max_rounds'),
 ])
 def test_invalid_construction_raises_value_error(kwargs, message):
     with pytest.raises(ValueError, match=message):
         JerkSmoother(**kwargs)
+
+
+def test_prepare_rejects_unfrozen_history_and_ignores_empty_shapes():
+    smoother = JerkSmoother()
+    with pytest.raises(ValueError, match='cannot prepare'):
+        smoother.prepare(53, HISTORY_STEPS - 1, 7)
+    smoother.prepare(53, 60, 7)     # a delay window longer than the chunk: nothing to set up
+    smoother.prepare(53, 9, 0)
+    assert not smoother._problems
 
 
 def test_osqp_overrides_trade_speed_for_accuracy():

@@ -99,6 +99,17 @@ RHO_RANGE = (1e-5, 1e2)
 # optimal: eps = 0 is returned as the solution. Beyond it the solver has failed.
 NO_GAIN_TOLERANCE = 0.01
 
+# The rate-limited path has general constraints: OSQP with tight tolerances and polishing.
+RATE_LIMITED_OSQP_SETTINGS = {
+    'adaptive_rho': True,
+    'max_iter': 20000,
+    'check_termination': 25,
+    'eps_abs': 1e-8,
+    'eps_rel': 1e-8,
+    'polishing': True,
+    'warm_starting': False,
+}
+
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
 
@@ -134,7 +145,8 @@ def jerk_objective(x: np.ndarray) -> float:
 class _ShapeProblem:
     """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
 
-    def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict):
+    def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict,
+                 constraints=None):
         num_free = num_rows - free_from
         # The third-difference rows that touch a free sample, and their free columns: L is
         # n x n, unit lower triangular.
@@ -154,9 +166,11 @@ class _ShapeProblem:
         self.zeros = np.zeros(size)
         self.solver = osqp.OSQP()
         self.rho = settings.get('rho')
-        self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size),
-                          sparse.identity(size, format='csc'), -np.ones(size), np.ones(size),
-                          **settings)
+        if constraints is None:
+            constraints = sparse.identity(size, format='csc')
+        count = constraints.shape[0]
+        self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size), constraints,
+                          -np.ones(count), np.ones(count), **settings)
 
     def set_rho(self, rho: float) -> None:
         """Change OSQP's step size (a refactorisation) only when it differs from the current."""
@@ -292,6 +306,89 @@ class JerkSmoother:
         if not self._time_left(start, 1.0):
             return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
         return self._result(start, eps, 'solved', iterations, objective)
+
+    def solve_rate_limited(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
+                           eps_upper: np.ndarray, max_step_change=None,
+                           max_second_difference=None) -> SmoothResult:
+        """
+        Solve with joint velocity / acceleration limits inside the QP (the paper's future work).
+
+        ``max_step_change`` (J,) bounds |x[i+1] - x[i]| (velocity limit * dt) and
+        ``max_second_difference`` (J,) bounds |x[i+1] - 2 x[i] + x[i-1]| (acceleration limit *
+        dt**2) on every difference that touches a free row. These are general linear
+        constraints, so this path uses OSQP with tight tolerances and polishing instead of the
+        tuned box-only iteration budget. If the limits make the problem infeasible (the
+        reference or the frozen samples themselves break them by more than the box can fix),
+        the box-only problem is solved instead and the status says
+        ``solved_without_rate_limits``: the bounds on eps still hold, the rate limits do not.
+        """
+        start = time.perf_counter()
+        x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
+        free_from = int(free_from)
+        num_rows, num_joints = x_ref.shape
+        num_free = num_rows - free_from
+        if num_free == 0 or num_rows < 4 or (max_step_change is None
+                                             and max_second_difference is None):
+            return self.solve(x_ref, free_from, lower, upper)
+        blocks, lows, highs = [sparse.identity(num_free * num_joints, format='csr')], [
+            lower[free_from:].ravel()], [upper[free_from:].ravel()]
+        for order, limit in ((1, max_step_change), (2, max_second_difference)):
+            if limit is None:
+                continue
+            limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
+            first = max(free_from - order, 0)
+            stencil = np.array([-1.0, 1.0]) if order == 1 else np.array([1.0, -2.0, 1.0])
+            count = num_rows - order - first
+            rows = sparse.diags(list(stencil), list(range(order + 1)),
+                                shape=(count, num_rows - first)).tocsc()[:, free_from - first:]
+            blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
+            reference = np.diff(x_ref, n=order, axis=0)[first:]
+            lows.append((-limit - reference).ravel())
+            highs.append((limit - reference).ravel())
+        try:
+            problem = self._rate_problem(num_rows, free_from, num_joints, blocks)
+            data = problem.data_map @ x_ref
+            problem.solver.update(q=data[:num_free].ravel(), l=np.concatenate(lows),
+                                  u=np.concatenate(highs))
+            solution = problem.solver.solve(raise_error=False)
+        except Exception:  # as in solve(): nothing may escape into a control loop
+            return self._fallback(start, x_ref, 'fallback_solver_error', 0)
+        status = solution.info.status_val
+        if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+                      osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
+            result = self.solve(x_ref, free_from, lower, upper)
+            if result.used_fallback:
+                return result
+            return SmoothResult(eps=result.eps, status='solved_without_rate_limits',
+                                used_fallback=False,
+                                solve_time_s=time.perf_counter() - start,
+                                iterations=result.iterations, objective=result.objective)
+        iterations = int(solution.info.iter)
+        if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
+            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+        x = solution.x
+        if (status not in _ACCEPTED_STATUSES or x is None
+                or not math.isfinite(float(np.sum(x)))):
+            return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+        eps = np.zeros((num_rows, num_joints))
+        np.clip(x.reshape(num_free, num_joints), lower[free_from:], upper[free_from:],
+                out=eps[free_from:])
+        return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
+
+    def _rate_problem(self, num_rows, free_from, num_joints, blocks) -> '_ShapeProblem':
+        """Set up (once per shape and constraint set) the rate-limited OSQP problem."""
+        key = ('rate', num_rows, free_from, num_joints, len(blocks),
+               tuple(b.shape[0] for b in blocks))
+        problem = self._problems.get(key)
+        if problem is None:
+            settings = dict(self._settings)
+            settings.update(RATE_LIMITED_OSQP_SETTINGS)
+            problem = _ShapeProblem(num_rows, free_from, num_joints, settings,
+                                    constraints=sparse.vstack(blocks, format='csc'))
+            self._problems[key] = problem
+            if len(self._problems) > MAX_CACHED_SHAPES:
+                self._problems.popitem(last=False)
+        return problem
 
     def _time_left(self, start: float, fraction: float) -> bool:
         """Tell whether less than ``fraction`` of the time budget has been used."""

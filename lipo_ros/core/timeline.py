@@ -430,7 +430,18 @@ class Timeline:
             eps_upper = np.minimum(eps_upper, upper[mask] - x_ref)
             eps_lower = np.minimum(eps_lower, 0.0)
             eps_upper = np.maximum(eps_upper, 0.0)
-        result = self._smoother.solve(x_ref, HISTORY_STEPS + delay + 1, eps_lower, eps_upper)
+        config = self._config
+        free_from = HISTORY_STEPS + delay + 1
+        if config.velocity_limit_rad_s is None and config.acceleration_limit_rad_s2 is None:
+            result = self._smoother.solve(x_ref, free_from, eps_lower, eps_upper)
+        else:
+            dt = config.action_period_s
+            step = (None if config.velocity_limit_rad_s is None
+                    else config.array('velocity_limit_rad_s')[mask] * dt)
+            second = (None if config.acceleration_limit_rad_s2 is None
+                      else config.array('acceleration_limit_rad_s2')[mask] * dt * dt)
+            result = self._smoother.solve_rate_limited(x_ref, free_from, eps_lower, eps_upper,
+                                                       step, second)
         eps = np.zeros_like(q_ref)
         eps[:, mask] = result.eps[HISTORY_STEPS:]
         return result, eps
