@@ -8,6 +8,7 @@
 # motion.png for the motion benchmark's figure. A benchmark script that is not there yet is
 # reported as missing and skipped; a script that fails makes this script exit non-zero after
 # the others ran. A missed target is not a failure: each script prints it as MISSED.
+# benchmarks/soak.py (many minutes of the real chain with fault injection) is not run here.
 # $PYTHON picks the interpreter (default: the repository's .venv, else python3).
 set -uo pipefail
 
@@ -18,7 +19,7 @@ quick=()
 for argument in "$@"; do
     case "$argument" in
         --quick) quick=(--quick) ;;
-        -h|--help) sed -n '2,12p' "${BASH_SOURCE[0]}"; exit 0 ;;
+        -h|--help) sed -n '2,13p' "${BASH_SOURCE[0]}"; exit 0 ;;
         *) echo "run_all.sh: unknown argument '$argument' (only --quick)" >&2; exit 2 ;;
     esac
 done
@@ -62,8 +63,14 @@ run_benchmark() {
     fi
 }
 
+motion_extra=(--plot "$out_dir/motion.png")
+if [[ ${#quick[@]} -eq 0 ]]; then
+    # The full run also checks how much the motion results hinge on the generator's choices.
+    motion_extra+=(--sensitivity)
+fi
+
 run_benchmark qp bench_qp.py
-run_benchmark motion bench_motion.py --plot "$out_dir/motion.png"
+run_benchmark motion bench_motion.py "${motion_extra[@]}"
 run_benchmark runtime bench_runtime.py
 
 echo

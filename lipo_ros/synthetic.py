@@ -10,7 +10,7 @@ pieces, each seeded with ``np.random.default_rng`` so a seed reproduces a stream
    usual manipulation phases to a :class:`MotionBuilder`; :func:`task_stream` strings random
    ones together after a start-up hold, always with at least one throw. The throw is the hard
    case of the LiPo paper: a wind-up, a fast swing that reaches its peak velocity at release
-   (about 3.5-5 rad/s on the shoulder, elbow and wrist pitch), a follow-through that brakes in
+   (about 3-5 rad/s on the shoulder, elbow and wrist pitch), a follow-through that brakes in
    0.3 s, and a slow return.
 
 2. **The policy** (:class:`SyntheticPolicy`): asked at observation time ``t_obs`` it returns an
@@ -239,11 +239,12 @@ class MotionBuilder:
 
 
 def _arm(position: np.ndarray, num_joints: int) -> np.ndarray:
-    """Return a full row: the arm part replaced, the gripper column (if any) kept."""
+    """Return the arm joints of a row (the gripper column, if any, is the last one)."""
     return position[:num_joints]
 
 
 def _with_arm(builder: MotionBuilder, arm: np.ndarray) -> np.ndarray:
+    """Return the builder's current row with the arm joints replaced (the gripper kept)."""
     row = builder.position
     row[:arm.shape[0]] = arm
     return row
@@ -265,7 +266,7 @@ def pick_and_place(builder: MotionBuilder, rng: np.random.Generator, num_joints:
     """
     Append reach, descend, grasp, lift (and, with ``place``, move, descend, release, lift).
 
-    The descent bends shoulder and elbow by about 0.15-0.25 rad: a few centimetres at the
+    The descent bends shoulder and elbow by about 0.12-0.25 rad: a few centimetres at the
     gripper. The gripper column, when given, closes in 0.3 s while the arm holds.
     """
     shoulder, elbow, wrist = swing_joints(num_joints)
@@ -297,7 +298,7 @@ def throw(builder: MotionBuilder, rng: np.random.Generator, num_joints: int,
     """
     Append a throw: wind-up, fast swing to release, follow-through, slow return home.
 
-    The swing moves shoulder, elbow and wrist pitch by about 0.8-1.3 rad in 0.35-0.45 s and
+    The swing moves shoulder, elbow and wrist pitch by about 0.7-1.4 rad in 0.35-0.45 s and
     reaches release at 1.5 times its mean speed with zero acceleration (peak velocity at
     release); the follow-through brakes from there to rest in 0.3 s. Amplitudes vary by
     +-20 % per throw. The gripper column, when given, opens in 0.08 s right after release.
@@ -375,7 +376,8 @@ class PolicyErrors:
     ACT or diffusion policy trained on a few dozen demonstrations, and are not tuned to favour
     any method: seams of about 1 cm at the gripper (0.01 rad at a 0.6 m reach) are what the
     LiPo paper's plots show between chunks; the drift doubles that by the end of a 1.7 s
-    chunk; a mode switch every 6-7 s of task time is rare but happens in most streams.
+    chunk; a mode switch about every 7 s of task time is rare but happens in almost every
+    30 s stream.
     """
 
     bias_std_rad: float = 0.01

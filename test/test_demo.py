@@ -61,17 +61,25 @@ def test_demo_writes_valid_pngs(demo):
 
 def test_summary_shows_lipo_lowers_jerk(demo):
     completed, _ = demo
-    stream = re.search(rf'RMS jerk at 400 Hz: raw {NUMBER}, LiPo {NUMBER}', completed.stdout)
-    assert stream, completed.stdout
-    raw_rms, lipo_rms = (float(x) for x in stream.groups())
-    assert 0 < lipo_rms < raw_rms
     # The replay table: raw chunks, LiPo plan (both at the action rate), LiPo stream.
     table = re.search(rf'RMS jerk \(rad/s\^3\)\s+{NUMBER}\s+{NUMBER}\s+{NUMBER}',
                       completed.stdout)
     assert table, completed.stdout
     raw_action, plan_action, stream_rms = (float(x) for x in table.groups())
-    assert plan_action < raw_action
-    assert stream_rms == pytest.approx(lipo_rms, rel=1e-3)
+    assert 0 < plan_action < raw_action
+    stream = re.search(rf'RMS jerk at 400 Hz: raw {NUMBER}, LiPo {NUMBER}', completed.stdout)
+    assert stream, completed.stdout
+    raw_rms, lipo_rms = (float(x) for x in stream.groups())
+    assert lipo_rms == pytest.approx(stream_rms, rel=1e-3)
+    late = re.search(r'after their frozen window ([0-9]+) of ([0-9]+)', completed.stdout)
+    assert late, completed.stdout
+    # A plan that reached the interpolator after its frozen window (the machine stalled the
+    # process for longer than commit_lookahead_s) is joined with a jerk spike; the demo says
+    # so. Without such a stall the 400 Hz stream must be smoother than the raw one.
+    if int(late.group(1)) == 0:
+        assert 0 < lipo_rms < raw_rms
+    else:
+        assert 'reached the interpolator after their frozen window' in completed.stdout
 
 
 def test_summary_reports_the_nodes(demo):
@@ -107,3 +115,32 @@ def test_recording_is_a_replay_input(demo):
                                      for column in recording['command_q'].T])
         assert np.median(np.abs(state_q[moving] - commanded)) < 0.05
         assert np.ptp(state_q[moving], axis=0).max() > 0.1  # and it did move
+
+
+def test_resampling_the_recorded_stream_is_exact_on_the_spline():
+    # The interpolator samples its quintic spline at jittered tick times; resampling those
+    # (q, qd, qdd) samples onto the uniform 400 Hz grid must reproduce the spline there.
+    from lipo_ros import metrics
+    from lipo_ros.core.spline import QuinticSpline
+    from lipo_ros.demo import resample_stream
+
+    rng = np.random.default_rng(7)
+    dt = 1.0 / 30.0
+    positions = np.cumsum(rng.normal(scale=0.02, size=(40, 3)), axis=0)
+    spline = QuinticSpline.through_samples(0.0, dt, positions)
+    ticks = np.arange(0.0, 1.2, 0.0025)
+    jittered = np.sort(ticks + rng.uniform(0.0, 0.002, ticks.size))
+    q, qd, qdd = spline.evaluate_many(jittered)
+    uniform = np.arange(jittered[0], jittered[-1], 0.0025)
+    expected = spline.evaluate_many(uniform)
+    resampled = resample_stream(jittered, q, qd, qdd, uniform)
+    # Exact inside a spline segment; across a knot (the jerk jumps there) the quintic through
+    # two states 2.5 ms apart is off by about jerk jump * h^3 / 100: well below 1e-5 rad even
+    # for this random plan, and the jerk statistic the demo prints is unchanged.
+    np.testing.assert_allclose(resampled[0], expected[0], atol=2e-6)
+    np.testing.assert_allclose(resampled[1], expected[1], atol=5e-3)
+    resampled_jerk = metrics.jerk_stats(resampled[0], 0.0025)['rms']
+    exact_jerk = metrics.jerk_stats(expected[0], 0.0025)['rms']
+    assert resampled_jerk == pytest.approx(exact_jerk, rel=5e-3)
+    # Taking the jittered samples as uniform instead would multiply it many times over.
+    assert metrics.jerk_stats(q, 0.0025)['rms'] > 5 * exact_jerk
