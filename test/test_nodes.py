@@ -126,3 +126,23 @@ def test_waits_for_joint_states_then_starts_from_initial_positions(ros_env):
 def test_stamps_round_trip():
     stamp = seconds_to_time(START_S + 0.123456789)
     assert (stamp.sec, stamp.nanosec) == (100, 123456789)
+
+
+def test_forward_position_controller_output(ros_env):
+    from std_msgs.msg import Float64MultiArray
+    from ros_helpers import wait_for_matched
+
+    receiver, smoother, interpolator, policy, clock, recorder = chain(
+        ros_env, extra=[Parameter('output_mode', value='both')])
+    arrays = []
+    listener = ros_env.create_node('array_listener')
+    subscription = listener.create_subscription(
+        Float64MultiArray, '/forward_position_controller/commands',
+        lambda msg: arrays.append(list(msg.data)), 10)
+    assert wait_for_matched(ros_env.executor, subscription, 10.0)
+    run_for(ros_env, clock, 0.5)
+    spin_pending(ros_env.executor)
+    assert len(arrays) >= 150
+    # Same samples on both outputs, in the configured joint order.
+    trajectory_positions = [list(c[2]) for c in recorder.commands]
+    assert arrays[-50:] == trajectory_positions[-50:]
