@@ -8,10 +8,10 @@ the safety of the output (the interpolator's commands stay continuous and within
 
 from diagnostic_msgs.msg import DiagnosticArray
 from lipo_ros.conversions import seconds_to_duration, seconds_to_time
+from lipo_ros.core.qp import JerkSmoother
 from lipo_ros.nodes.common import CHUNK_QOS
-from node_harness import DT, JOINTS, TICK, truth
+from node_harness import chain, DT, JOINTS, TICK, truth
 import numpy as np
-from rclpy.parameter import Parameter
 from ros_helpers import spin_pending, wait_for_matched
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -22,9 +22,18 @@ Q_STEP_RAD = 0.01
 QD_STEP_RAD_S = 0.05
 QDD_STEP_RAD_S2 = 3.0
 
-# The QP's default budget (5 ms of wall time) is met or not depending on the machine's load;
-# tests not about the budget give it room, so that what they assert never depends on timing.
-UNHURRIED = (Parameter('solver_time_limit_s', value=0.5),)
+
+def unhurried_chain(env, **kwargs):
+    """
+    Start node_harness.chain with the smoother's QP free of its wall-clock budget.
+
+    Whether a solve meets the budget depends on the machine's load, and a miss changes the
+    plan (q_ref instead of the QP's answer); tests about other faults must not depend on it.
+    The budget itself is tested on its own.
+    """
+    nodes = chain(env, **kwargs)
+    nodes[1].timeline._smoother = JerkSmoother(time_limit_s=None)
+    return nodes
 
 
 class OutputProbe:
@@ -50,39 +59,41 @@ class OutputProbe:
         return tuple(np.array([r[i] for r in rows]) for i in range(4))
 
 
-def command_arrays(recorder):
-    """Return (q, qd, qdd) of the commands the recorder received, in order."""
-    q = np.array([c[2] for c in recorder.commands])
-    qd = np.array([c[3] for c in recorder.commands])
-    qdd = np.array([c[4] for c in recorder.commands])
+def command_arrays(recorder, first=0):
+    """Return (q, qd, qdd) of the commands the recorder received (from index first), in order."""
+    commands = recorder.commands[first:]
+    q = np.array([c[2] for c in commands])
+    qd = np.array([c[3] for c in commands])
+    qdd = np.array([c[4] for c in commands])
     return q, qd, qdd
 
 
-def output_steps(recorder):
+def output_steps(recorder, first=0):
     """Return the largest per-message change of q, qd and qdd in the recorded commands."""
-    q, qd, qdd = command_arrays(recorder)
+    q, qd, qdd = command_arrays(recorder, first)
     return tuple(float(np.max(np.abs(np.diff(x, axis=0)))) for x in (q, qd, qdd))
 
 
 def assert_continuous(recorder, probe=None, q_step=Q_STEP_RAD, qd_step=QD_STEP_RAD_S,
-                      qdd_step=QDD_STEP_RAD_S2, max_residual_rad=1e-5):
+                      qdd_step=QDD_STEP_RAD_S2, max_residual_rad=1e-5, first=0):
     """
-    Assert that the recorded commands never jump and agree with their own derivatives.
+    Assert that the recorded commands (from index ``first``) never jump.
 
     With a probe (exact sample times) the positions must also integrate the published
     velocities: a jump that happened to stay under ``q_step`` would still break this.
     """
-    assert len(recorder.commands) > 10, 'no output to check'
-    names = {tuple(c[1]) for c in recorder.commands}
+    commands = recorder.commands[first:]
+    assert len(commands) > 10, 'no output to check'
+    names = {tuple(c[1]) for c in commands}
     assert names == {tuple(JOINTS)}
-    q, qd, qdd = command_arrays(recorder)
+    q, qd, qdd = command_arrays(recorder, first)
     assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
-    steps = output_steps(recorder)
+    steps = output_steps(recorder, first)
     assert steps[0] < q_step, f'position jump {steps[0]:.4g} rad in one tick'
     assert steps[1] < qd_step, f'velocity jump {steps[1]:.4g} rad/s in one tick'
     assert steps[2] < qdd_step, f'acceleration jump {steps[2]:.4g} rad/s^2 in one tick'
     if probe is not None:
-        t, pq, pqd, _ = probe.arrays()
+        t, pq, pqd, _ = (x[first:] for x in probe.arrays())
         # The recorder's messages are the probe's samples, in order (test_nodes.py proves it).
         assert len(t) >= len(q)
         np.testing.assert_array_equal(pq[:len(q)], q)
@@ -125,7 +136,7 @@ class LogCapture:
 
 
 class DiagnosticsRecorder:
-    """Collects /diagnostics statuses as (sim time, name, level, message, values)."""
+    """Collects /diagnostics statuses as (stamp in sim time, name, level, message, values)."""
 
     def __init__(self, env, clock):
         self.clock = clock
@@ -133,12 +144,13 @@ class DiagnosticsRecorder:
         self.node = env.create_node('diagnostics_recorder')
         self.subscription = self.node.create_subscription(DiagnosticArray, '/diagnostics',
                                                           self._on_array, 50)
+        assert wait_for_matched(env.executor, self.subscription, 10.0, count=3)
 
     def _on_array(self, msg):
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         for status in msg.status:
             values = {kv.key: kv.value for kv in status.values}
-            self.statuses.append((self.clock.now_s, status.name, status.level, status.message,
-                                  values))
+            self.statuses.append((stamp, status.name, status.level, status.message, values))
 
     def of(self, suffix):
         """Return the statuses whose name ends with ``suffix`` (e.g. ': smoother')."""

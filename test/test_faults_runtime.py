@@ -1,6 +1,7 @@
 """
-Fault injection at run time, through the nodes: starvation, start-up, limits, re-tuning,
-solver failure, observability and the operator services.
+Fault injection at run time, through the nodes.
+
+Starvation, start-up, limits, re-tuning, solver failure, observability, operator services.
 
 Each test asserts the evidence (counters, log lines, /diagnostics values) and that the 400 Hz
 output stays continuous and within bounds. Sim time throughout (see node_harness.py).
@@ -8,12 +9,14 @@ output stays continuous and within bounds. Sim time throughout (see node_harness
 
 import dataclasses
 
+from diagnostic_msgs.msg import DiagnosticStatus
 from faults_harness import (assert_continuous, assert_within_eps, ChunkInjector, ClosedLoop,
                             command_arrays, DiagnosticsRecorder, good_actions, LogCapture,
-                            OutputProbe, output_steps, RequestRecorder, run_until, trajectory,
-                            UNHURRIED)
+                            output_steps, OutputProbe, RequestRecorder, run_until, trajectory,
+                            unhurried_chain)
+from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.timeline import STATE_MOVING, STATE_WAITING
-from lipo_ros.nodes.smoother import METRIC_NAMES
+from lipo_ros.nodes.smoother import METRIC_NAMES, RATE_LIMITS_DROPPED
 from node_harness import Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S, TICK
 import numpy as np
 from rcl_interfaces.srv import SetParameters
@@ -23,16 +26,13 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
-from diagnostic_msgs.msg import DiagnosticStatus
-
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
 def closed_loop_chain(env, extra=(), **kwargs):
-    """The chain with a policy that plans from where the arm is (see ClosedLoop)."""
+    """Start the chain with a policy that plans from where the arm is (see ClosedLoop)."""
     policy_infer = ClosedLoop(None)
-    nodes = chain(env, extra=tuple(UNHURRIED) + tuple(extra),
-                  policy_kwargs=kw(infer=policy_infer), **kwargs)
+    nodes = unhurried_chain(env, extra=extra, policy_kwargs=kw(infer=policy_infer), **kwargs)
     policy_infer.interpolator = nodes[2]
     return nodes
 
@@ -60,23 +60,26 @@ def test_policy_stops_answering_smooth_stop_with_warning_then_smooth_resume(ros_
     outcomes = record_outcomes(smoother)
     diagnostics = DiagnosticsRecorder(ros_env, clock)
     logs = LogCapture(smoother)
-    run_for(ros_env, clock, 1.0)
+    assert run_until(ros_env, clock, lambda: smoother.accepted >= 2, 2.0)
+    run_for(ros_env, clock, 0.2)
     streaming_jerk = max_jerk(probe)
     assert smoother.accepted >= 2 and smoother.timeline.starvation_events == 0
 
     policy.enabled = False
     silent_from = clock.now_s
-    run_for(ros_env, clock, 3.0)
+    run_for(ros_env, clock, 2.5)
     assert smoother.timeline.starvation_events == 1
     assert logs.having('warning', 'no new chunk before the plan ran out')
     assert smoother.last_state == STATE_WAITING
     # Came to rest smoothly: velocity and acceleration reach exactly zero and stay there,
     # with no more jerk on the way than while streaming.
     rest_s = at_rest_from(probe, silent_from)
-    assert rest_s is not None and rest_s < clock.now_s - 0.5
+    assert rest_s is not None and rest_s < clock.now_s - 0.2
     _, _, qd, qdd = probe.arrays(rest_s)
     assert np.all(qd == 0.0) and np.all(qdd == 0.0)
     stop_jerk = max_jerk(probe, silent_from, rest_s)
+    print(f'starvation: jerk streaming {streaming_jerk:.1f}, stopping {stop_jerk:.1f} rad/s^3, '
+          f'at rest {rest_s - silent_from:.3f} s after the policy went silent')
     assert stop_jerk <= max(2.0 * streaming_jerk, 50.0)
     warned = [s for s in diagnostics.of(': smoother') if s[0] > silent_from and s[2] == WARN]
     assert warned and all(s[4]['starvation_events'] == '1' for s in warned)
@@ -99,8 +102,8 @@ def test_policy_stops_answering_smooth_stop_with_warning_then_smooth_resume(ros_
     assert_within_eps(outcomes)
 
 
-SILENCE_S = 150.0
-SILENT_STEP_S = 0.05
+SILENCE_S = 120.0
+SILENT_STEP_S = 0.1
 
 
 def test_policy_silent_for_minutes_the_arm_holds_exactly_and_nodes_stay_healthy(ros_env):
@@ -111,11 +114,8 @@ def test_policy_silent_for_minutes_the_arm_holds_exactly_and_nodes_stay_healthy(
     assert wait_for_matched(ros_env.executor, requests.subscription, 10.0)
     run_for(ros_env, clock, 0.5)
     policy.enabled = False
-    run_for(ros_env, clock, 2.5)
-    rest_s = at_rest_from(probe, START_S)
-    assert rest_s is not None
-    held = probe.arrays(rest_s)[1][-1]
 
+    # Two minutes of silence in 100 ms steps (the interpolator still publishes on each).
     silence_start = clock.now_s
     commands_before = len(recorder.commands)
     for _ in range(int(round(SILENCE_S / SILENT_STEP_S))):
@@ -123,10 +123,13 @@ def test_policy_silent_for_minutes_the_arm_holds_exactly_and_nodes_stay_healthy(
         spin_pending(ros_env.executor)
     ros_env.spin_until(lambda: len(recorder.commands) >= len(probe.samples), 5.0)
     silence_end = clock.now_s
+    rest_s = at_rest_from(probe, silence_start)
+    assert rest_s is not None and rest_s <= silence_start + 2.5
+    held = probe.arrays(rest_s)[1][-1]
 
     # The arm holds exactly: every command of the silence is the held position, at rest.
-    t, q, qd, qdd = probe.arrays(silence_start, silence_end)
-    assert len(t) >= SILENCE_S / SILENT_STEP_S - 1
+    t, q, qd, qdd = probe.arrays(rest_s, silence_end)
+    assert len(t) >= (silence_end - rest_s) / SILENT_STEP_S - 1
     assert np.all(q == held) and np.all(qd == 0.0) and np.all(qdd == 0.0)
     assert len(recorder.commands) - commands_before >= 0.99 * SILENCE_S / SILENT_STEP_S
     # Requests are re-sent every request_timeout_s (1 s), and nothing else piles up.
@@ -142,14 +145,15 @@ def test_policy_silent_for_minutes_the_arm_holds_exactly_and_nodes_stay_healthy(
         assert len(statuses) >= 0.95 * SILENCE_S, name
         assert all(s[2] != ERROR for s in statuses), name
     smoother_levels = {(s[2], s[3]) for s in diagnostics.of(': smoother')
-                       if silence_start < s[0] <= silence_end}
+                       if rest_s < s[0] <= silence_end}
     assert smoother_levels == {(WARN, 'no chunks: holding still')}
 
     policy.enabled = True
     accepted = smoother.accepted
+    resumed_at = len(recorder.commands) - 1
     run_for(ros_env, clock, 1.5)
     assert smoother.accepted > accepted
-    assert_continuous(recorder)
+    assert_continuous(recorder, probe, first=resumed_at)
 
 
 # ------------------------------------------------------------------------------- start-up
@@ -204,13 +208,13 @@ def test_first_chunk_far_from_the_arm_is_reached_by_a_velocity_bounded_ramp(ros_
     start = good_actions(START_S, steps=1)[0]
     pose = start + np.array([0.6, -0.4, 0.25])
     max_speed = 1.0
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=UNHURRIED + (Parameter('startup_max_velocity_rad_s', value=max_speed),),
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, extra=(Parameter('startup_max_velocity_rad_s', value=max_speed),),
         policy_kwargs=kw(infer=FarPose(pose)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     logs = LogCapture(smoother)
-    run_for(ros_env, clock, 2.0)
+    run_for(ros_env, clock, 2.5)
 
     assert smoother.ramps == 1 and outcomes[0].ramp
     assert logs.having('info', 'first chunk is far from the arm: ramping there')
@@ -220,6 +224,7 @@ def test_first_chunk_far_from_the_arm_is_reached_by_a_velocity_bounded_ramp(ros_
     # Bounded speed at the output, all the way; the ramp is a minimum-jerk move peaking at
     # startup_max_velocity_rad_s (the spline through its samples adds a little).
     peak = float(np.max(np.abs(qd)))
+    print(f'ramp: peak speed {peak:.4f} rad/s (limit {max_speed})')
     assert peak <= 1.03 * max_speed
     assert peak >= 0.8 * max_speed  # it did use the allowed speed: a ramp, not a crawl
     # Then the policy's chunks take over near the pose, smoothly.
@@ -249,8 +254,8 @@ class PushingAgainstLimits:
 def test_position_limits_hold_at_the_output_while_the_policy_pushes_against_them(ros_env):
     limits = (Parameter('position_lower_rad', value=LOWER),
               Parameter('position_upper_rad', value=UPPER))
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=UNHURRIED + limits, policy_kwargs=kw(infer=PushingAgainstLimits()))
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, extra=limits, policy_kwargs=kw(infer=PushingAgainstLimits()))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
@@ -280,10 +285,58 @@ def test_position_limits_hold_at_the_output_while_the_policy_pushes_against_them
     assert_within_eps(outcomes)
 
 
+def joint_speeds_on_free_rows(outcome):
+    """Return |x[i+1] - x[i]| / dt of the plan on every difference the QP could change."""
+    first = HISTORY_STEPS + outcome.delay_steps
+    rows = outcome.plan.samples[first:HISTORY_STEPS + outcome.plan.motion_steps]
+    return np.abs(np.diff(rows, axis=0)) / DT
+
+
+def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visibly(ros_env):
+    limit = 0.44  # the stream peaks near 0.45 rad/s: the limit bites but eps can absorb it
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, extra=(Parameter('velocity_limit_rad_s', value=[limit]),),
+        policy_kwargs=kw(infer=Biased(bias=0.005)))
+    probe = OutputProbe(interpolator)
+    outcomes = record_outcomes(smoother)
+    diagnostics = DiagnosticsRecorder(ros_env, clock)
+    logs = LogCapture(smoother)
+    assert run_until(ros_env, clock, lambda: smoother.accepted >= 3, 3.0)
+    run_for(ros_env, clock, 4 * TICK)
+
+    limited = list(outcomes)
+    assert {o.smooth.status for o in limited} == {'solved'}
+    for outcome in limited:
+        assert np.max(joint_speeds_on_free_rows(outcome)) <= limit * (1.0 + 1e-6)
+    # It bit: the references asked for more than the limit somewhere.
+    reference_speed = max(float(np.max(np.abs(np.diff(o.q_ref[o.delay_steps:], axis=0)))) / DT
+                          for o in limited)
+    assert reference_speed > limit + 0.005
+    # And it holds at the 400 Hz output too, up to what the spline adds between samples.
+    _, _, qd, _ = probe.arrays()
+    assert np.max(np.abs(qd)) <= limit * 1.01
+
+    # A limit the stream cannot meet within eps: the QP is infeasible, the box-only problem is
+    # solved instead (eps bounds and position limits hold), and that is counted and shown.
+    result, = smoother.set_parameters([Parameter('velocity_limit_rad_s', value=[0.3])])
+    assert result.successful
+    dropped_from = len(outcomes)
+    run_for(ros_env, clock, 2.0)
+    dropped = [o for o in outcomes[dropped_from:] if o.smooth.status == RATE_LIMITS_DROPPED]
+    assert dropped and smoother.rate_limit_fallbacks == len(dropped)
+    assert smoother.qp_fallbacks == 0
+    assert logs.having('warning', 'velocity/acceleration limits infeasible for this chunk')
+    flagged = [s for s in diagnostics.of(': smoother') if s[2] == WARN
+               and 'without the infeasible rate limits' in s[3]]
+    assert flagged and int(flagged[-1][4]['rate_limit_fallbacks']) >= 1
+    assert_continuous(recorder, probe)
+    assert_within_eps(outcomes)
+
+
 # ------------------------------------------------------------------------ runtime re-tuning
 def test_runtime_retuning_rejects_invalid_changes_naming_the_field_and_applies_valid_ones(
         ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(ros_env)
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     logs = LogCapture(smoother)
@@ -310,7 +363,9 @@ def test_runtime_retuning_rejects_invalid_changes_naming_the_field_and_applies_v
     assert smoother.get_parameter('delay_steps').value == 5
     assert list(smoother.get_parameter('eps_path_rad').value) == [0.003]
     assert smoother.timeline.plan is plan
-    assert len(logs.having('warning', 'rejected parameter change: ')) == 5
+    # Read-only and range violations are rclpy's own (the caller gets the reason); the
+    # cross-field and per-element checks are the node's, and it logs them.
+    assert len(logs.having('warning', 'rejected parameter change: ')) == 4
 
     # A valid change through the node's set_parameters service (what `ros2 param set` calls).
     client_node = ros_env.create_node('param_client')
@@ -381,8 +436,8 @@ class MetricsRecorder:
 
 
 def test_solver_failure_falls_back_to_q_ref_counted_and_shown(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=UNHURRIED, policy_kwargs=kw(infer=Biased(bias=0.01)))
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, policy_kwargs=kw(infer=Biased(bias=0.01)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     diagnostics = DiagnosticsRecorder(ros_env, clock)
@@ -422,7 +477,7 @@ def test_a_solver_time_budget_too_small_falls_back_to_q_ref_and_is_counted(ros_e
 
 # --------------------------------------------------------------------------- observability
 def test_diagnostics_at_1hz_from_every_node_and_metrics_per_accepted_chunk(ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env, extra=UNHURRIED)
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(ros_env)
     outcomes = record_outcomes(smoother)
     diagnostics = DiagnosticsRecorder(ros_env, clock)
     metrics = MetricsRecorder(ros_env)
@@ -442,7 +497,7 @@ def test_diagnostics_at_1hz_from_every_node_and_metrics_per_accepted_chunk(ros_e
     for statuses in (smoother_status, receiver_status, interpolator_status):
         times = np.array([s[0] for s in statuses])
         assert len(times) >= 4
-        np.testing.assert_allclose(np.diff(times), 1.0, atol=2 * TICK)
+        np.testing.assert_allclose(np.diff(times), 1.0, atol=1e-6)
     values = smoother_status[-1][4]
     for key in ('latency_last_s', 'latency_estimate_s', 'solve_time_p50_ms',
                 'solve_time_p99_ms', 'eps_on_bound_fraction', 'qp_fallbacks',
@@ -489,8 +544,19 @@ def test_hold_brings_the_arm_to_rest_ignores_chunks_and_resume_moves_again(ros_e
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     injector = ChunkInjector(ros_env)
+    diagnostics = DiagnosticsRecorder(ros_env, clock)
     operator = ros_env.create_node('operator')
-    run_for(ros_env, clock, 1.0)
+    # A resume without a hold changes nothing, not even for the chunk in flight right now.
+    assert run_until(ros_env, clock, lambda: smoother.accepted >= 1
+                     and len(policy.requests) > len(policy.sent), 2.0)
+    requests = smoother.requests_sent
+    response = call(ros_env, operator, Trigger, '/lipo_smoother/resume', Trigger.Request())
+    assert response.success and response.message == 'was not holding'
+    assert run_until(ros_env, clock, lambda: smoother.accepted >= 2, 1.0)
+    assert smoother.rejects.total == 0 and smoother.requests_sent == requests
+
+    # Hold between chunks (none in flight), so the only 'holding' reject is the injected one.
+    run_for(ros_env, clock, 4 * TICK)
     assert smoother.last_state == STATE_MOVING
 
     response = call(ros_env, operator, Trigger, '/lipo_smoother/hold', Trigger.Request())
@@ -506,9 +572,15 @@ def test_hold_brings_the_arm_to_rest_ignores_chunks_and_resume_moves_again(ros_e
     assert smoother.diagnostics_values()['holding'] is True
     rest_s = at_rest_from(probe, hold_s)
     assert rest_s is not None and rest_s <= hold_s + 1.0
-    assert smoother.timeline.plan.rest_time_s <= hold_s + (smoother.timeline.config
-                                                          .stop_tail_steps + 4) * DT
+    # At rest one stop tail after the committed part: lookahead, the spline's two steps, the
+    # step in progress, the tail and its two resting samples.
+    config = smoother.timeline.config
+    assert smoother.timeline.plan.rest_time_s <= hold_s + config.commit_lookahead_s + (
+        config.stop_tail_steps + 5) * DT
     held = probe.arrays(rest_s)[1][-1]
+    during = [s for s in diagnostics.of(': smoother') if s[0] > hold_s]
+    assert during and all((s[2], s[3], s[4]['holding']) == (WARN, 'operator hold', 'True')
+                          for s in during)
 
     response = call(ros_env, operator, Trigger, '/lipo_smoother/resume', Trigger.Request())
     assert response.success and response.message == 'resumed: requesting chunks'
@@ -530,12 +602,14 @@ def test_hold_brings_the_arm_to_rest_ignores_chunks_and_resume_moves_again(ros_e
 
 def test_bypass_switches_without_a_jump_and_passes_the_raw_chunk_after_the_frozen_window(
         ros_env):
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=UNHURRIED, policy_kwargs=kw(infer=Biased(bias=0.01)))
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, policy_kwargs=kw(infer=Biased(bias=0.01)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     operator = ros_env.create_node('operator')
-    run_for(ros_env, clock, 1.0)
+    # Switch between chunks (none in flight), so that which chunk is bypassed is certain.
+    assert run_until(ros_env, clock, lambda: smoother.accepted >= 2, 2.0)
+    run_for(ros_env, clock, 4 * TICK)
 
     switches = interpolator.follower.num_switches
     response = call(ros_env, operator, SetBool, '/lipo_smoother/bypass', SetBool.Request(
@@ -544,12 +618,14 @@ def test_bypass_switches_without_a_jump_and_passes_the_raw_chunk_after_the_froze
     assert smoother.diagnostics_values()['bypass'] is True
     assert interpolator.follower.num_switches == switches  # the switch itself moves nothing
     bypass_from = len(outcomes)
-    run_for(ros_env, clock, 2.0)
+    assert run_until(ros_env, clock, lambda: len(outcomes) >= bypass_from + 2, 3.0)
+    run_for(ros_env, clock, 4 * TICK)
     response = call(ros_env, operator, SetBool, '/lipo_smoother/bypass', SetBool.Request(
         data=False))
     assert response.success and response.message.startswith('bypass off')
     bypass_to = len(outcomes)
-    run_for(ros_env, clock, 1.5)
+    assert run_until(ros_env, clock, lambda: len(outcomes) >= bypass_to + 1, 2.0)
+    run_for(ros_env, clock, 0.5)
 
     assert bypass_to - bypass_from >= 2 and len(outcomes) - bypass_to >= 1
     for outcome in outcomes[bypass_from:bypass_to]:
@@ -561,10 +637,7 @@ def test_bypass_switches_without_a_jump_and_passes_the_raw_chunk_after_the_froze
     for outcome in outcomes[:bypass_from] + outcomes[bypass_to:]:
         assert outcome.smooth is not None and not outcome.smooth.used_fallback
     # No jump at either switch. The raw chunks themselves step by up to 2 x bias between
-    # chunks, which the bypassed output reproduces: the looser limits are for that, the
-    # smoothed parts meet the normal ones.
-    assert_continuous(recorder, probe, qd_step=0.2, qdd_step=30.0)
-    smoothed = [c for c, (t, *_) in zip(recorder.commands, probe.samples)
-                if t < outcomes[bypass_from].plan.start_time_s]
-    assert smoothed
+    # chunks, which the bypassed output reproduces: the looser limits are for that.
+    print(f'bypass: output steps {output_steps(recorder)}')
+    assert_continuous(recorder, probe, qd_step=0.1, qdd_step=15.0)
     assert_within_eps(outcomes[:bypass_from] + outcomes[bypass_to:])

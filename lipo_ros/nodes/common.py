@@ -207,6 +207,11 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # SIGINT shut the context down while the executor was taking a message: rclpy then
+        # raises from the take (seen as RuntimeError) instead of ExternalShutdownException.
     finally:
         for node in nodes:
             shutdown = getattr(node, 'shutdown', None)

@@ -116,6 +116,9 @@ class Interpolator(Node):
         self._stop = threading.Event()
         self._thread = None
         use_sim_time = self.get_parameter('use_sim_time').value
+        # On a simulated clock the tick period is a matter of sim time; the wall time between
+        # ticks only measures how fast the simulation runs.
+        self._periods_on_ros_clock = bool(use_sim_time)
         if value('realtime_thread') and not use_sim_time:
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
             self._thread = threading.Thread(target=self._run_loop, name='lipo_interpolator',
@@ -175,7 +178,8 @@ class Interpolator(Node):
         if self._array_publisher is not None:
             self._array_msg.data = q.tolist()
             self._array_publisher.publish(self._array_msg)
-        self.statistics.record(wall, time.thread_time() - cpu)
+        self.statistics.record(t if self._periods_on_ros_clock else wall,
+                               time.thread_time() - cpu)
 
     def _enable_realtime_priority(self) -> None:
         priority = self.parameters.value('realtime_priority')
@@ -208,6 +212,8 @@ class Interpolator(Node):
             try:
                 self._tick(self.get_clock().now())
             except Exception as error:  # keep streaming; a crash here would freeze the arm
+                if not self.context.ok():
+                    break  # shutting down: the publishers are gone, not an error
                 self.get_logger().error(f'interpolator tick failed: {error!r}',
                                         throttle_duration_sec=1.0)
 

@@ -33,6 +33,8 @@ METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps'
                 'blend_end_steps', 'max_eps_ratio', 'qp_fallback', 'qp_iterations')
 # One 400 Hz tick plus transport to the interpolator, added to the measured processing time.
 HANDOFF_MARGIN_S = 0.005
+# SmoothResult.status when the rate limits made the QP infeasible and were dropped.
+RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
 
@@ -51,12 +53,12 @@ class Smoother(Node):
                                          extra_check=self._check_initial_positions)
         config = self.parameters.config
         self.timeline = Timeline(config)
-        self._warn_unenforced_limits(config)
         self.rejects = RejectCounter(self)
         self.accepted = 0
         self.chunks_received = 0
         self.chunks_superseded = 0
         self.qp_fallbacks = 0
+        self.rate_limit_fallbacks = 0
         self.ramps = 0
         self.requests_sent = 0
         self.last_outcome = None
@@ -70,6 +72,7 @@ class Smoother(Node):
         self._started_s: Optional[float] = None
         self._joint_state_warned = False
         self._fallbacks_reported = 0
+        self._rate_fallbacks_reported = 0
         self._rejects_reported = 0
 
         value = self.parameters.value
@@ -104,17 +107,6 @@ class Smoother(Node):
         # respect to chunk processing, and the running plan is kept (no jump).
         self.timeline.set_config(config)
         self.get_logger().info('parameters updated; they apply from the next chunk')
-        self._warn_unenforced_limits(config)
-
-    def _warn_unenforced_limits(self, config) -> None:
-        # Declared for the QP's planned velocity/acceleration constraints, which JerkSmoother
-        # does not have yet: whoever sets them must not believe they hold.
-        unenforced = [name for name in ('velocity_limit_rad_s', 'acceleration_limit_rad_s2')
-                      if getattr(config, name) is not None]
-        if unenforced:
-            self.get_logger().warning(
-                f'{" and ".join(unenforced)} set but not enforced: the QP has no velocity or '
-                'acceleration constraints yet (position limits are enforced)')
 
     # ---------------------------------------------------------------------------- inputs
     def _on_joint_state(self, msg: JointState) -> None:
@@ -199,6 +191,13 @@ class Smoother(Node):
                 self.qp_fallbacks += 1
                 self.get_logger().warning(f'QP fallback to the blended reference: {smooth.status}',
                                           throttle_duration_sec=2.0)
+            elif smooth.status == RATE_LIMITS_DROPPED:
+                # The defined fallback when the velocity/acceleration limits make the QP
+                # infeasible: eps bounds and position limits hold, the rate limits do not.
+                self.rate_limit_fallbacks += 1
+                self.get_logger().warning(
+                    'velocity/acceleration limits infeasible for this chunk: smoothed without '
+                    'them (eps bounds and position limits still hold)', throttle_duration_sec=2.0)
             free = outcome.eps_bound > 0
             if np.any(free):
                 ratios = np.abs(outcome.eps[free]) / outcome.eps_bound[free]
@@ -309,6 +308,7 @@ class Smoother(Node):
             'eps_on_bound_fraction': (float(np.mean(self._on_bound)) if self._on_bound
                                       else 0.0),
             'qp_fallbacks': self.qp_fallbacks,
+            'rate_limit_fallbacks': self.rate_limit_fallbacks,
             'startup_ramps': self.ramps,
             'starvation_events': self.timeline.starvation_events,
             'holding': self.timeline.holding,
@@ -323,7 +323,9 @@ class Smoother(Node):
         state = values['state']
         new_fallbacks = self.qp_fallbacks - self._fallbacks_reported
         new_rejects = self.rejects.total - self._rejects_reported
+        new_rate_fallbacks = self.rate_limit_fallbacks - self._rate_fallbacks_reported
         self._fallbacks_reported, self._rejects_reported = self.qp_fallbacks, self.rejects.total
+        self._rate_fallbacks_reported = self.rate_limit_fallbacks
         if not self.timeline.started:
             level = DiagnosticStatus.ERROR if self._joint_state_warned else DiagnosticStatus.WARN
             message = 'waiting for the first joint state'
@@ -335,6 +337,9 @@ class Smoother(Node):
             level, message = DiagnosticStatus.WARN, 'no chunks: holding still'
         elif new_fallbacks:
             level, message = DiagnosticStatus.WARN, f'{new_fallbacks} QP fallbacks'
+        elif new_rate_fallbacks:
+            level, message = DiagnosticStatus.WARN, (
+                f'{new_rate_fallbacks} chunks smoothed without the infeasible rate limits')
         elif new_rejects:
             level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
         elif not self.accepted:
