@@ -370,6 +370,8 @@ class JerkSmoother:
         if (status not in _ACCEPTED_STATUSES or x is None
                 or not math.isfinite(float(np.sum(x)))):
             return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+        if not self._time_left(start, 1.0):
+            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
         eps = np.zeros((num_rows, num_joints))
         np.clip(x.reshape(num_free, num_joints), lower[free_from:], upper[free_from:],
                 out=eps[free_from:])

@@ -34,8 +34,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 NODE_NAME = 'lipo_interpolator'
 # The GIL is handed over at least this often, so a busy executor thread delays a tick by at
-# most about this much (Python's default is 5 ms, two 400 Hz periods).
-GIL_SWITCH_INTERVAL_S = 0.0002
+# most about this much (Python's default is 5 ms, two 400 Hz periods). Measured here (idle /
+# chunk stream, 15 s each): 0.2 ms gave period p99 2.77 / 2.82 ms, 0.05 ms gave 2.63 / 2.61 ms.
+GIL_SWITCH_INTERVAL_S = 0.00005
 GAP_WARN_S = 0.005
 
 
