@@ -98,6 +98,7 @@ def run_scenario(name, seconds, latency_s, horizon_steps):
     from rclpy.parameter import Parameter
 
     from lipo_ros.nodes.bringup import make_chain
+    from lipo_ros.nodes.common import freeze_startup_objects
     from lipo_ros.nodes.interpolator import TickStatistics
 
     context = rclpy.Context()
@@ -109,6 +110,7 @@ def run_scenario(name, seconds, latency_s, horizon_steps):
     executor = SingleThreadedExecutor(context=context)
     for node in (receiver, smoother, interpolator):
         executor.add_node(node)
+    freeze_startup_objects()   # as the smoother executable does (nodes/common.py)
 
     arrivals = {}
     chunk_to_plan = []

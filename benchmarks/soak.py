@@ -255,6 +255,7 @@ def main(argv=None):
         'injected': injected, 'starvation_events': smoother.timeline.starvation_events,
         'qp_fallbacks': smoother.qp_fallbacks, 'startup_ramps': smoother.ramps,
         'jump_events': jump_events,
+        'rss_series_mib': [(round(t, 1), round(m, 2)) for t, m in memory],
     }
     print(json.dumps(result, indent=2))
     if args.out:

@@ -1,6 +1,7 @@
 """What the three nodes share: parameter declaration and validation, QoS, diagnostics, main()."""
 
 from collections import Counter
+import gc
 import time
 from typing import Callable, Dict, Iterable, List, Optional
 
@@ -193,6 +194,17 @@ def _format(value) -> str:
     return str(value)
 
 
+def freeze_startup_objects() -> None:
+    """
+    Move everything allocated at start-up out of the garbage collector's reach.
+
+    With rclpy and the nodes loaded, a full (generation 2) collection takes about 30 ms here,
+    holding the GIL: twelve missed 400 Hz ticks. After gc.freeze() it takes microseconds.
+    """
+    gc.collect()
+    gc.freeze()
+
+
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
     """Run nodes like demos' talker.py: clean exit on Ctrl-C and external shutdown."""
     rclpy.init(args=args)
@@ -204,6 +216,7 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         executor = rclpy.executors.SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
+        freeze_startup_objects()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
