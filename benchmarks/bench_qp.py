@@ -42,7 +42,8 @@ import piqp
 from scipy import linalg, sparse
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother  # noqa: E402, I100
+from lipo_ros.core.qp import jerk_objective, JerkSmoother  # noqa: E402, I100
+from lipo_ros.synthetic import qp_instance  # noqa: E402, I100
 
 DT_S = 1.0 / 30.0
 DELAY_STEPS = 5
@@ -60,22 +61,7 @@ CLOSED_LOOP = 'policy'   # QPs posed while following lipo_ros.synthetic's policy
 
 def lipo_instance(rng, chunk_steps, num_joints):
     """Return (x_ref, free_from, eps_lower, eps_upper) for one random LiPo chunk switch."""
-    num_rows = HISTORY_STEPS + chunk_steps
-    t = (np.arange(num_rows) - HISTORY_STEPS) * DT_S
-    amplitude = rng.uniform(0.05, 0.5, (3, num_joints))
-    frequency = rng.uniform(0.1, 1.5, (3, num_joints))
-    phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
-    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
-    jump = rng.uniform(0.01, 0.1, num_joints) * rng.choice([-1.0, 1.0], num_joints)
-    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
-    new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
-    free_from = HISTORY_STEPS + DELAY_STEPS + 1
-    alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
-    x_ref = (1.0 - alpha) * past + alpha * new
-    bound = np.zeros((num_rows, num_joints))
-    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
-    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
-    return x_ref, free_from, -bound, bound
+    return qp_instance(rng, chunk_steps, num_joints, delay_steps=DELAY_STEPS)
 
 
 def third_difference(num_rows):

@@ -691,7 +691,47 @@ def make_policy(seed: int, duration_s: float = 20.0, num_joints: int = DEFAULT_N
                            action_period_s=action_period_s, num_arm_joints=num_joints)
 
 
-__all__ = ['ChunkDetails', 'ClosedLoopPolicySource', 'LatencyModel', 'ModeEpisode',
+__all__ = ['qp_instance', 'ChunkDetails', 'ClosedLoopPolicySource', 'LatencyModel', 'ModeEpisode',
            'MotionBuilder', 'PolicyChunk', 'PolicyErrors', 'SyntheticPolicy', 'TaskMotion',
            'Waypoint', 'home_position', 'joint_names', 'make_policy', 'pick_and_place', 'reach',
            'swing_joints', 'task_stream', 'throw']
+
+
+# --------------------------------------------------------------------------------- QP cases
+QP_BLEND_ROWS = 5
+QP_EPS_BLEND_RAD = 0.02
+QP_EPS_PATH_RAD = 0.003
+
+
+def qp_instance(rng, chunk_steps: int = 50, num_joints: int = 7,
+                delay_steps: Optional[int] = None, jump_rad=(0.01, 0.1), jitter: bool = True,
+                dt: float = 1.0 / 30.0):
+    """
+    Return (x_ref, free_from, eps_lower, eps_upper) shaped like a LiPo chunk switch.
+
+    A smooth past plan, a new chunk that jumps by ``jump_rad`` per joint and carries policy
+    jitter, linearly blended over the blend zone as the paper does; blend bound on the 5 rows
+    after the frozen ones, path bound after that. ``delay_steps`` None draws it in 0..10.
+    The QP tests and the QP benchmark share this generator.
+    """
+    from lipo_ros.core.qp import HISTORY_STEPS
+
+    if delay_steps is None:
+        delay_steps = int(rng.integers(0, 11))
+    num_rows = HISTORY_STEPS + chunk_steps
+    t = (np.arange(num_rows) - HISTORY_STEPS) * dt
+    amplitude = rng.uniform(0.05, 0.5, (3, num_joints))
+    frequency = rng.uniform(0.1, 1.5, (3, num_joints))
+    phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
+    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
+    jump = rng.uniform(*jump_rad, num_joints) * rng.choice([-1.0, 1.0], num_joints)
+    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
+    if jitter:
+        new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
+    free_from = HISTORY_STEPS + delay_steps + 1
+    alpha = np.clip((np.arange(num_rows) - free_from + 1) / QP_BLEND_ROWS, 0.0, 1.0)[:, None]
+    x_ref = (1.0 - alpha) * past + alpha * new
+    bound = np.zeros((num_rows, num_joints))
+    bound[free_from:free_from + QP_BLEND_ROWS] = QP_EPS_BLEND_RAD
+    bound[free_from + QP_BLEND_ROWS:] = QP_EPS_PATH_RAD
+    return x_ref, free_from, -bound, bound

@@ -306,7 +306,10 @@ def test_a_rejected_answer_frees_the_request_at_once():
 def test_velocity_and_acceleration_limits_inside_the_qp():
     # Limits a little below what the blended stream needs: the QP must honour them on every
     # free step (within the solver's tolerance), using the eps box to do it.
-    base = LipoConfig(joint_names=JOINTS, eps_blend_rad=0.05, eps_path_rad=0.01)
+    # The rate-limited solve takes tens of ms: a wall-clock budget would make this test load-
+    # dependent, and the budget is not what it checks.
+    base = LipoConfig(joint_names=JOINTS, eps_blend_rad=0.05, eps_path_rad=0.01,
+                      solver_time_limit_s=1.0)
     free = started_timeline(base)
     outcomes, _ = run(free, FakePolicy(base, latency_s=0.1, bias_rad=0.03), 0.0, 2.0)
     needed = max(np.max(np.abs(np.diff(o.plan.steps[o.delay_steps:o.plan.motion_steps],
@@ -327,7 +330,7 @@ def test_velocity_and_acceleration_limits_inside_the_qp():
 
 
 def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
-    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05)
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05, solver_time_limit_s=1.0)
     timeline = started_timeline(config)
     outcomes, _ = run(timeline, FakePolicy(config, latency_s=0.1), 0.0, 1.5)
     statuses = {o.smooth.status for _, _, o in outcomes if o.smooth is not None}

@@ -12,6 +12,7 @@ import clarabel
 from hypothesis import given, HealthCheck, settings, strategies as st
 from lipo_ros.core import qp
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
+from lipo_ros.synthetic import qp_instance as lipo_instance
 import numpy as np
 import osqp
 import pytest
@@ -21,36 +22,6 @@ DT_S = 1.0 / 30.0
 EPS_BLEND_RAD = 0.02
 EPS_PATH_RAD = 0.003
 BLEND_ROWS = 5
-
-
-def lipo_instance(rng, chunk_steps=50, num_joints=7, delay_steps=None, jump_rad=(0.01, 0.1),
-                  jitter=True):
-    """
-    Return (x_ref, free_from, eps_lower, eps_upper) shaped like a LiPo chunk switch.
-
-    A smooth past plan, a new chunk that jumps by 0.01-0.1 rad per joint and carries policy
-    jitter, linearly blended over the blend zone as the paper does; blend bound on the 5 rows
-    after the frozen ones, path bound after that.
-    """
-    if delay_steps is None:
-        delay_steps = int(rng.integers(0, 11))
-    num_rows = HISTORY_STEPS + chunk_steps
-    t = (np.arange(num_rows) - HISTORY_STEPS) * DT_S
-    amplitude = rng.uniform(0.05, 0.5, (3, num_joints))
-    frequency = rng.uniform(0.1, 1.5, (3, num_joints))
-    phase = rng.uniform(0.0, 2 * np.pi, (3, num_joints))
-    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
-    jump = rng.uniform(*jump_rad, num_joints) * rng.choice([-1.0, 1.0], num_joints)
-    new = past + rng.normal(0.0, 0.05, num_joints) * t[:, None] + jump
-    if jitter:
-        new += rng.normal(0.0, 0.002, (num_rows, num_joints)) * rng.uniform(0.0, 1.0)
-    free_from = HISTORY_STEPS + delay_steps + 1
-    alpha = np.clip((np.arange(num_rows) - free_from + 1) / BLEND_ROWS, 0.0, 1.0)[:, None]
-    x_ref = (1.0 - alpha) * past + alpha * new
-    bound = np.zeros((num_rows, num_joints))
-    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
-    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
-    return x_ref, free_from, -bound, bound
 
 
 def smooth_instance(rng, chunk_steps=50, num_joints=7):

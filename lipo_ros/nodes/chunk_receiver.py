@@ -10,7 +10,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import (chunk_from_float64_array, chunk_from_joint_trajectory,
                                   chunk_to_joint_trajectory)
 from lipo_ros.core.chunk import ChunkError
-from lipo_ros.nodes.common import (CHUNK_QOS, diagnostic_status, DIAGNOSTICS_QOS, LipoParameters,
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, LipoParameters, publish_diagnostics,
                                    RejectCounter, spin_node_main)
 from lipo_ros.parameters import RECEIVER_PARAMETERS
 from rclpy.node import Node
@@ -92,11 +92,7 @@ class ChunkReceiver(Node):
         values = {'accepted': self.accepted, 'unstamped': self.unstamped,
                   'rejected': self.rejects.total}
         values.update({f'rejected_{k}': v for k, v in sorted(self.rejects.counts.items())})
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [diagnostic_status(f'{self.get_name()}: chunks', 'lipo_ros', level,
-                                          message, values)]
-        self._diagnostics.publish(array)
+        publish_diagnostics(self, self._diagnostics, 'chunks', level, message, values)
 
 
 def main(args=None):

@@ -5,7 +5,7 @@ import gc
 import time
 from typing import Callable, Dict, Iterable, List, Optional
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  LIPO_PARAMETERS, ParameterSpec, STRING, STRING_ARRAY)
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -178,6 +178,16 @@ class RejectCounter:
     def total(self) -> int:
         """Return the number of rejects so far."""
         return sum(self.counts.values())
+
+
+def publish_diagnostics(node: Node, publisher, component: str, level: bytes, message: str,
+                        values: Dict[str, object]) -> None:
+    """Publish one DiagnosticArray with a single status named '<node>: <component>'."""
+    array = DiagnosticArray()
+    array.header.stamp = node.get_clock().now().to_msg()
+    array.status = [diagnostic_status(f'{node.get_name()}: {component}', 'lipo_ros', level,
+                                      message, values)]
+    publisher.publish(array)
 
 
 def diagnostic_status(name: str, hardware_id: str, level: bytes, message: str,

@@ -23,8 +23,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import command_point, plan_from_joint_trajectory, seconds_to_duration
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, diagnostic_status, DIAGNOSTICS_QOS, LipoParameters,
-                                   PLAN_QOS, spin_node_main)
+from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
+                                   publish_diagnostics, spin_node_main)
 from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
 import numpy as np
 from rclpy.node import Node
@@ -242,11 +242,7 @@ class Interpolator(Node):
             level, message = DiagnosticStatus.WARN, 'no plan yet'
         elif values.get('period_p99_ms', 0.0) > 2.75 * 400.0 / self.rate_hz:
             level, message = DiagnosticStatus.WARN, 'period jitter high'
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [diagnostic_status(f'{self.get_name()}: interpolator', 'lipo_ros', level,
-                                          message, values)]
-        self._diagnostics.publish(array)
+        publish_diagnostics(self, self._diagnostics, 'interpolator', level, message, values)
 
 
 def main(args=None):

@@ -16,8 +16,8 @@ from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
 from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, diagnostic_status, DIAGNOSTICS_QOS, JOINT_STATE_QOS,
-                                   LipoParameters, PLAN_QOS, RejectCounter, REQUEST_QOS,
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
+                                   PLAN_QOS, publish_diagnostics, RejectCounter, REQUEST_QOS,
                                    spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
@@ -344,11 +344,7 @@ class Smoother(Node):
             level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
         elif not self.accepted:
             message = 'waiting for the first chunk'
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status = [diagnostic_status(f'{self.get_name()}: smoother', 'lipo_ros', level,
-                                          message, values)]
-        self._diagnostics.publish(array)
+        publish_diagnostics(self, self._diagnostics, 'smoother', level, message, values)
 
 
 def main(args=None):
