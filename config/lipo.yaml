@@ -65,6 +65,6 @@
     output_mode: joint_trajectory   # joint_trajectory | float64_array | both
     command_topic: /arm_controller/joint_trajectory
     array_command_topic: /forward_position_controller/commands
-    point_time_from_start_s: 0.0    # JTC: stamp 0 + this lead per streamed point
+    point_time_from_start_s: 0.0025 # JTC: stamp 0, the point is the trajectory at now + this
     realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)
     realtime_priority: 50           # SCHED_FIFO priority of that thread; 0 = normal

@@ -1,7 +1,9 @@
 """What the three nodes share: parameter declaration and validation, QoS, diagnostics, main()."""
 
 from collections import Counter
+import faulthandler
 import gc
+import signal
 import time
 from typing import Callable, Dict, Iterable, List, Optional
 
@@ -204,6 +206,9 @@ def _format(value) -> str:
     return str(value)
 
 
+SPIN_TIMEOUT_S = 0.1
+
+
 def freeze_startup_objects() -> None:
     """
     Move everything allocated at start-up out of the garbage collector's reach.
@@ -217,6 +222,8 @@ def freeze_startup_objects() -> None:
 
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
     """Run nodes like demos' talker.py: clean exit on Ctrl-C and external shutdown."""
+    # `kill -USR1 <pid>` prints every thread's stack: what a stuck node is doing, on demand.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=args)
     nodes = []
     try:
@@ -227,7 +234,11 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         for node in nodes:
             executor.add_node(node)
         freeze_startup_objects()
-        executor.spin()
+        # Not executor.spin(): a SIGINT that rclpy's handler misses (seen here about once in
+        # ten starts) must still end the loop, and a bounded wait returns to Python, where the
+        # KeyboardInterrupt is raised, at least every SPIN_TIMEOUT_S.
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

@@ -14,6 +14,7 @@ clock drives it, so tests can step /clock deterministically.
 
 from collections import deque
 import os
+import signal
 import sys
 import threading
 import time
@@ -106,7 +107,8 @@ class Interpolator(Node):
         if mode in ('float64_array', 'both'):
             self._array_publisher = self.create_publisher(
                 Float64MultiArray, value('array_command_topic'), COMMAND_QOS)
-        self._point_lead = seconds_to_duration(value('point_time_from_start_s'))
+        self._point_lead_s = value('point_time_from_start_s')
+        self._point_lead = seconds_to_duration(self._point_lead_s)
         self._trajectory_msg = None
         self._array_msg = Float64MultiArray()
         self.create_subscription(JointTrajectory, value('plan_topic'), self._on_plan, PLAN_QOS)
@@ -160,7 +162,7 @@ class Interpolator(Node):
         self.plans_received += 1
 
     def _tick(self, now: Time) -> None:
-        """Sample the current plan at ``now`` and publish the command."""
+        """Sample the current plan at ``now`` (+ the point lead) and publish the command."""
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
@@ -170,8 +172,11 @@ class Interpolator(Node):
             self.follower.set_plan(t, start_s, dt, positions)
         if not self.follower.has_plan:
             return
-        q, qd, qdd = self.follower.sample(t)
-        self.last_command = (t, q, qd, qdd)
+        # The point is to be reached point_time_from_start_s from now, so it is the trajectory
+        # at that time: the lead smooths JTC's hand-over without adding a lag.
+        sample_t = t + self._point_lead_s
+        q, qd, qdd = self.follower.sample(sample_t)
+        self.last_command = (sample_t, q, qd, qdd)
         if self._trajectory_publisher is not None:
             self._trajectory_msg = command_point(self.joint_names, q, qd, qdd, self._point_lead,
                                                  self._trajectory_msg)
@@ -196,6 +201,8 @@ class Interpolator(Node):
                 'rtprio in /etc/security/limits.conf for lower jitter)')
 
     def _run_loop(self) -> None:
+        # Signals belong to the main thread (rclpy's shutdown handling lives there).
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
         self._enable_realtime_priority()
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
