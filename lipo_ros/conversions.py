@@ -125,22 +125,13 @@ def array_to_float64_multiarray(positions: np.ndarray) -> Float64MultiArray:
     return msg
 
 
-def plan_to_joint_trajectory(start_time_s: float, dt: float, samples: np.ndarray,
-                             first_step_row: int, joint_names: Sequence[str],
-                             frame_id: str = '') -> JointTrajectory:
-    """
-    Encode a plan: stamp = plan start, points from step 0 with velocities/accelerations.
-
-    ``samples`` may carry history rows before ``first_step_row``; they only serve the
-    derivative estimate of the first points and are not sent.
-    """
-    return PlanEncoder().encode(start_time_s, dt, samples, first_step_row, joint_names,
-                                frame_id)
-
-
 class PlanEncoder:
     """
-    Encodes plans into one reused JointTrajectory (the chunk-to-plan path is latency-bound).
+    Encodes plans: stamp = plan start, points from step 0 with velocities/accelerations.
+
+    ``samples`` may carry history rows before ``first_step_row``; they only serve the
+    derivative estimate of the first points and are not sent. One JointTrajectory is reused
+    (the chunk-to-plan path is latency-bound).
 
     rclpy serialises a message when it is published, so reusing it afterwards is safe.
     Point objects and their time_from_start values are built once and kept.
