@@ -7,8 +7,8 @@ A policy stand-in answers requests with random latencies (lognormal around 0.1 s
 bad chunk every ~2 s (NaN, missing joint, future stamp, stale stamp, jump, wrong dt, too short,
 duplicate names). Measured over the whole run, from every 400 Hz command:
 
-- jumps: per-tick position change vs what the commanded velocity explains, velocity change vs
-  acceleration, per-tick acceleration change (jerk), against fixed thresholds;
+- jumps: per-tick position change vs what the commanded velocity explains, and velocity change
+  vs acceleration, against fixed thresholds; ticks of very high jerk are counted apart;
 - drift: achieved rate per minute, and the tracking error to the policy's own motion in the
   first vs the last minutes (it must not grow);
 - memory: process RSS every 10 s (start, end, max, slope per minute);
@@ -28,10 +28,12 @@ import numpy as np
 JOINTS = ['joint1', 'joint2', 'joint3', 'joint4', 'joint5', 'joint6', 'joint7']
 DT = 1.0 / 30.0
 TICK = 1.0 / 400.0
-# Thresholds for "a jump": far above what the smooth motions here produce per 2.5 ms tick.
+# A jump: a tick whose position (velocity) change the commanded velocity (acceleration) does
+# not explain, far beyond what the smooth motions here produce per 2.5 ms tick.
 MAX_POSITION_RESIDUAL_RAD = 1e-3     # |dq - qd * tick| per tick
 MAX_VELOCITY_RESIDUAL_RAD_S = 0.05   # |dqd - qdd * tick| per tick
-MAX_ACCEL_STEP_RAD_S2 = 10.0         # |dqdd| per tick, i.e. jerk <= 4000 rad/s^3
+# Not a jump but worth counting: a tick whose acceleration change means jerk > 4000 rad/s^3.
+MAX_ACCEL_STEP_RAD_S2 = 10.0
 
 
 def rss_mib():
@@ -144,7 +146,7 @@ def main(argv=None):
 
     # Every command is checked as it is produced (no per-sample storage: memory stays flat).
     stats = {'ticks': 0, 'max_position_residual': 0.0, 'max_velocity_residual': 0.0,
-             'max_accel_step': 0.0, 'jumps': 0}
+             'max_accel_step': 0.0, 'jumps': 0, 'high_jerk_ticks': 0}
     tracking = []          # (elapsed_s, |q - policy motion|) once a second
     rates = []             # ticks per minute
     previous = {}
@@ -173,10 +175,11 @@ def main(argv=None):
         switches = interpolator.follower.num_switches
         if switches != previous.get('switches'):
             previous['switches'], previous['switch_t'] = switches, t
-        if (position_residual > MAX_POSITION_RESIDUAL_RAD
-                or velocity_residual > MAX_VELOCITY_RESIDUAL_RAD_S
-                or accel_step > MAX_ACCEL_STEP_RAD_S2):
-            stats['jumps'] += 1
+        jump = (position_residual > MAX_POSITION_RESIDUAL_RAD
+                or velocity_residual > MAX_VELOCITY_RESIDUAL_RAD_S)
+        stats['jumps'] += int(jump)
+        stats['high_jerk_ticks'] += int(accel_step > MAX_ACCEL_STEP_RAD_S2)
+        if jump or accel_step > MAX_ACCEL_STEP_RAD_S2:
             if len(jump_events) < 40:
                 jump_events.append({'t': round(t - t_start_ros, 4),
                                     'since_switch_s': round(t - previous['switch_t'], 4),
@@ -245,6 +248,7 @@ def main(argv=None):
         'max_velocity_residual_rad_s': stats['max_velocity_residual'],
         'max_accel_step_rad_s2': stats['max_accel_step'],
         'jumps': stats['jumps'],
+        'high_jerk_ticks': stats['high_jerk_ticks'],
         'tracking_error_first_2min_p50_rad': float(np.median(first)) if first.size else None,
         'tracking_error_last_2min_p50_rad': float(np.median(last)) if last.size else None,
         'rss_start_mib': float(memory_arr[0, 1]), 'rss_end_mib': float(memory_arr[-1, 1]),
