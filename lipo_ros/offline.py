@@ -455,10 +455,7 @@ class _Simulation:
         timeline.smoothing_enabled = runner.smoothing_enabled
         timeline.reset(t_start_s, q0)
         start_q = timeline.plan.steps[0]
-        lower = upper = None
-        if self.config.has_position_limits:
-            lower = self.config.array('position_lower_rad')
-            upper = self.config.array('position_upper_rad')
+        lower, upper = self.config.position_limits()
         self.follower = PlanFollower(self.config.num_joints, lower_limits=lower,
                                      upper_limits=upper)
         self.follower.reset(t_start_s, start_q)

@@ -339,3 +339,15 @@ def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
     for _, _, outcome in outcomes:
         deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
         assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
+
+
+def test_retuning_the_latency_estimate_keeps_what_was_measured():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = started_timeline(config)
+    run(timeline, FakePolicy(config, latency_s=0.12), 0.0, 3.0)
+    measured = timeline.latency.num_samples
+    assert measured >= 2
+    timeline.set_config(config.replace(latency_percentile=50.0, latency_window=50))
+    assert timeline.latency.num_samples == measured
+    assert timeline.latency.last_s == pytest.approx(0.12, abs=0.003)
+    assert timeline.latency.estimate_s == pytest.approx(0.12, abs=0.003)

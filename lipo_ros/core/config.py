@@ -180,6 +180,12 @@ class LipoConfig:
         """Return True when position limits are configured."""
         return self.position_lower_rad is not None
 
+    def position_limits(self):
+        """Return (lower, upper) as (J,) arrays, or (None, None) without position limits."""
+        if not self.has_position_limits:
+            return None, None
+        return self.array('position_lower_rad'), self.array('position_upper_rad')
+
     def array(self, name: str) -> np.ndarray:
         """Return a per-joint field as a float (J,) array."""
         return np.asarray(getattr(self, name), dtype=float)

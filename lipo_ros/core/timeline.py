@@ -114,6 +114,15 @@ class LatencyEstimator:
             return self.initial_s
         return float(np.percentile(self._samples, self.percentile))
 
+    def reconfigured(self, initial_s: float, window: int,
+                     percentile: float) -> 'LatencyEstimator':
+        """Return an estimator with new settings that keeps what was measured so far."""
+        estimator = LatencyEstimator(initial_s, window, percentile)
+        estimator._samples.extend(self._samples)
+        estimator._seen_first = self._seen_first
+        estimator.last_s = self.last_s
+        return estimator
+
     @property
     def num_samples(self) -> int:
         """Return the number of latencies in the window."""
@@ -169,15 +178,12 @@ class Timeline:
             raise ValueError('joint_names cannot change at runtime')
         if config.solver_time_limit_s != self._config.solver_time_limit_s:
             self._smoother = JerkSmoother(time_limit_s=config.solver_time_limit_s)
-        latency = self.latency
         if (config.latency_window, config.latency_percentile, config.initial_latency_s) != (
                 self._config.latency_window, self._config.latency_percentile,
                 self._config.initial_latency_s):
-            self.latency = LatencyEstimator(config.initial_latency_s, config.latency_window,
-                                            config.latency_percentile)
-            for sample in list(latency._samples):
-                self.latency._samples.append(sample)
-            self.latency._seen_first = latency._seen_first
+            self.latency = self.latency.reconfigured(config.initial_latency_s,
+                                                     config.latency_window,
+                                                     config.latency_percentile)
         self._config = config
 
     def reset(self, t: float, q) -> Plan:
@@ -186,9 +192,9 @@ class Timeline:
         if q.shape != (self._config.num_joints,) or not np.all(np.isfinite(q)):
             raise ValueError(f'reset position must be {self._config.num_joints} finite values, '
                              f'got {q}')
-        if self._config.has_position_limits:
-            q = np.clip(q, self._config.array('position_lower_rad'),
-                        self._config.array('position_upper_rad'))
+        lower, upper = self._config.position_limits()
+        if lower is not None:
+            q = np.clip(q, lower, upper)
         self._anchor_s = float(t)
         self._plan_grid_index = 0
         self._origin_s = float(t)
@@ -302,7 +308,8 @@ class Timeline:
         self._operator_hold = True
         self._request_time_s = None
         self._plan = self.plan.stopped_at(self._commit_step(t), config.stop_tail_steps,
-                                          *self._limits(), sequence=self._next_sequence())
+                                          *config.position_limits(),
+                                          sequence=self._next_sequence())
         return self._plan
 
     def resume(self, t: float) -> None:
@@ -313,11 +320,6 @@ class Timeline:
         self._operator_hold = False
         self._origin_s = float(t)
         self._request_time_s = None
-
-    def _limits(self):
-        if not self._config.has_position_limits:
-            return None, None
-        return self._config.array('position_lower_rad'), self._config.array('position_upper_rad')
 
     # ----------------------------------------------------------------------------- chunks
     def on_chunk(self, t_arrival: float, chunk: Chunk, handoff_s: float = 0.0) -> ChunkOutcome:
@@ -388,7 +390,7 @@ class Timeline:
                 f'first usable action is {gap:.3f} rad from the plan (limit '
                 f'{config.max_chunk_jump_rad:.3f} rad)')
 
-        lower, upper = self._limits()
+        lower, upper = self._config.position_limits()
         if self.smoothing_enabled:
             q_ref = build_reference(q_past, q_new, delay, blend_end)
         else:
@@ -482,7 +484,7 @@ class Timeline:
         s = np.linspace(0.0, 1.0, num_steps)[:, None]
         profile = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
         ramp = start_q + profile * (target - start_q)
-        lower, upper = self._limits()
+        lower, upper = self._config.position_limits()
         if lower is not None:
             ramp = np.clip(ramp, lower, upper)
         samples = np.vstack([past[:HISTORY_STEPS], ramp, np.repeat(ramp[-1:], 2, axis=0)])

@@ -136,18 +136,12 @@ class Interpolator(Node):
         return ''
 
     def _make_follower(self, config) -> PlanFollower:
-        lower = upper = None
-        if config.has_position_limits:
-            lower, upper = config.array('position_lower_rad'), config.array('position_upper_rad')
+        lower, upper = config.position_limits()
         return PlanFollower(config.num_joints, lower_limits=lower, upper_limits=upper)
 
     def _on_config(self, config) -> None:
         # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
-        if config.has_position_limits:
-            self.follower.set_limits(config.array('position_lower_rad'),
-                                     config.array('position_upper_rad'))
-        else:
-            self.follower.set_limits(None, None)
+        self.follower.set_limits(*config.position_limits())
 
     def _on_plan(self, msg: JointTrajectory) -> None:
         try:

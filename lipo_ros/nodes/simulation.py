@@ -8,6 +8,7 @@ from collections import deque
 from typing import Callable, Deque, Optional, Sequence, Tuple
 
 from lipo_ros.conversions import array_to_float64_multiarray, seconds_to_duration, seconds_to_time
+from lipo_ros.core.chunk import map_joint_names
 from lipo_ros.nodes.common import CHUNK_QOS, COMMAND_QOS, REQUEST_QOS
 import numpy as np
 from rclpy.node import Node
@@ -121,9 +122,8 @@ class SimulatedArm(Node):
     def _on_command(self, msg: JointTrajectory) -> None:
         if not msg.points:
             return
-        index = {n: i for i, n in enumerate(msg.joint_names)}
-        positions = msg.points[0].positions
-        self.target = np.array([positions[index[n]] for n in self.joint_names])
+        columns = map_joint_names(list(msg.joint_names), self.joint_names)
+        self.target = np.asarray(msg.points[0].positions, dtype=float)[columns]
         self.commands.append((self._now_s(), self.target))
 
     def _step(self) -> None:
