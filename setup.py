@@ -17,7 +17,8 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         (share_dir, ['package.xml']),
         # Empty globs are fine: setuptools then installs nothing for that folder.
-        (os.path.join(share_dir, 'config'), sorted(glob('config/*.yaml'))),
+        (os.path.join(share_dir, 'config'), sorted(glob('config/*.yaml'))
+         + sorted(glob('config/*.urdf'))),
         (os.path.join(share_dir, 'launch'), sorted(glob('launch/*.launch.py'))),
     ],
     # ament_python convention: runtime dependencies live in package.xml (rosdep installs them
@@ -41,6 +42,7 @@ setup(
             'chunk_receiver = lipo_ros.nodes.chunk_receiver:main',
             'interpolator = lipo_ros.nodes.interpolator:main',
             'replay = lipo_ros.replay:main',
+            'task_space_bound = lipo_ros.task_space_tool:main',
             'demo = lipo_ros.demo:main',
         ],
     },

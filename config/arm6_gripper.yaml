@@ -5,7 +5,8 @@
   ros__parameters:
     joint_names: [shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3, gripper]
     passthrough_joints: [gripper]   # follows the policy's blended gripper command, no QP
-    # Per-joint bounds: looser on the proximal joints, none on the gripper (passthrough).
+    # Per-joint bounds: looser on the wrist joints (short lever arms to the tool), none on the
+    # gripper (passthrough). Worst-case tool deviation they allow: README -> Task space.
     eps_blend_rad: [0.02, 0.02, 0.02, 0.03, 0.03, 0.03, 0.0]
     eps_path_rad: [0.003, 0.003, 0.003, 0.005, 0.005, 0.005, 0.0]
     position_lower_rad: [-3.14, -3.14, -3.14, -3.14, -3.14, -6.28, 0.0]
@@ -13,3 +14,8 @@
     output_mode: both
     command_topic: /arm_controller/joint_trajectory
     array_command_topic: /forward_position_controller/commands
+    # Task-space bound of the tool flange (diagnostics and /lipo/metrics, in mm). The URDF
+    # comes from robot_description (robot_state_publisher); for the example robot set
+    # urdf_path to the installed share/lipo_ros/config/arm6_gripper.urdf.
+    kinematics_base_link: base_link
+    kinematics_tip_link: tool0

@@ -21,6 +21,9 @@
     eps_blend_rad: [0.02]           # |eps| bound in the blend zone; 1 value or 1 per joint
     eps_path_rad: [0.003]           # |eps| bound after the blend zone; 1 value or 1 per joint
     solver_time_limit_s: 0.02       # QP budget; on overrun the blended reference is used
+    # Task space (needs kinematics_tip_link below): shrink eps per step so that the worst-case
+    # tip deviation stays within this many mm. 0 = only report it (diagnostics, /lipo/metrics).
+    task_space_tolerance_mm: 0.0
 
     # --- limits (optional) --------------------------------------------------------------
     # Joint position limits, one per joint; they always hold at the output. Uncomment:
@@ -59,6 +62,13 @@
     joint_states_topic: /joint_states
     plan_topic: /lipo/plan                          # smoother -> interpolator
     diagnostics_period_s: 1.0
+    # Task-space deviation bound (paper Sec. III-D): the chain base -> tip of the robot's URDF.
+    # Empty tip link = off. The URDF comes from urdf_path, or else from robot_description_topic
+    # (std_msgs/String, transient local, as robot_state_publisher publishes it).
+    kinematics_base_link: ''
+    kinematics_tip_link: ''
+    urdf_path: ''
+    robot_description_topic: /robot_description
 
     # --- interpolator -------------------------------------------------------------------
     rate_hz: 400.0                  # command rate to the controller

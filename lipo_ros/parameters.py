@@ -104,6 +104,10 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('solver_time_limit_s', DOUBLE, 0.02,
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
+    _S('task_space_tolerance_mm', DOUBLE, 0.0,
+       'With a kinematic chain (kinematics_tip_link), shrink eps per step so the worst-case '
+       'tip deviation stays within this, mm; 0 = only report it.', 0.0, 10000.0,
+       config_field='task_space_tolerance_mm'),
 )
 
 RECEIVER_PARAMETERS: Tuple[ParameterSpec, ...] = (
@@ -133,6 +137,17 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
        -100.0, 100.0),
     _S('diagnostics_period_s', DOUBLE, 1.0, 'Period of /diagnostics and metrics, s.', 0.05,
        60.0),
+    _S('kinematics_base_link', STRING, '',
+       'Base link of the chain for the task-space bound; empty = no task-space bound.',
+       read_only=True),
+    _S('kinematics_tip_link', STRING, '',
+       'Tip link (e.g. tool0) whose deviation is bounded; empty = no task-space bound.',
+       read_only=True),
+    _S('urdf_path', STRING, '',
+       'URDF file of the robot; empty = read robot_description_topic.', read_only=True),
+    _S('robot_description_topic', STRING, '/robot_description',
+       'URDF as std_msgs/String (transient local, as robot_state_publisher publishes it).',
+       read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (

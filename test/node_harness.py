@@ -12,6 +12,7 @@ import numpy as np
 from rclpy.parameter import Parameter
 from ros_helpers import SimClock, spin_pending, wait_for_matched
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
 from trajectory_msgs.msg import JointTrajectory
 
 JOINTS = ['j1', 'j2', 'j3']
@@ -114,3 +115,17 @@ def record_outcomes(smoother):
 
     smoother.timeline.on_chunk = wrapped
     return outcomes
+
+
+class MetricsRecorder:
+    """Collects /lipo/metrics messages as dicts keyed by the layout's labels."""
+
+    def __init__(self, env):
+        self.rows = []
+        self.node = env.create_node('metrics_recorder')
+        self.subscription = self.node.create_subscription(Float64MultiArray, '/lipo/metrics',
+                                                          self._on_metrics, 50)
+
+    def _on_metrics(self, msg):
+        names = msg.layout.dim[0].label.split(',')
+        self.rows.append(dict(zip(names, msg.data)))

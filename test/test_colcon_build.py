@@ -84,8 +84,9 @@ def test_install_has_ament_index_entry_config_and_executable(colcon_install):
     smoother = colcon_install / 'lib' / PACKAGE / 'smoother'
     assert smoother.is_file()
     assert os.access(smoother, os.X_OK)
-    for executable in ('chunk_receiver', 'interpolator'):
+    for executable in ('chunk_receiver', 'interpolator', 'task_space_bound'):
         assert os.access(colcon_install / 'lib' / PACKAGE / executable, os.X_OK)
+    assert (share / 'config' / 'arm6_gripper.urdf').is_file()
 
 
 def _ros_parameters(params_file):

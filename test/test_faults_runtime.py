@@ -17,13 +17,13 @@ from faults_harness import (assert_continuous, assert_within_eps, ChunkInjector,
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.timeline import STATE_MOVING, STATE_WAITING
 from lipo_ros.nodes.smoother import METRIC_NAMES, RATE_LIMITS_DROPPED
-from node_harness import Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S, TICK
+from node_harness import (Biased, chain, DT, JOINTS, kw, MetricsRecorder, record_outcomes,
+                          run_for, START_S, TICK)
 import numpy as np
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter
 from ros_helpers import spin_future, spin_pending, wait_for_matched
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool, Trigger
 
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
@@ -419,20 +419,6 @@ def check_fallback_plans(outcomes):
         np.testing.assert_array_equal(outcome.plan.steps[:outcome.plan.motion_steps],
                                       outcome.q_ref)
     return fallbacks
-
-
-class MetricsRecorder:
-    """Collects /lipo/metrics messages as dicts keyed by the layout's labels."""
-
-    def __init__(self, env):
-        self.rows = []
-        self.node = env.create_node('metrics_recorder')
-        self.subscription = self.node.create_subscription(Float64MultiArray, '/lipo/metrics',
-                                                          self._on_metrics, 50)
-
-    def _on_metrics(self, msg):
-        names = msg.layout.dim[0].label.split(',')
-        self.rows.append(dict(zip(names, msg.data)))
 
 
 def test_solver_failure_falls_back_to_q_ref_counted_and_shown(ros_env):

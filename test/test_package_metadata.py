@@ -15,7 +15,8 @@ REQUIRED_EXEC_DEPENDS = {
     'builtin_interfaces', 'rosgraph_msgs', 'python3-numpy', 'python3-scipy',
 }
 REQUIRED_TEST_DEPENDS = {'ament_flake8', 'ament_pep257', 'python3-pytest'}
-EXPECTED_EXECUTABLES = {'smoother', 'chunk_receiver', 'interpolator', 'replay', 'demo'}
+EXPECTED_EXECUTABLES = {'smoother', 'chunk_receiver', 'interpolator', 'replay', 'demo',
+                        'task_space_bound'}
 
 
 def _setup_keywords():

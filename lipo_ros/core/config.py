@@ -57,6 +57,9 @@ class LipoConfig:
     max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
+    # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
+    # worst-case tip deviation stays within this (0 = only report the deviation).
+    task_space_tolerance_mm: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, 'joint_names', tuple(str(n) for n in self.joint_names))
@@ -82,7 +85,8 @@ class LipoConfig:
         for name in ('action_period_s', 'request_margin_s', 'request_timeout_s',
                      'initial_latency_s', 'latency_percentile', 'commit_lookahead_s',
                      'max_future_stamp_s', 'max_chunk_jump_rad', 'limit_tolerance_rad',
-                     'startup_max_velocity_rad_s', 'solver_time_limit_s'):
+                     'startup_max_velocity_rad_s', 'solver_time_limit_s',
+                     'task_space_tolerance_mm'):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value):
                 raise ValueError(f'{name}: must be a finite number, got {value!r}')
@@ -114,6 +118,8 @@ class LipoConfig:
         self._require(self.startup_max_velocity_rad_s > 0, 'startup_max_velocity_rad_s',
                       'must be > 0')
         self._require(self.solver_time_limit_s > 0, 'solver_time_limit_s', 'must be > 0')
+        self._require(self.task_space_tolerance_mm >= 0, 'task_space_tolerance_mm',
+                      'must be >= 0 (0 = report only)')
 
         object.__setattr__(self, 'eps_blend_rad', self._per_joint('eps_blend_rad',
                                                                   self.eps_blend_rad))

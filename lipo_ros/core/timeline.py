@@ -25,6 +25,7 @@ from .config import LipoConfig
 from .plan import Plan, stop_tail
 from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
 from .reference import build_reference
+from .task_space import MM_PER_M, TaskSpaceBound
 
 # Grid times closer than this to an observation time count as equal (float rounding of stamps).
 GRID_TOLERANCE_S = 1e-7
@@ -148,6 +149,7 @@ class Timeline:
         self._starved_plan_sequence = -1
         self._sequence = 0
         self.starvation_events = 0
+        self.task_space: Optional[TaskSpaceBound] = None
 
     # ----------------------------------------------------------------------------- state
     @property
@@ -404,6 +406,9 @@ class Timeline:
         eps_bound[delay + 1:blend_end + 1] = config.array('eps_blend_rad')
         eps_bound[blend_end + 1:] = config.array('eps_path_rad')
         eps_bound[:, ~config.smoothed_joint_mask] = 0.0
+        if self.task_space is not None and config.task_space_tolerance_mm > 0:
+            eps_bound = self.task_space.limit_eps_bound(
+                q_ref, eps_bound, config.task_space_tolerance_mm / MM_PER_M)
 
         eps = np.zeros_like(q_ref)
         smooth = None

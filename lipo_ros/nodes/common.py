@@ -40,6 +40,10 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 # Joint states: sensor data (best effort matches both reliable and best-effort publishers).
 JOINT_STATE_QOS = qos_profile_sensor_data
 DIAGNOSTICS_QOS = 10
+# As robot_state_publisher publishes the URDF: latched, so a node started later still gets it.
+ROBOT_DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                                   reliability=ReliabilityPolicy.RELIABLE,
+                                   durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 _TYPES = {
     BOOL: Parameter.Type.BOOL, INT: Parameter.Type.INTEGER, DOUBLE: Parameter.Type.DOUBLE,

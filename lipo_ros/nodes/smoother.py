@@ -14,23 +14,26 @@ from typing import Deque, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
 from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
+from lipo_ros.core.kinematics import KinematicsError, SerialChain
 from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
                                    PLAN_QOS, publish_diagnostics, RejectCounter, REQUEST_QOS,
-                                   spin_node_main)
+                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension, String
 from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 NODE_NAME = 'lipo_smoother'
 METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps',
-                'blend_end_steps', 'max_eps_ratio', 'qp_fallback', 'qp_iterations')
+                'blend_end_steps', 'max_eps_ratio', 'qp_fallback', 'qp_iterations',
+                'task_bound_mm', 'task_deviation_mm')
 # One 400 Hz tick plus transport to the interpolator, added to the measured processing time.
 HANDOFF_MARGIN_S = 0.005
 # SmoothResult.status when the rate limits made the QP infeasible and were dropped.
@@ -74,6 +77,8 @@ class Smoother(Node):
         self._fallbacks_reported = 0
         self._rate_fallbacks_reported = 0
         self._rejects_reported = 0
+        self.task_reports: Deque = deque(maxlen=200)
+        self.kinematics_status = 'off (kinematics_tip_link is empty)'
 
         value = self.parameters.value
         self._plan_publisher = self.create_publisher(JointTrajectory, value('plan_topic'),
@@ -93,6 +98,7 @@ class Smoother(Node):
         self.create_service(SetBool, '~/bypass', self._on_bypass)
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
         self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
+        self._set_up_kinematics()
 
     # ------------------------------------------------------------------------ parameters
     def _check_initial_positions(self, values) -> str:
@@ -107,6 +113,53 @@ class Smoother(Node):
         # respect to chunk processing, and the running plan is kept (no jump).
         self.timeline.set_config(config)
         self.get_logger().info('parameters updated; they apply from the next chunk')
+
+    # ------------------------------------------------------------------------ kinematics
+    def _set_up_kinematics(self) -> None:
+        value = self.parameters.value
+        base, tip = value('kinematics_base_link'), value('kinematics_tip_link')
+        if not tip:
+            if self.timeline.config.task_space_tolerance_mm > 0:
+                self.get_logger().warning('task_space_tolerance_mm is set but '
+                                          'kinematics_tip_link is empty: eps is not limited in '
+                                          'task space')
+            return
+        if not base:
+            self.kinematics_status = 'error: kinematics_base_link is empty'
+            self.get_logger().error('task-space bound off: kinematics_tip_link is set but '
+                                    'kinematics_base_link is empty')
+            return
+        path = value('urdf_path')
+        if path:
+            try:
+                with open(path, 'r', encoding='utf-8') as stream:
+                    urdf = stream.read()
+            except OSError as error:
+                self.kinematics_status = f'error: cannot read urdf_path: {error}'
+                self.get_logger().error(f'task-space bound off: cannot read urdf_path: {error}')
+                return
+            self.load_kinematics(urdf, f'urdf_path {path}')
+            return
+        topic = value('robot_description_topic')
+        self.kinematics_status = f'waiting for the URDF on {topic}'
+        self.create_subscription(String, topic, lambda msg: self.load_kinematics(
+            msg.data, topic), ROBOT_DESCRIPTION_QOS)
+
+    def load_kinematics(self, urdf: str, source: str) -> bool:
+        """Attach the chain base -> tip of a URDF to the timeline; log why if it cannot be."""
+        value = self.parameters.value
+        try:
+            chain = SerialChain(urdf, value('kinematics_base_link'), value('kinematics_tip_link'))
+            bound = TaskSpaceBound(chain, self.timeline.config.joint_names)
+        except KinematicsError as error:
+            # A bad description must not stop the smoother: joint-space bounds still hold.
+            self.kinematics_status = f'error: {error}'
+            self.get_logger().error(f'task-space bound off: URDF from {source}: {error}')
+            return False
+        self.timeline.task_space = bound
+        self.kinematics_status = bound.describe()
+        self.get_logger().info(f'task-space bound on: {bound.describe()} (URDF from {source})')
+        return True
 
     # ---------------------------------------------------------------------------- inputs
     def _on_joint_state(self, msg: JointState) -> None:
@@ -203,6 +256,12 @@ class Smoother(Node):
                 ratios = np.abs(outcome.eps[free]) / outcome.eps_bound[free]
                 ratio = float(np.max(ratios))
                 self._on_bound.append(float(np.mean(ratios >= ON_BOUND_RATIO)))
+        task_bound_mm = task_deviation_mm = math.nan
+        if self.timeline.task_space is not None and not outcome.ramp:
+            report = self.timeline.task_space.report(outcome.q_ref, outcome.eps_bound,
+                                                     outcome.eps)
+            self.task_reports.append(report)
+            task_bound_mm, task_deviation_mm = report.bound_mm, report.deviation_mm
         metrics = Float64MultiArray()
         metrics.layout.dim = [MultiArrayDimension(label=','.join(METRIC_NAMES),
                                                   size=len(METRIC_NAMES), stride=1)]
@@ -210,7 +269,8 @@ class Smoother(Node):
                         smooth.solve_time_s if smooth else 0.0, float(outcome.delay_steps),
                         float(outcome.blend_end_steps), ratio,
                         float(bool(smooth and smooth.used_fallback)),
-                        float(smooth.iterations if smooth else 0)]
+                        float(smooth.iterations if smooth else 0), task_bound_mm,
+                        task_deviation_mm]
         self._metrics_publisher.publish(metrics)
 
     def _publish_plan(self, plan) -> None:
@@ -314,6 +374,13 @@ class Smoother(Node):
             'holding': self.timeline.holding,
             'bypass': not self.timeline.smoothing_enabled,
         }
+        values['task_space_chain'] = self.kinematics_status
+        if self.task_reports:
+            last = self.task_reports[-1]
+            values['task_bound_mm_last'] = last.bound_mm
+            values['task_deviation_mm_last'] = last.deviation_mm
+            values['task_bound_mm_max'] = max(r.bound_mm for r in self.task_reports)
+            values['task_deviation_mm_max'] = max(r.deviation_mm for r in self.task_reports)
         values.update({f'rejected_{k}': v for k, v in sorted(self.rejects.counts.items())})
         return values
 
@@ -342,6 +409,13 @@ class Smoother(Node):
                 f'{new_rate_fallbacks} chunks smoothed without the infeasible rate limits')
         elif new_rejects:
             level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
+        elif self.kinematics_status.startswith('error'):
+            level, message = DiagnosticStatus.WARN, 'task-space bound off: ' + (
+                self.kinematics_status)
+        elif (self.timeline.task_space is None
+              and self.timeline.config.task_space_tolerance_mm > 0):
+            level, message = DiagnosticStatus.WARN, (
+                'task_space_tolerance_mm set but no kinematic chain: ' + self.kinematics_status)
         elif not self.accepted:
             message = 'waiting for the first chunk'
         publish_diagnostics(self, self._diagnostics, 'smoother', level, message, values)
