@@ -32,6 +32,7 @@ def test_defaults_follow_the_paper_step_counts():
     (kw(eps_path_rad=(0.1, 0.2)), 'eps_path_rad', 'needs 3 values'),
     (kw(eps_path_rad='abc'), 'eps_path_rad', 'one number per joint'),
     (kw(delay_steps=-1), 'delay_steps', 'must be >= 0'),
+    (kw(task_space_tolerance_mm=-1.0), 'task_space_tolerance_mm', 'must be >= 0'),
     (kw(delay_steps=2.5), 'delay_steps', 'must be an integer'),
     (kw(action_period_s=0.0), 'action_period_s', 'must be > 0'),
     (kw(action_period_s=float('inf')), 'action_period_s', 'finite number'),

@@ -113,23 +113,42 @@ def test_chain_joints_missing_from_the_configured_joints_are_an_error():
         TaskSpaceBound(planar_chain(), ['j1', 'j3', 'gripper'])
 
 
+def planar_bound_closed_form(q_chain, chain_eps):
+    """Both bounds of lipo_ros.core.task_space written out for the planar arm, by hand."""
+    jacobian = planar_jacobian(q_chain)
+    arms = np.linalg.norm(jacobian, axis=0)
+    chord = arms @ (2 * np.sin(chain_eps / 2))
+    corners = max(np.linalg.norm(jacobian @ (np.array(signs) * chain_eps))
+                  for signs in itertools.product((-1, 1), repeat=3))
+    tangent_gap = np.sqrt((chain_eps - np.sin(chain_eps)) ** 2
+                          + (1 - np.cos(chain_eps)) ** 2)
+    turned_before = np.array([0.0, chain_eps[0], chain_eps[0] + chain_eps[1]])
+    remainder = arms @ (tangent_gap + chain_eps * 2 * np.sin(turned_before / 2))
+    return chord, corners + remainder
+
+
 def test_bound_matches_the_closed_form_of_the_planar_arm():
     # Configured order differs from the chain's and has an extra joint: mapped by name.
     bound = TaskSpaceBound(planar_chain(), ['gripper', 'j3', 'j1', 'j2'])
-    q_chain = np.array([0.3, -0.8, 1.2])
-    q = np.array([0.01, q_chain[2], q_chain[0], q_chain[1]])
     eps_bar = np.array([0.5, 0.003, 0.02, 0.01])     # per configured joint
-    jacobian = planar_jacobian(q_chain)
-    arms = np.linalg.norm(jacobian, axis=0)
     chain_eps = np.array([0.02, 0.01, 0.003])
-    expected = arms @ (2 * np.sin(chain_eps / 2))
-    assert_allclose(bound.lever_arms(q), arms, atol=1e-12)
-    assert_allclose(bound.bound_m(q, eps_bar), expected, rtol=1e-12)
+    winners = set()
+    for q_chain in ([0.3, -0.8, 1.2], [0.0, 0.0, 0.0], [0.2, 2.0, 1.0]):
+        q_chain = np.array(q_chain)
+        q = np.array([0.01, q_chain[2], q_chain[0], q_chain[1]])
+        chord, corner = planar_bound_closed_form(q_chain, chain_eps)
+        assert_allclose(bound.lever_arms(q), np.linalg.norm(planar_jacobian(q_chain), axis=0),
+                        atol=1e-12)
+        assert_allclose(bound.bound_m(q, eps_bar), min(chord, corner), rtol=1e-12)
+        winners.add('chord' if chord < corner else 'corner')
+    assert winners == {'chord', 'corner'}   # both halves of the bound were checked
     # The lever arm of joint i is the distance from its axis to the tip.
+    q_chain = np.array([0.3, -0.8, 1.2])
     tip = planar_forward(q_chain)
     elbow = np.array([PLANAR_LENGTHS_M[0] * math.cos(q_chain[0]),
                       PLANAR_LENGTHS_M[0] * math.sin(q_chain[0]), 0.0])
-    assert_allclose(arms[1], np.linalg.norm(tip - elbow), rtol=1e-12)
+    assert_allclose(bound.lever_arms([0.0, q_chain[2], q_chain[0], q_chain[1]])[1],
+                    np.linalg.norm(tip - elbow), rtol=1e-12)
 
 
 def test_exact_deviation_never_exceeds_the_bound_on_random_plans():

@@ -351,3 +351,29 @@ def test_retuning_the_latency_estimate_keeps_what_was_measured():
     assert timeline.latency.num_samples == measured
     assert timeline.latency.last_s == pytest.approx(0.12, abs=0.003)
     assert timeline.latency.estimate_s == pytest.approx(0.12, abs=0.003)
+
+
+def test_task_space_tolerance_shrinks_eps_per_step_in_the_timeline():
+    from lipo_ros.core.kinematics import SerialChain
+    from lipo_ros.core.task_space import TaskSpaceBound
+    from urdf_fixtures import planar_arm_urdf
+
+    bound = TaskSpaceBound(SerialChain(planar_arm_urdf(), 'world', 'tool'), ['j1', 'j2', 'j3'])
+    results = {}
+    for tolerance_mm in (0.0, 3.0):
+        config = LipoConfig(joint_names=('j1', 'j2', 'j3'),
+                            task_space_tolerance_mm=tolerance_mm)
+        timeline = started_timeline(config)
+        timeline.task_space = bound
+        outcomes, _ = run(timeline, FakePolicy(config, latency_s=0.1, seed=4), 0.0, 3.0)
+        assert len(outcomes) >= 3
+        results[tolerance_mm] = [o for _, _, o in outcomes]
+    for loose, tight in zip(results[0.0], results[3.0]):
+        # The configured bounds allow over 10 mm at the tip of this 0.9 m arm; 3 mm is enforced.
+        assert np.max(bound.bound_m(loose.q_ref, loose.eps_bound)) > 0.01
+        limit = bound.bound_m(tight.q_ref, tight.eps_bound)
+        assert np.max(limit) <= 0.003 * (1 + 1e-12)
+        assert np.max(bound.deviation_m(tight.q_ref, tight.eps)) <= 0.003
+        deviation = np.abs(tight.plan.steps[:tight.plan.motion_steps] - tight.q_ref)
+        assert np.all(deviation <= tight.eps_bound + BOUND_ATOL)
+        assert np.all(tight.eps_bound <= loose.eps_bound + 1e-15)
