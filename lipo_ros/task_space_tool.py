@@ -6,12 +6,14 @@ Offline task-space report: the worst tip deviation an eps configuration allows, 
     python -m lipo_ros.task_space_tool ...   (the same, from a source tree or pip setup)
 
 It searches the joint box (the configured position limits, else the URDF's) for the posture
-where the eps bounds move the tip most: uniform samples, stretched-out postures, then a local
-ascent. The deviation printed is the exact chord bound of lipo_ros.core.task_space (it holds
-beyond first order); the paper's first-order estimate max ||J||_2 * sqrt(n) * max eps is printed
+where the eps bounds may move the tip most: uniform samples, stretched-out postures, then a
+local ascent. The value at a posture is the bound of lipo_ros.core.task_space, which holds
+exactly (beyond first order); the maximum over the box is what the search found, a lower
+estimate of the true maximum that the local ascent makes tight in practice. The first-order
+worst case max ||J eps|| and the paper's estimate max ||J||_2 * sqrt(n) * max eps are printed
 next to it for comparison. With --tolerance-mm it prints the largest eps_blend_rad /
-eps_path_rad (the configured per-joint shape scaled) that keep the tip within the tolerance,
-as YAML to paste into the parameters file.
+eps_path_rad (the configured per-joint shape scaled) that keep the tip within the tolerance at
+every posture found, as YAML to paste into the parameters file.
 """
 
 import argparse
@@ -22,17 +24,24 @@ from typing import List, Optional
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.kinematics import KinematicsError, SerialChain
 from lipo_ros.core.task_space import (bound_objective, chain_limits, largest_scale, MM_PER_M,
-                                      spectral_objective, TaskSpaceBound, worst_configuration,
-                                      WorstCase)
+                                      saturation_scale, spectral_objective, TaskSpaceBound,
+                                      worst_configuration, WorstCase)
 from lipo_ros.parameters import config_from_values, load_parameters_yaml
 import numpy as np
 
 # A scale found at one posture is re-checked over the whole box this many times at most.
 MAX_VERIFY_ROUNDS = 6
+# Scales aim this far below the tolerance, so the printed (exact) values never exceed it.
+TOLERANCE_MARGIN = 1e-9
 
 
 def _format_vector(values) -> str:
     return '[' + ', '.join(f'{v:.6g}' for v in values) + ']'
+
+
+def _yaml_doubles(values) -> str:
+    # Every element with a decimal point: rcl rejects a list that mixes 0 and 0.5.
+    return '[' + ', '.join(repr(float(v)) for v in values) + ']'
 
 
 class TaskSpaceStudy:
@@ -65,14 +74,15 @@ class TaskSpaceStudy:
     def largest_scale(self, shape: np.ndarray, tolerance_m: float):
         """Return (s, worst case of s * shape): the largest multiple of shape within tol."""
         chain = self.bound.chain
+        target = tolerance_m * (1.0 - TOLERANCE_MARGIN)
         worst = self.worst(shape)
-        scale = largest_scale(chain, worst.configuration, shape, tolerance_m)
+        scale = largest_scale(chain, worst.configuration, shape, target)
         for _ in range(MAX_VERIFY_ROUNDS):
             # The worst posture can move a little as eps changes: search again, shrink again.
             check = self.worst(scale * shape)
-            if check.value <= tolerance_m * (1 + 1e-9):
+            if check.value <= tolerance_m:
                 return scale, check
-            scale = min(scale, largest_scale(chain, check.configuration, shape, tolerance_m))
+            scale = min(scale, largest_scale(chain, check.configuration, shape, target))
         return scale, self.worst(scale * shape)
 
 
@@ -103,8 +113,9 @@ def report(study: TaskSpaceStudy, tolerance_mm: Optional[float],
         attained = study.worst(eps, first_order=True)
         paper = spectral.value * math.sqrt(num) * float(np.max(eps))
         print(f'{zone}: eps {_format_vector(eps)} rad', file=out)
-        print(f'  worst-case tip deviation {worst.value * MM_PER_M:.3f} mm (bound, holds '
-              f'exactly) at q = {_format_vector(worst.configuration)}', file=out)
+        print(f'  worst-case tip deviation {worst.value * MM_PER_M:.3f} mm (the bound, which '
+              f'holds exactly, at the worst posture found: q = '
+              f'{_format_vector(worst.configuration)})', file=out)
         print(f'  worst eps pattern to first order max ||J eps|| = '
               f'{attained.value * MM_PER_M:.3f} mm; paper estimate ||J||_2 sqrt(n) max eps = '
               f'{paper * MM_PER_M:.3f} mm', file=out)
@@ -114,11 +125,19 @@ def report(study: TaskSpaceStudy, tolerance_mm: Optional[float],
         print('\n# every chain joint has eps 0 (passthrough): nothing to scale', file=out)
         return
     blend_scale, blend_worst = study.largest_scale(study.eps_blend, tolerance_mm / MM_PER_M)
+    if blend_scale >= saturation_scale(bound.chain, study.eps_blend):
+        print(f'\n# {tolerance_mm:g} mm is more than any eps can move the tip (the bound stops '
+              f'growing at {blend_worst.value * MM_PER_M:.1f} mm, eps of half a turn): no eps '
+              'limit follows from this tolerance', file=out)
+        return
     if path_tolerance_mm is None:
-        # Same scale for both zones: the configured path/blend ratio is kept, and since
-        # eps_path <= eps_blend the path stays within the tolerance too.
-        path_scale = blend_scale
+        # One scale for both zones keeps the configured path/blend ratio; the bound grows
+        # with every eps_i, so where eps_path <= eps_blend the path is within it too.
         path_tolerance_mm = tolerance_mm
+        path_scale = blend_scale
+        if np.any(study.eps_path > study.eps_blend):
+            path_scale = min(blend_scale, study.largest_scale(
+                study.eps_path, tolerance_mm / MM_PER_M)[0])
     else:
         path_scale, _ = study.largest_scale(study.eps_path, path_tolerance_mm / MM_PER_M)
     blend, path = blend_scale * study.eps_blend, path_scale * study.eps_path
@@ -130,9 +149,9 @@ def report(study: TaskSpaceStudy, tolerance_mm: Optional[float],
           f'{path_worst.value * MM_PER_M:.4f} mm. Joints off the chain keep their values.',
           file=out)
     print('/**:\n  ros__parameters:', file=out)
-    print(f'    eps_blend_rad: {_format_vector(_full_order(study, blend, "eps_blend_rad"))}',
+    print(f'    eps_blend_rad: {_yaml_doubles(_full_order(study, blend, "eps_blend_rad"))}',
           file=out)
-    print(f'    eps_path_rad: {_format_vector(_full_order(study, path, "eps_path_rad"))}',
+    print(f'    eps_path_rad: {_yaml_doubles(_full_order(study, path, "eps_path_rad"))}',
           file=out)
 
 

@@ -6,10 +6,12 @@ import os
 
 from lipo_ros.core.kinematics import KinematicsError, rpy_matrix, SerialChain
 from lipo_ros.core.task_space import (bound_objective, chord_lengths, largest_scale,
-                                      spectral_objective, TaskSpaceBound, worst_configuration)
+                                      saturation_scale, spectral_objective, TaskSpaceBound,
+                                      worst_configuration)
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
+from scipy.optimize import minimize
 from urdf_fixtures import (planar_arm_urdf, planar_forward, planar_jacobian, PLANAR_LENGTHS_M,
                            random_chain_urdf)
 
@@ -214,7 +216,7 @@ def test_limit_eps_bound_keeps_the_tip_within_the_tolerance():
     eps_bound[:, 3] = 0.01
     tolerance = 0.005
     limited = bound.limit_eps_bound(q_ref, eps_bound, tolerance)
-    assert np.all(bound.bound_m(q_ref, limited) <= tolerance * (1 + 1e-12))
+    assert np.all(bound.bound_m(q_ref, limited) <= tolerance)
     assert np.all(limited <= eps_bound)
     assert_allclose(limited[:, 3], 0.01)                  # not on the chain: untouched
     loose = bound.bound_m(q_ref, eps_bound) <= tolerance
@@ -287,8 +289,70 @@ def test_limit_eps_bound_is_not_overly_conservative_on_a_6dof_arm():
     tolerance = 0.01
     limited = bound.limit_eps_bound(q_ref, eps_bound, tolerance)
     after = bound.bound_m(q_ref, limited)
-    assert np.all(after <= tolerance * (1 + 1e-12))
+    assert np.all(after <= tolerance)
     shrunk = np.any(limited < eps_bound, axis=1)
     assert shrunk.sum() > 25
     # The closed-form scale lands within a few per cent of the tolerance.
     assert np.all(after[shrunk] >= 0.95 * tolerance), np.min(after[shrunk])
+
+
+def test_an_optimiser_cannot_push_the_deviation_past_the_bound():
+    # Adversarial: maximise exact / bound over eps in the box, from the worst corner, on
+    # chains with slides, big bounds (revolute beyond pi, prismatic beyond pi metres) and
+    # joints that may not move at all.
+    rng = np.random.default_rng(9)
+    worst_ratio = 0.0
+    for trial in range(6):
+        urdf, names = random_chain_urdf(rng, num_joints=5, with_prismatic=trial % 3 != 2)
+        bound = TaskSpaceBound(SerialChain(urdf, 'root', 'tip'), names)
+        for _ in range(3):
+            q = rng.uniform(-2.0, 2.0, 5)
+            eps_bar = rng.choice([0.0, 0.05, 0.8, 4.5], size=5)
+            limit = float(bound.bound_m(q, eps_bar))
+            if limit == 0.0:
+                continue
+            corners = np.array(list(itertools.product((-1.0, 1.0), repeat=5))) * eps_bar
+            moved = bound.deviation_m(np.broadcast_to(q, corners.shape), corners)
+            start = corners[int(np.argmax(moved))]
+            result = minimize(lambda e: -float(bound.deviation_m(q, e)) / limit, start,
+                              method='L-BFGS-B', bounds=[(-b, b) for b in eps_bar])
+            worst_ratio = max(worst_ratio, -result.fun, float(np.max(moved)) / limit)
+    assert worst_ratio <= 1.0 + 1e-12
+    assert worst_ratio > 0.8   # the attack got close: the bound is not loose by design
+
+
+def test_tree_errors_and_lenient_parts_off_the_chain():
+    urdf = planar_arm_urdf()
+    twice = urdf.replace('name="j3"', 'name="j2"')
+    with pytest.raises(KinematicsError, match="joint name 'j2' is used twice"):
+        SerialChain(twice, 'world', 'tool')
+    two_parents = urdf.replace('<child link="finger"/>', '<child link="tool"/>')
+    with pytest.raises(KinematicsError, match="link 'tool' has two parent joints"):
+        SerialChain(two_parents, 'world', 'tool')
+    # A flaw in a joint that is not on the chain does not matter for this chain.
+    broken_finger = urdf.replace('axis xyz="0.0 1.0 0.0"', 'axis xyz="0.0 0.0 0.0"')
+    assert broken_finger != urdf
+    assert SerialChain(broken_finger, 'world', 'tool').joint_names == ('j1', 'j2', 'j3')
+    with pytest.raises(KinematicsError, match="joint 'finger_joint': axis is zero"):
+        SerialChain(broken_finger, 'link3', 'finger')
+
+
+def test_urdf_limits_refuse_what_cannot_be_searched():
+    no_limit = planar_arm_urdf().replace(
+        '<limit lower="0.0" upper="0.04" effort="1" velocity="1"/>', '')
+    with pytest.raises(KinematicsError, match="prismatic joint 'finger_joint' has no <limit>"):
+        SerialChain(no_limit, 'link3', 'finger').urdf_limits()
+    inverted = planar_arm_urdf().replace('lower="-2.5" upper="2.5"', 'lower="1.0" upper="0.5"')
+    with pytest.raises(KinematicsError, match="joint 'j1': limit lower 1.0 > upper 0.5"):
+        SerialChain(inverted, 'world', 'tool').urdf_limits()
+
+
+def test_largest_scale_stops_where_more_eps_reaches_no_new_posture():
+    chain = planar_chain()
+    shape = np.array([0.02, 0.02, 0.01])
+    cap = saturation_scale(chain, shape)
+    assert_allclose(cap * 0.02, math.pi)
+    assert largest_scale(chain, np.zeros(3), shape, 100.0) == cap   # 100 m: beyond the reach
+    slide = SerialChain(planar_arm_urdf(), 'link3', 'finger')
+    assert saturation_scale(slide, np.array([0.01])) == math.inf
+    assert_allclose(largest_scale(slide, np.zeros(1), np.array([0.01]), 5.0) * 0.01, 5.0)

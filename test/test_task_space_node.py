@@ -172,6 +172,17 @@ def test_bad_robot_description_is_logged_and_smoothing_goes_on(ros_env):
     publisher.publish(String(data=urdf_text()))
     assert ros_env.spin_until(lambda: smoother.timeline.task_space is not None, 10.0)
     assert logs.having('info', 'task-space bound on: base_link -> tool0')
+    loaded = smoother.timeline.task_space
+    # A bad one after a good one keeps the good chain, and says so.
+    publisher.publish(String(data=urdf_text().replace('<joint name="elbow" type="revolute">',
+                                                      '<joint name="elbow" type="floating">')))
+    assert ros_env.spin_until(lambda: smoother.kinematics_status.startswith('error'), 10.0)
+    assert smoother.timeline.task_space is loaded
+    assert "type 'floating'" in smoother.kinematics_status
+    assert 'kept the previous chain base_link -> tool0' in smoother.kinematics_status
+    assert logs.having('error', 'rejected, keeping the previous chain')
+    run_for(ros_env, clock, 1.1)
+    assert [s for s in diagnostics.of(': smoother') if s[3].startswith('new URDF rejected')]
 
 
 def test_urdf_path_parameter_and_its_errors(ros_env, tmp_path):

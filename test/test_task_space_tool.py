@@ -9,11 +9,32 @@ from lipo_ros.parameters import config_from_values, load_parameters_yaml
 from lipo_ros.task_space_tool import main, report, TaskSpaceStudy
 import numpy as np
 import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from ros_helpers import reserve_domain_id
 import yaml
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 URDF = os.path.join(REPO, 'config', 'arm6_gripper.urdf')
 PARAMS = os.path.join(REPO, 'config', 'arm6_gripper.yaml')
+
+
+def parameters_as_rcl_reads_them(path):
+    """Load a params file the way a node started with --params-file does (rcl's parser)."""
+    with reserve_domain_id() as domain_id:
+        context = Context()
+        rclpy.init(args=['--ros-args', '--params-file', str(path)], context=context,
+                   domain_id=domain_id)
+        try:
+            node = Node('lipo_smoother', context=context,
+                        automatically_declare_parameters_from_overrides=True)
+            values = {name: list(node.get_parameter(name).value)
+                      for name in ('eps_blend_rad', 'eps_path_rad')}
+            node.destroy_node()
+            return values
+        finally:
+            rclpy.try_shutdown(context=context)
 
 
 def arm6_study(values=None, samples=4000):
@@ -43,7 +64,7 @@ def test_worst_case_found_is_at_least_what_fresh_samples_find():
     np.testing.assert_allclose(study.bound.bound_m(q, eps) * 1e3, found, rtol=1e-9)
 
 
-def test_tolerance_gives_yaml_whose_eps_keep_the_tip_within_it():
+def test_tolerance_gives_yaml_whose_eps_keep_the_tip_within_it(tmp_path):
     out = io.StringIO()
     study = arm6_study()
     report(study, 5.0, 1.0, out=out)
@@ -52,6 +73,9 @@ def test_tolerance_gives_yaml_whose_eps_keep_the_tip_within_it():
     block = yaml.safe_load(text[text.index('/**:'):])
     values = load_parameters_yaml(PARAMS, 'lipo_smoother')
     values.update(block['/**']['ros__parameters'])
+    pasted = tmp_path / 'pasted.yaml'
+    pasted.write_text(text[text.index('/**:'):])
+    assert parameters_as_rcl_reads_them(pasted) == block['/**']['ros__parameters']
     config = config_from_values(values)          # valid parameters, as printed
     lower, upper = config.position_limits()
     blend, path = np.array(config.eps_blend_rad), np.array(config.eps_path_rad)
@@ -97,3 +121,24 @@ def test_params_without_a_chain_joint_is_an_input_error(capsys, tmp_path, joint)
                  str(path)]) == 2
     assert f"['{joint}'] of the kinematic chain are not in joint_names" in (
         capsys.readouterr().err)
+
+
+def test_a_tolerance_beyond_the_reach_says_so_instead_of_printing_eps(capsys):
+    assert main(['--urdf', URDF, '--base', 'base_link', '--tip', 'tool0', '--params-file',
+                 PARAMS, '--samples', '500', '--tolerance-mm', '20000']) == 0
+    printed = capsys.readouterr().out
+    assert 'more than any eps can move the tip' in printed
+    assert 'eps_blend_rad:' not in printed
+
+
+def test_path_eps_larger_than_blend_eps_is_scaled_to_the_tolerance_too():
+    values = load_parameters_yaml(PARAMS, 'lipo_smoother')
+    values['eps_path_rad'] = [0.03] * 6 + [0.0]      # path looser than the blend, on purpose
+    study = arm6_study(values, samples=2000)
+    out = io.StringIO()
+    report(study, 4.0, None, out=out)
+    block = yaml.safe_load(out.getvalue()[out.getvalue().index('/**:'):])
+    path = np.array(block['/**']['ros__parameters']['eps_path_rad'])
+    config = config_from_values(values)
+    lower, upper = config.position_limits()
+    assert sampled_worst_mm(study.bound, path, lower, upper, seed=3) <= 4.0

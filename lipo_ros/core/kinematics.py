@@ -16,7 +16,6 @@ import numpy as np
 
 REVOLUTE, CONTINUOUS, PRISMATIC, FIXED = 'revolute', 'continuous', 'prismatic', 'fixed'
 MOVABLE_TYPES = (REVOLUTE, CONTINUOUS, PRISMATIC)
-UNSUPPORTED_TYPES = ('floating', 'planar')
 
 
 class KinematicsError(ValueError):
@@ -94,8 +93,14 @@ def _parse_joint(element) -> UrdfJoint:
                      upper=upper, mimic=None if mimic is None else mimic.get('joint'))
 
 
-def parse_urdf(urdf_xml: str) -> Tuple[Dict[str, UrdfJoint], Tuple[str, ...]]:
-    """Return (joints by child link, link names) of a URDF document."""
+def joint_tree(urdf_xml: str) -> Tuple[Dict[str, ElementTree.Element], Tuple[str, ...]]:
+    """
+    Return (<joint> elements by child link, link names) of a URDF document.
+
+    Only the tree structure is checked here; a joint's origin, axis and limits are parsed
+    when it lies on the requested chain, so a flaw elsewhere in a big robot description
+    (another arm, a sensor mount) does not disable the bound.
+    """
     try:
         root = ElementTree.fromstring(urdf_xml)
     except ElementTree.ParseError as error:
@@ -103,10 +108,20 @@ def parse_urdf(urdf_xml: str) -> Tuple[Dict[str, UrdfJoint], Tuple[str, ...]]:
     if root.tag != 'robot':
         raise KinematicsError(f'robot description: top element is <{root.tag}>, not <robot>')
     links = tuple(link.get('name') for link in root.findall('link'))
-    by_child: Dict[str, UrdfJoint] = {}
+    by_child: Dict[str, ElementTree.Element] = {}
+    names = set()
     for element in root.findall('joint'):
-        joint = _parse_joint(element)
-        by_child[joint.child] = joint
+        name, child = element.get('name'), element.find('child')
+        if not name or child is None or not child.get('link'):
+            raise KinematicsError(f'URDF joint {name!r}: needs a name and <child link=...>')
+        if name in names:
+            raise KinematicsError(f'URDF joint name {name!r} is used twice')
+        names.add(name)
+        link = child.get('link')
+        if link in by_child:
+            raise KinematicsError(f'URDF link {link!r} has two parent joints '
+                                  f'({by_child[link].get("name")!r} and {name!r})')
+        by_child[link] = element
     return by_child, links
 
 
@@ -127,7 +142,7 @@ class SerialChain:
     """
 
     def __init__(self, urdf_xml: str, base_link: str, tip_link: str):
-        by_child, links = parse_urdf(urdf_xml)
+        by_child, links = joint_tree(urdf_xml)
         for role, link in (('base link', base_link), ('tip link', tip_link)):
             if link not in links:
                 raise KinematicsError(f'{role} {link!r} is not a link of the URDF '
@@ -135,12 +150,12 @@ class SerialChain:
         path: List[UrdfJoint] = []
         link = tip_link
         while link != base_link:
-            joint = by_child.get(link)
-            if joint is None:
+            element = by_child.get(link)
+            if element is None:
                 raise KinematicsError(f'base link {base_link!r} is not an ancestor of tip link '
                                       f'{tip_link!r}: the chain from the tip ends at {link!r}')
-            if joint.joint_type in UNSUPPORTED_TYPES or joint.joint_type not in (
-                    MOVABLE_TYPES + (FIXED,)):
+            joint = _parse_joint(element)
+            if joint.joint_type not in MOVABLE_TYPES + (FIXED,):
                 raise KinematicsError(f'joint {joint.name!r} of the chain has type '
                                       f'{joint.joint_type!r}; only revolute, continuous, '
                                       'prismatic and fixed joints are supported')
@@ -177,12 +192,24 @@ class SerialChain:
         return len(self.joints)
 
     def urdf_limits(self) -> Tuple[np.ndarray, np.ndarray]:
-        """Return (lower, upper) from the URDF; continuous or unlimited joints get [-pi, pi]."""
-        lower = np.array([-math.pi if j.lower is None else j.lower for j in self.joints])
-        upper = np.array([math.pi if j.upper is None else j.upper for j in self.joints])
-        unlimited = lower >= upper
-        lower[unlimited], upper[unlimited] = -math.pi, math.pi
-        return lower, upper
+        """Return (lower, upper) from the URDF; continuous joints get [-pi, pi]."""
+        lower, upper = [], []
+        for joint in self.joints:
+            if joint.lower is None:
+                if joint.joint_type == PRISMATIC:
+                    raise KinematicsError(f'prismatic joint {joint.name!r} has no <limit>: give '
+                                          'position limits in the parameters instead')
+                # Continuous (or a revolute joint without the <limit> the spec requires): a
+                # full turn covers every posture.
+                lower.append(-math.pi)
+                upper.append(math.pi)
+            elif joint.lower > joint.upper:
+                raise KinematicsError(f'joint {joint.name!r}: limit lower {joint.lower} > upper '
+                                      f'{joint.upper}')
+            else:
+                lower.append(joint.lower)
+                upper.append(joint.upper)
+        return np.array(lower), np.array(upper)
 
     def _walk(self, q: np.ndarray):
         """Return tip positions (N, 3), joint axes (N, n, 3) and joint origins (N, n, 3)."""
@@ -238,5 +265,5 @@ def chain_columns(chain_joints: Sequence[str], configured_joints: Sequence[str])
     return np.array([list(configured_joints).index(name) for name in chain_joints], dtype=int)
 
 
-__all__ = ['chain_columns', 'KinematicsError', 'parse_urdf', 'rpy_matrix', 'SerialChain',
+__all__ = ['chain_columns', 'joint_tree', 'KinematicsError', 'rpy_matrix', 'SerialChain',
            'UrdfJoint']

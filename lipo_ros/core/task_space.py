@@ -15,14 +15,19 @@ per-joint bounds. It is the smaller of two bounds, each of which holds on its ow
                   same one-at-a-time sum: joint i's chord differs from eps_i J_i(q) by at most
                   r_i g(eps_bar_i), g(t) = sqrt((t - sin t)^2 + (1 - cos t)^2) (arc vs
                   tangent), plus r_i eps_bar_i 2 sin(min(phi_i, pi) / 2), phi_i = sum of the
-                  revolute eps_bar_j before i (the earlier joints turn column i rigidly).
+                  revolute eps_bar_j before i: the earlier joints turn column i rigidly by
+                  their combined rotation, whose angle is at most the sum of theirs (the
+                  triangle inequality for rotation angles), and ||R - I|| = 2 sin(angle / 2).
 
 The chord bound is tight for a stretched-out arm (parallel columns); the vertex bound is tight
 when the columns point different ways (a real 6-DoF arm: about 25 % lower there). The corners
 are enumerated for chains of up to MAX_VERTEX_JOINTS joints; longer chains use the chord bound.
+A revolute eps_bar beyond pi is taken as pi (a turn by more reaches no new posture); prismatic
+eps_bar (metres) is used as it is.
 """
 
 from dataclasses import dataclass
+import functools
 import itertools
 import math
 from typing import Callable, Optional, Sequence, Tuple
@@ -33,6 +38,8 @@ from .kinematics import chain_columns, SerialChain
 
 MM_PER_M = 1000.0
 MAX_VERTEX_JOINTS = 10
+# limit_eps_bound aims this far below the tolerance, so float rounding never lands above it.
+TOLERANCE_MARGIN = 1e-9
 
 
 def chord_lengths(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
@@ -42,10 +49,19 @@ def chord_lengths(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
     return np.where(prismatic, eps_bar, revolute)
 
 
+@functools.lru_cache(maxsize=None)
 def _box_corners(num_joints: int) -> np.ndarray:
     """Return the sign patterns of the box corners, shape (n, 2^(n-1)) (+-eps count once)."""
-    return np.array([(1.0,) + signs for signs in
-                     itertools.product((-1.0, 1.0), repeat=num_joints - 1)]).T
+    corners = np.array([(1.0,) + signs for signs in
+                        itertools.product((-1.0, 1.0), repeat=num_joints - 1)]).T
+    corners.setflags(write=False)
+    return corners
+
+
+def effective_eps(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
+    """Return |eps_bar| with revolute entries capped at pi (no posture beyond half a turn)."""
+    eps_bar = np.abs(np.asarray(eps_bar, dtype=float))
+    return np.where(prismatic, eps_bar, np.minimum(eps_bar, math.pi))
 
 
 def deviation_bound(jacobian: np.ndarray, eps_bar: np.ndarray,
@@ -58,7 +74,7 @@ def deviation_bound(jacobian: np.ndarray, eps_bar: np.ndarray,
     max ||J eps|| over the box, what the worst eps achieves to first order (the chord bound
     stands in for it on chains longer than MAX_VERTEX_JOINTS).
     """
-    eps_bar = np.minimum(np.abs(np.asarray(eps_bar, dtype=float)), math.pi)
+    eps_bar = effective_eps(eps_bar, prismatic)
     arms = np.linalg.norm(jacobian, axis=-2)
     chord = np.sum(arms * chord_lengths(eps_bar, prismatic), axis=-1)
     num_joints = jacobian.shape[-1]
@@ -79,13 +95,15 @@ def deviation_bound(jacobian: np.ndarray, eps_bar: np.ndarray,
 def _scale_within(jacobian: np.ndarray, eps_bar: np.ndarray, prismatic: np.ndarray,
                   tolerance_m: float) -> np.ndarray:
     """
-    Return per row the largest s <= 1 whose bound for s * eps_bar is <= tolerance_m.
+    Return per row a scale s <= 1 whose bound for s * eps_bar is <= tolerance_m.
 
-    Closed form from bound(s) <= min(s L, s V + s^2 Q): L the linear chord sum, V the
-    first-order worst case, Q the remainder coefficient (t - sin t <= t^3 / 6, 1 - cos t <=
-    t^2 / 2 and sin x <= x make every term at most quadratic in s).
+    A closed-form lower estimate of the largest such s (within a few per cent of it), from
+    bound(s) <= min(s L, s V + s^2 Q): L the linear chord sum, V the first-order worst case, Q
+    the remainder coefficient (t - sin t <= t^3 / 6, 1 - cos t <= t^2 / 2 and sin x <= x make
+    every term at most quadratic in s).
     """
-    eps_bar = np.abs(eps_bar)
+    tolerance_m = tolerance_m * (1.0 - TOLERANCE_MARGIN)
+    eps_bar = effective_eps(eps_bar, prismatic)
     arms = np.linalg.norm(jacobian, axis=-2)
     linear = np.sum(arms * eps_bar, axis=-1)
     scale = np.where(linear > tolerance_m, tolerance_m / np.maximum(linear, 1e-300), 1.0)
@@ -143,11 +161,6 @@ class TaskSpaceBound:
         jacobian, eps_bar = self._chain_arrays(q_ref, eps_bound)
         return deviation_bound(jacobian, eps_bar, self.chain.prismatic)[0]
 
-    def first_order_worst_m(self, q_ref, eps_bound) -> np.ndarray:
-        """Return max ||J eps|| over the box per row: what the worst eps does to first order."""
-        jacobian, eps_bar = self._chain_arrays(q_ref, eps_bound)
-        return deviation_bound(jacobian, eps_bar, self.chain.prismatic)[1]
-
     def deviation_m(self, q_ref, eps) -> np.ndarray:
         """Return ||f(q_ref + eps) - f(q_ref)|| per row, metres (exact forward kinematics)."""
         q_ref = np.asarray(q_ref, dtype=float)[..., self.columns]
@@ -175,8 +188,9 @@ class TaskSpaceBound:
         """
         eps_bound = np.array(eps_bound, dtype=float)
         jacobian, eps_bar = self._chain_arrays(q_ref, eps_bound)
+        eps_bar = effective_eps(eps_bar, self.chain.prismatic)
         scale = _scale_within(jacobian, eps_bar, self.chain.prismatic, tolerance_m)
-        eps_bound[..., self.columns] *= scale[..., None]
+        eps_bound[..., self.columns] = eps_bar * scale[..., None]
         return eps_bound
 
 
@@ -243,17 +257,23 @@ def largest_scale(chain: SerialChain, configuration: np.ndarray, eps_shape: np.n
     """
     Return the largest s whose deviation bound for s * eps_shape is <= tolerance_m at one q.
 
-    Chain joint order. The bound grows with s, so bisection is exact to float precision.
+    Chain joint order. The bound grows with s, so bisection is exact to float precision. On an
+    all-revolute chain the bound stops growing once the largest eps reaches pi; if even that
+    stays within the tolerance, the s that reaches pi is returned (``saturation_scale``).
     """
     jacobian = chain.jacobian(np.asarray(configuration, dtype=float)[None])
+    eps_shape = np.abs(np.asarray(eps_shape, dtype=float))
 
     def deviation(scale: float) -> float:
-        return float(deviation_bound(jacobian, scale * np.asarray(eps_shape),
-                                     chain.prismatic)[0][0])
+        return float(deviation_bound(jacobian, scale * eps_shape, chain.prismatic)[0][0])
 
+    cap = saturation_scale(chain, eps_shape)
+    if math.isfinite(cap) and deviation(cap) <= tolerance_m:
+        return cap
     low, high = 0.0, 1.0
-    while deviation(high) < tolerance_m and high < 1e6:
+    while deviation(high) < tolerance_m and high < cap:
         high *= 2.0
+    high = min(high, cap)
     for _ in range(200):
         middle = 0.5 * (low + high)
         if deviation(middle) <= tolerance_m:
@@ -261,6 +281,14 @@ def largest_scale(chain: SerialChain, configuration: np.ndarray, eps_shape: np.n
         else:
             high = middle
     return low
+
+
+def saturation_scale(chain: SerialChain, eps_shape: np.ndarray) -> float:
+    """Return the s at which s * eps_shape stops moving the tip further (inf with a slide)."""
+    eps_shape = np.abs(np.asarray(eps_shape, dtype=float))
+    if np.any(chain.prismatic & (eps_shape > 0)) or not np.any(eps_shape > 0):
+        return math.inf
+    return math.pi / float(np.max(np.where(chain.prismatic, 0.0, eps_shape)))
 
 
 def chain_limits(bound: TaskSpaceBound, lower: Optional[np.ndarray],
@@ -273,5 +301,6 @@ def chain_limits(bound: TaskSpaceBound, lower: Optional[np.ndarray],
 
 
 __all__ = ['bound_objective', 'chain_limits', 'chord_lengths', 'deviation_bound',
-           'largest_scale', 'MAX_VERTEX_JOINTS', 'MM_PER_M', 'spectral_objective',
-           'TaskSpaceBound', 'TaskSpaceReport', 'worst_configuration', 'WorstCase']
+           'effective_eps', 'largest_scale', 'MAX_VERTEX_JOINTS', 'MM_PER_M',
+           'saturation_scale', 'spectral_objective', 'TaskSpaceBound', 'TaskSpaceReport',
+           'worst_configuration', 'WorstCase']

@@ -152,9 +152,17 @@ class Smoother(Node):
             chain = SerialChain(urdf, value('kinematics_base_link'), value('kinematics_tip_link'))
             bound = TaskSpaceBound(chain, self.timeline.config.joint_names)
         except KinematicsError as error:
-            # A bad description must not stop the smoother: joint-space bounds still hold.
-            self.kinematics_status = f'error: {error}'
-            self.get_logger().error(f'task-space bound off: URDF from {source}: {error}')
+            # A bad description must not stop the smoother: joint-space bounds still hold. A
+            # chain loaded before stays (its tolerance keeps being enforced) and says so.
+            previous = self.timeline.task_space
+            if previous is None:
+                self.kinematics_status = f'error: {error}'
+                self.get_logger().error(f'task-space bound off: URDF from {source}: {error}')
+            else:
+                self.kinematics_status = (f'error: {error}; kept the previous chain '
+                                          f'{previous.describe()}')
+                self.get_logger().error(f'new URDF from {source} rejected, keeping the previous '
+                                        f'chain {previous.describe()}: {error}')
             return False
         self.timeline.task_space = bound
         self.kinematics_status = bound.describe()
@@ -410,8 +418,9 @@ class Smoother(Node):
         elif new_rejects:
             level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
         elif self.kinematics_status.startswith('error'):
-            level, message = DiagnosticStatus.WARN, 'task-space bound off: ' + (
-                self.kinematics_status)
+            prefix = ('task-space bound off: ' if self.timeline.task_space is None
+                      else 'new URDF rejected: ')
+            level, message = DiagnosticStatus.WARN, prefix + self.kinematics_status
         elif (self.timeline.task_space is None
               and self.timeline.config.task_space_tolerance_mm > 0):
             level, message = DiagnosticStatus.WARN, (
