@@ -1,24 +1,33 @@
 #!/usr/bin/env python3
 """
-Runtime benchmark: the real nodes in wall-clock time, as ``ros2 run lipo_ros smoother`` runs them.
+Runtime benchmark: the real nodes in wall-clock time, in both deployment layouts.
 
-One process hosts the chain exactly like the ``smoother`` executable (one SingleThreadedExecutor
-for receiver + smoother + the interpolator's subscriptions, the interpolator's own real-time
-loop thread). A second process plays the policy (answers chunk requests after a latency) and
-the arm's joint state, so its work does not share the chain's GIL.
+Layouts, each run for every scenario in one invocation (side by side):
+  one       one process hosts the chain exactly like the ``smoother`` executable (one
+            SingleThreadedExecutor for receiver + smoother + the interpolator's subscriptions,
+            the interpolator's own real-time loop thread)
+  split     receiver + smoother in one process (``make_chain(with_interpolator=False)``, the
+            receiver still hands chunks to the smoother in-process), the interpolator in its
+            own process exactly like the ``interpolator`` executable: its 400 Hz loop shares
+            no GIL with the QP
+A further process plays the policy (answers chunk requests after a latency) and the arm's
+joint state, so its work does not share the chain's GIL.
 
-Scenarios, each ``--seconds`` long, run back to back in one invocation:
+Scenarios, each ``--seconds`` long:
   idle      the interpolator streams a hold plan, no chunks
   stream    a policy answers requests (0.1 s latency; a new chunk every 25 steps)
   heavy     a policy answers a request every action step (30 chunks/s, 30x the normal load)
 
-Reported per scenario: interpolator achieved rate, period p50/p99/max, ticks with a gap
-> 5 ms, CPU per tick (thread time), and chunk -> plan latency (receiver callback entry to the
-smoother's plan publish, both in this process: it includes the receiver -> smoother DDS hop
-and the QP). Targets: period p99 <= 2.75 ms, rate within 0.5 %, no gap > 5 ms, chunk -> plan
-p99 <= 2 ms.
+Reported per scenario and layout: interpolator achieved rate, period p50/p99/max, ticks with
+a gap > 5 ms (and > 3 ms), CPU per tick (thread time); chunk -> plan published (receiver
+callback entry to the return of the smoother's plan publish(), in the smoother's process),
+its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
+received by the interpolator's subscription (across processes in the split layout:
+CLOCK_MONOTONIC is shared). Targets: period p99 <= 2.75 ms, rate within 0.5 %, no gap > 5 ms,
+chunk -> plan published p99 <= 2 ms.
 
-  python benchmarks/bench_runtime.py [--seconds 60] [--quick] [--out results.json]
+  python benchmarks/bench_runtime.py [--seconds 60] [--quick] [--layouts one,split]
+                                     [--out results.json]
 """
 
 import argparse
@@ -91,90 +100,292 @@ def run_policy(latency_s, duration_s):
     rclpy.try_shutdown()
 
 
-def run_scenario(name, seconds, latency_s, horizon_steps):
-    """Run the chain for ``seconds`` against a policy process; return the measurements."""
+WARMUP_S = 3.0
+STAGES = ('decode', 'handover', 'timeline', 'qp', 'encode', 'publish', 'other')
+STARTUP_S = 2.0   # a child process needs about 1 s to import rclpy and the nodes
+
+
+def percentile_ms(values, q):
+    """Return the q-th percentile of seconds in ms, or None without values."""
+    return float(np.percentile(values, q) * 1e3) if len(values) else None
+
+
+def tick_summary(statistics):
+    """Return an interpolator's TickStatistics summary plus the benchmark's extra numbers."""
+    stats = statistics.summary()
+    periods = np.array(statistics.periods)
+    stats['period_p999_ms'] = percentile_ms(periods, 99.9)
+    stats['gaps_over_3ms'] = int(np.sum(periods > 0.003))
+    stats['rate_error_percent'] = abs(stats.get('rate_hz', 0.0) - 400.0) / 400.0 * 100.0
+    return stats
+
+
+def wait_until(executor, monotonic_s):
+    """Spin ``executor`` until the monotonic clock reaches ``monotonic_s``."""
+    while time.monotonic() < monotonic_s:
+        executor.spin_once(timeout_sec=min(0.01, max(0.0, monotonic_s - time.monotonic())))
+
+
+def plan_receipt_recorder(interpolator):
+    """Record (plan stamp s, perf_counter) at the interpolator's plan callback entry."""
+    receipts = []
+    for subscription in interpolator.subscriptions:
+        if subscription.topic_name == interpolator.parameters.value('plan_topic'):
+            original = subscription.callback
+
+            def on_plan(msg, original=original):
+                receipts.append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
+                                 time.perf_counter()))
+                original(msg)
+
+            subscription.callback = on_plan
+    return receipts
+
+
+def run_interpolator(measure_from, measure_until, out_path):
+    """Child process (split layout): the ``interpolator`` executable's node, measured."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from lipo_ros.nodes.common import freeze_startup_objects, SPIN_TIMEOUT_S
+    from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
+
+    rclpy.init()
+    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)])
+    receipts = plan_receipt_recorder(interpolator)
+    executor = SingleThreadedExecutor()
+    executor.add_node(interpolator)
+    freeze_startup_objects()   # as spin_node_main does
+    deadline = measure_from
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    interpolator.statistics = TickStatistics(window=int((measure_until - measure_from) * 480)
+                                             + 1000)
+    cpu_start = time.process_time()
+    receipts.clear()
+    while time.monotonic() < measure_until:   # spun like spin_node_main
+        executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+    stats = tick_summary(interpolator.statistics)
+    stats['process_cpu_percent'] = ((time.process_time() - cpu_start)
+                                    / (measure_until - measure_from) * 100.0)
+    stats['plan_receipts'] = list(receipts)
+    interpolator.destroy_node()
+    rclpy.try_shutdown()
+    with open(out_path, 'w', encoding='utf-8') as stream:
+        json.dump(stats, stream)
+
+
+class ChunkPathProbe:
+    """
+    perf_counter stamps along the chunk -> plan path of one receiver + smoother pair.
+
+    Stages: receiver callback entry, decode + validation (chunk_from_joint_trajectory),
+    the hand-over to the smoother, Timeline.on_chunk (incl. the QP), PlanEncoder.encode,
+    the plan publisher's publish(). Wraps the objects' methods; nothing in the nodes changes.
+    """
+
+    def __init__(self, receiver, smoother):
+        """Wrap the receiver's and the smoother's path (see the class docstring)."""
+        import lipo_ros.nodes.chunk_receiver as receiver_module
+
+        self.records = []
+        self._arrivals = {}
+        self._current = None
+        self._smoother = smoother
+        original_decode = receiver_module.chunk_from_joint_trajectory
+
+        def decode(msg, *args, **kwargs):
+            started = time.perf_counter()
+            result = original_decode(msg, *args, **kwargs)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            entry = self._arrivals.get(stamp)
+            if entry is not None:
+                entry['decode'] = time.perf_counter() - started
+                entry['decoded_at'] = time.perf_counter()
+            return result
+
+        receiver_module.chunk_from_joint_trajectory = decode
+        self._restore = (receiver_module, original_decode)
+        for subscription in receiver.subscriptions:
+            if subscription.topic_name == receiver.parameters.value('chunk_topic'):
+                original_receive = subscription.callback
+
+                def on_trajectory(msg, original=original_receive):
+                    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+                    self._arrivals[stamp] = {'arrival': time.perf_counter()}
+                    original(msg)
+
+                subscription.callback = on_trajectory
+        self._wrap(smoother, '_process_pending', self._around_process)
+        self._wrap(smoother.timeline, 'on_chunk', self._stage('timeline'))
+        self._wrap(smoother._plan_encoder, 'encode', self._stage('encode'))
+        self._wrap(smoother._plan_publisher, 'publish', self._stage('publish'))
+
+    @staticmethod
+    def _wrap(owner, name, make):
+        setattr(owner, name, make(getattr(owner, name)))
+
+    def _stage(self, name):
+        def make(original):
+            def wrapped(*args, **kwargs):
+                started = time.perf_counter()
+                result = original(*args, **kwargs)
+                if self._current is not None:
+                    self._current[name] = time.perf_counter() - started
+                    if name == 'timeline':
+                        smooth = result.smooth
+                        self._current['qp'] = smooth.solve_time_s if smooth else 0.0
+                        self._current['stamp'] = args[1].obs_time_s
+                        self._current['plan_stamp'] = result.plan.start_time_s
+                    elif name == 'publish':
+                        self._current['published_at'] = time.perf_counter()
+                return result
+            return wrapped
+        return make
+
+    def _around_process(self, original):
+        def wrapped(now_s):
+            self._current = {'entered_at': time.perf_counter()}
+            try:
+                return original(now_s)
+            finally:
+                record, self._current = self._current, None
+                self._finish(record)
+        return wrapped
+
+    def _finish(self, record):
+        if 'published_at' not in record or 'stamp' not in record:
+            return
+        arrival = self._arrivals.pop(record['stamp'], None)
+        if arrival is None or 'decoded_at' not in arrival:
+            return
+        record.update(decode=arrival['decode'],
+                      handover=record['entered_at'] - arrival['decoded_at'],
+                      total=record['published_at'] - arrival['arrival'],
+                      arrival=arrival['arrival'])
+        record['other'] = record['total'] - sum(record[stage] for stage in (
+            'decode', 'handover', 'timeline', 'encode', 'publish'))
+        self.records.append(record)
+        # Chunks superseded before their QP never get a plan: forget them.
+        for stamp in [s for s in self._arrivals if s < record['stamp']]:
+            del self._arrivals[stamp]
+
+    def clear(self):
+        """Forget everything measured so far (end of the warm-up)."""
+        self.records.clear()
+
+    def close(self):
+        """Undo the module-level patch."""
+        module, original = self._restore
+        module.chunk_from_joint_trajectory = original
+
+    def summary(self, plan_receipts):
+        """Return chunk -> plan percentiles, the stages' medians / p99 and receipt latency."""
+        totals = [r['total'] for r in self.records]
+        result = {
+            'chunk_to_plan_p50_ms': percentile_ms(totals, 50),
+            'chunk_to_plan_p99_ms': percentile_ms(totals, 99),
+            'chunk_to_plan_max_ms': float(np.max(totals) * 1e3) if totals else None,
+            'chunk_to_plan_samples': len(totals),
+        }
+        for stage in STAGES:
+            values = [r[stage] for r in self.records if stage in r]
+            result[f'stage_{stage}_p50_ms'] = percentile_ms(values, 50)
+            result[f'stage_{stage}_p99_ms'] = percentile_ms(values, 99)
+        by_stamp = {round(r['plan_stamp'], 6): r['arrival'] for r in self.records}
+        received = [t - by_stamp[round(stamp, 6)] for stamp, t in plan_receipts
+                    if round(stamp, 6) in by_stamp]
+        result['chunk_to_interpolator_p50_ms'] = percentile_ms(received, 50)
+        result['chunk_to_interpolator_p99_ms'] = percentile_ms(received, 99)
+        result['chunk_to_interpolator_max_ms'] = (float(np.max(received) * 1e3) if received
+                                                  else None)
+        return result
+
+
+def run_scenario(name, layout, seconds, latency_s, horizon_steps):
+    """Run one layout for ``seconds`` against a policy process; return the measurements."""
+    import tempfile
+
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
     from lipo_ros.nodes.bringup import make_chain
     from lipo_ros.nodes.common import freeze_startup_objects
-    from lipo_ros.nodes.interpolator import TickStatistics
 
     context = rclpy.Context()
     rclpy.init(context=context)
     overrides = [Parameter('joint_names', value=JOINTS),
                  Parameter('execution_horizon_steps', value=horizon_steps)]
-    receiver, smoother, interpolator = make_chain(context=context,
-                                                  parameter_overrides=overrides)
+    nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
+                       parameter_overrides=overrides)
+    receiver, smoother = nodes[0], nodes[1]
+    interpolator = nodes[2] if layout == 'one' else None
     executor = SingleThreadedExecutor(context=context)
-    for node in (receiver, smoother, interpolator):
+    for node in nodes:
         executor.add_node(node)
+    probe = ChunkPathProbe(receiver, smoother)
+    receipts = plan_receipt_recorder(interpolator) if interpolator else []
     freeze_startup_objects()   # as the smoother executable does (nodes/common.py)
 
-    arrivals = {}
-    chunk_to_plan = []
-    original_receive = receiver._on_trajectory
-    original_publish = smoother._publish_plan
-
-    def on_trajectory(msg):
-        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
-        arrivals[stamp] = time.perf_counter()
-        original_receive(msg)
-
-    def publish_plan(plan):
-        original_publish(plan)
-        if plan.source not in ('chunk', 'ramp'):
-            return
-        stamp_s = plan.start_time_s
-        # The plan of a chunk is published inside _process_pending, right after on_chunk.
-        for stamp, started in list(arrivals.items()):
-            if abs(stamp[0] + stamp[1] * 1e-9 - stamp_s) < DT + 1e-6:
-                chunk_to_plan.append(time.perf_counter() - started)
-                del arrivals[stamp]
-
-    for subscription in receiver.subscriptions:
-        if subscription.topic_name == '/policy/action_chunk':
-            subscription.callback = on_trajectory
-    smoother._publish_plan = publish_plan
-
-    child_seconds = seconds + 4.0
-    child = subprocess.Popen([sys.executable, __file__, '--role', 'policy',
-                              '--latency', str(latency_s), '--seconds', str(child_seconds)])
+    measure_from = time.monotonic() + STARTUP_S + WARMUP_S
+    measure_until = measure_from + seconds
+    children = [subprocess.Popen([sys.executable, __file__, '--role', 'policy',
+                                  '--latency', str(latency_s),
+                                  '--seconds', str(measure_until + 1.0 - time.monotonic())])]
+    out_path = None
+    if layout == 'split':
+        out_path = tempfile.mktemp(prefix='lipo_bench_interpolator_', suffix='.json')
+        children.append(subprocess.Popen([sys.executable, __file__, '--role', 'interpolator',
+                                          '--measure-from', repr(measure_from),
+                                          '--measure-until', repr(measure_until),
+                                          '--interpolator-out', out_path]))
     try:
         # Warm-up: joint state, first chunks, discovery. Then measure from a clean slate.
-        warm_until = time.monotonic() + 3.0
-        while time.monotonic() < warm_until:
-            executor.spin_once(timeout_sec=0.01)
-        interpolator.statistics = TickStatistics(window=int(seconds * 400 * 1.2) + 1000)
-        chunk_to_plan.clear()
+        wait_until(executor, measure_from)
+        if interpolator is not None:
+            from lipo_ros.nodes.interpolator import TickStatistics
+            interpolator.statistics = TickStatistics(window=int(seconds * 480) + 1000)
+        probe.clear()
+        receipts.clear()
         accepted_before = smoother.accepted
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.01)
-        stats = interpolator.statistics.summary()
-        periods = np.array(interpolator.statistics.periods)
+        cpu_start = time.process_time()
+        wait_until(executor, measure_until)
+        cpu_percent = (time.process_time() - cpu_start) / seconds * 100.0
+        accepted = smoother.accepted - accepted_before
+        if interpolator is not None:
+            stats = tick_summary(interpolator.statistics)
+            stats['process_cpu_percent'] = cpu_percent
+        else:
+            # The interpolator process writes its numbers when its window ends.
+            while children[1].poll() is None:
+                executor.spin_once(timeout_sec=0.01)
+            with open(out_path, encoding='utf-8') as stream:
+                stats = json.load(stream)
+            os.unlink(out_path)
+            stats['interpolator_process_cpu_percent'] = stats.pop('process_cpu_percent')
+            stats['smoother_process_cpu_percent'] = cpu_percent
+            receipts = stats.pop('plan_receipts')
+        stats.update(probe.summary(receipts))
+        diagnostics = smoother.diagnostics_values()
         stats.update({
             'scenario': name,
+            'layout': layout,
             'seconds': seconds,
-            'rate_error_percent': abs(stats.get('rate_hz', 0.0) - 400.0) / 400.0 * 100.0,
-            'chunks_accepted': smoother.accepted - accepted_before,
-            'chunk_to_plan_p50_ms': (float(np.percentile(chunk_to_plan, 50) * 1e3)
-                                     if chunk_to_plan else None),
-            'chunk_to_plan_p99_ms': (float(np.percentile(chunk_to_plan, 99) * 1e3)
-                                     if chunk_to_plan else None),
-            'chunk_to_plan_max_ms': (float(np.max(chunk_to_plan) * 1e3)
-                                     if chunk_to_plan else None),
-            'qp_solve_p50_ms': smoother.diagnostics_values()['solve_time_p50_ms'],
-            'qp_solve_p99_ms': smoother.diagnostics_values()['solve_time_p99_ms'],
+            'chunks_accepted': accepted,
+            'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
+            'qp_solve_p99_ms': diagnostics['solve_time_p99_ms'],
             'rejects': dict(smoother.rejects.counts),
             'starvation_events': smoother.timeline.starvation_events,
-            'period_p999_ms': float(np.percentile(periods, 99.9) * 1e3) if periods.size else None,
+            'load_average': os.getloadavg(),
         })
         return stats
     finally:
-        child.wait(timeout=30)
-        for node in (receiver, smoother, interpolator):
+        for child in children:
+            child.wait(timeout=30)
+        probe.close()
+        for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
 
@@ -189,9 +400,41 @@ def verdicts(result):
         (f"gaps > 5 ms: {result.get('gaps_over_5ms')} == 0", result.get('gaps_over_5ms') == 0),
     ]
     if result['chunk_to_plan_p99_ms'] is not None:
-        checks.append((f"chunk -> plan p99 {result['chunk_to_plan_p99_ms']:.3f} ms <= 2 ms",
-                       result['chunk_to_plan_p99_ms'] <= 2.0))
+        checks.append((f"chunk -> plan published p99 {result['chunk_to_plan_p99_ms']:.3f} ms "
+                       '<= 2 ms', result['chunk_to_plan_p99_ms'] <= 2.0))
     return checks
+
+
+def number(value, digits=2):
+    """Format a number or '-' for None."""
+    return '-' if value is None else f'{value:.{digits}f}'
+
+
+def print_table(results):
+    """Print both layouts of every scenario side by side."""
+    print('\nscenario layout  rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
+          'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks')
+    for r in results:
+        print(f"{r['scenario']:<8} {r['layout']:<6} {number(r.get('rate_hz'))} "
+              f"  {number(r.get('period_p50_ms'))}/{number(r.get('period_p99_ms'))}/"
+              f"{number(r.get('period_p999_ms'))}/{number(r.get('period_max_ms'))}"
+              f"  {r.get('gaps_over_5ms'):>4} {r.get('gaps_over_3ms'):>4}"
+              f"  {number(r.get('cpu_per_tick_mean_us'), 0):>6} / "
+              f"{number(r.get('cpu_per_tick_p99_us'), 0):<6}"
+              f"  {number(r['chunk_to_plan_p50_ms'])}/{number(r['chunk_to_plan_p99_ms'])}/"
+              f"{number(r['chunk_to_plan_max_ms'])}"
+              f"  {number(r['chunk_to_interpolator_p50_ms'])}/"
+              f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']}")
+    print('\nchunk -> plan stages p50 / p99 ms (decode = receiver decode + validation, '
+          'handover = receiver -> smoother, timeline incl. qp, encode = plan message, '
+          'publish = publish() of the plan, other = the rest of the callbacks)')
+    for r in results:
+        if r['chunk_to_plan_p50_ms'] is None:
+            continue
+        stages = '  '.join(
+            f"{stage} {number(r[f'stage_{stage}_p50_ms'])}/{number(r[f'stage_{stage}_p99_ms'])}"
+            for stage in STAGES)
+        print(f"{r['scenario']:<8} {r['layout']:<6} {stages}")
 
 
 def main(argv=None):
@@ -199,39 +442,44 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--seconds', type=float, default=60.0)
     parser.add_argument('--quick', action='store_true', help='5 s per scenario (CI smoke)')
+    parser.add_argument('--layouts', default='one,split',
+                        help='comma-separated: one (the smoother executable), split')
+    parser.add_argument('--scenarios', default='idle,stream,heavy')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
+    parser.add_argument('--measure-from', type=float, help=argparse.SUPPRESS)
+    parser.add_argument('--measure-until', type=float, help=argparse.SUPPRESS)
+    parser.add_argument('--interpolator-out', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
         run_policy(args.latency, args.seconds)
         return 0
+    if args.role == 'interpolator':
+        run_interpolator(args.measure_from, args.measure_until, args.interpolator_out)
+        return 0
     if 'ROS_DOMAIN_ID' not in os.environ:
         os.environ['ROS_DOMAIN_ID'] = str(60 + os.getpid() % 40)
     seconds = 5.0 if args.quick else args.seconds
+    layouts = args.layouts.split(',')
+    unknown = set(layouts) - {'one', 'split'}
+    if unknown:
+        parser.error(f'unknown layouts {sorted(unknown)}')
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
-    scenarios = [('idle', -1.0, 25), ('stream', 0.1, 25), ('heavy', 0.1, 1)]
+    scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}
     results = []
-    for name, latency, horizon in scenarios:
-        result = run_scenario(name, seconds, latency, horizon)
-        results.append(result)
-        print(f"\n[{name}] {seconds:.0f} s: rate {result.get('rate_hz', 0):.2f} Hz, period "
-              f"p50 {result.get('period_p50_ms', 0):.3f} / p99 "
-              f"{result.get('period_p99_ms', 0):.3f}"
-              f" / p99.9 {result.get('period_p999_ms') or 0:.3f} / max "
-              f"{result.get('period_max_ms', 0):.3f} ms, gaps>5ms {result.get('gaps_over_5ms')}, "
-              f"CPU/tick mean {result.get('cpu_per_tick_mean_us', 0):.1f} us "
-              f"p99 {result.get('cpu_per_tick_p99_us', 0):.1f} us, chunks "
-              f"{result['chunks_accepted']}")
-        if result['chunk_to_plan_p99_ms'] is not None:
-            print(f"  chunk -> plan p50 {result['chunk_to_plan_p50_ms']:.3f} ms, p99 "
-                  f"{result['chunk_to_plan_p99_ms']:.3f} ms, max "
-                  f"{result['chunk_to_plan_max_ms']:.3f} ms; QP p50 "
-                  f"{result['qp_solve_p50_ms']:.3f} ms p99 {result['qp_solve_p99_ms']:.3f} ms")
-        for text, met in verdicts(result):
-            print(f"  {'met   ' if met else 'MISSED'} {text}")
+    for name in args.scenarios.split(','):
+        latency, horizon = scenarios[name]
+        for layout in layouts:
+            result = run_scenario(name, layout, seconds, latency, horizon)
+            results.append(result)
+            print(f'\n[{name} / {layout}] {seconds:.0f} s, load average '
+                  f"{result['load_average'][0]:.2f}")
+            for text, met in verdicts(result):
+                print(f"  {'met   ' if met else 'MISSED'} {text}")
+    print_table(results)
     print(f'\nload average after: {os.getloadavg()}')
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:

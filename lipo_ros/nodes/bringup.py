@@ -13,17 +13,22 @@ from lipo_ros.nodes.smoother import Smoother
 from rclpy.utilities import remove_ros_args
 
 
-def make_chain(**kwargs):
+def make_chain(with_interpolator: bool = True, **kwargs):
     """
     Create the three nodes (kwargs such as context= go to every node).
 
     In one process the receiver hands validated chunks straight to the smoother (no DDS hop
     on the latency-critical path); it still publishes them on /lipo/chunk for observers.
+    ``with_interpolator=False`` leaves the interpolator out (it runs in its own process, e.g.
+    on the robot PC: its 400 Hz loop then shares no GIL with the QP).
     """
     receiver = ChunkReceiver(**kwargs)
     smoother = Smoother(subscribe_validated_chunks=False, **kwargs)
     receiver.chunk_listeners.append(smoother.submit_chunk)
-    return [receiver, smoother, Interpolator(**kwargs)]
+    nodes = [receiver, smoother]
+    if with_interpolator:
+        nodes.append(Interpolator(**kwargs))
+    return nodes
 
 
 def smoother_main(args=None):
