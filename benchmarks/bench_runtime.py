@@ -22,8 +22,9 @@ Reported per scenario and layout: interpolator achieved rate, period p50/p99/max
 a gap > 5 ms (and > 3 ms), CPU per tick (thread time); chunk -> plan published (receiver
 callback entry to the return of the smoother's plan publish(), in the smoother's process),
 its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
-received by the interpolator's subscription (across processes in the split layout:
-CLOCK_MONOTONIC is shared). Targets: period p99 <= 2.75 ms, rate within 0.5 %, no gap > 5 ms,
+at the interpolator (handed over in-process before the publish in the one-process chain;
+received and decoded by its /lipo/plan subscription in the split layout: CLOCK_MONOTONIC is
+shared between the processes). Targets: period p99 <= 2.75 ms, rate within 0.5 %, no gap > 5 ms,
 chunk -> plan published p99 <= 2 ms.
 
   python benchmarks/bench_runtime.py [--seconds 60] [--quick] [--layouts one,split]
@@ -127,18 +128,20 @@ def wait_until(executor, monotonic_s):
 
 
 def plan_receipt_recorder(interpolator):
-    """Record (plan stamp s, perf_counter) at the interpolator's plan callback entry."""
+    """
+    Record (plan start s, perf_counter) whenever a plan reaches the interpolator.
+
+    That is Interpolator.submit_plan: called by its /lipo/plan callback after decoding (its
+    own process), or by the smoother before it publishes (the one-process chain).
+    """
     receipts = []
-    for subscription in interpolator.subscriptions:
-        if subscription.topic_name == interpolator.parameters.value('plan_topic'):
-            original = subscription.callback
+    original = interpolator.submit_plan
 
-            def on_plan(msg, original=original):
-                receipts.append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9,
-                                 time.perf_counter()))
-                original(msg)
+    def submit_plan(start_s, dt, positions):
+        receipts.append((start_s, time.perf_counter()))
+        original(start_s, dt, positions)
 
-            subscription.callback = on_plan
+    interpolator.submit_plan = submit_plan
     return receipts
 
 

@@ -6,6 +6,8 @@ The ``smoother`` executable: the whole chain (receiver, smoother, interpolator) 
 and ``interpolator`` run on other hosts.
 """
 
+from lipo_ros.conversions import seconds_to_duration, seconds_to_time, time_to_seconds
+from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
 from lipo_ros.nodes.common import spin_node_main
 from lipo_ros.nodes.interpolator import Interpolator
@@ -17,8 +19,9 @@ def make_chain(with_interpolator: bool = True, **kwargs):
     """
     Create the three nodes (kwargs such as context= go to every node).
 
-    In one process the receiver hands validated chunks straight to the smoother (no DDS hop
-    on the latency-critical path); it still publishes them on /lipo/chunk for observers.
+    In one process the receiver hands validated chunks straight to the smoother and the
+    smoother hands plans straight to the interpolator (no DDS hop on the latency-critical
+    path); both are still published (/lipo/chunk, /lipo/plan) for observers.
     ``with_interpolator=False`` leaves the interpolator out (it runs in its own process, e.g.
     on the robot PC: its 400 Hz loop then shares no GIL with the QP).
     """
@@ -27,8 +30,23 @@ def make_chain(with_interpolator: bool = True, **kwargs):
     receiver.chunk_listeners.append(smoother.submit_chunk)
     nodes = [receiver, smoother]
     if with_interpolator:
-        nodes.append(Interpolator(**kwargs))
+        interpolator = Interpolator(subscribe_plans=False, **kwargs)
+        smoother.plan_listeners.append(lambda plan: interpolator.submit_plan(*plan_as_sent(plan)))
+        nodes.append(interpolator)
     return nodes
+
+
+def plan_as_sent(plan):
+    """
+    Return (start_s, dt, positions) of a Plan exactly as /lipo/plan carries it.
+
+    The message drops the history rows and carries the start and the point times in integer
+    nanoseconds (the interpolator takes dt from the first two points); the in-process
+    hand-over does the same, so both paths give the interpolator the same plan, bit for bit.
+    """
+    start_s = time_to_seconds(seconds_to_time(plan.start_time_s))
+    dt = time_to_seconds(seconds_to_duration(plan.dt_s))
+    return start_s, dt, plan.samples[HISTORY_STEPS:]
 
 
 def smoother_main(args=None):

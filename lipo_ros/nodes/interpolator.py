@@ -83,7 +83,12 @@ class TickStatistics:
 class Interpolator(Node):
     """Streams the smoothed plan to the arm controller at the command rate."""
 
-    def __init__(self, **kwargs):
+    def __init__(self, subscribe_plans: bool = True, **kwargs):
+        """
+        Create the node; ``subscribe_plans=False`` when plans come in-process (submit_plan).
+
+        kwargs go to rclpy's Node (context=, parameter_overrides=, node_name=).
+        """
         super().__init__(kwargs.pop('node_name', NODE_NAME), **kwargs)
         self.parameters = LipoParameters(self, INTERPOLATOR_PARAMETERS,
                                          on_config=self._on_config,
@@ -111,7 +116,9 @@ class Interpolator(Node):
         self._point_lead = seconds_to_duration(self._point_lead_s)
         self._trajectory_msg = None
         self._array_msg = Float64MultiArray()
-        self.create_subscription(JointTrajectory, value('plan_topic'), self._on_plan, PLAN_QOS)
+        if subscribe_plans:
+            self.create_subscription(JointTrajectory, value('plan_topic'), self._on_plan,
+                                     PLAN_QOS)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -150,9 +157,13 @@ class Interpolator(Node):
             self.plans_rejected += 1
             self.get_logger().error(f'plan rejected: {error}', throttle_duration_sec=2.0)
             return
+        self.submit_plan(*plan)
+
+    def submit_plan(self, start_s: float, dt: float, positions: np.ndarray) -> None:
+        """Take a plan (from /lipo/plan, or in-process in the one-process chain)."""
         # Handed to the tick (the only place the follower is touched, whatever thread it
         # runs on); a plan superseded before the tick is simply replaced.
-        self._pending_plan = plan
+        self._pending_plan = (start_s, dt, positions)
         self.plans_received += 1
 
     def _tick(self, now: Time) -> None:

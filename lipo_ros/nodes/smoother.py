@@ -68,6 +68,10 @@ class Smoother(Node):
         self._on_bound: Deque[float] = deque(maxlen=200)
         self._pending_chunk: Optional[JointTrajectory] = None
         self._plan_encoder = PlanEncoder()
+        # In-process consumers of every plan (the one-process chain's interpolator): called
+        # with the Plan before it is published, so they need not wait for the DDS round trip.
+        self.plan_listeners = []
+        self._handoff_s = 0.0
         self._last_processed_s = -math.inf
         self._started_s: Optional[float] = None
         self._joint_state_warned = False
@@ -160,12 +164,14 @@ class Smoother(Node):
         try:
             chunk = msg if isinstance(msg, Chunk) else chunk_from_joint_trajectory(
                 msg, config, now_s)[0]
-            outcome = self.timeline.on_chunk(now_s, chunk, self._handoff_estimate_s())
+            outcome = self.timeline.on_chunk(now_s, chunk, self._handoff_s)
         except ChunkError as error:
             self.rejects.reject(error.reason, str(error))
             return
         self._publish_plan(outcome.plan)
         self._process_times.append(time.perf_counter() - started)
+        # Updated after the plan is out: the percentile is not on the chunk -> plan path.
+        self._handoff_s = self._handoff_estimate_s()
         self._record(outcome)
 
     def _handoff_estimate_s(self) -> float:
@@ -214,6 +220,8 @@ class Smoother(Node):
         self._metrics_publisher.publish(metrics)
 
     def _publish_plan(self, plan) -> None:
+        for listener in self.plan_listeners:
+            listener(plan)
         self._plan_publisher.publish(self._plan_encoder.encode(
             plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
             self.timeline.config.joint_names))
