@@ -24,8 +24,10 @@ callback entry to the return of the smoother's plan publish(), in the smoother's
 its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
 at the interpolator (handed over in-process before the publish in the one-process chain;
 received and decoded by its /lipo/plan subscription in the split layout: CLOCK_MONOTONIC is
-shared between the processes). Targets: period p99 <= 2.75 ms, rate within 0.5 %, no gap > 5 ms,
-chunk -> plan published p99 <= 2 ms.
+shared between the processes). Alongside every run a reference process runs a bare Python
+loop on the interpolator's schedule (SCHED_FIFO, absolute 2.5 ms deadlines, nothing else):
+its gaps in the same seconds are the machine's floor. Targets: period p99 <= 2.75 ms, rate
+within 0.5 %, no gap > 5 ms, chunk -> plan published p99 <= 2 ms.
 
   python benchmarks/bench_runtime.py [--seconds 60] [--quick] [--layouts one,split]
                                      [--out results.json]
@@ -177,6 +179,43 @@ def run_interpolator(measure_from, measure_until, out_path):
     rclpy.try_shutdown()
     with open(out_path, 'w', encoding='utf-8') as stream:
         json.dump(stats, stream)
+
+
+def run_reference_loop(measure_from, measure_until, out_path, priority=50):
+    """
+    Child process: the machine's floor for the interpolator's timing, measured alongside it.
+
+    A bare Python loop with the interpolator's schedule (SCHED_FIFO at the same priority,
+    absolute 2.5 ms deadlines, time.sleep) that does nothing else: no ROS, no other thread,
+    no GIL contention. Its gaps are what the machine (VM, kernel, CPython's wake-up) does to
+    any such loop in the same seconds; the interpolator's excess over it is the node's own.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        realtime = True
+    except (AttributeError, OSError):
+        realtime = False
+    period = 0.0025
+    while time.monotonic() < measure_from - period:
+        time.sleep(0.05)
+    starts = []
+    deadline = time.monotonic()
+    while deadline < measure_until:
+        deadline += period
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -period:
+            deadline = time.monotonic()
+        starts.append(time.monotonic())
+    periods = np.diff(starts)
+    with open(out_path, 'w', encoding='utf-8') as stream:
+        json.dump({'realtime': realtime,
+                   'rate_hz': float(1.0 / np.mean(periods)),
+                   'period_p99_ms': percentile_ms(periods, 99),
+                   'period_max_ms': float(np.max(periods) * 1e3),
+                   'gaps_over_5ms': int(np.sum(periods > 0.005)),
+                   'gaps_over_3ms': int(np.sum(periods > 0.003))}, stream)
 
 
 class ChunkPathProbe:
@@ -337,6 +376,11 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
     children = [subprocess.Popen([sys.executable, __file__, '--role', 'policy',
                                   '--latency', str(latency_s),
                                   '--seconds', str(measure_until + 1.0 - time.monotonic())])]
+    reference_path = tempfile.mktemp(prefix='lipo_bench_reference_', suffix='.json')
+    children.append(subprocess.Popen([sys.executable, __file__, '--role', 'reference',
+                                      '--measure-from', repr(measure_from),
+                                      '--measure-until', repr(measure_until),
+                                      '--interpolator-out', reference_path]))
     out_path = None
     if layout == 'split':
         out_path = tempfile.mktemp(prefix='lipo_bench_interpolator_', suffix='.json')
@@ -362,7 +406,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
             stats['process_cpu_percent'] = cpu_percent
         else:
             # The interpolator process writes its numbers when its window ends.
-            while children[1].poll() is None:
+            while children[-1].poll() is None:
                 executor.spin_once(timeout_sec=0.01)
             with open(out_path, encoding='utf-8') as stream:
                 stats = json.load(stream)
@@ -371,6 +415,10 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
             stats['smoother_process_cpu_percent'] = cpu_percent
             receipts = stats.pop('plan_receipts')
         stats.update(probe.summary(receipts))
+        children[1].wait(timeout=30)
+        with open(reference_path, encoding='utf-8') as stream:
+            stats['reference_loop'] = json.load(stream)
+        os.unlink(reference_path)
         diagnostics = smoother.diagnostics_values()
         stats.update({
             'scenario': name,
@@ -416,7 +464,8 @@ def number(value, digits=2):
 def print_table(results):
     """Print both layouts of every scenario side by side."""
     print('\nscenario layout  rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
-          'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks')
+          'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks  '
+          'reference loop max ms >5ms >3ms')
     for r in results:
         print(f"{r['scenario']:<8} {r['layout']:<6} {number(r.get('rate_hz'))} "
               f"  {number(r.get('period_p50_ms'))}/{number(r.get('period_p99_ms'))}/"
@@ -427,7 +476,9 @@ def print_table(results):
               f"  {number(r['chunk_to_plan_p50_ms'])}/{number(r['chunk_to_plan_p99_ms'])}/"
               f"{number(r['chunk_to_plan_max_ms'])}"
               f"  {number(r['chunk_to_interpolator_p50_ms'])}/"
-              f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']}")
+              f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']:>6}  "
+              f"{number(r['reference_loop']['period_max_ms'])} "
+              f"{r['reference_loop']['gaps_over_5ms']:>4} {r['reference_loop']['gaps_over_3ms']:>4}")
     print('\nchunk -> plan stages p50 / p99 ms (decode = receiver decode + validation, '
           'handover = receiver -> smoother, timeline incl. qp, encode = plan message, '
           'publish = publish() of the plan, other = the rest of the callbacks)')
@@ -461,6 +512,9 @@ def main(argv=None):
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out)
+        return 0
+    if args.role == 'reference':
+        run_reference_loop(args.measure_from, args.measure_until, args.interpolator_out)
         return 0
     if 'ROS_DOMAIN_ID' not in os.environ:
         os.environ['ROS_DOMAIN_ID'] = str(60 + os.getpid() % 40)
