@@ -4,12 +4,13 @@ Runtime benchmark: the real nodes in wall-clock time, in both deployment layouts
 
 Layouts, each run for every scenario in one invocation (side by side):
   one       one process hosts the chain exactly like the ``smoother`` executable (one
-            SingleThreadedExecutor for receiver + smoother + the interpolator's subscriptions,
-            the interpolator's own real-time loop thread)
+            SingleThreadedExecutor for receiver + smoother + the interpolator's timer, the
+            interpolator's own real-time loop thread; plans handed over in-process)
   split     receiver + smoother in one process (``make_chain(with_interpolator=False)``, the
             receiver still hands chunks to the smoother in-process), the interpolator in its
             own process exactly like the ``interpolator`` executable: its 400 Hz loop shares
-            no GIL with the QP
+            no GIL with the QP (its executor thread at SCHED_FIFO below the loop, as the
+            executable sets it; ``split-plain``: at normal priority, for comparison)
 A further process plays the policy (answers chunk requests after a latency) and the arm's
 joint state, so its work does not share the chain's GIL.
 
@@ -108,6 +109,21 @@ STAGES = ('decode', 'handover', 'timeline', 'qp', 'encode', 'publish', 'other')
 STARTUP_S = 2.0   # a child process needs about 1 s to import rclpy and the nodes
 
 
+def steal_seconds():
+    """
+    Return the CPU time the hypervisor took from this VM so far (all CPUs, /proc/stat), in s.
+
+    Steal is time a vCPU wanted to run and the host ran something else: no scheduling in the
+    guest, SCHED_FIFO included, can win it back.
+    """
+    try:
+        with open('/proc/stat', encoding='utf-8') as stream:
+            fields = stream.readline().split()
+        return int(fields[8]) / os.sysconf('SC_CLK_TCK')
+    except (OSError, IndexError, ValueError):
+        return float('nan')
+
+
 def percentile_ms(values, q):
     """Return the q-th percentile of seconds in ms, or None without values."""
     return float(np.percentile(values, q) * 1e3) if len(values) else None
@@ -147,7 +163,7 @@ def plan_receipt_recorder(interpolator):
     return receipts
 
 
-def run_interpolator(measure_from, measure_until, out_path):
+def run_interpolator(measure_from, measure_until, out_path, plain_executor=False):
     """Child process (split layout): the ``interpolator`` executable's node, measured."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -158,6 +174,8 @@ def run_interpolator(measure_from, measure_until, out_path):
 
     rclpy.init()
     interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)])
+    if not plain_executor:
+        interpolator.prioritise_executor_thread()   # as the interpolator executable does
     receipts = plan_receipt_recorder(interpolator)
     executor = SingleThreadedExecutor()
     executor.add_node(interpolator)
@@ -347,6 +365,10 @@ class ChunkPathProbe:
 
 def run_scenario(name, layout, seconds, latency_s, horizon_steps):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
+    plain_executor = layout == 'split-plain'
+    if plain_executor:
+        layout = 'split'
+
     import tempfile
 
     import rclpy
@@ -387,7 +409,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         children.append(subprocess.Popen([sys.executable, __file__, '--role', 'interpolator',
                                           '--measure-from', repr(measure_from),
                                           '--measure-until', repr(measure_until),
-                                          '--interpolator-out', out_path]))
+                                          '--interpolator-out', out_path]
+                                         + (['--plain-executor'] if plain_executor else [])))
     try:
         # Warm-up: joint state, first chunks, discovery. Then measure from a clean slate.
         wait_until(executor, measure_from)
@@ -398,8 +421,10 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         receipts.clear()
         accepted_before = smoother.accepted
         cpu_start = time.process_time()
+        steal_start = steal_seconds()
         wait_until(executor, measure_until)
         cpu_percent = (time.process_time() - cpu_start) / seconds * 100.0
+        steal_ms_per_s = (steal_seconds() - steal_start) / seconds * 1e3
         accepted = smoother.accepted - accepted_before
         if interpolator is not None:
             stats = tick_summary(interpolator.statistics)
@@ -422,7 +447,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         diagnostics = smoother.diagnostics_values()
         stats.update({
             'scenario': name,
-            'layout': layout,
+            'layout': 'split-plain' if plain_executor else layout,
             'seconds': seconds,
             'chunks_accepted': accepted,
             'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
@@ -430,6 +455,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
             'rejects': dict(smoother.rejects.counts),
             'starvation_events': smoother.timeline.starvation_events,
             'load_average': os.getloadavg(),
+            'steal_ms_per_s': steal_ms_per_s,
         })
         return stats
     finally:
@@ -439,6 +465,67 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def path_floor(num_chunks=300, warmup=10):
+    """
+    Measure the chunk -> plan compute alone, in this process: no executor, 400 Hz loop, DDS.
+
+    The scenarios' chunks (same motion and per-chunk bias, a chunk every 25 steps, 0.1 s
+    latency) as the receiver gets them: decode + validation, Timeline.on_chunk (incl. the QP),
+    PlanEncoder.encode, and serialize_message of the plan (the conversion and serialisation
+    that publish() does before DDS sends). The floor under chunk -> plan on this machine.
+    """
+    from rclpy.serialization import serialize_message
+
+    from lipo_ros.conversions import (chunk_from_joint_trajectory, chunk_to_joint_trajectory,
+                                      PlanEncoder)
+    from lipo_ros.core.chunk import Chunk
+    from lipo_ros.core.qp import HISTORY_STEPS
+    from lipo_ros.core.timeline import Timeline
+    from lipo_ros.nodes.common import freeze_startup_objects
+    from lipo_ros.parameters import config_from_values
+
+    config = config_from_values({'joint_names': JOINTS})
+    timeline = Timeline(config)
+    timeline.reset(0.0, motion(0.0))
+    encoder = PlanEncoder()
+    rng = np.random.default_rng(0)
+    freeze_startup_objects()
+    stages = {name: [] for name in ('decode', 'timeline', 'qp', 'encode', 'serialize', 'total')}
+    tick_s = 0.0
+    for index in range(num_chunks + warmup):
+        obs_s = index * 25 * DT + 0.005
+        arrival_s = obs_s + 0.1
+        while tick_s <= arrival_s:
+            timeline.tick(tick_s)
+            tick_s += DT
+        actions = motion(obs_s + DT * np.arange(50)) + rng.uniform(-0.01, 0.01, len(JOINTS))
+        msg = chunk_to_joint_trajectory(Chunk(positions=actions, obs_time_s=obs_s, dt_s=DT),
+                                        JOINTS)
+        stamps = [time.perf_counter()]
+        chunk = chunk_from_joint_trajectory(msg, config, arrival_s)[0]
+        stamps.append(time.perf_counter())
+        outcome = timeline.on_chunk(arrival_s, chunk, 0.0)
+        stamps.append(time.perf_counter())
+        plan = outcome.plan
+        plan_msg = encoder.encode(plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
+                                  config.joint_names)
+        stamps.append(time.perf_counter())
+        serialize_message(plan_msg)
+        stamps.append(time.perf_counter())
+        if index < warmup:
+            continue
+        for name, value in zip(('decode', 'timeline', 'encode', 'serialize'), np.diff(stamps)):
+            stages[name].append(value)
+        stages['qp'].append(outcome.smooth.solve_time_s if outcome.smooth else 0.0)
+        stages['total'].append(stamps[-1] - stamps[0])
+    result = {'chunks': num_chunks, 'load_average': os.getloadavg()}
+    for name, values in stages.items():
+        result[f'{name}_p50_ms'] = percentile_ms(values, 50)
+        result[f'{name}_p99_ms'] = percentile_ms(values, 99)
+        result[f'{name}_max_ms'] = float(np.max(values) * 1e3)
+    return result
 
 
 def verdicts(result):
@@ -463,11 +550,12 @@ def number(value, digits=2):
 
 def print_table(results):
     """Print both layouts of every scenario side by side."""
-    print('\nscenario layout  rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
+    print('\nscenario layout      rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
           'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks  '
-          'reference loop max ms >5ms >3ms')
+          'reference loop max ms >5ms >3ms  steal ms/s  load')
     for r in results:
-        print(f"{r['scenario']:<8} {r['layout']:<6} {number(r.get('rate_hz'))} "
+        reference = r['reference_loop']
+        print(f"{r['scenario']:<8} {r['layout']:<11} {number(r.get('rate_hz'))} "
               f"  {number(r.get('period_p50_ms'))}/{number(r.get('period_p99_ms'))}/"
               f"{number(r.get('period_p999_ms'))}/{number(r.get('period_max_ms'))}"
               f"  {r.get('gaps_over_5ms'):>4} {r.get('gaps_over_3ms'):>4}"
@@ -477,8 +565,9 @@ def print_table(results):
               f"{number(r['chunk_to_plan_max_ms'])}"
               f"  {number(r['chunk_to_interpolator_p50_ms'])}/"
               f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']:>6}  "
-              f"{number(r['reference_loop']['period_max_ms'])} "
-              f"{r['reference_loop']['gaps_over_5ms']:>4} {r['reference_loop']['gaps_over_3ms']:>4}")
+              f"{number(reference['period_max_ms'])} "
+              f"{reference['gaps_over_5ms']:>4} {reference['gaps_over_3ms']:>4}"
+              f"  {number(r['steal_ms_per_s'], 1)}  {number(r['load_average'][0])}")
     print('\nchunk -> plan stages p50 / p99 ms (decode = receiver decode + validation, '
           'handover = receiver -> smoother, timeline incl. qp, encode = plan message, '
           'publish = publish() of the plan, other = the rest of the callbacks)')
@@ -488,7 +577,7 @@ def print_table(results):
         stages = '  '.join(
             f"{stage} {number(r[f'stage_{stage}_p50_ms'])}/{number(r[f'stage_{stage}_p99_ms'])}"
             for stage in STAGES)
-        print(f"{r['scenario']:<8} {r['layout']:<6} {stages}")
+        print(f"{r['scenario']:<8} {r['layout']:<11} {stages}")
 
 
 def main(argv=None):
@@ -496,8 +585,11 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--seconds', type=float, default=60.0)
     parser.add_argument('--quick', action='store_true', help='5 s per scenario (CI smoke)')
-    parser.add_argument('--layouts', default='one,split',
-                        help='comma-separated: one (the smoother executable), split')
+    parser.add_argument('--layouts', default=None,
+                        help='comma-separated: one (the smoother executable), split, '
+                        "split-plain (split, the interpolator's executor thread at normal "
+                        'priority: what the interpolator executable did before); default all '
+                        'three, --quick: one,split')
     parser.add_argument('--scenarios', default='idle,stream,heavy')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
@@ -505,13 +597,15 @@ def main(argv=None):
     parser.add_argument('--measure-from', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--measure-until', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--interpolator-out', help=argparse.SUPPRESS)
+    parser.add_argument('--plain-executor', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
         run_policy(args.latency, args.seconds)
         return 0
     if args.role == 'interpolator':
-        run_interpolator(args.measure_from, args.measure_until, args.interpolator_out)
+        run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
+                         args.plain_executor)
         return 0
     if args.role == 'reference':
         run_reference_loop(args.measure_from, args.measure_until, args.interpolator_out)
@@ -519,8 +613,8 @@ def main(argv=None):
     if 'ROS_DOMAIN_ID' not in os.environ:
         os.environ['ROS_DOMAIN_ID'] = str(60 + os.getpid() % 40)
     seconds = 5.0 if args.quick else args.seconds
-    layouts = args.layouts.split(',')
-    unknown = set(layouts) - {'one', 'split'}
+    layouts = (args.layouts or ('one,split' if args.quick else 'one,split,split-plain')).split(',')
+    unknown = set(layouts) - {'one', 'split', 'split-plain'}
     if unknown:
         parser.error(f'unknown layouts {sorted(unknown)}')
     print(f'machine: {machine_description()}')
@@ -537,10 +631,22 @@ def main(argv=None):
             for text, met in verdicts(result):
                 print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
+    floor = path_floor(60 if args.quick else 300)
+    print('\nchunk -> plan compute alone (this process, no executor / 400 Hz loop / DDS; '
+          f"{floor['chunks']} chunks, load average {floor['load_average'][0]:.2f}), "
+          'p50 / p99 / max ms:')
+    print('  ' + '  '.join(
+        f"{name} {number(floor[f'{name}_p50_ms'])}/{number(floor[f'{name}_p99_ms'])}/"
+        f"{number(floor[f'{name}_max_ms'])}"
+        for name in ('decode', 'timeline', 'qp', 'encode', 'serialize', 'total')))
+    met = floor['total_p99_ms'] <= 2.0
+    print(f"  {'met   ' if met else 'MISSED'} compute alone p99 {floor['total_p99_ms']:.3f} ms "
+          '<= 2 ms (the floor under chunk -> plan published)')
     print(f'\nload average after: {os.getloadavg()}')
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
-            json.dump({'machine': machine_description(), 'results': results}, stream, indent=2)
+            json.dump({'machine': machine_description(), 'results': results,
+                       'path_floor': floor}, stream, indent=2)
         print(f'wrote {args.out}')
     return 0
 

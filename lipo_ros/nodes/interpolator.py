@@ -39,6 +39,11 @@ NODE_NAME = 'lipo_interpolator'
 # chunk stream, 15 s each): 0.2 ms gave period p99 2.77 / 2.82 ms, 0.05 ms gave 2.63 / 2.61 ms.
 GIL_SWITCH_INTERVAL_S = 0.00005
 GAP_WARN_S = 0.005
+# SCHED_FIFO priority of the executor thread when the interpolator has a process of its own
+# (below the loop's realtime_priority). That thread holds the GIL while it takes and decodes a
+# plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
+# waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
+EXECUTOR_PRIORITY = 10
 
 
 class TickStatistics:
@@ -205,6 +210,24 @@ class Interpolator(Node):
                 f'({error}); running with normal scheduling (grant CAP_SYS_NICE or set '
                 'rtprio in /etc/security/limits.conf for lower jitter)')
 
+    def prioritise_executor_thread(self) -> None:
+        """
+        Give the calling thread (the one spinning this node) SCHED_FIFO below the loop.
+
+        For the interpolator's own process (the ``interpolator`` executable): its executor
+        thread then cannot be preempted by ordinary processes while it holds the GIL that the
+        400 Hz loop needs. Not used in the one-process chain, whose executor runs the QP.
+        """
+        priority = min(EXECUTOR_PRIORITY, self.parameters.value('realtime_priority') - 1)
+        if self._thread is None or priority <= 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError) as error:
+            self.get_logger().warning(
+                f'could not enable SCHED_FIFO priority {priority} for the executor thread '
+                f'({error}); plan callbacks may delay 400 Hz ticks on a busy machine')
+
     def _run_loop(self) -> None:
         # Signals belong to the main thread (rclpy's shutdown handling lives there).
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
@@ -259,7 +282,12 @@ class Interpolator(Node):
 
 def main(args=None):
     """Run the interpolator alone (e.g. on the robot PC)."""
-    spin_node_main(lambda: Interpolator(), args)
+    def make_node():
+        node = Interpolator()
+        node.prioritise_executor_thread()   # this (main) thread spins the executor
+        return node
+
+    spin_node_main(make_node, args)
 
 
 if __name__ == '__main__':
