@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Run every benchmark of this folder, one after the other, and collect their results:
 #
-#   bash benchmarks/run_all.sh            # full run (< 10 min on the 2-core reference machine)
-#   bash benchmarks/run_all.sh --quick    # CI smoke run (< 60 s): each script's --quick
+#   bash benchmarks/run_all.sh            # full run (bench_runtime.py alone: 11.5 min here)
+#   bash benchmarks/run_all.sh --quick    # CI smoke run: each script's --quick (runtime: 71 s here)
 #
 # Results go to bench_results/ (or $LIPO_BENCH_OUT): <name>.json and <name>.log per script,
 # motion.png for the motion benchmark's figure. A benchmark script that is not there yet is
