@@ -97,9 +97,17 @@ def chain(env, extra=(), policy_kwargs=None, publish_state=True):
     return receiver, smoother, interpolator, policy, clock, recorder
 
 
+# Wall time given to messages still in flight to the test's own subscriptions after a tick's
+# callbacks ran (DDS may deliver a command a moment after publish() returned; without this the
+# recorder stamps it with the next tick's sim time, once in ~10 runs of the 400 Hz test).
+DELIVERY_WAIT_S = 0.0003
+
+
 def run_for(env, clock, seconds):
     for _ in range(int(round(seconds / TICK))):
         clock.advance(TICK)
+        spin_pending(env.executor)
+        env.executor.spin_once(timeout_sec=DELIVERY_WAIT_S)
         spin_pending(env.executor)
 
 
