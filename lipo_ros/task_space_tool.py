@@ -71,7 +71,7 @@ class TaskSpaceStudy:
         return worst_configuration(chain, spectral_objective(chain), self.lower, self.upper,
                                    np.random.default_rng(self.seed), self.samples)
 
-    def largest_scale(self, shape: np.ndarray, tolerance_m: float):
+    def largest_scale_over_box(self, shape: np.ndarray, tolerance_m: float):
         """Return (s, worst case of s * shape): the largest multiple of shape within tol."""
         chain = self.bound.chain
         target = tolerance_m * (1.0 - TOLERANCE_MARGIN)
@@ -124,7 +124,8 @@ def report(study: TaskSpaceStudy, tolerance_mm: Optional[float],
     if not np.any(study.eps_blend > 0):
         print('\n# every chain joint has eps 0 (passthrough): nothing to scale', file=out)
         return
-    blend_scale, blend_worst = study.largest_scale(study.eps_blend, tolerance_mm / MM_PER_M)
+    blend_scale, blend_worst = study.largest_scale_over_box(study.eps_blend,
+                                                            tolerance_mm / MM_PER_M)
     if blend_scale >= saturation_scale(bound.chain, study.eps_blend):
         print(f'\n# {tolerance_mm:g} mm is more than any eps can move the tip (the bound stops '
               f'growing at {blend_worst.value * MM_PER_M:.1f} mm, eps of half a turn): no eps '
@@ -136,10 +137,11 @@ def report(study: TaskSpaceStudy, tolerance_mm: Optional[float],
         path_tolerance_mm = tolerance_mm
         path_scale = blend_scale
         if np.any(study.eps_path > study.eps_blend):
-            path_scale = min(blend_scale, study.largest_scale(
+            path_scale = min(blend_scale, study.largest_scale_over_box(
                 study.eps_path, tolerance_mm / MM_PER_M)[0])
     else:
-        path_scale, _ = study.largest_scale(study.eps_path, path_tolerance_mm / MM_PER_M)
+        path_scale, _ = study.largest_scale_over_box(study.eps_path,
+                                                     path_tolerance_mm / MM_PER_M)
     blend, path = blend_scale * study.eps_blend, path_scale * study.eps_path
     path_worst = study.worst(path)
     print(f'\n# Largest eps (configured per-joint shape, scaled) keeping the tip within '

@@ -42,13 +42,6 @@ MAX_VERTEX_JOINTS = 10
 TOLERANCE_MARGIN = 1e-9
 
 
-def chord_lengths(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
-    """Return the largest tip displacement per unit lever arm for |eps| <= eps_bar."""
-    eps_bar = np.abs(eps_bar)
-    revolute = 2.0 * np.sin(np.minimum(eps_bar, math.pi) / 2.0)
-    return np.where(prismatic, eps_bar, revolute)
-
-
 @functools.lru_cache(maxsize=None)
 def _box_corners(num_joints: int) -> np.ndarray:
     """Return the sign patterns of the box corners, shape (n, 2^(n-1)) (+-eps count once)."""
@@ -64,6 +57,24 @@ def effective_eps(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
     return np.where(prismatic, eps_bar, np.minimum(eps_bar, math.pi))
 
 
+def chord_lengths(eps_bar: np.ndarray, prismatic: np.ndarray) -> np.ndarray:
+    """Return the largest tip displacement per unit lever arm for |eps| <= eps_bar."""
+    eps_bar = effective_eps(eps_bar, prismatic)
+    return np.where(prismatic, eps_bar, 2.0 * np.sin(eps_bar / 2.0))
+
+
+def _first_order_worst(jacobian: np.ndarray, eps_bar: np.ndarray) -> np.ndarray:
+    """Return max ||J eps|| over the corners of the box |eps_i| <= eps_bar_i, per row."""
+    scaled = jacobian * eps_bar[..., None, :]
+    return np.max(np.linalg.norm(scaled @ _box_corners(jacobian.shape[-1]), axis=-2), axis=-1)
+
+
+def _revolute_turn_before(eps_bar: np.ndarray, prismatic: np.ndarray):
+    """Return (revolute eps, sum of the revolute eps of the joints before each joint)."""
+    revolute = np.where(prismatic, 0.0, eps_bar)
+    return revolute, np.cumsum(revolute, axis=-1) - revolute
+
+
 def deviation_bound(jacobian: np.ndarray, eps_bar: np.ndarray,
                     prismatic: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """
@@ -77,16 +88,11 @@ def deviation_bound(jacobian: np.ndarray, eps_bar: np.ndarray,
     eps_bar = effective_eps(eps_bar, prismatic)
     arms = np.linalg.norm(jacobian, axis=-2)
     chord = np.sum(arms * chord_lengths(eps_bar, prismatic), axis=-1)
-    num_joints = jacobian.shape[-1]
-    if num_joints > MAX_VERTEX_JOINTS:
+    if jacobian.shape[-1] > MAX_VERTEX_JOINTS:
         return chord, chord
-    corners = _box_corners(num_joints)
-    scaled = jacobian * eps_bar[..., None, :]
-    first_order = np.max(np.linalg.norm(scaled @ corners, axis=-2), axis=-1)
-    tangent_gap = np.where(prismatic, 0.0, np.hypot(eps_bar - np.sin(eps_bar),
-                                                    1.0 - np.cos(eps_bar)))
-    turned_before = np.cumsum(np.where(prismatic, 0.0, eps_bar), axis=-1) - np.where(
-        prismatic, 0.0, eps_bar)
+    first_order = _first_order_worst(jacobian, eps_bar)
+    revolute, turned_before = _revolute_turn_before(eps_bar, prismatic)
+    tangent_gap = np.hypot(revolute - np.sin(revolute), 1.0 - np.cos(revolute))
     column_turn = 2.0 * np.sin(np.minimum(turned_before, math.pi) / 2.0)
     remainder = np.sum(arms * (tangent_gap + eps_bar * column_turn), axis=-1)
     return np.minimum(chord, first_order + remainder), first_order
@@ -97,24 +103,21 @@ def _scale_within(jacobian: np.ndarray, eps_bar: np.ndarray, prismatic: np.ndarr
     """
     Return per row a scale s <= 1 whose bound for s * eps_bar is <= tolerance_m.
 
-    A closed-form lower estimate of the largest such s (within a few per cent of it), from
-    bound(s) <= min(s L, s V + s^2 Q): L the linear chord sum, V the first-order worst case, Q
-    the remainder coefficient (t - sin t <= t^3 / 6, 1 - cos t <= t^2 / 2 and sin x <= x make
-    every term at most quadratic in s).
+    ``eps_bar`` as effective_eps returns it (revolute entries <= pi). A closed-form lower
+    estimate of the largest such s (within a few per cent of it), from bound(s) <= min(s L,
+    s V + s^2 Q): L the linear chord sum, V the first-order worst case, Q the remainder
+    coefficient (t - sin t <= t^3 / 6, 1 - cos t <= t^2 / 2 and sin x <= x make every term at
+    most quadratic in s).
     """
     tolerance_m = tolerance_m * (1.0 - TOLERANCE_MARGIN)
-    eps_bar = effective_eps(eps_bar, prismatic)
     arms = np.linalg.norm(jacobian, axis=-2)
     linear = np.sum(arms * eps_bar, axis=-1)
     scale = np.where(linear > tolerance_m, tolerance_m / np.maximum(linear, 1e-300), 1.0)
-    num_joints = jacobian.shape[-1]
-    if num_joints <= MAX_VERTEX_JOINTS:
-        scaled = jacobian * eps_bar[..., None, :]
-        first_order = np.max(np.linalg.norm(scaled @ _box_corners(num_joints), axis=-2),
-                             axis=-1)
-        revolute = np.where(prismatic, 0.0, eps_bar)
+    if jacobian.shape[-1] <= MAX_VERTEX_JOINTS:
+        first_order = _first_order_worst(jacobian, eps_bar)
+        revolute, turned_before = _revolute_turn_before(eps_bar, prismatic)
         quadratic = (0.5 * revolute ** 2 * np.sqrt(1.0 + revolute ** 2 / 9.0)
-                     + eps_bar * (np.cumsum(revolute, axis=-1) - revolute))
+                     + eps_bar * turned_before)
         q_coefficient = np.sum(arms * quadratic, axis=-1)
         # The positive root of Q s^2 + V s = tolerance, written without cancellation.
         root = 2.0 * tolerance_m / np.maximum(
@@ -147,33 +150,33 @@ class TaskSpaceBound:
         return (f'{self.chain.base_link} -> {self.chain.tip_link} '
                 f'({self.chain.num_joints} joints: {", ".join(self.chain.joint_names)})')
 
+    def _on_chain(self, values) -> np.ndarray:
+        """Return the chain joints' columns of per-joint values in joint_names order."""
+        return np.asarray(values, dtype=float)[..., self.columns]
+
     def lever_arms(self, q) -> np.ndarray:
         """Return r_i = ||J_i(q)|| per chain joint, shape (..., n), metres."""
-        q = np.asarray(q, dtype=float)[..., self.columns]
-        return np.linalg.norm(self.chain.jacobian(q), axis=-2)
-
-    def _chain_arrays(self, q_ref, eps_bound):
-        jacobian = self.chain.jacobian(np.asarray(q_ref, dtype=float)[..., self.columns])
-        return jacobian, np.asarray(eps_bound, dtype=float)[..., self.columns]
+        return np.linalg.norm(self.chain.jacobian(self._on_chain(q)), axis=-2)
 
     def bound_m(self, q_ref, eps_bound) -> np.ndarray:
         """Return the worst-case tip deviation per row for |eps| <= eps_bound, metres."""
-        jacobian, eps_bar = self._chain_arrays(q_ref, eps_bound)
-        return deviation_bound(jacobian, eps_bar, self.chain.prismatic)[0]
+        jacobian = self.chain.jacobian(self._on_chain(q_ref))
+        return deviation_bound(jacobian, self._on_chain(eps_bound), self.chain.prismatic)[0]
 
     def deviation_m(self, q_ref, eps) -> np.ndarray:
         """Return ||f(q_ref + eps) - f(q_ref)|| per row, metres (exact forward kinematics)."""
-        q_ref = np.asarray(q_ref, dtype=float)[..., self.columns]
-        moved = q_ref + np.asarray(eps, dtype=float)[..., self.columns]
-        return np.linalg.norm(self.chain.forward(moved) - self.chain.forward(q_ref), axis=-1)
+        q_chain = self._on_chain(q_ref)
+        moved = self.chain.forward(q_chain + self._on_chain(eps))
+        return np.linalg.norm(moved - self.chain.forward(q_chain), axis=-1)
 
     def report(self, q_ref, eps_bound, eps) -> TaskSpaceReport:
         """Return the bound and the actual deviation along one plan (rows = steps)."""
-        q_chain = np.asarray(q_ref, dtype=float)[..., self.columns]
+        # One walk of the chain at q_ref gives the tip and the Jacobian (bound_m and
+        # deviation_m each would walk it again).
+        q_chain = self._on_chain(q_ref)
         tip, jacobian = self.chain.forward_and_jacobian(q_chain)
-        eps_bar = np.asarray(eps_bound, dtype=float)[..., self.columns]
-        bound = deviation_bound(jacobian, eps_bar, self.chain.prismatic)[0]
-        moved = self.chain.forward(q_chain + np.asarray(eps, dtype=float)[..., self.columns])
+        bound = deviation_bound(jacobian, self._on_chain(eps_bound), self.chain.prismatic)[0]
+        moved = self.chain.forward(q_chain + self._on_chain(eps))
         deviation = np.linalg.norm(moved - tip, axis=-1)
         bound_step, deviation_step = int(np.argmax(bound)), int(np.argmax(deviation))
         return TaskSpaceReport(bound_mm=float(bound[bound_step]) * MM_PER_M,
@@ -187,8 +190,8 @@ class TaskSpaceBound:
         Joints off the chain (a gripper) keep their bounds: they do not move the tip.
         """
         eps_bound = np.array(eps_bound, dtype=float)
-        jacobian, eps_bar = self._chain_arrays(q_ref, eps_bound)
-        eps_bar = effective_eps(eps_bar, self.chain.prismatic)
+        jacobian = self.chain.jacobian(self._on_chain(q_ref))
+        eps_bar = effective_eps(self._on_chain(eps_bound), self.chain.prismatic)
         scale = _scale_within(jacobian, eps_bar, self.chain.prismatic, tolerance_m)
         eps_bound[..., self.columns] = eps_bar * scale[..., None]
         return eps_bound
