@@ -208,23 +208,16 @@ def run_reference_loop(measure_from, measure_until, out_path, priority=50):
     no GIL contention. Its gaps are what the machine (VM, kernel, CPython's wake-up) does to
     any such loop in the same seconds; the interpolator's excess over it is the node's own.
     """
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        realtime = True
-    except (AttributeError, OSError):
-        realtime = False
+    from lipo_ros.realtime import set_fifo_priority, sleep_until_next_tick
+
+    realtime = set_fifo_priority(priority) is None
     period = 0.0025
     while time.monotonic() < measure_from - period:
         time.sleep(0.05)
     starts = []
     deadline = time.monotonic()
     while deadline < measure_until:
-        deadline += period
-        delay = deadline - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        elif delay < -period:
-            deadline = time.monotonic()
+        deadline = sleep_until_next_tick(deadline, period)
         starts.append(time.monotonic())
     periods = np.diff(starts)
     with open(out_path, 'w', encoding='utf-8') as stream:

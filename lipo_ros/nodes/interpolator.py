@@ -27,6 +27,7 @@ from lipo_ros.core.follower import PlanFollower
 from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
                                    publish_diagnostics, spin_node_main)
 from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
+from lipo_ros.realtime import set_fifo_priority, sleep_until_next_tick
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
@@ -201,10 +202,8 @@ class Interpolator(Node):
         priority = self.parameters.value('realtime_priority')
         if priority <= 0:
             return
-        try:
-            # Applies to the calling thread only (Linux threads are scheduled as tasks).
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (AttributeError, OSError) as error:
+        error = set_fifo_priority(priority)
+        if error:
             self.get_logger().warning(
                 f'could not enable SCHED_FIFO priority {priority} for the 400 Hz loop '
                 f'({error}); running with normal scheduling (grant CAP_SYS_NICE or set '
@@ -221,9 +220,8 @@ class Interpolator(Node):
         priority = min(EXECUTOR_PRIORITY, self.parameters.value('realtime_priority') - 1)
         if self._thread is None or priority <= 0:
             return
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        except (AttributeError, OSError) as error:
+        error = set_fifo_priority(priority)
+        if error:
             self.get_logger().warning(
                 f'could not enable SCHED_FIFO priority {priority} for the executor thread '
                 f'({error}); plan callbacks may delay 400 Hz ticks on a busy machine')
@@ -235,14 +233,8 @@ class Interpolator(Node):
         period = 1.0 / self.rate_hz
         deadline = time.monotonic()
         while not self._stop.is_set():
-            deadline += period
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -period:
-                # Fell behind by more than a tick (machine stalled): resynchronise instead of
-                # bursting the missed ticks; sampling by clock time keeps us on trajectory.
-                deadline = time.monotonic()
+            # Sampling by clock time keeps a resynchronised (late) tick on the trajectory.
+            deadline = sleep_until_next_tick(deadline, period)
             if self._stop.is_set():
                 break
             try:
