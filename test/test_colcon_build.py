@@ -23,6 +23,7 @@ from pathlib import Path
 import signal
 import subprocess
 import sys
+import time
 
 import pytest
 from rclpy.duration import Duration
@@ -165,7 +166,15 @@ def test_installed_smoother_publishes_and_stops_on_sigint(colcon_install, ros_en
         assert set(commands[0].joint_names) <= set(joint_names), commands[0].joint_names
 
         process.send_signal(signal.SIGINT)
-        returncode = process.wait(timeout=EXIT_TIMEOUT_S)
+        try:
+            returncode = process.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            # The smoother prints every thread's stack on SIGUSR1 (faulthandler): where the
+            # shutdown is stuck is then in the failure message.
+            process.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
+            pytest.fail(f'smoother still running {EXIT_TIMEOUT_S} s after SIGINT:\n'
+                        f'{stderr_path.read_text()[-12000:]}')
     finally:
         if process.poll() is None:
             process.kill()

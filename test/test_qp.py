@@ -6,6 +6,10 @@ problem: every row is a variable, the frozen rows are equality constraints. It t
 checks the smoother's elimination of the frozen rows, not only its solver.
 """
 
+import os
+import signal
+import threading
+import time
 from types import SimpleNamespace
 
 import clarabel
@@ -302,6 +306,54 @@ def test_solver_problems_fall_back_to_the_reference(monkeypatch, fake, expected_
     assert result.used_fallback
     assert np.all(result.eps == 0.0)
     np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
+
+
+def test_ctrl_c_taken_by_osqp_reaches_the_program(monkeypatch):
+    # OSQP swallows a SIGINT that arrives while it iterates; the smoother must send it on,
+    # or a node whose QP happened to run at that moment ignores Ctrl-C.
+    x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(13), num_joints=2)
+    smoother = JerkSmoother()
+    monkeypatch.setattr(osqp.OSQP, 'solve', _fake_solve(status=osqp.SolverStatus.OSQP_SIGINT))
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: received.append(number))
+    try:
+        result = smoother.solve(x_ref, free_from, lower, upper)
+        # Python runs the handler at the next bytecode boundary of the main thread.
+        deadline = time.monotonic() + 1.0
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert received == [signal.SIGINT]
+    assert result.status == 'fallback_interrupted'
+    assert result.used_fallback
+    assert np.all(result.eps == 0.0)
+
+
+def test_osqp_takes_a_ctrl_c_during_a_solve_and_the_adapter_sends_it_on():
+    # A real solve, long enough for a SIGINT from another thread to land inside it.
+    size = 2000
+    rng = np.random.default_rng(14)
+    factor = sparse.random(size, size, density=0.01, random_state=15)
+    cost = (factor @ factor.T + sparse.identity(size)).tocsc()
+    solver = osqp.OSQP()
+    solver.setup(cost, rng.normal(size=size), sparse.identity(size, format='csc'),
+                 np.full(size, -0.01), np.full(size, 0.01), verbose=False, eps_abs=1e-15,
+                 eps_rel=1e-15, check_termination=0, max_iter=10**7, time_limit=10.0)
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: received.append(number))
+    sender = threading.Timer(0.05, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        sender.start()
+        solution = qp.solve_passing_on_interrupt(solver)
+        deadline = time.monotonic() + 1.0
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.001)
+    finally:
+        sender.join()
+        signal.signal(signal.SIGINT, previous)
+    assert solution.info.status_val == osqp.SolverStatus.OSQP_SIGINT
+    assert received == [signal.SIGINT]
 
 
 def test_setup_failure_falls_back(monkeypatch):

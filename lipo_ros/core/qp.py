@@ -56,6 +56,8 @@ answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 from collections import OrderedDict
 from dataclasses import dataclass
 import math
+import os
+import signal
 import time
 from typing import Optional
 
@@ -119,6 +121,21 @@ _ACCEPTED_STATUSES = frozenset({
     osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
     osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
 })
+
+
+def solve_passing_on_interrupt(solver: osqp.OSQP):
+    """
+    Run ``solver.solve``; if OSQP took a Ctrl-C meant for the program, send it on.
+
+    OSQP replaces the SIGINT handler while it iterates and, on a Ctrl-C, stops with status
+    OSQP_SIGINT and puts the old handler back: the signal never reaches Python or rclpy, and
+    a node whose QP was running at that moment (about one Ctrl-C in twenty here) kept running.
+    Sending SIGINT to the process again hands it to whatever handler the program installed.
+    """
+    solution = solver.solve(raise_error=False)
+    if solution.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+        os.kill(os.getpid(), signal.SIGINT)
+    return solution
 
 
 @dataclass(frozen=True)
@@ -275,13 +292,15 @@ class JerkSmoother:
             try:
                 if round_index == 1 and self._fixed_rho is None:
                     problem.set_rho(rho * CONTINUE_RHO_FACTOR)
-                solution = problem.solver.solve(raise_error=False)
+                solution = solve_passing_on_interrupt(problem.solver)
             except Exception:  # as above
                 return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
             info = solution.info
             iterations += int(info.iter)
             if info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
                 return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+            if info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+                return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
             if info.status_val not in _ACCEPTED_STATUSES:
                 return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
             x = solution.x
@@ -350,7 +369,7 @@ class JerkSmoother:
             data = problem.data_map @ x_ref
             problem.solver.update(q=data[:num_free].ravel(), l=np.concatenate(lows),
                                   u=np.concatenate(highs))
-            solution = problem.solver.solve(raise_error=False)
+            solution = solve_passing_on_interrupt(problem.solver)
         except Exception:  # as in solve(): nothing may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
         status = solution.info.status_val
@@ -366,6 +385,8 @@ class JerkSmoother:
         iterations = int(solution.info.iter)
         if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
             return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
+        if status == osqp.SolverStatus.OSQP_SIGINT:
+            return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
         x = solution.x
         if (status not in _ACCEPTED_STATUSES or x is None
                 or not math.isfinite(float(np.sum(x)))):

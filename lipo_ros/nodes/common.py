@@ -224,10 +224,44 @@ def freeze_startup_objects() -> None:
     gc.freeze()
 
 
+class StopRequest:
+    """
+    Remember SIGINT / SIGTERM in a flag that the spin loop polls, instead of raising.
+
+    Python's default SIGINT handler raises KeyboardInterrupt wherever the main thread happens
+    to be. Inside rclpy's pybind11 take (converting a message to Python) it surfaces as
+    ``RuntimeError: Unable to convert call argument`` while rclpy's own handler, which shuts
+    the context down from a thread of its own, has not run yet: about one Ctrl-C in ten here
+    ended in a traceback and exit status 1. A flag is read only between spin_once calls.
+    rclpy's handler, installed by rclpy.init() after this one, still runs first and calls it.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signal_number: Optional[int] = None
+        # Never put back: a signal that arrives while the nodes shut down (Python may run its
+        # handler only then) must not raise from the cleanup code.
+        for number in self.SIGNALS:
+            signal.signal(number, self._on_signal)
+
+    def _on_signal(self, number, frame) -> None:
+        if self.signal_number is not None:
+            # A second Ctrl-C: the user does not want to wait for a clean shutdown.
+            raise KeyboardInterrupt
+        self.signal_number = number
+
+    @property
+    def requested(self) -> bool:
+        """Whether SIGINT or SIGTERM has arrived."""
+        return self.signal_number is not None
+
+
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
-    """Run nodes like demos' talker.py: clean exit on Ctrl-C and external shutdown."""
+    """Run nodes like demos' talker.py: clean exit on Ctrl-C, SIGTERM and external shutdown."""
     # `kill -USR1 <pid>` prints every thread's stack: what a stuck node is doing, on demand.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
+    stop = StopRequest()
     rclpy.init(args=args)
     nodes = []
     try:
@@ -238,17 +272,16 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         for node in nodes:
             executor.add_node(node)
         freeze_startup_objects()
-        # Not executor.spin(): a SIGINT that rclpy's handler misses (seen here about once in
-        # ten starts) must still end the loop, and a bounded wait returns to Python, where the
-        # KeyboardInterrupt is raised, at least every SPIN_TIMEOUT_S.
-        while rclpy.ok():
+        # Not executor.spin(): the loop must look at the stop flag, and a bounded wait does so
+        # at least every SPIN_TIMEOUT_S even if rclpy's handler did not wake the wait set.
+        while rclpy.ok() and not stop.requested:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok():
+        if rclpy.ok() and not stop.requested:
             raise
-        # SIGINT shut the context down while the executor was taking a message: rclpy then
+        # The signal shut the context down while the executor was taking a message: rclpy then
         # raises from the take (seen as RuntimeError) instead of ExternalShutdownException.
     finally:
         for node in nodes:
