@@ -107,7 +107,9 @@ def _first(params, names, default):
     return default
 
 
-def test_installed_smoother_publishes_and_stops_on_sigint(colcon_install, ros_env, tmp_path):
+@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_installed_smoother_publishes_and_stops_on_signal(colcon_install, ros_env, tmp_path,
+                                                          stop_signal):
     params_file = colcon_install / 'share' / PACKAGE / 'config' / 'lipo.yaml'
     assert params_file.is_file(), f'{params_file} not installed'
     params = _ros_parameters(params_file)
@@ -165,7 +167,7 @@ def test_installed_smoother_publishes_and_stops_on_sigint(colcon_install, ros_en
             f'{stderr_path.read_text()[-4000:]}')
         assert set(commands[0].joint_names) <= set(joint_names), commands[0].joint_names
 
-        process.send_signal(signal.SIGINT)
+        process.send_signal(stop_signal)
         try:
             returncode = process.wait(timeout=EXIT_TIMEOUT_S)
         except subprocess.TimeoutExpired:
@@ -173,12 +175,13 @@ def test_installed_smoother_publishes_and_stops_on_sigint(colcon_install, ros_en
             # shutdown is stuck is then in the failure message.
             process.send_signal(signal.SIGUSR1)
             time.sleep(1.0)
-            pytest.fail(f'smoother still running {EXIT_TIMEOUT_S} s after SIGINT:\n'
+            pytest.fail(f'smoother still running {EXIT_TIMEOUT_S} s after {stop_signal.name}:\n'
                         f'{stderr_path.read_text()[-12000:]}')
     finally:
         if process.poll() is None:
             process.kill()
             process.wait()
     errors = stderr_path.read_text()
-    assert returncode == 0, f'smoother exited with {returncode} on SIGINT:\n{errors[-4000:]}'
+    assert returncode == 0, (f'smoother exited with {returncode} on {stop_signal.name}:\n'
+                             f'{errors[-4000:]}')
     assert 'Traceback' not in errors, errors[-4000:]
