@@ -38,6 +38,7 @@ import argparse
 import json
 import os
 import platform
+import struct
 import subprocess
 import sys
 import time
@@ -122,6 +123,14 @@ def steal_seconds():
         return int(fields[8]) / os.sysconf('SC_CLK_TCK')
     except (OSError, IndexError, ValueError):
         return float('nan')
+
+
+def header_stamp_s(msg):
+    """Return header.stamp of a JointTrajectory, message or serialized (raw subscription)."""
+    if isinstance(msg, bytes):
+        sec, nanosec = struct.unpack_from('<iI', msg, 4)
+        return sec + nanosec * 1e-9
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
 def percentile_ms(values, q):
@@ -251,7 +260,7 @@ class ChunkPathProbe:
         def decode(msg, *args, **kwargs):
             started = time.perf_counter()
             result = original_decode(msg, *args, **kwargs)
-            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            stamp = header_stamp_s(msg)
             entry = self._arrivals.get(stamp)
             if entry is not None:
                 entry['decode'] = time.perf_counter() - started
@@ -265,8 +274,8 @@ class ChunkPathProbe:
                 original_receive = subscription.callback
 
                 def on_trajectory(msg, original=original_receive):
-                    stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
-                    self._arrivals[stamp] = {'arrival': time.perf_counter()}
+                    arrival = time.perf_counter()
+                    self._arrivals[header_stamp_s(msg)] = {'arrival': arrival}
                     original(msg)
 
                 subscription.callback = on_trajectory
@@ -465,9 +474,9 @@ def path_floor(num_chunks=300, warmup=10):
     Measure the chunk -> plan compute alone, in this process: no executor, 400 Hz loop, DDS.
 
     The scenarios' chunks (same motion and per-chunk bias, a chunk every 25 steps, 0.1 s
-    latency) as the receiver gets them: decode + validation, Timeline.on_chunk (incl. the QP),
-    PlanEncoder.encode, and serialize_message of the plan (the conversion and serialisation
-    that publish() does before DDS sends). The floor under chunk -> plan on this machine.
+    latency) as the receiver gets them, serialized (its subscription is raw): decode +
+    validation, Timeline.on_chunk (incl. the QP), PlanEncoder.encode (which writes the bytes
+    publish() hands to DDS). The floor under chunk -> plan on this machine.
     """
     from rclpy.serialization import serialize_message
 
@@ -485,7 +494,7 @@ def path_floor(num_chunks=300, warmup=10):
     encoder = PlanEncoder()
     rng = np.random.default_rng(0)
     freeze_startup_objects()
-    stages = {name: [] for name in ('decode', 'timeline', 'qp', 'encode', 'serialize', 'total')}
+    stages = {name: [] for name in ('decode', 'timeline', 'qp', 'encode', 'total')}
     tick_s = 0.0
     for index in range(num_chunks + warmup):
         obs_s = index * 25 * DT + 0.005
@@ -494,22 +503,20 @@ def path_floor(num_chunks=300, warmup=10):
             timeline.tick(tick_s)
             tick_s += DT
         actions = motion(obs_s + DT * np.arange(50)) + rng.uniform(-0.01, 0.01, len(JOINTS))
-        msg = chunk_to_joint_trajectory(Chunk(positions=actions, obs_time_s=obs_s, dt_s=DT),
-                                        JOINTS)
+        msg = serialize_message(chunk_to_joint_trajectory(
+            Chunk(positions=actions, obs_time_s=obs_s, dt_s=DT), JOINTS))
         stamps = [time.perf_counter()]
         chunk = chunk_from_joint_trajectory(msg, config, arrival_s)[0]
         stamps.append(time.perf_counter())
         outcome = timeline.on_chunk(arrival_s, chunk, 0.0)
         stamps.append(time.perf_counter())
         plan = outcome.plan
-        plan_msg = encoder.encode(plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
-                                  config.joint_names)
-        stamps.append(time.perf_counter())
-        serialize_message(plan_msg)
+        encoder.encode(plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
+                       config.joint_names)
         stamps.append(time.perf_counter())
         if index < warmup:
             continue
-        for name, value in zip(('decode', 'timeline', 'encode', 'serialize'), np.diff(stamps)):
+        for name, value in zip(('decode', 'timeline', 'encode'), np.diff(stamps)):
             stages[name].append(value)
         stages['qp'].append(outcome.smooth.solve_time_s if outcome.smooth else 0.0)
         stages['total'].append(stamps[-1] - stamps[0])
@@ -631,7 +638,7 @@ def main(argv=None):
     print('  ' + '  '.join(
         f"{name} {number(floor[f'{name}_p50_ms'])}/{number(floor[f'{name}_p99_ms'])}/"
         f"{number(floor[f'{name}_max_ms'])}"
-        for name in ('decode', 'timeline', 'qp', 'encode', 'serialize', 'total')))
+        for name in ('decode', 'timeline', 'qp', 'encode', 'total')))
     met = floor['total_p99_ms'] <= 2.0
     print(f"  {'met   ' if met else 'MISSED'} compute alone p99 {floor['total_p99_ms']:.3f} ms "
           '<= 2 ms (the floor under chunk -> plan published)')

@@ -1,13 +1,23 @@
-"""The one place where ROS messages become numpy arrays and back."""
+"""
+The one place where ROS messages become numpy arrays and back.
 
-from typing import Optional, Sequence, Tuple
+JointTrajectory chunks and plans, the latency-critical messages, are also read from and
+written as serialized bytes (XCDR1 little endian, what Fast DDS and Cyclone DDS put on the
+wire): subscriptions with ``raw=True`` and ``publish(bytes)`` skip rclpy's conversion between
+C and one Python object per point and per array, which cost more than the arithmetic.
+"""
+
+from dataclasses import dataclass
+import struct
+from typing import List, Optional, Sequence, Tuple, Union
 
 from builtin_interfaces.msg import Duration, Time
-from lipo_ros.core.chunk import (Chunk, ChunkShapeError, EmptyChunkError, map_joint_names,
-                                 validate_chunk)
+from lipo_ros.core.chunk import (Chunk, ChunkError, ChunkShapeError, EmptyChunkError,
+                                 map_joint_names, validate_chunk)
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.spline import knot_derivatives
 import numpy as np
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -36,17 +46,116 @@ def is_zero_stamp(stamp: Time) -> bool:
     return stamp.sec == 0 and stamp.nanosec == 0
 
 
-def trajectory_positions(msg: JointTrajectory, joint_names: Sequence[str]) -> np.ndarray:
-    """
-    Return the positions of every point as (H, J) in ``joint_names`` order.
+@dataclass(frozen=True)
+class TrajectoryArrays:
+    """A JointTrajectory as arrays, in the message's own joint order."""
 
-    Joints are mapped by name; extra joints are ignored, missing or duplicated ones raise
-    JointNameError. Points whose positions do not match the message's joint_names raise
-    ChunkShapeError.
+    stamp_sec: int
+    stamp_nanosec: int
+    joint_names: List[str]
+    positions: np.ndarray        # (H, W), W = len(joint_names)
+    times_from_start_s: np.ndarray  # (H,)
+
+    @property
+    def stamp_s(self) -> float:
+        """Return header.stamp in seconds."""
+        return self.stamp_sec + self.stamp_nanosec * 1e-9
+
+
+# Encapsulation header of a serialized message: CDR (XCDR1), little endian, no options.
+CDR_LITTLE_ENDIAN_HEADER = b'\x00\x01\x00\x00'
+CDR_BIG_ENDIAN_ID = b'\x00\x00'   # left to rclpy: no DDS on the platforms ROS 2 runs on sends it
+_UINT32 = struct.Struct('<I')
+_STAMP = struct.Struct('<iI')
+
+
+def _malformed(detail: str) -> ChunkShapeError:
+    return ChunkShapeError(f'malformed serialized JointTrajectory: {detail}')
+
+
+def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
+    # Offsets are absolute; CDR aligns relative to the payload after the 4-byte header.
+    size = len(data)
+    offset = 4
+    sec, nanosec = _STAMP.unpack_from(data, offset)
+    offset += 8
+
+    def read_string(offset):
+        offset += -(offset - 4) % 4
+        length, = _UINT32.unpack_from(data, offset)
+        end = offset + 4 + length
+        if length == 0 or end > size:
+            raise _malformed(f'string of {length} bytes at offset {offset}')
+        return data[offset + 4:end - 1].decode('utf-8'), end
+
+    _, offset = read_string(offset)       # header.frame_id (not used)
+    offset += -(offset - 4) % 4
+    num_names, = _UINT32.unpack_from(data, offset)
+    offset += 4
+    if num_names > size:
+        raise _malformed(f'{num_names} joint names in {size} bytes')
+    names = []
+    for _ in range(num_names):
+        name, offset = read_string(offset)
+        names.append(name)
+    offset += -(offset - 4) % 4
+    num_points, = _UINT32.unpack_from(data, offset)
+    offset += 4
+    if num_points > size:
+        raise _malformed(f'{num_points} points in {size} bytes')
+    width = len(names)
+    starts = np.empty(num_points, dtype=np.int64)
+    times = np.empty(num_points)
+    unpack_count = _UINT32.unpack_from
+    for index in range(num_points):
+        # positions, velocities, accelerations, effort: uint32 count, then the doubles
+        # aligned to 8 (no padding for an empty array); offsets stay 4-aligned throughout.
+        for field in range(4):
+            count, = unpack_count(data, offset)
+            offset += 4
+            if count:
+                offset += -(offset - 4) % 8
+                if field == 0:
+                    starts[index] = offset
+                offset += 8 * count
+            if field == 0 and count != width:
+                raise ChunkShapeError(f'point {index} has {count} positions for {width} '
+                                      'joint names')
+        sec_from_start, nanosec_from_start = _STAMP.unpack_from(data, offset)
+        offset += 8
+        times[index] = sec_from_start + nanosec_from_start * 1e-9
+    if offset > size:
+        raise _malformed(f'{offset} bytes needed, {size} received')
+    if width and num_points:
+        doubles = np.frombuffer(data, dtype='<f8', count=(size - 4) // 8, offset=4)
+        positions = doubles[((starts - 4) // 8)[:, None] + np.arange(width)]
+    else:
+        positions = np.empty((num_points, width))
+    return TrajectoryArrays(sec, nanosec, names, positions, times)
+
+
+def trajectory_arrays(msg: Union[JointTrajectory, bytes]) -> TrajectoryArrays:
     """
-    if not msg.points:
-        raise EmptyChunkError('trajectory has no points')
-    columns = map_joint_names(list(msg.joint_names), joint_names)
+    Return a JointTrajectory (message or serialized bytes) as arrays.
+
+    Points whose positions do not match the message's joint_names raise ChunkShapeError, as
+    do malformed bytes. Big-endian CDR is converted by rclpy.
+    """
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        data = bytes(msg)
+        if len(data) < 4 or data[:2] not in (CDR_LITTLE_ENDIAN_HEADER[:2], CDR_BIG_ENDIAN_ID):
+            raise _malformed(f'not a CDR encapsulation: {data[:4].hex() or "no data"}')
+        if data[:2] == CDR_BIG_ENDIAN_ID:
+            try:
+                return trajectory_arrays(deserialize_message(data, JointTrajectory))
+            except (RuntimeError, ValueError) as error:
+                raise _malformed(str(error)) from None
+        try:
+            return _trajectory_arrays_from_cdr(data)
+        except ChunkError:
+            raise
+        except (struct.error, UnicodeDecodeError, ValueError, IndexError) as error:
+            raise _malformed(str(error)) from None
     width = len(msg.joint_names)
     rows = []
     for index, point in enumerate(msg.points):
@@ -54,23 +163,46 @@ def trajectory_positions(msg: JointTrajectory, joint_names: Sequence[str]) -> np
             raise ChunkShapeError(f'point {index} has {len(point.positions)} positions for '
                                   f'{width} joint names')
         rows.append(point.positions)
-    return np.asarray(rows, dtype=float)[:, columns]
+    positions = np.asarray(rows, dtype=float).reshape(len(rows), width)
+    times = np.array([time_to_seconds(p.time_from_start) for p in msg.points], dtype=float)
+    return TrajectoryArrays(msg.header.stamp.sec, msg.header.stamp.nanosec,
+                            list(msg.joint_names), positions, times)
 
 
-def chunk_from_joint_trajectory(msg: JointTrajectory, config: LipoConfig, arrival_s: float,
-                                unstamped_latency_s: Optional[float] = None
+def trajectory_positions(msg: Union[JointTrajectory, bytes],
+                         joint_names: Sequence[str]) -> np.ndarray:
+    """
+    Return the positions of every point as (H, J) in ``joint_names`` order.
+
+    Joints are mapped by name; extra joints are ignored, missing or duplicated ones raise
+    JointNameError. Points whose positions do not match the message's joint_names raise
+    ChunkShapeError.
+    """
+    return _positions_in_order(trajectory_arrays(msg), joint_names)
+
+
+def _positions_in_order(arrays: TrajectoryArrays, joint_names: Sequence[str]) -> np.ndarray:
+    if not arrays.positions.shape[0]:
+        raise EmptyChunkError('trajectory has no points')
+    columns = map_joint_names(arrays.joint_names, joint_names)
+    return arrays.positions[:, columns]
+
+
+def chunk_from_joint_trajectory(msg: Union[JointTrajectory, bytes], config: LipoConfig,
+                                arrival_s: float, unstamped_latency_s: Optional[float] = None
                                 ) -> Tuple[Chunk, bool]:
     """
-    Validate a JointTrajectory chunk; return it and whether the stamp was missing.
+    Validate a JointTrajectory chunk (message or serialized); return it and whether unstamped.
 
     header.stamp is the observation time. With ``unstamped_latency_s`` given, a zero stamp
     is treated like an unstamped array chunk (observation = arrival - unstamped_latency_s).
     """
-    positions = trajectory_positions(msg, config.joint_names)
-    offsets = [time_to_seconds(p.time_from_start) for p in msg.points]
-    unstamped = unstamped_latency_s is not None and is_zero_stamp(msg.header.stamp)
-    obs_s = arrival_s - unstamped_latency_s if unstamped else time_to_seconds(msg.header.stamp)
-    return validate_chunk(positions, obs_s, config, offsets), unstamped
+    arrays = trajectory_arrays(msg)
+    positions = _positions_in_order(arrays, config.joint_names)
+    unstamped = (unstamped_latency_s is not None
+                 and arrays.stamp_sec == 0 and arrays.stamp_nanosec == 0)
+    obs_s = arrival_s - unstamped_latency_s if unstamped else arrays.stamp_s
+    return validate_chunk(positions, obs_s, config, arrays.times_from_start_s), unstamped
 
 
 def chunk_from_float64_array(msg: Float64MultiArray, config: LipoConfig, arrival_s: float,
@@ -113,6 +245,28 @@ def chunk_to_joint_trajectory(chunk: Chunk, joint_names: Sequence[str]) -> Joint
     return msg
 
 
+def chunk_to_serialized_trajectory(chunk: Chunk, joint_names: Sequence[str]) -> bytes:
+    """Encode a validated chunk like chunk_to_joint_trajectory, as serialized bytes."""
+    writer = _CdrWriter()
+    stamp = seconds_to_time(chunk.obs_time_s)
+    writer.stamp(stamp.sec, stamp.nanosec)
+    writer.string('')
+    writer.uint32(len(joint_names))
+    for name in joint_names:
+        writer.string(name)
+    steps, width = chunk.positions.shape
+    writer.uint32(steps)
+    rows = np.empty((steps, width), dtype=np.int64)
+    for index in range(steps):
+        rows[index] = writer.doubles(width)
+        for _ in range(3):          # velocities, accelerations, effort: empty
+            writer.uint32(0)
+        duration = seconds_to_duration(index * chunk.dt_s)
+        writer.stamp(duration.sec, duration.nanosec)
+    writer.doubles_view()[rows] = chunk.positions
+    return bytes(writer.buffer)
+
+
 def array_to_float64_multiarray(positions: np.ndarray) -> Float64MultiArray:
     """Encode an (H, J) array with layout dims [H, J]."""
     positions = np.asarray(positions, dtype=float)
@@ -127,74 +281,145 @@ def array_to_float64_multiarray(positions: np.ndarray) -> Float64MultiArray:
 
 class PlanEncoder:
     """
-    Encodes plans: stamp = plan start, points from step 0 with velocities/accelerations.
+    Encodes plans as serialized JointTrajectory bytes, ready for ``publish()``.
 
-    ``samples`` may carry history rows before ``first_step_row``; they only serve the
-    derivative estimate of the first points and are not sent. One JointTrajectory is reused
-    (the chunk-to-plan path is latency-bound).
-
-    rclpy serialises a message when it is published, so reusing it afterwards is safe.
-    Point objects and their time_from_start values are built once and kept.
+    Stamp = plan start; points from step 0 with positions, velocities and accelerations;
+    ``samples`` may carry history rows before ``first_step_row``, which only serve the
+    derivative estimate of the first points and are not sent. The bytes are what rclpy would
+    serialise from the equivalent message (test_conversions checks it), but written into a
+    buffer laid out once per (points, dt, joints): numpy fills the doubles in place instead of
+    rclpy converting 3 x H Python lists.
     """
 
     def __init__(self):
-        self._msg = JointTrajectory()
-        self._dt = None
+        self._layout_key = None
+        self._buffer = bytearray()
+        self._doubles = np.empty(0)
+        self._rows = None           # (3, H, J) indices into _doubles: q, qd, qdd
 
     def encode(self, start_time_s: float, dt: float, samples: np.ndarray, first_step_row: int,
-               joint_names: Sequence[str], frame_id: str = '') -> JointTrajectory:
-        """Fill the message with the plan and return it."""
+               joint_names: Sequence[str], frame_id: str = '') -> bytes:
+        """Return the plan as serialized JointTrajectory (little-endian CDR)."""
         velocities, accelerations = knot_derivatives(samples, dt)
-        msg = self._msg
         count = samples.shape[0] - first_step_row
-        if dt != self._dt:
-            msg.points = []
-            self._dt = dt
-        while len(msg.points) < count:
-            msg.points.append(JointTrajectoryPoint(
-                time_from_start=seconds_to_duration(len(msg.points) * dt)))
-        if len(msg.points) > count:
-            msg.points = msg.points[:count]
-        msg.header.stamp = seconds_to_time(start_time_s)
-        msg.header.frame_id = frame_id
-        msg.joint_names = list(joint_names)
-        rows = samples[first_step_row:].tolist()
-        rows_v = velocities[first_step_row:].tolist()
-        rows_a = accelerations[first_step_row:].tolist()
-        for point, q, v, a in zip(msg.points, rows, rows_v, rows_a):
-            point.positions = q
-            point.velocities = v
-            point.accelerations = a
-        return msg
+        key = (count, dt, tuple(joint_names), frame_id)
+        if key != self._layout_key:
+            self._lay_out(count, dt, list(joint_names), frame_id)
+            self._layout_key = key
+        stamp = seconds_to_time(start_time_s)
+        _STAMP.pack_into(self._buffer, 4, stamp.sec, stamp.nanosec)
+        doubles, rows = self._doubles, self._rows
+        doubles[rows[0]] = samples[first_step_row:]
+        doubles[rows[1]] = velocities[first_step_row:]
+        doubles[rows[2]] = accelerations[first_step_row:]
+        return bytes(self._buffer)
+
+    def _lay_out(self, count: int, dt: float, joint_names: List[str], frame_id: str) -> None:
+        writer = _CdrWriter()
+        writer.stamp(0, 0)
+        writer.string(frame_id)
+        writer.uint32(len(joint_names))
+        for name in joint_names:
+            writer.string(name)
+        writer.uint32(count)
+        width = len(joint_names)
+        rows = np.empty((3, count, width), dtype=np.int64)
+        for index in range(count):
+            for field in range(3):
+                rows[field, index] = writer.doubles(width)
+            writer.uint32(0)        # effort
+            duration = seconds_to_duration(index * dt)
+            writer.stamp(duration.sec, duration.nanosec)
+        self._buffer = writer.buffer
+        self._doubles = writer.doubles_view()
+        self._rows = rows
 
 
-def plan_from_joint_trajectory(msg: JointTrajectory,
+class _CdrWriter:
+    """Builds a little-endian CDR buffer; doubles() reserves zeros and returns their slots."""
+
+    def __init__(self):
+        self.buffer = bytearray(CDR_LITTLE_ENDIAN_HEADER)
+
+    def _align(self, size: int) -> None:
+        self.buffer.extend(bytes(-(len(self.buffer) - 4) % size))
+
+    def uint32(self, value: int) -> None:
+        self._align(4)
+        self.buffer.extend(_UINT32.pack(value))
+
+    def stamp(self, sec: int, nanosec: int) -> None:
+        self._align(4)
+        self.buffer.extend(_STAMP.pack(sec, nanosec))
+
+    def string(self, text: str) -> None:
+        encoded = text.encode('utf-8') + b'\x00'
+        self.uint32(len(encoded))
+        self.buffer.extend(encoded)
+
+    def doubles_view(self) -> np.ndarray:
+        """Return the buffer as float64 on the 8-byte grid after the header (writable)."""
+        return np.frombuffer(self.buffer, dtype='<f8', count=(len(self.buffer) - 4) // 8,
+                             offset=4)
+
+    def doubles(self, count: int) -> np.ndarray:
+        """Reserve ``count`` doubles; return their indices in the 8-byte grid after the header."""
+        self.uint32(count)
+        if not count:
+            return np.empty(0, dtype=np.int64)
+        self._align(8)
+        first = (len(self.buffer) - 4) // 8
+        self.buffer.extend(bytes(8 * count))
+        return np.arange(first, first + count)
+
+
+def plan_from_joint_trajectory(msg: Union[JointTrajectory, bytes],
                                joint_names: Sequence[str]) -> Tuple[float, float, np.ndarray]:
-    """Decode a plan message into (start_time_s, dt, positions (N, J) in joint_names order)."""
-    positions = trajectory_positions(msg, joint_names)
-    if len(msg.points) < 2:
+    """Decode a plan (message or serialized) into (start_s, dt, positions (N, J) in order)."""
+    arrays = trajectory_arrays(msg)
+    positions = _positions_in_order(arrays, joint_names)
+    if positions.shape[0] < 2:
         raise ChunkShapeError('plan needs at least two points')
-    dt = time_to_seconds(msg.points[1].time_from_start) - time_to_seconds(
-        msg.points[0].time_from_start)
+    times = arrays.times_from_start_s
+    dt = float(times[1] - times[0])
     if not dt > 0:
         raise ChunkShapeError('plan points are not increasing in time')
     if not np.all(np.isfinite(positions)):
         raise ChunkShapeError('plan has non-finite positions')
-    start = time_to_seconds(msg.header.stamp) + time_to_seconds(msg.points[0].time_from_start)
-    return start, dt, positions
+    return arrays.stamp_s + float(times[0]), dt, positions
 
 
-def command_point(joint_names: Sequence[str], q: np.ndarray, qd: np.ndarray, qdd: np.ndarray,
-                  time_from_start: Duration, msg: Optional[JointTrajectory] = None
-                  ) -> JointTrajectory:
-    """Fill (or build) a single-point JointTrajectory command, stamp 0 = start now."""
-    if msg is None:
-        msg = JointTrajectory()
-        msg.joint_names = list(joint_names)
-        msg.points = [JointTrajectoryPoint()]
-    point = msg.points[0]
-    point.positions = q.tolist()
-    point.velocities = qd.tolist()
-    point.accelerations = qdd.tolist()
-    point.time_from_start = time_from_start
-    return msg
+class CommandEncoder:
+    """
+    Single-point JointTrajectory commands (stamp 0 = start now) as serialized bytes.
+
+    The 400 Hz loop writes q, qd, qdd into a fixed buffer instead of filling a message that
+    rclpy converts from Python lists every tick.
+    """
+
+    def __init__(self, joint_names: Sequence[str], time_from_start: Duration):
+        writer = _CdrWriter()
+        writer.stamp(0, 0)
+        writer.string('')
+        writer.uint32(len(joint_names))
+        for name in joint_names:
+            writer.string(name)
+        writer.uint32(1)
+        self._slots = []
+        for _ in range(3):      # positions, velocities, accelerations
+            indices = writer.doubles(len(joint_names))
+            self._slots.append(slice(int(indices[0]), int(indices[-1]) + 1) if indices.size
+                               else slice(0, 0))
+        writer.uint32(0)        # effort
+        writer.stamp(time_from_start.sec, time_from_start.nanosec)
+        self._buffer = writer.buffer
+        self._doubles = writer.doubles_view()
+
+    def encode(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bytes:
+        """Return the command for positions q, velocities qd and accelerations qdd."""
+        doubles = self._doubles
+        positions, velocities, accelerations = self._slots
+        doubles[positions] = q
+        doubles[velocities] = qd
+        doubles[accelerations] = qdd
+        return bytes(self._buffer)

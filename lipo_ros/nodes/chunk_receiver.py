@@ -6,9 +6,11 @@ policy message is rejected with its reason before it reaches the smoother, which
 another host.
 """
 
+from typing import Union
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import (chunk_from_float64_array, chunk_from_joint_trajectory,
-                                  chunk_to_joint_trajectory)
+                                  chunk_to_serialized_trajectory)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, LipoParameters, publish_diagnostics,
                                    RejectCounter, spin_node_main)
@@ -35,8 +37,10 @@ class ChunkReceiver(Node):
         value = self.parameters.value
         self._publisher = self.create_publisher(JointTrajectory, value('validated_chunk_topic'),
                                                 CHUNK_QOS)
+        # raw: serialized chunks are decoded with numpy, not converted by rclpy (see
+        # conversions); on the chunk -> plan path that is most of the decode time.
         self.create_subscription(JointTrajectory, value('chunk_topic'), self._on_trajectory,
-                                 CHUNK_QOS)
+                                 CHUNK_QOS, raw=True)
         self.create_subscription(Float64MultiArray, value('chunk_array_topic'), self._on_array,
                                  CHUNK_QOS)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
@@ -46,7 +50,7 @@ class ChunkReceiver(Node):
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
 
-    def _on_trajectory(self, msg: JointTrajectory) -> None:
+    def _on_trajectory(self, msg: Union[JointTrajectory, bytes]) -> None:
         config = self.parameters.config
         try:
             chunk, unstamped = chunk_from_joint_trajectory(
@@ -76,8 +80,8 @@ class ChunkReceiver(Node):
         self.accepted += 1
         for listener in self.chunk_listeners:
             listener(chunk)
-        self._publisher.publish(chunk_to_joint_trajectory(chunk,
-                                                          self.parameters.config.joint_names))
+        self._publisher.publish(chunk_to_serialized_trajectory(
+            chunk, self.parameters.config.joint_names))
 
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK

@@ -18,10 +18,11 @@ import signal
 import sys
 import threading
 import time
-from typing import Deque, Optional
+from typing import Deque, Optional, Union
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from lipo_ros.conversions import command_point, plan_from_joint_trajectory, seconds_to_duration
+from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
+                                  seconds_to_duration)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
@@ -119,12 +120,14 @@ class Interpolator(Node):
             self._array_publisher = self.create_publisher(
                 Float64MultiArray, value('array_command_topic'), COMMAND_QOS)
         self._point_lead_s = value('point_time_from_start_s')
-        self._point_lead = seconds_to_duration(self._point_lead_s)
-        self._trajectory_msg = None
+        self._command_encoder = CommandEncoder(self.joint_names,
+                                               seconds_to_duration(self._point_lead_s))
         self._array_msg = Float64MultiArray()
         if subscribe_plans:
+            # raw: the callback decodes the bytes with numpy (far less GIL time than rclpy's
+            # conversion to one Python object per point, taken from the 400 Hz loop).
             self.create_subscription(JointTrajectory, value('plan_topic'), self._on_plan,
-                                     PLAN_QOS)
+                                     PLAN_QOS, raw=True)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -156,7 +159,7 @@ class Interpolator(Node):
         # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
         self.follower.set_limits(*config.position_limits())
 
-    def _on_plan(self, msg: JointTrajectory) -> None:
+    def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         try:
             plan = plan_from_joint_trajectory(msg, self.joint_names)
         except ChunkError as error:
@@ -189,9 +192,7 @@ class Interpolator(Node):
         q, qd, qdd = self.follower.sample(sample_t)
         self.last_command = (sample_t, q, qd, qdd)
         if self._trajectory_publisher is not None:
-            self._trajectory_msg = command_point(self.joint_names, q, qd, qdd, self._point_lead,
-                                                 self._trajectory_msg)
-            self._trajectory_publisher.publish(self._trajectory_msg)
+            self._trajectory_publisher.publish(self._command_encoder.encode(q, qd, qdd))
         if self._array_publisher is not None:
             self._array_msg.data = q.tolist()
             self._array_publisher.publish(self._array_msg)

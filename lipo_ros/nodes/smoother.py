@@ -94,7 +94,7 @@ class Smoother(Node):
                                                   DIAGNOSTICS_QOS)
         if subscribe_validated_chunks:
             self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
-                                     self._on_chunk_message, CHUNK_QOS)
+                                     self._on_chunk_message, CHUNK_QOS, raw=True)
         self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
                                  JOINT_STATE_QOS)
         self.create_service(Trigger, '~/hold', self._on_hold)
