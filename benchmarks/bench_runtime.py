@@ -4,13 +4,16 @@ Runtime benchmark: the real nodes in wall-clock time, in both deployment layouts
 
 Layouts, each run for every scenario in one invocation (side by side):
   one       one process hosts the chain exactly like the ``smoother`` executable (one
-            SingleThreadedExecutor for receiver + smoother + the interpolator's timer, the
-            interpolator's own real-time loop thread; plans handed over in-process)
+            SingleThreadedExecutor for receiver + smoother + the interpolator's timer, spun
+            at SCHED_FIFO executor_priority; the interpolator's own real-time loop thread;
+            plans handed over in-process)
   split     receiver + smoother in one process (``make_chain(with_interpolator=False)``, the
-            receiver still hands chunks to the smoother in-process), the interpolator in its
-            own process exactly like the ``interpolator`` executable: its 400 Hz loop shares
-            no GIL with the QP (its executor thread at SCHED_FIFO below the loop, as the
-            executable sets it; ``split-plain``: at normal priority, for comparison)
+            receiver still hands chunks to the smoother in-process; executor at
+            executor_priority), the interpolator in its own process exactly like the
+            ``interpolator`` executable: its 400 Hz loop shares no GIL with the QP (its
+            executor thread at SCHED_FIFO below the loop, as the executable sets it)
+  split-plain  split with both executor threads at normal priority (only the 400 Hz loop
+            real-time), for comparison
 A further process plays the policy (answers chunk requests after a latency) and the arm's
 joint state, so its work does not share the chain's GIL.
 
@@ -388,6 +391,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
     interpolator = nodes[2] if layout == 'one' else None
+    if not plain_executor:
+        smoother.prioritise_executor_thread()   # as the smoother executable does
     executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
@@ -467,6 +472,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))   # for the next scenario
 
 
 def path_floor(num_chunks=300, warmup=10):
@@ -587,9 +593,8 @@ def main(argv=None):
     parser.add_argument('--quick', action='store_true', help='5 s per scenario (CI smoke)')
     parser.add_argument('--layouts', default=None,
                         help='comma-separated: one (the smoother executable), split, '
-                        "split-plain (split, the interpolator's executor thread at normal "
-                        'priority: what the interpolator executable did before); default all '
-                        'three, --quick: one,split')
+                        'split-plain (split, both executor threads at normal priority); '
+                        'default all three, --quick: one,split')
     parser.add_argument('--scenarios', default='idle,stream,heavy')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)

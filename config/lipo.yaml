@@ -69,6 +69,8 @@
     kinematics_tip_link: ''
     urdf_path: ''
     robot_description_topic: /robot_description
+    executor_priority: 20           # SCHED_FIFO of the smoother executable's executor thread
+                                    # (chunk -> plan); below realtime_priority; 0 = normal
 
     # --- interpolator -------------------------------------------------------------------
     rate_hz: 400.0                  # command rate to the controller

@@ -148,6 +148,10 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('robot_description_topic', STRING, '/robot_description',
        'URDF as std_msgs/String (transient local, as robot_state_publisher publishes it).',
        read_only=True),
+    _S('executor_priority', INT, 20,
+       'SCHED_FIFO priority of the thread that spins the smoother executable (the chunk -> '
+       "plan path; keep it below the interpolator's realtime_priority); 0 = normal "
+       'scheduling; falls back with a warning when not permitted.', 0, 98, read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (

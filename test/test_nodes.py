@@ -146,3 +146,35 @@ def test_forward_position_controller_output(ros_env):
     # Same samples on both outputs, in the configured joint order.
     trajectory_positions = [list(c[2]) for c in recorder.commands]
     assert arrays[-50:] == trajectory_positions[-50:]
+
+
+@pytest.mark.parametrize('priority', [7, 0])
+def test_smoother_executor_thread_gets_its_priority(ros_env, priority):
+    import os
+    import threading
+
+    from lipo_ros.nodes.smoother import Smoother
+    from lipo_ros.realtime import set_fifo_priority
+
+    smoother = ros_env.add_node(Smoother(
+        context=ros_env.context,
+        parameter_overrides=[Parameter('joint_names', value=JOINTS),
+                             Parameter('executor_priority', value=priority)]))
+    seen = {}
+
+    def spin_thread():
+        # A thread of its own: the test's thread keeps its scheduling.
+        seen['permitted'] = set_fifo_priority(1) is None
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        smoother.prioritise_executor_thread()
+        seen['policy'] = os.sched_getscheduler(0)
+        seen['priority'] = os.sched_getparam(0).sched_priority
+
+    thread = threading.Thread(target=spin_thread)
+    thread.start()
+    thread.join()
+    if priority and seen['permitted']:
+        assert (seen['policy'], seen['priority']) == (os.SCHED_FIFO, priority)
+    else:
+        # 0 = normal scheduling; without the permission the node warns and stays normal.
+        assert seen['policy'] == os.SCHED_OTHER

@@ -11,7 +11,7 @@ from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
 from lipo_ros.nodes.common import spin_node_main
 from lipo_ros.nodes.interpolator import Interpolator
-from lipo_ros.nodes.smoother import Smoother
+from lipo_ros.nodes.smoother import make_prioritised_smoother, Smoother
 from rclpy.utilities import remove_ros_args
 
 
@@ -57,7 +57,14 @@ def smoother_main(args=None):
     if unknown:
         raise SystemExit(f'smoother: unknown arguments {unknown} (use --standalone, and '
                          '--ros-args for ROS arguments)')
-    spin_node_main((lambda: Smoother()) if standalone else make_chain, args)
+    spin_node_main(make_prioritised_smoother if standalone else make_prioritised_chain, args)
 
 
-__all__ = ['make_chain', 'smoother_main']
+def make_prioritised_chain():
+    """Create the chain for the executable: its executor runs in this thread (see Smoother)."""
+    nodes = make_chain()
+    nodes[1].prioritise_executor_thread()
+    return nodes
+
+
+__all__ = ['make_chain', 'make_prioritised_chain', 'smoother_main']

@@ -22,6 +22,7 @@ from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, 
                                    PLAN_QOS, publish_diagnostics, RejectCounter, REQUEST_QOS,
                                    ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
+from lipo_ros.realtime import set_fifo_priority
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
@@ -195,6 +196,24 @@ class Smoother(Node):
         plan = self.timeline.reset(now_s, q)
         self.get_logger().info(f'holding at the {source}; requesting chunks')
         self._publish_plan(plan)
+
+    def prioritise_executor_thread(self) -> None:
+        """
+        Give the calling thread (the one that spins this node) SCHED_FIFO executor_priority.
+
+        Ordinary processes (the policy, a browser, the build) then cannot preempt the chunk
+        -> plan work (bench_runtime, 30 chunks/s for 30 s, split layout: chunk -> plan p99
+        2.37 ms with it, 2.79 ms without). The work per chunk is bounded by
+        solver_time_limit_s, so the thread cannot hog a core.
+        """
+        priority = self.parameters.value('executor_priority')
+        if priority <= 0:
+            return
+        error = set_fifo_priority(priority)
+        if error:
+            self.get_logger().warning(
+                f"could not enable SCHED_FIFO priority {priority} for the smoother's executor "
+                f'thread ({error}); chunk -> plan latency has a longer tail on a busy machine')
 
     def submit_chunk(self, chunk: Chunk) -> None:
         """Take a chunk validated in this process (the one-process chain skips a DDS hop)."""
@@ -440,7 +459,14 @@ class Smoother(Node):
 
 def main(args=None):
     """Run the smoother node alone."""
-    spin_node_main(lambda: Smoother(), args)
+    spin_node_main(make_prioritised_smoother, args)
+
+
+def make_prioritised_smoother(**kwargs) -> Smoother:
+    """Create a Smoother whose executor runs in this (the calling) thread, prioritised."""
+    node = Smoother(**kwargs)
+    node.prioritise_executor_thread()
+    return node
 
 
 if __name__ == '__main__':
