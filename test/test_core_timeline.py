@@ -377,3 +377,19 @@ def test_task_space_tolerance_shrinks_eps_per_step_in_the_timeline():
         deviation = np.abs(tight.plan.steps[:tight.plan.motion_steps] - tight.q_ref)
         assert np.all(deviation <= tight.eps_bound + BOUND_ATOL)
         assert np.all(tight.eps_bound <= loose.eps_bound + 1e-15)
+
+
+def test_latency_estimate_follows_every_new_sample():
+    # The estimate is cached between samples (ticks read it at the action rate).
+    from lipo_ros.core.timeline import LatencyEstimator
+    estimator = LatencyEstimator(initial_s=0.1, window=5, percentile=50)
+    estimator.add(9.0)                  # the cold-start inference is left out
+    assert estimator.estimate_s == 0.1
+    expected = []
+    for latency_s in (0.2, 0.4, 0.3, 0.05, 0.5, 0.6, 0.7):
+        estimator.add(latency_s)
+        expected = (expected + [latency_s])[-5:]
+        assert estimator.estimate_s == float(np.median(expected))
+        assert estimator.estimate_s == float(np.median(expected))   # read twice: same
+    reconfigured = estimator.reconfigured(initial_s=0.1, window=5, percentile=100)
+    assert reconfigured.estimate_s == max(expected)

@@ -97,6 +97,7 @@ class LatencyEstimator:
         self.percentile = percentile
         self._samples: Deque[float] = deque(maxlen=window)
         self._seen_first = False
+        self._estimate_s: Optional[float] = None   # cached: read every tick, changes per chunk
         self.last_s: Optional[float] = None
 
     def add(self, latency_s: float) -> None:
@@ -107,13 +108,16 @@ class LatencyEstimator:
             self._seen_first = True
             return
         self._samples.append(latency_s)
+        self._estimate_s = None
 
     @property
     def estimate_s(self) -> float:
         """Return the latency the scheduler plans with."""
         if not self._samples:
             return self.initial_s
-        return float(np.percentile(self._samples, self.percentile))
+        if self._estimate_s is None:
+            self._estimate_s = float(np.percentile(self._samples, self.percentile))
+        return self._estimate_s
 
     def reconfigured(self, initial_s: float, window: int,
                      percentile: float) -> 'LatencyEstimator':
