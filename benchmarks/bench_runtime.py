@@ -368,7 +368,7 @@ class ChunkPathProbe:
         return result
 
 
-def run_scenario(name, layout, seconds, latency_s, horizon_steps):
+def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -387,6 +387,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
     rclpy.init(context=context)
     overrides = [Parameter('joint_names', value=JOINTS),
                  Parameter('execution_horizon_steps', value=horizon_steps)]
+    if qp_max_rounds is not None:
+        overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
     nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
@@ -454,7 +456,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         diagnostics = smoother.diagnostics_values()
         stats.update({
             'scenario': name,
-            'layout': 'split-plain' if plain_executor else layout,
+            'layout': ('split-plain' if plain_executor else layout) + (
+                f' r{qp_max_rounds}' if qp_max_rounds is not None else ''),
             'seconds': seconds,
             'chunks_accepted': accepted,
             'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
@@ -475,7 +478,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps):
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))   # for the next scenario
 
 
-def path_floor(num_chunks=300, warmup=10):
+def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None):
     """
     Measure the chunk -> plan compute alone, in this process: no executor, 400 Hz loop, DDS.
 
@@ -494,7 +497,10 @@ def path_floor(num_chunks=300, warmup=10):
     from lipo_ros.nodes.common import freeze_startup_objects
     from lipo_ros.parameters import config_from_values
 
-    config = config_from_values({'joint_names': JOINTS})
+    values = {'joint_names': JOINTS}
+    if qp_max_rounds is not None:
+        values['qp_max_rounds'] = qp_max_rounds
+    config = config_from_values(values)
     timeline = Timeline(config)
     timeline.reset(0.0, motion(0.0))
     encoder = PlanEncoder()
@@ -596,6 +602,9 @@ def main(argv=None):
                         'split-plain (split, both executor threads at normal priority); '
                         'default all three, --quick: one,split')
     parser.add_argument('--scenarios', default='idle,stream,heavy')
+    parser.add_argument('--qp-max-rounds', default=None,
+                        help='comma-separated qp_max_rounds values, each run for every layout '
+                        '(rows "<layout> r<N>"); default: the configured value only')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
@@ -622,6 +631,8 @@ def main(argv=None):
     unknown = set(layouts) - {'one', 'split', 'split-plain'}
     if unknown:
         parser.error(f'unknown layouts {sorted(unknown)}')
+    qp_rounds = ([int(r) for r in args.qp_max_rounds.split(',')] if args.qp_max_rounds
+                 else [None])
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
     scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}
@@ -629,29 +640,36 @@ def main(argv=None):
     for name in args.scenarios.split(','):
         latency, horizon = scenarios[name]
         for layout in layouts:
-            result = run_scenario(name, layout, seconds, latency, horizon)
-            results.append(result)
-            print(f'\n[{name} / {layout}] {seconds:.0f} s, load average '
-                  f"{result['load_average'][0]:.2f}")
-            for text, met in verdicts(result):
-                print(f"  {'met   ' if met else 'MISSED'} {text}")
+            for rounds in qp_rounds:
+                result = run_scenario(name, layout, seconds, latency, horizon, rounds)
+                results.append(result)
+                print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
+                      f"{result['load_average'][0]:.2f}")
+                for text, met in verdicts(result):
+                    print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
-    floor = path_floor(60 if args.quick else 300)
-    print('\nchunk -> plan compute alone (this process, no executor / 400 Hz loop / DDS; '
-          f"{floor['chunks']} chunks, load average {floor['load_average'][0]:.2f}), "
-          'p50 / p99 / max ms:')
-    print('  ' + '  '.join(
-        f"{name} {number(floor[f'{name}_p50_ms'])}/{number(floor[f'{name}_p99_ms'])}/"
-        f"{number(floor[f'{name}_max_ms'])}"
-        for name in ('decode', 'timeline', 'qp', 'encode', 'total')))
-    met = floor['total_p99_ms'] <= 2.0
-    print(f"  {'met   ' if met else 'MISSED'} compute alone p99 {floor['total_p99_ms']:.3f} ms "
-          '<= 2 ms (the floor under chunk -> plan published)')
+    floors = {}
+    for rounds in qp_rounds:
+        floor = floors[rounds] = path_floor(60 if args.quick else 300, qp_max_rounds=rounds)
+        label = f' (qp_max_rounds {rounds})' if rounds is not None else ''
+        print(f'\nchunk -> plan compute alone{label} (this process, no executor / 400 Hz loop '
+              f"/ DDS; {floor['chunks']} chunks, load average {floor['load_average'][0]:.2f}), "
+              'p50 / p99 / max ms:')
+        print('  ' + '  '.join(
+            f"{name} {number(floor[f'{name}_p50_ms'])}/{number(floor[f'{name}_p99_ms'])}/"
+            f"{number(floor[f'{name}_max_ms'])}"
+            for name in ('decode', 'timeline', 'qp', 'encode', 'total')))
+        met = floor['total_p99_ms'] <= 2.0
+        print(f"  {'met   ' if met else 'MISSED'} compute alone p99 "
+              f"{floor['total_p99_ms']:.3f} ms <= 2 ms (the floor under chunk -> plan published)")
+    floor = floors[qp_rounds[0]]
     print(f'\nload average after: {os.getloadavg()}')
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
             json.dump({'machine': machine_description(), 'results': results,
-                       'path_floor': floor}, stream, indent=2)
+                       'path_floor': floor,
+                       'path_floors': {str(k): v for k, v in floors.items()}},
+                      stream, indent=2)
         print(f'wrote {args.out}')
     return 0
 

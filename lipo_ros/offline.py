@@ -411,7 +411,8 @@ class OfflineRunner:
             raise ValueError('end_s is required for a closed-loop source')
         if timeline is None:
             timeline = Timeline(self.config,
-                                JerkSmoother(time_limit_s=self._solver_time_limit_s))
+                                JerkSmoother(time_limit_s=self._solver_time_limit_s,
+                                             max_rounds=self.config.qp_max_rounds))
         state = _Simulation(self, source, timeline, float(t_start_s),
                             np.array(q0, dtype=float).reshape(-1))
         dt = self.config.action_period_s

@@ -44,6 +44,8 @@ def test_defaults_follow_the_paper_step_counts():
     (kw(velocity_limit_rad_s=0.0), 'velocity_limit_rad_s', 'must be > 0'),
     (kw(stop_tail_steps=2), 'stop_tail_steps', 'must be >= 3'),
     (kw(execution_horizon_steps=51), 'execution_horizon_steps', 'in [1, chunk_length_steps]'),
+    (kw(qp_max_rounds=0), 'qp_max_rounds', 'must be in [1, 10]'),
+    (kw(qp_max_rounds=1.5), 'qp_max_rounds', 'must be an integer'),
 ])
 def test_invalid_values_name_field_and_rule(changes, field, rule):
     with pytest.raises(ValueError) as error:

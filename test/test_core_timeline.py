@@ -393,3 +393,11 @@ def test_latency_estimate_follows_every_new_sample():
         assert estimator.estimate_s == float(np.median(expected))   # read twice: same
     reconfigured = estimator.reconfigured(initial_s=0.1, window=5, percentile=100)
     assert reconfigured.estimate_s == max(expected)
+
+
+def test_qp_rounds_follow_the_configuration():
+    config = LipoConfig(joint_names=('a', 'b'), qp_max_rounds=1)
+    timeline = Timeline(config)
+    assert timeline._smoother.max_rounds == 1
+    timeline.set_config(config.replace(qp_max_rounds=3))
+    assert timeline._smoother.max_rounds == 3

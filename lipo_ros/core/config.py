@@ -57,6 +57,9 @@ class LipoConfig:
     max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
+    # Rounds of 40 OSQP iterations per QP (the second runs only when the answer keeps < 10 %
+    # of the reference's jerk, see core/qp.py); 1 is ~0.3 ms faster per chunk.
+    qp_max_rounds: int = 2
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).
     task_space_tolerance_mm: float = 0.0
@@ -77,7 +80,8 @@ class LipoConfig:
             raise ValueError('passthrough_joints: at least one joint must be smoothed')
 
         for name in ('chunk_length_steps', 'delay_steps', 'blend_end_steps', 'min_blend_steps',
-                     'execution_horizon_steps', 'latency_window', 'stop_tail_steps'):
+                     'execution_horizon_steps', 'latency_window', 'stop_tail_steps',
+                     'qp_max_rounds'):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
                 raise ValueError(f'{name}: must be an integer, got {value!r}')
@@ -118,6 +122,7 @@ class LipoConfig:
         self._require(self.startup_max_velocity_rad_s > 0, 'startup_max_velocity_rad_s',
                       'must be > 0')
         self._require(self.solver_time_limit_s > 0, 'solver_time_limit_s', 'must be > 0')
+        self._require(1 <= self.qp_max_rounds <= 10, 'qp_max_rounds', 'must be in [1, 10]')
         self._require(self.task_space_tolerance_mm >= 0, 'task_space_tolerance_mm',
                       'must be >= 0 (0 = report only)')
 

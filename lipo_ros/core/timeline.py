@@ -134,12 +134,17 @@ class LatencyEstimator:
         return len(self._samples)
 
 
+def _smoother_for(config: LipoConfig) -> JerkSmoother:
+    return JerkSmoother(time_limit_s=config.solver_time_limit_s,
+                        max_rounds=config.qp_max_rounds)
+
+
 class Timeline:
     """Holds the executing plan and turns chunks into new plans (see module docstring)."""
 
     def __init__(self, config: LipoConfig, smoother: Optional[JerkSmoother] = None):
         self._config = config
-        self._smoother = smoother or JerkSmoother(time_limit_s=config.solver_time_limit_s)
+        self._smoother = smoother or _smoother_for(config)
         self.latency = LatencyEstimator(config.initial_latency_s, config.latency_window,
                                         config.latency_percentile)
         self.smoothing_enabled = True
@@ -182,8 +187,9 @@ class Timeline:
         """Swap the configuration; the running plan is kept, new chunks use the new values."""
         if config.joint_names != self._config.joint_names:
             raise ValueError('joint_names cannot change at runtime')
-        if config.solver_time_limit_s != self._config.solver_time_limit_s:
-            self._smoother = JerkSmoother(time_limit_s=config.solver_time_limit_s)
+        if (config.solver_time_limit_s, config.qp_max_rounds) != (
+                self._config.solver_time_limit_s, self._config.qp_max_rounds):
+            self._smoother = _smoother_for(config)
         if (config.latency_window, config.latency_percentile, config.initial_latency_s) != (
                 self._config.latency_window, self._config.latency_percentile,
                 self._config.initial_latency_s):
