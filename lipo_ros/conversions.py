@@ -41,11 +41,6 @@ def seconds_to_duration(seconds: float) -> Duration:
     return Duration(sec=total // NANOSECONDS, nanosec=total % NANOSECONDS)
 
 
-def is_zero_stamp(stamp: Time) -> bool:
-    """Return True for an unset header stamp."""
-    return stamp.sec == 0 and stamp.nanosec == 0
-
-
 @dataclass(frozen=True)
 class TrajectoryArrays:
     """A JointTrajectory as arrays, in the message's own joint order."""

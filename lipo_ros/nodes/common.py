@@ -10,6 +10,7 @@ from typing import Callable, Dict, Iterable, List, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  LIPO_PARAMETERS, ParameterSpec, STRING, STRING_ARRAY)
+from lipo_ros.realtime import set_fifo_priority
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
@@ -222,6 +223,17 @@ def freeze_startup_objects() -> None:
     """
     gc.collect()
     gc.freeze()
+
+
+def prioritise_calling_thread(node: Node, priority: int, thread: str, otherwise: str) -> None:
+    """Put the calling thread under SCHED_FIFO ``priority`` (0 = leave it); warn if refused."""
+    if priority <= 0:
+        return
+    error = set_fifo_priority(priority)
+    if error:
+        node.get_logger().warning(
+            f'could not enable SCHED_FIFO priority {priority} for {thread} ({error}); '
+            f'{otherwise} (grant CAP_SYS_NICE or set rtprio in /etc/security/limits.conf)')
 
 
 class StopRequest:

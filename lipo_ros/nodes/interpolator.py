@@ -26,9 +26,10 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
-                                   publish_diagnostics, spin_node_main)
+                                   prioritise_calling_thread, publish_diagnostics,
+                                   spin_node_main)
 from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
-from lipo_ros.realtime import set_fifo_priority, sleep_until_next_tick
+from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
@@ -200,15 +201,8 @@ class Interpolator(Node):
                                time.thread_time() - cpu)
 
     def _enable_realtime_priority(self) -> None:
-        priority = self.parameters.value('realtime_priority')
-        if priority <= 0:
-            return
-        error = set_fifo_priority(priority)
-        if error:
-            self.get_logger().warning(
-                f'could not enable SCHED_FIFO priority {priority} for the 400 Hz loop '
-                f'({error}); running with normal scheduling (grant CAP_SYS_NICE or set '
-                'rtprio in /etc/security/limits.conf for lower jitter)')
+        prioritise_calling_thread(self, self.parameters.value('realtime_priority'),
+                                  'the 400 Hz loop', 'running with normal scheduling')
 
     def prioritise_executor_thread(self) -> None:
         """
@@ -218,14 +212,10 @@ class Interpolator(Node):
         thread then cannot be preempted by ordinary processes while it holds the GIL that the
         400 Hz loop needs. Not used in the one-process chain, whose executor runs the QP.
         """
-        priority = min(EXECUTOR_PRIORITY, self.parameters.value('realtime_priority') - 1)
-        if self._thread is None or priority <= 0:
-            return
-        error = set_fifo_priority(priority)
-        if error:
-            self.get_logger().warning(
-                f'could not enable SCHED_FIFO priority {priority} for the executor thread '
-                f'({error}); plan callbacks may delay 400 Hz ticks on a busy machine')
+        if self._thread is not None:
+            prioritise_calling_thread(
+                self, min(EXECUTOR_PRIORITY, self.parameters.value('realtime_priority') - 1),
+                'the executor thread', 'plan callbacks may delay 400 Hz ticks on a busy machine')
 
     def _run_loop(self) -> None:
         # Signals belong to the main thread (rclpy's shutdown handling lives there).

@@ -19,10 +19,10 @@ from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
-                                   PLAN_QOS, publish_diagnostics, RejectCounter, REQUEST_QOS,
-                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
+                                   PLAN_QOS, prioritise_calling_thread, publish_diagnostics,
+                                   RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
+                                   spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
-from lipo_ros.realtime import set_fifo_priority
 import numpy as np
 from rclpy.node import Node
 from rclpy.time import Time
@@ -206,14 +206,9 @@ class Smoother(Node):
         2.37 ms with it, 2.79 ms without). The work per chunk is bounded by
         solver_time_limit_s, so the thread cannot hog a core.
         """
-        priority = self.parameters.value('executor_priority')
-        if priority <= 0:
-            return
-        error = set_fifo_priority(priority)
-        if error:
-            self.get_logger().warning(
-                f"could not enable SCHED_FIFO priority {priority} for the smoother's executor "
-                f'thread ({error}); chunk -> plan latency has a longer tail on a busy machine')
+        prioritise_calling_thread(self, self.parameters.value('executor_priority'),
+                                  "the smoother's executor thread",
+                                  'chunk -> plan latency has a longer tail on a busy machine')
 
     def submit_chunk(self, chunk: Chunk) -> None:
         """Take a chunk validated in this process (the one-process chain skips a DDS hop)."""
