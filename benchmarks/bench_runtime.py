@@ -393,8 +393,6 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
     interpolator = nodes[2] if layout == 'one' else None
-    if not plain_executor:
-        smoother.prioritise_executor_thread()   # as the smoother executable does
     executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
@@ -420,6 +418,10 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
                                           '--measure-until', repr(measure_until),
                                           '--interpolator-out', out_path]
                                          + (['--plain-executor'] if plain_executor else [])))
+    if not plain_executor:
+        # As the smoother executable does; only now: children inherit a parent's scheduling.
+        smoother.prioritise_executor_thread(
+            below=interpolator.loop_priority if interpolator else None)
     try:
         # Warm-up: joint state, first chunks, discovery. Then measure from a clean slate.
         wait_until(executor, measure_from)
@@ -469,13 +471,13 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         })
         return stats
     finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))   # for the next scenario
         for child in children:
             child.wait(timeout=30)
         probe.close()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))   # for the next scenario
 
 
 def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None):
@@ -631,8 +633,11 @@ def main(argv=None):
     unknown = set(layouts) - {'one', 'split', 'split-plain'}
     if unknown:
         parser.error(f'unknown layouts {sorted(unknown)}')
-    qp_rounds = ([int(r) for r in args.qp_max_rounds.split(',')] if args.qp_max_rounds
-                 else [None])
+    try:
+        qp_rounds = ([int(r) for r in args.qp_max_rounds.split(',')] if args.qp_max_rounds
+                     else [None])
+    except ValueError:
+        parser.error(f'--qp-max-rounds: comma-separated integers, got {args.qp_max_rounds!r}')
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
     scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}

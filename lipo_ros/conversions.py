@@ -59,7 +59,8 @@ class TrajectoryArrays:
 
 # Encapsulation header of a serialized message: CDR (XCDR1), little endian, no options.
 CDR_LITTLE_ENDIAN_HEADER = b'\x00\x01\x00\x00'
-CDR_BIG_ENDIAN_ID = b'\x00\x00'   # left to rclpy: no DDS on the platforms ROS 2 runs on sends it
+# Left to rclpy: big-endian CDR (no DDS on the platforms ROS 2 runs on sends it) and XCDR2.
+RCLPY_DECODED_IDS = frozenset({b'\x00\x00'} | {bytes((0, n)) for n in range(6, 12)})
 _UINT32 = struct.Struct('<I')
 _STAMP = struct.Struct('<iI')
 
@@ -79,7 +80,7 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
         offset += -(offset - 4) % 4
         length, = _UINT32.unpack_from(data, offset)
         end = offset + 4 + length
-        if length == 0 or end > size:
+        if length == 0 or end > size or data[end - 1] != 0:
             raise _malformed(f'string of {length} bytes at offset {offset}')
         return data[offset + 4:end - 1].decode('utf-8'), end
 
@@ -134,17 +135,19 @@ def trajectory_arrays(msg: Union[JointTrajectory, bytes]) -> TrajectoryArrays:
     Return a JointTrajectory (message or serialized bytes) as arrays.
 
     Points whose positions do not match the message's joint_names raise ChunkShapeError, as
-    do malformed bytes. Big-endian CDR is converted by rclpy.
+    do malformed bytes. Big-endian CDR and XCDR2 are converted by rclpy.
     """
     if isinstance(msg, (bytes, bytearray, memoryview)):
         data = bytes(msg)
-        if len(data) < 4 or data[:2] not in (CDR_LITTLE_ENDIAN_HEADER[:2], CDR_BIG_ENDIAN_ID):
+        if len(data) < 4 or (data[:2] != CDR_LITTLE_ENDIAN_HEADER[:2]
+                             and data[:2] not in RCLPY_DECODED_IDS):
             raise _malformed(f'not a CDR encapsulation: {data[:4].hex() or "no data"}')
-        if data[:2] == CDR_BIG_ENDIAN_ID:
+        if data[:2] in RCLPY_DECODED_IDS:
             try:
-                return trajectory_arrays(deserialize_message(data, JointTrajectory))
+                message = deserialize_message(data, JointTrajectory)
             except (RuntimeError, ValueError) as error:
                 raise _malformed(str(error)) from None
+            return trajectory_arrays(message)
         try:
             return _trajectory_arrays_from_cdr(data)
         except ChunkError:

@@ -162,6 +162,10 @@ def test_truncated_or_corrupted_bytes_raise_chunk_errors_only():
     for length in range(len(data)):
         with pytest.raises(ChunkError):
             trajectory_arrays(data[:length])
+    for position in range(len(data)):       # a string's terminator overwritten
+        if data[position] == 0 and data[position - 1:position] in (b'a', b'b', b'c', b'd'):
+            with pytest.raises(ChunkError, match='string of'):
+                trajectory_arrays(data[:position] + b'X' + data[position + 1:])
     with pytest.raises(ChunkError, match='not a CDR encapsulation'):
         trajectory_arrays(b'\x01\x07' + data[2:])
     for _ in range(300):

@@ -178,3 +178,33 @@ def test_smoother_executor_thread_gets_its_priority(ros_env, priority):
     else:
         # 0 = normal scheduling; without the permission the node warns and stays normal.
         assert seen['policy'] == os.SCHED_OTHER
+
+
+@pytest.mark.parametrize('loop_priority, expected', [(10, 9), (50, 20), (0, 0)])
+def test_chain_executor_stays_below_the_400hz_loop(ros_env, loop_priority, expected):
+    # In the one-process chain the executor runs the QP: it must never outrank the loop.
+    import os
+    import threading
+
+    from lipo_ros.nodes.bringup import make_chain
+    from lipo_ros.realtime import set_fifo_priority
+
+    overrides = [Parameter('joint_names', value=JOINTS),
+                 Parameter('realtime_priority', value=loop_priority)]
+    nodes = make_chain(context=ros_env.context, parameter_overrides=overrides)
+    for node in nodes:
+        ros_env.add_node(node)
+    smoother, interpolator = nodes[1], nodes[2]
+    assert interpolator.loop_priority == loop_priority   # wall clock here: the loop runs
+    seen = {}
+
+    def spin_thread():
+        seen['permitted'] = set_fifo_priority(1) is None
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        smoother.prioritise_executor_thread(below=interpolator.loop_priority)
+        seen['priority'] = os.sched_getparam(0).sched_priority
+
+    thread = threading.Thread(target=spin_thread)
+    thread.start()
+    thread.join()
+    assert seen['priority'] == (expected if seen['permitted'] else 0)

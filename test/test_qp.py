@@ -356,6 +356,35 @@ def test_osqp_takes_a_ctrl_c_during_a_solve_and_the_adapter_sends_it_on():
     assert received == [signal.SIGINT]
 
 
+def test_no_ctrl_c_during_smoothing_is_lost():
+    # A SIGINT at a random moment in or around real solves: OSQP sees some at an iteration
+    # (status OSQP_SIGINT), others only after its last check (just its flag). Before the flag
+    # was read, about 3 % were lost; 0 of 300 may be.
+    rng = np.random.default_rng(16)
+    instances = [lipo_instance(rng, num_joints=7) for _ in range(10)]
+    smoother = JerkSmoother()
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda number, frame: received.append(number))
+    lost = 0
+    try:
+        for trial in range(300):
+            received.clear()
+            sender = threading.Timer(float(rng.uniform(0.0, 0.003)), os.kill,
+                                     (os.getpid(), signal.SIGINT))
+            sender.start()
+            deadline = time.monotonic() + 0.2
+            while not received and time.monotonic() < deadline:
+                smoother.solve(*instances[trial % len(instances)])
+            sender.join()
+            deadline = time.monotonic() + 0.1
+            while not received and time.monotonic() < deadline:
+                time.sleep(0.001)
+            lost += not received
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert lost == 0
+
+
 def test_setup_failure_falls_back(monkeypatch):
     smoother = JerkSmoother()
 

@@ -54,12 +54,13 @@ answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 """
 
 from collections import OrderedDict
+import ctypes
 from dataclasses import dataclass
 import math
 import os
 import signal
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import osqp
@@ -123,17 +124,36 @@ _ACCEPTED_STATUSES = frozenset({
 })
 
 
+def _osqp_interrupt_flag() -> Callable[[], int]:
+    # OSQP's own record of a Ctrl-C caught during the last solve (exported by its extension).
+    try:
+        flag = ctypes.CDLL(osqp.ext_builtin.__file__).osqp_is_interrupted
+    except (AttributeError, OSError):
+        return lambda: 0
+    flag.restype = ctypes.c_int
+    flag.argtypes = []
+    return flag
+
+
+_osqp_is_interrupted = _osqp_interrupt_flag()
+
+
 def solve_passing_on_interrupt(solver: osqp.OSQP):
     """
     Run ``solver.solve``; if OSQP took a Ctrl-C meant for the program, send it on.
 
-    OSQP replaces the SIGINT handler while it iterates and, on a Ctrl-C, stops with status
-    OSQP_SIGINT and puts the old handler back: the signal never reaches Python or rclpy, and
-    a node whose QP was running at that moment (about one Ctrl-C in twenty here) kept running.
-    Sending SIGINT to the process again hands it to whatever handler the program installed.
+    OSQP replaces the SIGINT handler while it iterates and puts the old one back at the end: a
+    Ctrl-C in that window never reaches Python or rclpy, and a node whose QP was running at
+    that moment (about one Ctrl-C in twenty here) kept running. OSQP stops with status
+    OSQP_SIGINT when it sees the signal at an iteration, but one that arrives after the last
+    check is only recorded in its flag (3 % of Ctrl-Cs during a solve in a review's test), so
+    both are asked. Sending SIGINT to the process again hands it to the program's handler.
+    The handler OSQP saves is one global: two solves in different threads at once would leave
+    OSQP's handler installed (nothing in lipo_ros solves concurrently).
     """
     solution = solver.solve(raise_error=False)
-    if solution.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+    if (solution.info.status_val == osqp.SolverStatus.OSQP_SIGINT
+            or _osqp_is_interrupted()):
         os.kill(os.getpid(), signal.SIGINT)
     return solution
 

@@ -94,7 +94,7 @@ class LatencyEstimator:
 
     def __init__(self, initial_s: float, window: int, percentile: float):
         self.initial_s = initial_s
-        self.percentile = percentile
+        self._percentile = percentile
         self._samples: Deque[float] = deque(maxlen=window)
         self._seen_first = False
         self._estimate_s: Optional[float] = None   # cached: read every tick, changes per chunk
@@ -111,12 +111,17 @@ class LatencyEstimator:
         self._estimate_s = None
 
     @property
+    def percentile(self) -> float:
+        """Return the percentile of the window that is the estimate (fixed; see reconfigured)."""
+        return self._percentile
+
+    @property
     def estimate_s(self) -> float:
         """Return the latency the scheduler plans with."""
         if not self._samples:
             return self.initial_s
         if self._estimate_s is None:
-            self._estimate_s = float(np.percentile(self._samples, self.percentile))
+            self._estimate_s = float(np.percentile(self._samples, self._percentile))
         return self._estimate_s
 
     def reconfigured(self, initial_s: float, window: int,

@@ -61,9 +61,15 @@ def smoother_main(args=None):
 
 
 def make_prioritised_chain():
-    """Create the chain for the executable: its executor runs in this thread (see Smoother)."""
+    """
+    Create the chain for the executable: its executor runs in this thread (see Smoother).
+
+    The executor runs the QP, so it stays below the 400 Hz loop's priority (and at normal
+    scheduling when the loop is).
+    """
     nodes = make_chain()
-    nodes[1].prioritise_executor_thread()
+    interpolator = nodes[2]
+    nodes[1].prioritise_executor_thread(below=interpolator.loop_priority)
     return nodes
 
 

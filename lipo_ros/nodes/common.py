@@ -3,6 +3,7 @@
 from collections import Counter
 import faulthandler
 import gc
+import os
 import signal
 import time
 from typing import Callable, Dict, Iterable, List, Optional
@@ -259,8 +260,11 @@ class StopRequest:
 
     def _on_signal(self, number, frame) -> None:
         if self.signal_number is not None:
-            # A second Ctrl-C: the user does not want to wait for a clean shutdown.
-            raise KeyboardInterrupt
+            # A second signal (Ctrl-C twice, launch escalating SIGINT to SIGTERM): the caller
+            # does not want to wait for the clean shutdown. Leave now, without a traceback.
+            os.write(2, f'second signal ({signal.Signals(number).name}): exiting without '
+                        'cleanup\n'.encode())
+            os._exit(128 + number)
         self.signal_number = number
 
     @property
@@ -291,7 +295,7 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if rclpy.ok() and not stop.requested:
+        if rclpy.ok():
             raise
         # The signal shut the context down while the executor was taking a message: rclpy then
         # raises from the take (seen as RuntimeError) instead of ExternalShutdownException.

@@ -204,13 +204,19 @@ class Interpolator(Node):
         prioritise_calling_thread(self, self.parameters.value('realtime_priority'),
                                   'the 400 Hz loop', 'running with normal scheduling')
 
+    @property
+    def loop_priority(self) -> int:
+        """Return the SCHED_FIFO priority the 400 Hz loop asks for (0: none, or no thread)."""
+        return self.parameters.value('realtime_priority') if self._thread is not None else 0
+
     def prioritise_executor_thread(self) -> None:
         """
         Give the calling thread (the one spinning this node) SCHED_FIFO below the loop.
 
         For the interpolator's own process (the ``interpolator`` executable): its executor
         thread then cannot be preempted by ordinary processes while it holds the GIL that the
-        400 Hz loop needs. Not used in the one-process chain, whose executor runs the QP.
+        400 Hz loop needs. In the one-process chain the executor runs the QP: the smoother
+        sets its priority there, below ``loop_priority`` (bringup.make_prioritised_chain).
         """
         if self._thread is not None:
             prioritise_calling_thread(

@@ -197,16 +197,20 @@ class Smoother(Node):
         self.get_logger().info(f'holding at the {source}; requesting chunks')
         self._publish_plan(plan)
 
-    def prioritise_executor_thread(self) -> None:
+    def prioritise_executor_thread(self, below: Optional[int] = None) -> None:
         """
         Give the calling thread (the one that spins this node) SCHED_FIFO executor_priority.
 
         Ordinary processes (the policy, a browser, the build) then cannot preempt the chunk
-        -> plan work (bench_runtime, 30 chunks/s for 30 s, split layout: chunk -> plan p99
-        2.37 ms with it, 2.79 ms without). The work per chunk is bounded by
-        solver_time_limit_s, so the thread cannot hog a core.
+        -> plan work (README: split vs split-plain). The work per chunk is bounded by
+        solver_time_limit_s, so the thread cannot hog a core. ``below``: a priority the
+        thread must stay under (the 400 Hz loop's in the one-process chain; None = no cap,
+        0 = a loop at normal scheduling, so no real-time priority here either).
         """
-        prioritise_calling_thread(self, self.parameters.value('executor_priority'),
+        priority = self.parameters.value('executor_priority')
+        if below is not None:
+            priority = min(priority, below - 1)
+        prioritise_calling_thread(self, priority,
                                   "the smoother's executor thread",
                                   'chunk -> plan latency has a longer tail on a busy machine')
 

@@ -1,0 +1,76 @@
+"""
+How the executables end on signals (spin_node_main), in a child process of its own.
+
+One signal: a clean exit with status 0 after the nodes' cleanup. A second one while the
+cleanup runs (Ctrl-C twice, or launch escalating SIGINT to SIGTERM): an immediate exit with
+128 + the signal number and one line on stderr, never a traceback.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+CHILD = r"""
+import sys, time
+from lipo_ros.nodes.common import spin_node_main
+from rclpy.node import Node
+
+
+class SlowToStop(Node):
+    def __init__(self):
+        super().__init__('slow_to_stop')
+
+    def shutdown(self):
+        print('cleanup started', flush=True)
+        time.sleep(float(sys.argv[1]))
+        print('cleanup finished', flush=True)
+
+
+def make():
+    node = SlowToStop()
+    node.create_timer(0.05, lambda: print('spinning', flush=True))
+    return node
+
+
+spin_node_main(make, args=[])
+"""
+
+
+def _start(cleanup_s, ros_env):
+    # ros_env reserved a domain and exported ROS_DOMAIN_ID: the child joins that one.
+    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    assert environment['ROS_DOMAIN_ID'] == str(ros_env.domain_id)
+    process = subprocess.Popen([sys.executable, '-c', CHILD, str(cleanup_s)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               stdin=subprocess.DEVNULL, env=environment)
+    assert process.stdout.readline().strip() == 'spinning', process.stderr.read()
+    return process
+
+
+@pytest.mark.parametrize('first', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_one_signal_ends_cleanly_after_the_cleanup(first, ros_env):
+    process = _start(0.2, ros_env)
+    process.send_signal(first)
+    out, err = process.communicate(timeout=10)
+    assert process.returncode == 0, err
+    assert 'cleanup finished' in out
+    assert 'Traceback' not in err, err
+
+
+@pytest.mark.parametrize('second', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_second_signal_during_the_cleanup_exits_at_once_without_traceback(second, ros_env):
+    process = _start(5.0, ros_env)
+    process.send_signal(signal.SIGINT)
+    while process.stdout.readline().strip() != 'cleanup started':
+        pass
+    started = time.monotonic()
+    process.send_signal(second)
+    out, err = process.communicate(timeout=10)
+    assert time.monotonic() - started < 2.0, 'waited for the cleanup'
+    assert process.returncode == 128 + second, err
+    assert f'second signal ({second.name})' in err
+    assert 'Traceback' not in err, err
