@@ -245,23 +245,10 @@ def chunk_to_joint_trajectory(chunk: Chunk, joint_names: Sequence[str]) -> Joint
 
 def chunk_to_serialized_trajectory(chunk: Chunk, joint_names: Sequence[str]) -> bytes:
     """Encode a validated chunk like chunk_to_joint_trajectory, as serialized bytes."""
-    writer = _CdrWriter()
-    stamp = seconds_to_time(chunk.obs_time_s)
-    writer.stamp(stamp.sec, stamp.nanosec)
-    writer.string('')
-    writer.uint32(len(joint_names))
-    for name in joint_names:
-        writer.string(name)
-    steps, width = chunk.positions.shape
-    writer.uint32(steps)
-    rows = np.empty((steps, width), dtype=np.int64)
-    for index in range(steps):
-        rows[index] = writer.doubles(width)
-        for _ in range(3):          # velocities, accelerations, effort: empty
-            writer.uint32(0)
-        duration = seconds_to_duration(index * chunk.dt_s)
-        writer.stamp(duration.sec, duration.nanosec)
-    writer.doubles_view()[rows] = chunk.positions
+    times = [seconds_to_duration(k * chunk.dt_s) for k in range(chunk.num_steps)]
+    writer, slots = _trajectory_layout(seconds_to_time(chunk.obs_time_s), '', joint_names,
+                                       times, filled_fields=1)
+    writer.doubles_view()[slots[0]] = chunk.positions
     return bytes(writer.buffer)
 
 
@@ -313,24 +300,40 @@ class PlanEncoder:
         return bytes(self._buffer)
 
     def _lay_out(self, count: int, dt: float, joint_names: List[str], frame_id: str) -> None:
-        writer = _CdrWriter()
-        writer.stamp(0, 0)
-        writer.string(frame_id)
-        writer.uint32(len(joint_names))
-        for name in joint_names:
-            writer.string(name)
-        writer.uint32(count)
-        width = len(joint_names)
-        rows = np.empty((3, count, width), dtype=np.int64)
-        for index in range(count):
-            for field in range(3):
-                rows[field, index] = writer.doubles(width)
-            writer.uint32(0)        # effort
-            duration = seconds_to_duration(index * dt)
-            writer.stamp(duration.sec, duration.nanosec)
+        times = [seconds_to_duration(k * dt) for k in range(count)]
+        writer, self._rows = _trajectory_layout(Time(), frame_id, joint_names, times,
+                                                filled_fields=3)
         self._buffer = writer.buffer
         self._doubles = writer.doubles_view()
-        self._rows = rows
+
+
+def _trajectory_layout(stamp: Time, frame_id: str, joint_names: Sequence[str],
+                       times_from_start: Sequence[Duration],
+                       filled_fields: int) -> Tuple['_CdrWriter', np.ndarray]:
+    """
+    Lay out a serialized JointTrajectory with one point per ``times_from_start``.
+
+    Each point carries the first ``filled_fields`` of positions, velocities, accelerations
+    (one double per joint, zeros for now), the remaining arrays and effort empty. Return the
+    writer and the slots (filled_fields, points, joints) of those doubles in its
+    doubles_view(), for the caller to fill.
+    """
+    writer = _CdrWriter()
+    writer.stamp(stamp.sec, stamp.nanosec)
+    writer.string(frame_id)
+    writer.uint32(len(joint_names))
+    for name in joint_names:
+        writer.string(name)
+    writer.uint32(len(times_from_start))
+    slots = np.empty((filled_fields, len(times_from_start), len(joint_names)), dtype=np.int64)
+    for index, duration in enumerate(times_from_start):
+        for field in range(4):
+            if field < filled_fields:
+                slots[field, index] = writer.doubles(len(joint_names))
+            else:
+                writer.uint32(0)
+        writer.stamp(duration.sec, duration.nanosec)
+    return writer, slots
 
 
 class _CdrWriter:
@@ -396,20 +399,11 @@ class CommandEncoder:
     """
 
     def __init__(self, joint_names: Sequence[str], time_from_start: Duration):
-        writer = _CdrWriter()
-        writer.stamp(0, 0)
-        writer.string('')
-        writer.uint32(len(joint_names))
-        for name in joint_names:
-            writer.string(name)
-        writer.uint32(1)
-        self._slots = []
-        for _ in range(3):      # positions, velocities, accelerations
-            indices = writer.doubles(len(joint_names))
-            self._slots.append(slice(int(indices[0]), int(indices[-1]) + 1) if indices.size
-                               else slice(0, 0))
-        writer.uint32(0)        # effort
-        writer.stamp(time_from_start.sec, time_from_start.nanosec)
+        writer, slots = _trajectory_layout(Time(), '', joint_names, [time_from_start],
+                                           filled_fields=3)
+        # Each array's doubles are contiguous: slices write faster than index arrays.
+        self._slots = [slice(int(field[0, 0]), int(field[0, -1]) + 1) if field.size
+                       else slice(0, 0) for field in slots]
         self._buffer = writer.buffer
         self._doubles = writer.doubles_view()
 

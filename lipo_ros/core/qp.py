@@ -122,6 +122,11 @@ _ACCEPTED_STATUSES = frozenset({
     osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
     osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
 })
+# OSQP statuses with a fallback reason of their own (any other unaccepted one: not converged).
+_NAMED_FALLBACKS = {
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: 'fallback_time_limit',
+    osqp.SolverStatus.OSQP_SIGINT: 'fallback_interrupted',
+}
 
 
 def _osqp_interrupt_flag() -> Callable[[], int]:
@@ -317,10 +322,9 @@ class JerkSmoother:
                 return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
             info = solution.info
             iterations += int(info.iter)
-            if info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
-                return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-            if info.status_val == osqp.SolverStatus.OSQP_SIGINT:
-                return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+            if info.status_val in _NAMED_FALLBACKS:
+                return self._fallback(start, x_ref, _NAMED_FALLBACKS[info.status_val],
+                                      iterations)
             if info.status_val not in _ACCEPTED_STATUSES:
                 return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
             x = solution.x
@@ -403,10 +407,8 @@ class JerkSmoother:
                                 solve_time_s=time.perf_counter() - start,
                                 iterations=result.iterations, objective=result.objective)
         iterations = int(solution.info.iter)
-        if status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED:
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        if status == osqp.SolverStatus.OSQP_SIGINT:
-            return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+        if status in _NAMED_FALLBACKS:
+            return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
         x = solution.x
         if (status not in _ACCEPTED_STATUSES or x is None
                 or not math.isfinite(float(np.sum(x)))):

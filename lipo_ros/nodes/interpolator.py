@@ -218,10 +218,10 @@ class Interpolator(Node):
         400 Hz loop needs. In the one-process chain the executor runs the QP: the smoother
         sets its priority there, below ``loop_priority`` (bringup.make_prioritised_chain).
         """
-        if self._thread is not None:
-            prioritise_calling_thread(
-                self, min(EXECUTOR_PRIORITY, self.parameters.value('realtime_priority') - 1),
-                'the executor thread', 'plan callbacks may delay 400 Hz ticks on a busy machine')
+        # Without a loop thread loop_priority is 0: nothing to stay below, no priority.
+        prioritise_calling_thread(self, min(EXECUTOR_PRIORITY, self.loop_priority - 1),
+                                  'the executor thread',
+                                  'plan callbacks may delay 400 Hz ticks on a busy machine')
 
     def _run_loop(self) -> None:
         # Signals belong to the main thread (rclpy's shutdown handling lives there).
