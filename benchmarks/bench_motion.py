@@ -290,7 +290,8 @@ def run_offline(setup: Setup, config: LipoConfig, smoothing_enabled: bool
     """
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=smoothing_enabled)
-    timeline = Timeline(config, smoother=JerkSmoother(time_limit_s=None))
+    smoother = JerkSmoother(time_limit_s=None, max_rounds=config.qp_max_rounds)
+    timeline = Timeline(config, smoother=smoother)
     result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s,
                         timeline=timeline)
     return result, source

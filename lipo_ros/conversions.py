@@ -100,6 +100,97 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
     if num_points > size:
         raise _malformed(f'{num_points} points in {size} bytes')
     width = len(names)
+    uniform = _uniform_points(data, offset, num_points, width)
+    if uniform is not None:
+        position_index, times, offset = uniform
+    else:
+        starts, times, offset = _points_one_by_one(data, offset, num_points, width)
+        position_index = _position_index(starts, width)
+    if offset > size:
+        raise _malformed(f'{offset} bytes needed, {size} received')
+    if width and num_points:
+        doubles = np.frombuffer(data, dtype='<f8', count=(size - 4) // 8, offset=4)
+        positions = doubles[position_index]
+    else:
+        positions = np.empty((num_points, width))
+    return TrajectoryArrays(sec, nanosec, names, positions, times)
+
+
+def _position_index(starts: np.ndarray, width: int) -> np.ndarray:
+    """Return (H, W) indices of the positions in the 8-byte grid after the header."""
+    return ((starts - 4) // 8)[:, None] + np.arange(width)
+
+
+# Point layouts seen recently: (offset, points, array sizes) -> (struct, position indices).
+_POINT_LAYOUTS = {}
+_MAX_POINT_LAYOUTS = 16
+
+
+def _uniform_points(data: bytes, offset: int, num_points: int, width: int):
+    """
+    Read the points at once when all have point 0's array sizes (what policies send).
+
+    Return (position indices, times from start, end offset), or None when the points
+    differ or the bytes run out: the point-by-point reader then says what is wrong. One
+    struct, laid out from point 0's sizes and cached, unpacks every count and
+    time_from_start in one call (doubles skipped as pad bytes): a few calls instead of five
+    per point, which matters more than the arithmetic when the caches are cold (a chunk
+    arrives after tens of ms of other work).
+    """
+    size = len(data)
+    counts = []
+    probe = offset
+    for _ in range(4):
+        if probe + 4 > size:
+            return None
+        count, = _UINT32.unpack_from(data, probe)
+        counts.append(count)
+        probe += 4
+        if count:
+            probe += -(probe - 4) % 8 + 8 * count
+    if not num_points or counts[0] != width:
+        return None
+    key = (offset, num_points, tuple(counts))
+    layout = _POINT_LAYOUTS.get(key)
+    if layout is None:
+        layout = _lay_out_points(offset, num_points, counts)
+        if len(_POINT_LAYOUTS) >= _MAX_POINT_LAYOUTS:
+            _POINT_LAYOUTS.clear()
+        _POINT_LAYOUTS[key] = layout
+    points, position_index = layout
+    if offset + points.size > size:
+        return None
+    values = points.unpack_from(data, offset)
+    # Per point: four counts, then time_from_start (sec, nanosec).
+    for field, count in enumerate(counts):
+        if values[field::6].count(count) != num_points:
+            return None
+    times = [sec + nanosec * 1e-9 for sec, nanosec in zip(values[4::6], values[5::6])]
+    return position_index, np.array(times), offset + points.size
+
+
+def _lay_out_points(offset: int, num_points: int, counts: Sequence[int]):
+    """Return the struct of ``num_points`` points with these array sizes, and position indices."""
+    fields = []
+    starts = np.empty(num_points, dtype=np.int64)
+    position = offset
+    for index in range(num_points):
+        for field, count in enumerate(counts):
+            fields.append('I')
+            position += 4
+            if count:
+                padding = -(position - 4) % 8
+                if field == 0:
+                    starts[index] = position + padding
+                fields.append(f'{padding + 8 * count}x')
+                position += padding + 8 * count
+        fields.append('iI')
+        position += 8
+    return struct.Struct('<' + ''.join(fields)), _position_index(starts, counts[0])
+
+
+def _points_one_by_one(data: bytes, offset: int, num_points: int, width: int):
+    """Read the points in turn, raising ChunkShapeError at the first that does not fit."""
     starts = np.empty(num_points, dtype=np.int64)
     times = np.empty(num_points)
     unpack_count = _UINT32.unpack_from
@@ -120,14 +211,7 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
         sec_from_start, nanosec_from_start = _STAMP.unpack_from(data, offset)
         offset += 8
         times[index] = sec_from_start + nanosec_from_start * 1e-9
-    if offset > size:
-        raise _malformed(f'{offset} bytes needed, {size} received')
-    if width and num_points:
-        doubles = np.frombuffer(data, dtype='<f8', count=(size - 4) // 8, offset=4)
-        positions = doubles[((starts - 4) // 8)[:, None] + np.arange(width)]
-    else:
-        positions = np.empty((num_points, width))
-    return TrajectoryArrays(sec, nanosec, names, positions, times)
+    return starts, times, offset
 
 
 def trajectory_arrays(msg: Union[JointTrajectory, bytes]) -> TrajectoryArrays:

@@ -8,6 +8,7 @@ not compared: rclpy leaves them uninitialised.
 """
 
 from builtin_interfaces.msg import Duration
+from lipo_ros import conversions
 from lipo_ros.conversions import (chunk_from_joint_trajectory, chunk_to_joint_trajectory,
                                   chunk_to_serialized_trajectory, CommandEncoder,
                                   plan_from_joint_trajectory, PlanEncoder, seconds_to_duration,
@@ -70,6 +71,41 @@ def test_serialized_trajectories_decode_like_the_messages():
         # Bit for bit: the same doubles, the same float arithmetic on the times.
         assert np.array_equal(from_bytes.positions, from_message.positions)
         assert np.array_equal(from_bytes.times_from_start_s, from_message.times_from_start_s)
+
+
+def test_points_of_one_shape_are_read_at_once_and_like_the_messages(monkeypatch):
+    # What policies send: every point with the same array sizes. Odd sizes (1 or 3 doubles)
+    # make the layout alternate between the two 8-byte phases, even ones keep it.
+    def point_by_point_not_used(*args):
+        raise AssertionError('points of one shape went through the point-by-point reader')
+
+    rng = np.random.default_rng(37)
+    for _ in range(120):
+        width = int(rng.integers(1, 9))
+        sizes = [int(rng.choice([0, width, 1, 3])) for _ in range(3)]
+        msg = _random_trajectory(rng, width)
+        for point in msg.points:
+            point.velocities, point.accelerations, point.effort = (
+                rng.normal(size=size).tolist() for size in sizes)
+        data = serialize_message(msg)
+        monkeypatch.setattr(conversions, '_points_one_by_one', point_by_point_not_used)
+        try:
+            from_bytes = trajectory_arrays(data)
+        except AssertionError:
+            assert not msg.points     # no point 0 to take the shape from
+            continue
+        finally:
+            monkeypatch.undo()
+        from_message = trajectory_arrays(msg)
+        assert np.array_equal(from_bytes.positions, from_message.positions)
+        assert np.array_equal(from_bytes.times_from_start_s, from_message.times_from_start_s)
+        # One point of another shape: read point by point, still right.
+        if len(msg.points) > 1:
+            msg.points[-1].velocities = rng.normal(size=sizes[0] + 1).tolist()
+            odd_one_out = trajectory_arrays(serialize_message(msg))
+            assert np.array_equal(odd_one_out.positions, from_message.positions)
+            assert np.array_equal(odd_one_out.times_from_start_s,
+                                  from_message.times_from_start_s)
 
 
 def test_plan_bytes_deserialize_to_the_plan_message():

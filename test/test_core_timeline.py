@@ -396,8 +396,8 @@ def test_latency_estimate_follows_every_new_sample():
 
 
 def test_qp_rounds_follow_the_configuration():
-    config = LipoConfig(joint_names=('a', 'b'), qp_max_rounds=1)
+    config = LipoConfig(joint_names=('a', 'b'), qp_max_rounds=2)
     timeline = Timeline(config)
-    assert timeline._smoother.max_rounds == 1
+    assert timeline._smoother.max_rounds == 2
     timeline.set_config(config.replace(qp_max_rounds=3))
     assert timeline._smoother.max_rounds == 3

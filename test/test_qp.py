@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import clarabel
 from hypothesis import given, HealthCheck, settings, strategies as st
 from lipo_ros.core import qp
+from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 from lipo_ros.synthetic import qp_instance as lipo_instance
 import numpy as np
@@ -115,7 +116,8 @@ def test_objective_within_one_percent_of_exact_on_lipo_instances(smoother):
     assert np.median(gaps) <= 1e-3
 
 
-def test_objective_within_one_percent_when_the_optimum_is_tiny(smoother):
+def tiny_optimum_gaps(smoother):
+    """Return relative gaps and kept jerk fractions on 100 QPs whose optimum is tiny."""
     rng = np.random.default_rng(20240602)
     gaps, kept = [], []
     for _ in range(100):
@@ -123,11 +125,27 @@ def test_objective_within_one_percent_when_the_optimum_is_tiny(smoother):
         result = smoother.solve(x_ref, free_from, lower, upper)
         assert result.status == 'solved'
         assert_box_and_frozen(result, free_from, lower, upper)
+        assert result.objective <= jerk_objective(x_ref)
         optimum = jerk_objective(x_ref + exact_eps(x_ref, free_from, lower, upper))
         gaps.append((result.objective - optimum) / optimum)
         kept.append(optimum / jerk_objective(x_ref))
-    assert np.median(kept) < 0.1      # the regime this test is about
-    assert max(gaps) <= 0.01, f'worst gap {max(gaps):.2e}'
+    assert np.median(kept) < 0.1      # the regime these tests are about
+    return np.array(gaps)
+
+
+def test_objective_within_one_percent_when_the_optimum_is_tiny_with_two_rounds():
+    gaps = tiny_optimum_gaps(JerkSmoother(max_rounds=2))
+    assert gaps.max() <= 0.01, f'worst gap {gaps.max():.2e}'
+
+
+def test_one_round_keeps_a_few_percent_of_a_tiny_optimum():
+    # The default budget: the gap is relative to a jerk already < 10 % of the reference's
+    # (measured on closed-loop QPs: median 3e-3, worst 3.8e-2), and two rounds do better.
+    one = tiny_optimum_gaps(JerkSmoother())
+    two = tiny_optimum_gaps(JerkSmoother(max_rounds=2))
+    assert one.max() <= 0.06, f'worst gap {one.max():.2e}'
+    assert np.median(one) <= 0.01
+    assert np.median(two) < np.median(one)
 
 
 def test_more_rounds_only_when_the_optimum_is_small():
@@ -135,10 +153,14 @@ def test_more_rounds_only_when_the_optimum_is_small():
     hard = smooth_instance(rng)
     easy = lipo_instance(rng)
     budget = qp.DEFAULT_OSQP_SETTINGS['max_iter']
-    assert JerkSmoother().solve(*easy).iterations == budget
-    assert JerkSmoother().solve(*hard).iterations > budget
-    assert JerkSmoother(max_rounds=1).solve(*hard).iterations == budget
-    assert JerkSmoother(max_rounds=2).solve(*hard).iterations <= 2 * budget
+    assert JerkSmoother(max_rounds=2).solve(*easy).iterations == budget
+    assert budget < JerkSmoother(max_rounds=2).solve(*hard).iterations <= 2 * budget
+    assert JerkSmoother().solve(*hard).iterations == budget   # the default: one round
+
+
+def test_default_rounds_are_the_configuration_default():
+    config_default = LipoConfig(joint_names=('a',)).qp_max_rounds
+    assert JerkSmoother().max_rounds == qp.DEFAULT_MAX_ROUNDS == config_default
 
 
 def test_reported_objective_is_the_jerk_of_the_result(smoother):
@@ -277,13 +299,34 @@ def test_tiny_time_limit_falls_back_to_the_reference():
 
 
 def _fake_solve(x=None, status=osqp.SolverStatus.OSQP_SOLVED, error=None):
-    def solve(self, raise_error=None):
-        if error is not None:
-            raise error
-        size = self.n
-        return SimpleNamespace(x=np.zeros(size) if x is None else x(size),
-                               info=SimpleNamespace(status_val=status, iter=7))
-    return solve
+    """Return a stand-in for OSQP's solver (the extension's, which the adapter calls)."""
+    class FakeSolver:
+        def __init__(self, size):
+            self.size = size
+
+        def update_data_vec(self, q, l, u):  # noqa: E741 (OSQP's names)
+            pass
+
+        def warm_start(self, x, y):
+            pass
+
+        def solve(self):
+            if error is not None:
+                raise error
+            self.info = SimpleNamespace(status_val=status, iter=7)
+            self.solution = SimpleNamespace(
+                x=np.zeros(self.size) if x is None else x(self.size))
+    return FakeSolver
+
+
+def _smoother_with(fake_solver, instance):
+    """Return a JerkSmoother whose OSQP for this instance's shape is ``fake_solver``."""
+    smoother = JerkSmoother()
+    x_ref, free_from = instance[0], instance[1]
+    smoother.prepare(x_ref.shape[0], free_from, x_ref.shape[1])
+    for problem in smoother._problems.values():
+        problem._core = fake_solver(problem.zeros.size)
+    return smoother
 
 
 @pytest.mark.parametrize('fake, expected_status', [
@@ -297,10 +340,9 @@ def _fake_solve(x=None, status=osqp.SolverStatus.OSQP_SOLVED, error=None):
     # A wildly oscillating iterate is clipped into the box but is jerkier than the reference.
     (_fake_solve(x=lambda size: 1e3 * (-1.0) ** np.arange(size)), 'fallback_no_improvement'),
 ])
-def test_solver_problems_fall_back_to_the_reference(monkeypatch, fake, expected_status):
+def test_solver_problems_fall_back_to_the_reference(fake, expected_status):
     x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(12), num_joints=1)
-    smoother = JerkSmoother()
-    monkeypatch.setattr(osqp.OSQP, 'solve', fake)
+    smoother = _smoother_with(fake, (x_ref, free_from))
     result = smoother.solve(x_ref, free_from, lower, upper)
     assert result.status == expected_status
     assert result.used_fallback
@@ -308,12 +350,12 @@ def test_solver_problems_fall_back_to_the_reference(monkeypatch, fake, expected_
     np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
 
 
-def test_ctrl_c_taken_by_osqp_reaches_the_program(monkeypatch):
+def test_ctrl_c_taken_by_osqp_reaches_the_program():
     # OSQP swallows a SIGINT that arrives while it iterates; the smoother must send it on,
     # or a node whose QP happened to run at that moment ignores Ctrl-C.
     x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(13), num_joints=2)
-    smoother = JerkSmoother()
-    monkeypatch.setattr(osqp.OSQP, 'solve', _fake_solve(status=osqp.SolverStatus.OSQP_SIGINT))
+    smoother = _smoother_with(_fake_solve(status=osqp.SolverStatus.OSQP_SIGINT),
+                              (x_ref, free_from))
     received = []
     previous = signal.signal(signal.SIGINT, lambda number, frame: received.append(number))
     try:
@@ -383,6 +425,24 @@ def test_no_ctrl_c_during_smoothing_is_lost():
     finally:
         signal.signal(signal.SIGINT, previous)
     assert lost == 0
+
+
+def test_osqp_wrapper_and_its_extension_solver_give_the_same_answer():
+    # The adapter calls the extension's solver under OSQP's Python wrapper per chunk (fewer
+    # Python steps), and the wrapper when an OSQP release lays it out differently.
+    rng = np.random.default_rng(19)
+    instances = [lipo_instance(rng, num_joints=7) for _ in range(5)] + [
+        smooth_instance(rng) for _ in range(5)]
+    direct, wrapped = JerkSmoother(max_rounds=2), JerkSmoother(max_rounds=2)
+    for instance in instances:
+        wrapped.prepare(instance[0].shape[0], instance[1], instance[0].shape[1])
+    for problem in wrapped._problems.values():
+        assert problem._core is not None      # the pinned OSQP has it
+        problem._core = None
+    for instance in instances:
+        a, b = direct.solve(*instance), wrapped.solve(*instance)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
+        assert np.array_equal(a.eps, b.eps)
 
 
 def test_setup_failure_falls_back(monkeypatch):

@@ -147,7 +147,9 @@ def validate_chunk(positions, obs_time_s: float, config: LipoConfig,
                                f'(blend_end_steps + 2)')
     if steps > MAX_CHUNK_STEPS:
         raise ChunkLengthError(f'{steps} actions, more than {MAX_CHUNK_STEPS}')
-    if not np.all(np.isfinite(array)):
+    # The sum is finite when every element is (short of overflowing near 1e308, which the
+    # element check then clears): one reduction instead of two on every chunk.
+    if not math.isfinite(float(array.sum())) and not np.all(np.isfinite(array)):
         bad_rows = np.unique(np.nonzero(~np.isfinite(array))[0])
         raise NonFiniteChunkError(f'NaN or inf in actions {bad_rows[:10].tolist()}')
     if not isinstance(obs_time_s, (int, float, np.floating)) or not math.isfinite(obs_time_s):
@@ -159,14 +161,15 @@ def validate_chunk(positions, obs_time_s: float, config: LipoConfig,
         if offsets.shape != (steps,):
             raise ChunkTimingError(f'{offsets.size} time_from_start values for {steps} actions')
         steps_dt = np.diff(offsets)
-        if np.any(steps_dt <= 0):
+        shortest, longest = float(steps_dt.min()), float(steps_dt.max())
+        if shortest <= 0:
             raise ChunkTimingError('time_from_start is not strictly increasing')
-        if np.ptp(steps_dt) > TIME_TOLERANCE_S * 10:
+        if longest - shortest > TIME_TOLERANCE_S * 10:
             raise ChunkTimingError(
-                f'time_from_start is not uniform (steps {steps_dt.min():.6f}..'
-                f'{steps_dt.max():.6f} s)')
-        if abs(float(np.mean(steps_dt)) - dt) > TIME_TOLERANCE_S * 10:
-            raise ChunkTimingError(f'chunk dt {np.mean(steps_dt):.6f} s differs from '
+                f'time_from_start is not uniform (steps {shortest:.6f}..{longest:.6f} s)')
+        mean_dt = float(offsets[-1] - offsets[0]) / (steps - 1)
+        if abs(mean_dt - dt) > TIME_TOLERANCE_S * 10:
+            raise ChunkTimingError(f'chunk dt {mean_dt:.6f} s differs from '
                                    f'action_period_s {dt:.6f} s')
         # A chunk whose first action is not at its observation time is shifted, not rejected:
         # action k is the target for obs_time + time_from_start[k].

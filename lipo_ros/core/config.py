@@ -9,6 +9,11 @@ import numpy as np
 PerJoint = Union[float, Sequence[float]]
 
 
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
 def _is_number(value) -> bool:
     return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
@@ -57,14 +62,19 @@ class LipoConfig:
     max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
-    # Rounds of 40 OSQP iterations per QP (the second runs only when the answer keeps < 10 %
-    # of the reference's jerk, see core/qp.py); 1 is ~0.3 ms faster per chunk.
-    qp_max_rounds: int = 2
+    # Rounds of 40 OSQP iterations per QP (a second runs only when the answer keeps < 10 %
+    # of the reference's jerk, see core/qp.py). One: the same 400 Hz motion as two on the
+    # motion benchmark, 0.25-0.5 ms less per chunk (README: Benchmarks); 2 for a QP nearer
+    # its optimum on closed-loop chunks.
+    qp_max_rounds: int = 1
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).
     task_space_tolerance_mm: float = 0.0
 
     def __post_init__(self):
+        # Arrays derived from the (immutable) fields, made on first use: they are read on
+        # every chunk, and each np.asarray costs more there than its size suggests.
+        object.__setattr__(self, '_derived', {})
         object.__setattr__(self, 'joint_names', tuple(str(n) for n in self.joint_names))
         object.__setattr__(self, 'passthrough_joints',
                            tuple(str(n) for n in self.passthrough_joints))
@@ -183,8 +193,12 @@ class LipoConfig:
 
     @property
     def smoothed_joint_mask(self) -> np.ndarray:
-        """Boolean (J,) mask: True for joints the QP smooths, False for passthrough joints."""
-        return np.array([n not in self.passthrough_joints for n in self.joint_names])
+        """Boolean (J,) mask (read-only): True for joints the QP smooths, False for passthrough."""
+        mask = self._derived.get('smoothed_joint_mask')
+        if mask is None:
+            mask = self._derived['smoothed_joint_mask'] = _read_only(np.array(
+                [n not in self.passthrough_joints for n in self.joint_names]))
+        return mask
 
     @property
     def has_position_limits(self) -> bool:
@@ -198,8 +212,12 @@ class LipoConfig:
         return self.array('position_lower_rad'), self.array('position_upper_rad')
 
     def array(self, name: str) -> np.ndarray:
-        """Return a per-joint field as a float (J,) array."""
-        return np.asarray(getattr(self, name), dtype=float)
+        """Return a per-joint field as a float (J,) array (read-only, made once)."""
+        array = self._derived.get(name)
+        if array is None:
+            array = self._derived[name] = _read_only(np.asarray(getattr(self, name),
+                                                                dtype=float))
+        return array
 
     def replace(self, **changes) -> 'LipoConfig':
         """Return a validated copy with some fields changed (runtime re-tuning)."""

@@ -123,8 +123,10 @@ class Plan:
 
     def positions_at_steps(self, first_step: int, count: int) -> np.ndarray:
         """Return steps first_step .. first_step + count - 1, held at both ends of the plan."""
-        rows = np.clip(np.arange(first_step, first_step + count) + HISTORY_STEPS, 0,
-                       self.samples.shape[0] - 1)
+        first_row = first_step + HISTORY_STEPS
+        if first_row >= 0 and first_row + count <= self.samples.shape[0]:
+            return self.samples[first_row:first_row + count].copy()   # the usual case
+        rows = np.clip(np.arange(first_row, first_row + count), 0, self.samples.shape[0] - 1)
         return self.samples[rows]
 
     def stopped_at(self, step: int, tail_steps: int, lower=None, upper=None,

@@ -31,9 +31,12 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   in 1500 instances. When the optimum removes nearly all of the reference's jerk (closed-loop
   runs of ``lipo_ros.synthetic``'s policy: the optimum keeps ~1 % of it) the gap is relative to
   a tiny number and ADMM's slow smooth modes show: after one round median 3e-3, worst 3.8e-2,
-  11 % of the QPs above 1 %; even the best rho per instance leaves 5e-3. So a second round,
-  continuing from the iterate with rho halved, runs when the answer keeps less than 10 % of
-  the reference's jerk: then median 5e-4, worst 5.8e-3 on 120 such QPs, for ~0.3 ms more.
+  11 % of the QPs above 1 %; even the best rho per instance leaves 5e-3. A second round
+  (``max_rounds=2``), continuing from the iterate with rho halved, runs when the answer keeps
+  less than 10 % of the reference's jerk: then median 5e-4, worst 5.8e-3 on 120 such QPs, for
+  ~0.3 ms more. The default is one round: that gap is relative to a jerk already ~1 % of the
+  reference's, and the 400 Hz output is the same (motion benchmark, 12 streams: RMS jerk
+  26.62 vs 26.66 rad/s^3 with two), while the chunk -> plan path is 0.25-0.5 ms shorter.
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
   jerk on one instance out of 40; starting from zero never did. Same input, same answer.
@@ -90,7 +93,9 @@ DEFAULT_OSQP_SETTINGS = {
 # slow, smooth modes, which a smaller rho moves faster.
 CONTINUE_BELOW_JERK_RATIO = 0.1
 CONTINUE_RHO_FACTOR = 0.5
-DEFAULT_MAX_ROUNDS = 2
+# One round by default: on the motion benchmark the 400 Hz output is as smooth as with two
+# (RMS jerk 26.62 vs 26.66 rad/s^3), for 0.25-0.5 ms less on the chunk -> plan path.
+DEFAULT_MAX_ROUNDS = 1
 
 # rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
 RHO_GAIN = 0.0168
@@ -157,10 +162,13 @@ def solve_passing_on_interrupt(solver: osqp.OSQP):
     OSQP's handler installed (nothing in lipo_ros solves concurrently).
     """
     solution = solver.solve(raise_error=False)
-    if (solution.info.status_val == osqp.SolverStatus.OSQP_SIGINT
-            or _osqp_is_interrupted()):
-        os.kill(os.getpid(), signal.SIGINT)
+    _pass_on_interrupt(solution.info.status_val)
     return solution
+
+
+def _pass_on_interrupt(status_val) -> None:
+    if status_val == osqp.SolverStatus.OSQP_SIGINT or _osqp_is_interrupted():
+        os.kill(os.getpid(), signal.SIGINT)
 
 
 @dataclass(frozen=True)
@@ -213,6 +221,33 @@ class _ShapeProblem:
         count = constraints.shape[0]
         self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size), constraints,
                           -np.ones(count), np.ones(count), **settings)
+        # The extension's solver under OSQP's Python wrapper, for the per-chunk calls: the
+        # wrapper's update() clamps the bounds to OSQP_INFTY (ours are finite) through module
+        # lookups and its solve() copies every info field and both iterates, 0.1 ms per chunk
+        # when the caches are cold (a chunk comes after tens of ms of other work). Without
+        # it (another OSQP 1.x layout) the wrapper is used.
+        self._core = getattr(self.solver, '_solver', None)
+
+    def load(self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Give OSQP one instance's data and restart its iteration from zero."""
+        core = self._core
+        if core is None:
+            self.solver.update(q=q, l=lower, u=upper)
+            self.solver.warm_start(x=self.zeros, y=self.zeros)
+        else:
+            core.update_data_vec(q=q, l=lower, u=upper)
+            core.warm_start(self.zeros, self.zeros)
+
+    def iterate(self):
+        """Run OSQP on from its iterate; return (status_val, iterations, x)."""
+        core = self._core
+        if core is None:
+            solution = solve_passing_on_interrupt(self.solver)
+            return solution.info.status_val, int(solution.info.iter), solution.x
+        core.solve()
+        info = core.info
+        _pass_on_interrupt(info.status_val)
+        return info.status_val, int(info.iter), core.solution.x
 
     def set_rho(self, rho: float) -> None:
         """Change OSQP's step size (a refactorisation) only when it differs from the current."""
@@ -304,9 +339,8 @@ class JerkSmoother:
                                       / reference_jerk.size) * scale
                 rho = _rho_for(stiffness)
                 problem.set_rho(rho)
-            problem.solver.update(q=data[:num_free].ravel() * scale,
-                                  l=lower_free.ravel() * scale, u=upper_free.ravel() * scale)
-            problem.solver.warm_start(x=problem.zeros, y=problem.zeros)
+            problem.load(data[:num_free].ravel() * scale, lower_free.ravel() * scale,
+                         upper_free.ravel() * scale)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
 
@@ -317,23 +351,20 @@ class JerkSmoother:
             try:
                 if round_index == 1 and self._fixed_rho is None:
                     problem.set_rho(rho * CONTINUE_RHO_FACTOR)
-                solution = solve_passing_on_interrupt(problem.solver)
+                status, round_iterations, x = problem.iterate()
             except Exception:  # as above
                 return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
-            info = solution.info
-            iterations += int(info.iter)
-            if info.status_val in _NAMED_FALLBACKS:
-                return self._fallback(start, x_ref, _NAMED_FALLBACKS[info.status_val],
-                                      iterations)
-            if info.status_val not in _ACCEPTED_STATUSES:
+            iterations += round_iterations
+            if status in _NAMED_FALLBACKS:
+                return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
+            if status not in _ACCEPTED_STATUSES:
                 return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
-            x = solution.x
             if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
                 return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
             np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
                     out=eps_free)
             objective = jerk_objective(x_ref + eps)
-            stopped_early = info.iter < self._settings['max_iter']   # OSQP saw convergence
+            stopped_early = round_iterations < self._settings['max_iter']   # OSQP converged
             if (stopped_early or objective >= CONTINUE_BELOW_JERK_RATIO * reference_objective
                     or not self._time_left(start, 0.5)):
                 break

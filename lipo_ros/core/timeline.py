@@ -443,13 +443,18 @@ class Timeline:
 
     def _smooth(self, history, q_ref, delay, eps_bound, lower, upper):
         mask = self._config.smoothed_joint_mask
-        x_ref = np.vstack([history, q_ref])[:, mask]
-        bound = np.vstack([np.zeros((HISTORY_STEPS, q_ref.shape[1])), eps_bound])[:, mask]
-        eps_lower, eps_upper = -bound, bound.copy()
+        x_ref = np.vstack([history, q_ref])
+        bound = np.vstack([np.zeros((HISTORY_STEPS, q_ref.shape[1])), eps_bound])
+        every_joint = not self._config.passthrough_joints
+        if not every_joint:    # (indexing with an all-true mask would only copy)
+            x_ref, bound = x_ref[:, mask], bound[:, mask]
+            if lower is not None:
+                lower, upper = lower[mask], upper[mask]
+        eps_lower, eps_upper = -bound, bound
         if lower is not None:
             # Joint limits tighten the box; q_ref is inside the limits, so 0 stays feasible.
-            eps_lower = np.maximum(eps_lower, lower[mask] - x_ref)
-            eps_upper = np.minimum(eps_upper, upper[mask] - x_ref)
+            eps_lower = np.maximum(eps_lower, lower - x_ref)
+            eps_upper = np.minimum(eps_upper, upper - x_ref)
             eps_lower = np.minimum(eps_lower, 0.0)
             eps_upper = np.maximum(eps_upper, 0.0)
         config = self._config
@@ -464,6 +469,8 @@ class Timeline:
                       else config.array('acceleration_limit_rad_s2')[mask] * dt * dt)
             result = self._smoother.solve_rate_limited(x_ref, free_from, eps_lower, eps_upper,
                                                        step, second)
+        if every_joint:
+            return result, result.eps[HISTORY_STEPS:]
         eps = np.zeros_like(q_ref)
         eps[:, mask] = result.eps[HISTORY_STEPS:]
         return result, eps

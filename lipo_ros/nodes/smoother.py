@@ -73,7 +73,9 @@ class Smoother(Node):
         self._pending_chunk: Optional[JointTrajectory] = None
         self._plan_encoder = PlanEncoder()
         # In-process consumers of every plan (the one-process chain's interpolator): called
-        # with the Plan before it is published, so they need not wait for the DDS round trip.
+        # with the Plan right after it is published, without the DDS round trip. After, not
+        # before: the interpolator's next tick builds the new spline holding the GIL, which
+        # would otherwise land on the plan's encode and publish (p99 0.4-0.9 ms of them).
         self.plan_listeners = []
         self._handoff_s = 0.0
         self._last_processed_s = -math.inf
@@ -306,11 +308,11 @@ class Smoother(Node):
         self._metrics_publisher.publish(metrics)
 
     def _publish_plan(self, plan) -> None:
-        for listener in self.plan_listeners:
-            listener(plan)
         self._plan_publisher.publish(self._plan_encoder.encode(
             plan.start_time_s, plan.dt_s, plan.samples, HISTORY_STEPS,
             self.timeline.config.joint_names))
+        for listener in self.plan_listeners:
+            listener(plan)
 
     # ------------------------------------------------------------------------------ tick
     def _tick(self, now: Time) -> None:
