@@ -212,7 +212,7 @@ class LipoConfig:
         return self.array('position_lower_rad'), self.array('position_upper_rad')
 
     def array(self, name: str) -> np.ndarray:
-        """Return a per-joint field as a float (J,) array (read-only, made once)."""
+        """Return a per-joint field as a float (J,) array, made once and read-only."""
         array = self._derived.get(name)
         if array is None:
             array = self._derived[name] = _read_only(np.asarray(getattr(self, name),
