@@ -109,6 +109,7 @@ def run_policy(latency_s, duration_s):
 
 
 WARMUP_S = 3.0
+IDLE_BEFORE_CHUNK_S = 0.05   # path_floor's idle variant (see there)
 STAGES = ('decode', 'handover', 'timeline', 'qp', 'encode', 'publish', 'other')
 STARTUP_S = 2.0   # a child process needs about 1 s to import rclpy and the nodes
 
@@ -480,14 +481,18 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         rclpy.try_shutdown(context=context)
 
 
-def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None):
+def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None, idle_s=0.0):
     """
     Measure the chunk -> plan compute alone, in this process: no executor, 400 Hz loop, DDS.
 
     The scenarios' chunks (same motion and per-chunk bias, a chunk every 25 steps, 0.1 s
     latency) as the receiver gets them, serialized (its subscription is raw): decode +
     validation, Timeline.on_chunk (incl. the QP), PlanEncoder.encode (which writes the bytes
-    publish() hands to DDS). The floor under chunk -> plan on this machine.
+    publish() hands to DDS). The floor under chunk -> plan on this machine. ``idle_s``: sleep
+    this long before each chunk. Back to back (0) the caches hold the path; a node gets a
+    chunk after tens of ms of other work, and on this VM code and data not run for a few ms
+    are gone (50 ms idle makes the same work 1.5-2x slower), so the idle floor is the one to
+    compare the nodes with.
     """
     from rclpy.serialization import serialize_message
 
@@ -519,6 +524,8 @@ def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None):
         actions = motion(obs_s + DT * np.arange(50)) + rng.uniform(-0.01, 0.01, len(JOINTS))
         msg = serialize_message(chunk_to_joint_trajectory(
             Chunk(positions=actions, obs_time_s=obs_s, dt_s=DT), JOINTS))
+        if idle_s:
+            time.sleep(idle_s)
         stamps = [time.perf_counter()]
         chunk = chunk_from_joint_trajectory(msg, config, arrival_s)[0]
         stamps.append(time.perf_counter())
@@ -534,7 +541,7 @@ def path_floor(num_chunks=300, warmup=10, qp_max_rounds=None):
             stages[name].append(value)
         stages['qp'].append(outcome.smooth.solve_time_s if outcome.smooth else 0.0)
         stages['total'].append(stamps[-1] - stamps[0])
-    result = {'chunks': num_chunks, 'load_average': os.getloadavg()}
+    result = {'chunks': num_chunks, 'idle_s': idle_s, 'load_average': os.getloadavg()}
     for name, values in stages.items():
         result[f'{name}_p50_ms'] = percentile_ms(values, 50)
         result[f'{name}_p99_ms'] = percentile_ms(values, 99)
@@ -654,12 +661,15 @@ def main(argv=None):
                     print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
     floors = {}
-    for rounds in qp_rounds:
-        floor = floors[rounds] = path_floor(60 if args.quick else 300, qp_max_rounds=rounds)
+    for rounds, idle_s in [(r, i) for r in qp_rounds for i in (0.0, IDLE_BEFORE_CHUNK_S)]:
+        floor = floors[rounds, idle_s] = path_floor(60 if args.quick else 300,
+                                                    qp_max_rounds=rounds, idle_s=idle_s)
         label = f' (qp_max_rounds {rounds})' if rounds is not None else ''
-        print(f'\nchunk -> plan compute alone{label} (this process, no executor / 400 Hz loop '
-              f"/ DDS; {floor['chunks']} chunks, load average {floor['load_average'][0]:.2f}), "
-              'p50 / p99 / max ms:')
+        timing = (f'{idle_s * 1e3:.0f} ms idle before each chunk' if idle_s
+                  else 'back to back')
+        print(f'\nchunk -> plan compute alone{label}, {timing} (this process, no executor / '
+              f"400 Hz loop / DDS; {floor['chunks']} chunks, load average "
+              f"{floor['load_average'][0]:.2f}), p50 / p99 / max ms:")
         print('  ' + '  '.join(
             f"{name} {number(floor[f'{name}_p50_ms'])}/{number(floor[f'{name}_p99_ms'])}/"
             f"{number(floor[f'{name}_max_ms'])}"
@@ -667,13 +677,13 @@ def main(argv=None):
         met = floor['total_p99_ms'] <= 2.0
         print(f"  {'met   ' if met else 'MISSED'} compute alone p99 "
               f"{floor['total_p99_ms']:.3f} ms <= 2 ms (the floor under chunk -> plan published)")
-    floor = floors[qp_rounds[0]]
+    floor = floors[qp_rounds[0], IDLE_BEFORE_CHUNK_S]
     print(f'\nload average after: {os.getloadavg()}')
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
             json.dump({'machine': machine_description(), 'results': results,
                        'path_floor': floor,
-                       'path_floors': {str(k): v for k, v in floors.items()}},
+                       'path_floors': {f'r{r} idle {i}': v for (r, i), v in floors.items()}},
                       stream, indent=2)
         print(f'wrote {args.out}')
     return 0
