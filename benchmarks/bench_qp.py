@@ -8,7 +8,9 @@ Solvers, all on the same random LiPo-like instances (smooth motion, a chunk swit
 0.01-0.1 rad per joint plus policy jitter, blended over 5 steps; the paper's delay window of 5
 steps, blend bound 0.02 rad, path bound 0.003 rad):
 
-* ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP).
+* ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP, one round).
+* ``lipo r2``: the same with ``max_rounds=2`` (``qp_max_rounds: 2``): a second round where the
+  optimum keeps under 10 % of the reference's jerk.
 * ``clarabel``: the paper's solver at its default settings on the paper's form of the QP (every
   step a variable, the delay window as equality constraints), set up once per shape and then
   only updated, as a fair deployment would.
@@ -55,7 +57,8 @@ QUICK_SIZES = [(50, 7), (100, 6)]
 TARGET_SIZE = (50, 7)
 TARGETS = {'median_ms': 0.4, 'p99_ms': 1.0, 'speedup_vs_clarabel': 5.0, 'max_gap': 0.01,
            'max_violation_rad': 0.0}
-SOLVERS = ('lipo_ros', 'clarabel', 'exact', 'floor')
+# 'lipo r2': the same smoother with qp_max_rounds 2 (a second round on QPs whose optimum is small).
+SOLVERS = ('lipo_ros', 'lipo r2', 'clarabel', 'exact', 'floor')
 CLOSED_LOOP = 'policy'   # QPs posed while following lipo_ros.synthetic's policy, 50 x 7
 
 
@@ -72,8 +75,9 @@ def third_difference(num_rows):
 class LipoSolver:
     """The package's smoother; also recovers OSQP's iterate before the projection."""
 
-    def __init__(self):
-        self.smoother = JerkSmoother()
+    def __init__(self, max_rounds=None):
+        self.smoother = JerkSmoother() if max_rounds is None else JerkSmoother(
+            max_rounds=max_rounds)
 
     def solve(self, x_ref, free_from, lower, upper):
         return self.smoother.solve(x_ref, free_from, lower, upper).eps
@@ -187,12 +191,14 @@ def violation(eps, free_from, lower, upper):
 def run_instances(instances):
     """Solve every instance with every solver, interleaved; return the stats per solver."""
     lipo = LipoSolver()
+    two_rounds = LipoSolver(max_rounds=2)
     per_shape = {}
     for instance in instances:
         rows, joints = instance[0].shape
         key = (rows, instance[1], joints)
         if key not in per_shape:
-            per_shape[key] = {'lipo_ros': lipo, 'clarabel': ClarabelSolver(*key),
+            per_shape[key] = {'lipo_ros': lipo, 'lipo r2': two_rounds,
+                              'clarabel': ClarabelSolver(*key),
                               'exact': ExactSolver(*key), 'floor': FloorSolver(*key)}
             for solver in per_shape[key].values():   # set-up and first calls are not measured
                 solver.solve(*instance)
