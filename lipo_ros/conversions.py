@@ -263,11 +263,27 @@ def trajectory_positions(msg: Union[JointTrajectory, bytes],
     return _positions_in_order(trajectory_arrays(msg), joint_names)
 
 
+# Joint orders seen recently: (message names, configured names) -> columns, None if the same.
+_COLUMNS = {}
+_MAX_COLUMNS = 16
+
+
 def _positions_in_order(arrays: TrajectoryArrays, joint_names: Sequence[str]) -> np.ndarray:
     if not arrays.positions.shape[0]:
         raise EmptyChunkError('trajectory has no points')
-    columns = map_joint_names(arrays.joint_names, joint_names)
-    return arrays.positions[:, columns]
+    # A policy sends the same names every time: map them once (map_joint_names raises for
+    # missing or duplicate names, and such a mapping is not kept).
+    key = (tuple(arrays.joint_names), tuple(joint_names))
+    if key in _COLUMNS:
+        columns = _COLUMNS[key]
+    else:
+        columns = map_joint_names(arrays.joint_names, joint_names)
+        if np.array_equal(columns, np.arange(len(arrays.joint_names))):
+            columns = None
+        if len(_COLUMNS) >= _MAX_COLUMNS:
+            _COLUMNS.clear()
+        _COLUMNS[key] = columns
+    return arrays.positions if columns is None else arrays.positions[:, columns]
 
 
 def chunk_from_joint_trajectory(msg: Union[JointTrajectory, bytes], config: LipoConfig,

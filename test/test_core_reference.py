@@ -29,3 +29,18 @@ def test_reference_rejects_short_past_and_bad_windows():
         build_reference(np.zeros((10, 2)), np.zeros((50, 2)), 5, 10)
     with pytest.raises(ValueError, match='delay_steps < blend_end_steps'):
         build_reference(np.zeros((11, 2)), np.zeros((50, 2)), 10, 10)
+
+
+def test_reference_is_the_blend_of_blend_weights_bit_for_bit():
+    # build_reference computes the weights on the blend zone only; they must be the same.
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        delay = int(rng.integers(0, 20))
+        blend_end = delay + int(rng.integers(1, 12))
+        q_new = rng.normal(size=(blend_end + int(rng.integers(1, 30)), 4))
+        q_past = rng.normal(size=(blend_end + 1, 4))
+        alpha = blend_weights(q_new.shape[0], delay, blend_end)[:, None]
+        expected = (1.0 - alpha) * q_past[:1].repeat(q_new.shape[0], 0) + alpha * q_new
+        expected[:blend_end + 1] = ((1.0 - alpha[:blend_end + 1]) * q_past
+                                    + alpha[:blend_end + 1] * q_new[:blend_end + 1])
+        assert np.array_equal(build_reference(q_past, q_new, delay, blend_end), expected)

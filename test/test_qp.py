@@ -310,6 +310,9 @@ def _fake_solve(x=None, status=osqp.SolverStatus.OSQP_SOLVED, error=None):
         def warm_start(self, x, y):
             pass
 
+        def update_rho(self, rho):
+            pass
+
         def solve(self):
             if error is not None:
                 raise error

@@ -252,7 +252,12 @@ class _ShapeProblem:
     def set_rho(self, rho: float) -> None:
         """Change OSQP's step size (a refactorisation) only when it differs from the current."""
         if rho != self.rho:
-            self.solver.update_settings(rho=rho)
+            # About two chunks in three move rho to another grid value; the wrapper's
+            # update_settings doubles the cost of the refactorisation itself on a cold cache.
+            if self._core is None:
+                self.solver.update_settings(rho=rho)
+            else:
+                self._core.update_rho(rho)
             self.rho = rho
 
 
