@@ -144,8 +144,16 @@ def percentile_ms(values, q):
 
 def tick_summary(statistics):
     """Return an interpolator's TickStatistics summary plus the benchmark's extra numbers."""
-    stats = statistics.summary()
+    # One snapshot of the periods for every period number: the 400 Hz loop keeps recording
+    # while this runs, and the node's own gap counter (summary) may already include a tick
+    # that the snapshot does not (seen once: 1 gap counted, max period 3.94 ms).
     periods = np.array(statistics.periods)
+    stats = statistics.summary()
+    stats.update({'rate_hz': float(1.0 / np.mean(periods)),
+                  'period_p50_ms': percentile_ms(periods, 50),
+                  'period_p99_ms': percentile_ms(periods, 99),
+                  'period_max_ms': float(np.max(periods) * 1e3),
+                  'gaps_over_5ms': int(np.sum(periods > 0.005))})
     stats['period_p999_ms'] = percentile_ms(periods, 99.9)
     stats['gaps_over_3ms'] = int(np.sum(periods > 0.003))
     stats['rate_error_percent'] = abs(stats.get('rate_hz', 0.0) - 400.0) / 400.0 * 100.0
