@@ -208,3 +208,21 @@ def test_chain_executor_stays_below_the_400hz_loop(ros_env, loop_priority, expec
     thread.start()
     thread.join()
     assert seen['priority'] == (expected if seen['permitted'] else 0)
+
+
+def test_frozen_window_covers_the_qp_budget_until_chunk_times_are_measured(ros_env):
+    # The first chunks are the slowest (an OSQP set-up for a new delay window, cold code):
+    # without a measurement the smoother assumes the QP's whole time budget, then measures.
+    from lipo_ros.nodes.smoother import HANDOFF_MARGIN_S, Smoother
+
+    smoother = ros_env.add_node(Smoother(
+        context=ros_env.context,
+        parameter_overrides=[Parameter('joint_names', value=JOINTS),
+                             Parameter('solver_time_limit_s', value=0.03)]))
+    assert smoother._handoff_s == pytest.approx(0.03 + HANDOFF_MARGIN_S, abs=1e-12)
+    smoother._process_times.extend([0.001, 0.002, 0.001, 0.003])
+    assert smoother._handoff_estimate_s() == pytest.approx(0.03 + HANDOFF_MARGIN_S, abs=1e-12)
+    smoother._process_times.append(0.002)
+    assert smoother._handoff_estimate_s() == pytest.approx(
+        float(np.percentile([0.001, 0.002, 0.001, 0.003, 0.002], 95)) + HANDOFF_MARGIN_S,
+        abs=1e-12)

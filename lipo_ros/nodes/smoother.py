@@ -77,7 +77,7 @@ class Smoother(Node):
         # before: the interpolator's next tick builds the new spline holding the GIL, which
         # would otherwise land on the plan's encode and publish (p99 0.4-0.9 ms of them).
         self.plan_listeners = []
-        self._handoff_s = 0.0
+        self._handoff_s = self._handoff_estimate_s()
         self._last_processed_s = -math.inf
         self._started_s: Optional[float] = None
         self._joint_state_warned = False
@@ -258,7 +258,10 @@ class Smoother(Node):
     def _handoff_estimate_s(self) -> float:
         """Return how long a new plan may take to reach the interpolator, from measurements."""
         if len(self._process_times) < 5:
-            return 0.0
+            # Until there are measurements, the QP's time budget: the first chunks are the
+            # slowest (a new delay window's OSQP set-up, cold code), and a plan that reaches
+            # the interpolator after its frozen window costs a jerk spike (seen in the demo).
+            return self.timeline.config.solver_time_limit_s + HANDOFF_MARGIN_S
         # A high percentile of the recent chunk-to-plan times, plus one 400 Hz tick and
         # transport: on a loaded machine the frozen window grows with the measured delay.
         return float(np.percentile(self._process_times, 95)) + HANDOFF_MARGIN_S
