@@ -149,6 +149,8 @@ def tick_summary(statistics):
     # that the snapshot does not (seen once: 1 gap counted, max period 3.94 ms).
     periods = np.array(statistics.periods)
     stats = statistics.summary()
+    if periods.size == 0:
+        return stats
     stats.update({'rate_hz': float(1.0 / np.mean(periods)),
                   'period_p50_ms': percentile_ms(periods, 50),
                   'period_p99_ms': percentile_ms(periods, 99),

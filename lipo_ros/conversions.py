@@ -150,6 +150,11 @@ def _uniform_points(data: bytes, offset: int, num_points: int, width: int):
             probe += -(probe - 4) % 8 + 8 * count
     if not num_points or counts[0] != width:
         return None
+    # A point of these sizes takes at least its four counts, time_from_start and doubles: a
+    # count of points the bytes cannot hold is a lie, and laying it out would take time and
+    # memory in proportion to it (the point-by-point reader stops at the first missing one).
+    if num_points * (24 + 8 * sum(counts)) > size - offset:
+        return None
     key = (offset, num_points, tuple(counts))
     layout = _POINT_LAYOUTS.get(key)
     if layout is None:
@@ -266,6 +271,7 @@ def trajectory_positions(msg: Union[JointTrajectory, bytes],
 # Joint orders seen recently: (message names, configured names) -> columns, None if the same.
 _COLUMNS = {}
 _MAX_COLUMNS = 16
+_NOT_MAPPED = object()
 
 
 def _positions_in_order(arrays: TrajectoryArrays, joint_names: Sequence[str]) -> np.ndarray:
@@ -274,9 +280,8 @@ def _positions_in_order(arrays: TrajectoryArrays, joint_names: Sequence[str]) ->
     # A policy sends the same names every time: map them once (map_joint_names raises for
     # missing or duplicate names, and such a mapping is not kept).
     key = (tuple(arrays.joint_names), tuple(joint_names))
-    if key in _COLUMNS:
-        columns = _COLUMNS[key]
-    else:
+    columns = _COLUMNS.get(key, _NOT_MAPPED)
+    if columns is _NOT_MAPPED:
         columns = map_joint_names(arrays.joint_names, joint_names)
         if np.array_equal(columns, np.arange(len(arrays.joint_names))):
             columns = None

@@ -7,6 +7,8 @@ what rclpy serializes must decode to the same arrays as the message itself. Padd
 not compared: rclpy leaves them uninitialised.
 """
 
+import struct
+
 from builtin_interfaces.msg import Duration
 from lipo_ros import conversions
 from lipo_ros.conversions import (chunk_from_joint_trajectory, chunk_to_joint_trajectory,
@@ -177,6 +179,31 @@ def test_chunk_from_bytes_equals_chunk_from_message():
     assert np.array_equal(from_bytes.positions, from_message.positions)
     assert from_bytes.obs_time_s == from_message.obs_time_s == 123.25
     assert not unstamped_bytes and not unstamped_message
+
+
+def test_a_point_count_the_bytes_cannot_hold_is_rejected_without_laying_it_out(monkeypatch):
+    # One real point, a header claiming as many points as there are bytes: rejected as a
+    # ChunkError, and the one-struct reader neither lays out nor caches that many points.
+    def points(count):
+        msg = JointTrajectory(joint_names=['a', 'b', 'c'])
+        msg.points = [JointTrajectoryPoint(positions=[0.1, 0.2, 0.3])] * count
+        return serialize_message(msg)
+
+    one, two = points(1), points(2)
+    count_offset = next(offset for offset in range(4, len(one) - 3, 4)
+                        if struct.unpack_from('<I', one, offset)[0] == 1
+                        and struct.unpack_from('<I', two, offset)[0] == 2)
+    lying = bytearray(one + bytes(4000))
+    struct.pack_into('<I', lying, count_offset, len(lying))
+
+    def not_laid_out(*args):
+        raise AssertionError('an impossible point count was laid out')
+
+    monkeypatch.setattr(conversions, '_lay_out_points', not_laid_out)
+    layouts = dict(conversions._POINT_LAYOUTS)
+    with pytest.raises(ChunkError):
+        trajectory_arrays(bytes(lying))
+    assert conversions._POINT_LAYOUTS == layouts
 
 
 def test_point_with_wrong_number_of_positions_is_rejected_by_name():

@@ -68,6 +68,16 @@ def test_non_finite_observation_time():
         validate_chunk(good(), float('nan'), CONFIG)
 
 
+@pytest.mark.parametrize('bad', [float('nan'), float('inf')])
+@pytest.mark.parametrize('where', [0, 7])
+def test_non_finite_time_from_start(bad, where):
+    # A NaN offset used to pass every timing comparison and give the chunk a NaN stamp.
+    times = DT * np.arange(50)
+    times[where] = bad
+    with pytest.raises(chunk_module.ChunkTimingError, match='not finite'):
+        validate_chunk(good(), 1.0, CONFIG, times)
+
+
 def test_joint_name_mapping():
     np.testing.assert_array_equal(map_joint_names(['x', 'b', 'a'], ['a', 'b']), [2, 1])
     with pytest.raises(chunk_module.JointNameError, match='missing'):

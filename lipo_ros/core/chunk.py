@@ -160,6 +160,8 @@ def validate_chunk(positions, obs_time_s: float, config: LipoConfig,
         offsets = np.asarray(time_from_start_s, dtype=float)
         if offsets.shape != (steps,):
             raise ChunkTimingError(f'{offsets.size} time_from_start values for {steps} actions')
+        if not math.isfinite(float(offsets.sum())):
+            raise ChunkTimingError('time_from_start is not finite')
         steps_dt = np.diff(offsets)
         shortest, longest = float(steps_dt.min()), float(steps_dt.max())
         if shortest <= 0:
