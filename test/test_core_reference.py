@@ -31,7 +31,7 @@ def test_reference_rejects_short_past_and_bad_windows():
         build_reference(np.zeros((11, 2)), np.zeros((50, 2)), 10, 10)
 
 
-def test_reference_is_the_blend_of_blend_weights_bit_for_bit():
+def test_reference_is_the_paper_blend_bit_for_bit():
     # build_reference computes the weights on the blend zone only; they must be the same.
     rng = np.random.default_rng(1)
     for _ in range(50):
@@ -39,7 +39,9 @@ def test_reference_is_the_blend_of_blend_weights_bit_for_bit():
         blend_end = delay + int(rng.integers(1, 12))
         q_new = rng.normal(size=(blend_end + int(rng.integers(1, 30)), 4))
         q_past = rng.normal(size=(blend_end + 1, 4))
-        alpha = blend_weights(q_new.shape[0], delay, blend_end)[:, None]
+        # The paper's weights, written out (not through blend_weights, which the code uses).
+        steps = np.arange(q_new.shape[0], dtype=float)[:, None]
+        alpha = np.clip((steps - delay) / float(blend_end - delay), 0.0, 1.0)
         expected = (1.0 - alpha) * q_past[:1].repeat(q_new.shape[0], 0) + alpha * q_new
         expected[:blend_end + 1] = ((1.0 - alpha[:blend_end + 1]) * q_past
                                     + alpha[:blend_end + 1] * q_new[:blend_end + 1])

@@ -30,14 +30,10 @@ def build_reference(q_past: np.ndarray, q_new: np.ndarray, delay_steps: int,
     if q_past.shape[0] <= blend_end_steps or q_past.shape[1:] != q_new.shape[1:]:
         raise ValueError(f'q_past shape {q_past.shape} does not cover steps 0..{blend_end_steps} '
                          f'of q_new {q_new.shape}')
-    if not 0 <= delay_steps < blend_end_steps:
-        raise ValueError(f'need 0 <= delay_steps < blend_end_steps, got {delay_steps}, '
-                         f'{blend_end_steps}')
+    # The weights of the zone only (0 before it, 1 after): fewer steps on the chunk path.
+    alpha = blend_weights(blend_end_steps, delay_steps, blend_end_steps)[delay_steps + 1:, None]
     q_ref = q_new.copy()
     zone = slice(delay_steps + 1, blend_end_steps)
-    # blend_weights on the zone only (0 before it, 1 after): fewer steps on the chunk path.
-    alpha = (np.arange(delay_steps + 1, blend_end_steps, dtype=float)[:, None]
-             - delay_steps) / float(blend_end_steps - delay_steps)
     q_ref[zone] = (1.0 - alpha) * q_past[zone] + alpha * q_new[zone]
     q_ref[:delay_steps + 1] = q_past[:delay_steps + 1]
     return q_ref
