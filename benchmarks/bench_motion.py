@@ -71,9 +71,7 @@ from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 from lipo_ros import metrics
 from lipo_ros.core.config import LipoConfig
-from lipo_ros.core.qp import JerkSmoother
 from lipo_ros.core.spline import QuinticSpline
-from lipo_ros.core.timeline import Timeline
 from lipo_ros.offline import OfflineResult, OfflineRunner, STALL_SPEED_RAD_S
 from lipo_ros.synthetic import (ClosedLoopPolicySource, joint_names, LatencyModel, make_policy,
                                 PolicyErrors, swing_joints, SyntheticPolicy)
@@ -290,10 +288,8 @@ def run_offline(setup: Setup, config: LipoConfig, smoothing_enabled: bool
     """
     source = ClosedLoopPolicySource(setup.policy, setup.latency)
     runner = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ, smoothing_enabled=smoothing_enabled)
-    smoother = JerkSmoother(time_limit_s=None, max_rounds=config.qp_max_rounds)
-    timeline = Timeline(config, smoother=smoother)
-    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s,
-                        timeline=timeline)
+    # The runner's own timeline: the config's QP rounds, no wall-clock QP budget.
+    result = runner.run(source, t_start_s=0.0, q0=setup.q0, end_s=setup.end_s)
     return result, source
 
 
