@@ -221,6 +221,7 @@ class _ShapeProblem:
         count = constraints.shape[0]
         self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size), constraints,
                           -np.ones(count), np.ones(count), **settings)
+        self.dual_zeros = self.zeros if count == size else np.zeros(count)
         # The extension's solver under OSQP's Python wrapper, for the per-chunk calls: the
         # wrapper's update() clamps the bounds to OSQP_INFTY (ours are finite) through module
         # lookups and its solve() copies every info field and both iterates, 0.1 ms per chunk
@@ -233,10 +234,10 @@ class _ShapeProblem:
         core = self._core
         if core is None:
             self.solver.update(q=q, l=lower, u=upper)
-            self.solver.warm_start(x=self.zeros, y=self.zeros)
+            self.solver.warm_start(x=self.zeros, y=self.dual_zeros)
         else:
             core.update_data_vec(q=q, l=lower, u=upper)
-            core.warm_start(self.zeros, self.zeros)
+            core.warm_start(self.zeros, self.dual_zeros)
 
     def iterate(self):
         """Run OSQP on from its iterate; return (status_val, iterations, x)."""
@@ -427,12 +428,10 @@ class JerkSmoother:
         try:
             problem = self._rate_problem(num_rows, free_from, num_joints, blocks)
             data = problem.data_map @ x_ref
-            problem.solver.update(q=data[:num_free].ravel(), l=np.concatenate(lows),
-                                  u=np.concatenate(highs))
-            solution = solve_passing_on_interrupt(problem.solver)
+            problem.load(data[:num_free].ravel(), np.concatenate(lows), np.concatenate(highs))
+            status, iterations, x = problem.iterate()
         except Exception:  # as in solve(): nothing may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
-        status = solution.info.status_val
         if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
                       osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
             result = self.solve(x_ref, free_from, lower, upper)
@@ -442,10 +441,8 @@ class JerkSmoother:
                                 used_fallback=False,
                                 solve_time_s=time.perf_counter() - start,
                                 iterations=result.iterations, objective=result.objective)
-        iterations = int(solution.info.iter)
         if status in _NAMED_FALLBACKS:
             return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
-        x = solution.x
         if (status not in _ACCEPTED_STATUSES or x is None
                 or not math.isfinite(float(np.sum(x)))):
             return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
