@@ -65,19 +65,25 @@ _UINT32 = struct.Struct('<I')
 _STAMP = struct.Struct('<iI')
 
 
+def _padding(offset: int, alignment: int) -> int:
+    """Return the pad bytes before a field of this alignment at absolute ``offset``."""
+    # CDR aligns relative to the payload, which starts after the 4-byte encapsulation header.
+    return -(offset - 4) % alignment
+
+
 def _malformed(detail: str) -> ChunkShapeError:
     return ChunkShapeError(f'malformed serialized JointTrajectory: {detail}')
 
 
 def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
-    # Offsets are absolute; CDR aligns relative to the payload after the 4-byte header.
+    # Offsets are absolute (see _padding).
     size = len(data)
     offset = 4
     sec, nanosec = _STAMP.unpack_from(data, offset)
     offset += 8
 
     def read_string(offset):
-        offset += -(offset - 4) % 4
+        offset += _padding(offset, 4)
         length, = _UINT32.unpack_from(data, offset)
         end = offset + 4 + length
         if length == 0 or end > size or data[end - 1] != 0:
@@ -85,7 +91,7 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
         return data[offset + 4:end - 1].decode('utf-8'), end
 
     _, offset = read_string(offset)       # header.frame_id (not used)
-    offset += -(offset - 4) % 4
+    offset += _padding(offset, 4)
     num_names, = _UINT32.unpack_from(data, offset)
     offset += 4
     if num_names > size:
@@ -94,7 +100,7 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
     for _ in range(num_names):
         name, offset = read_string(offset)
         names.append(name)
-    offset += -(offset - 4) % 4
+    offset += _padding(offset, 4)
     num_points, = _UINT32.unpack_from(data, offset)
     offset += 4
     if num_points > size:
@@ -147,7 +153,7 @@ def _uniform_points(data: bytes, offset: int, num_points: int, width: int):
         counts.append(count)
         probe += 4
         if count:
-            probe += -(probe - 4) % 8 + 8 * count
+            probe += _padding(probe, 8) + 8 * count
     if not num_points or counts[0] != width:
         return None
     # A point of these sizes takes at least its four counts, time_from_start and doubles: a
@@ -184,7 +190,7 @@ def _lay_out_points(offset: int, num_points: int, counts: Sequence[int]):
             fields.append('I')
             position += 4
             if count:
-                padding = -(position - 4) % 8
+                padding = _padding(position, 8)
                 if field == 0:
                     starts[index] = position + padding
                 fields.append(f'{padding + 8 * count}x')
@@ -206,7 +212,7 @@ def _points_one_by_one(data: bytes, offset: int, num_points: int, width: int):
             count, = unpack_count(data, offset)
             offset += 4
             if count:
-                offset += -(offset - 4) % 8
+                offset += _padding(offset, 8)
                 if field == 0:
                     starts[index] = offset
                 offset += 8 * count
@@ -448,7 +454,7 @@ class _CdrWriter:
         self.buffer = bytearray(CDR_LITTLE_ENDIAN_HEADER)
 
     def _align(self, size: int) -> None:
-        self.buffer.extend(bytes(-(len(self.buffer) - 4) % size))
+        self.buffer.extend(bytes(_padding(len(self.buffer), size)))
 
     def uint32(self, value: int) -> None:
         self._align(4)
