@@ -44,7 +44,7 @@ import piqp
 from scipy import linalg, sparse
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from lipo_ros.core.qp import jerk_objective, JerkSmoother  # noqa: E402, I100
+from lipo_ros.core.qp import DEFAULT_MAX_ROUNDS, jerk_objective, JerkSmoother  # noqa: E402, I100
 from lipo_ros.synthetic import qp_instance  # noqa: E402, I100
 
 DT_S = 1.0 / 30.0
@@ -75,9 +75,8 @@ def third_difference(num_rows):
 class LipoSolver:
     """The package's smoother; also recovers OSQP's iterate before the projection."""
 
-    def __init__(self, max_rounds=None):
-        self.smoother = JerkSmoother() if max_rounds is None else JerkSmoother(
-            max_rounds=max_rounds)
+    def __init__(self, max_rounds=DEFAULT_MAX_ROUNDS):
+        self.smoother = JerkSmoother(max_rounds=max_rounds)
 
     def solve(self, x_ref, free_from, lower, upper):
         return self.smoother.solve(x_ref, free_from, lower, upper).eps
