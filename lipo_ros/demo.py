@@ -158,8 +158,9 @@ def _tap_follower(follower, recording: Recording) -> None:
     """Record every sample and plan switch of the interpolator (called from its thread)."""
     _tap(follower, 'sample',
          lambda args, state: recording.commands.append((args[0],) + tuple(state)))
-    _tap(follower, 'set_plan', lambda args, _: recording.plans.append(
-        (args[0], args[1], args[2], np.array(args[3], dtype=float))))
+    _tap(follower, 'apply', lambda args, _: recording.plans.append(
+        (args[0].time_s, args[0].plan_start_s, args[0].plan_dt_s,
+         np.array(args[0].plan_positions, dtype=float))))
 
 
 @contextlib.contextmanager

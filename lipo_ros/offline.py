@@ -8,8 +8,10 @@ The smoother and interpolator nodes' loop in simulated time, for replay, demo an
 - a chunk is validated and handed to ``Timeline.on_chunk(t_arrival, chunk)`` at its arrival
   time; a rejected chunk (``ChunkError``) is counted by its ``reason`` and the run goes on;
 - each accepted plan reaches the interpolator at its next 400 Hz tick, which calls
-  ``PlanFollower.set_plan(t_tick, plan.start_time_s, plan.dt_s, plan.steps)``;
-- the interpolator samples ``PlanFollower.sample(t)`` on every 400 Hz tick.
+  ``PlanFollower.set_plan(t_tick + lead, plan.start_time_s, plan.dt_s, plan.steps)`` (the
+  switch then happens at the plan's first knot at or after that time);
+- the interpolator samples ``PlanFollower.sample(t + lead)`` on every 400 Hz tick, ``lead``
+  being ``config.command_lead_s`` (the node's point_time_from_start_s).
 
 At equal times a chunk arrival is handled before the timeline tick, and a plan handed over at a
 400 Hz tick is switched to before that tick's sample. Simulated time never advances while a QP
@@ -547,12 +549,15 @@ class _Simulation:
     def interpolator_tick(self, t: float) -> None:
         """Run the interpolator's tick: take over the plans that reached it, then sample."""
         self.deliver_until(t)
+        # As the node: the sample is the trajectory command_lead_s ahead (the controller
+        # reaches it then), and a plan switches in after everything sampled so far.
+        sample_t = t + self.config.command_lead_s
         while self.pending_plans and self.pending_plans[0][0] <= t + TIME_TOLERANCE_S:
             _, plan = self.pending_plans.pop(0)
-            self.follower.set_plan(t, plan.start_time_s, plan.dt_s, plan.steps)
-        q, qd, qdd = self.follower.sample(t)
+            self.follower.set_plan(sample_t, plan.start_time_s, plan.dt_s, plan.steps)
+        q, qd, qdd = self.follower.sample(sample_t)
         self.last_q = q
-        self.samples.append((t, q, qd, qdd))
+        self.samples.append((sample_t, q, qd, qdd))
 
     # ------------------------------------------------------------------------ result
     def result(self) -> OfflineResult:

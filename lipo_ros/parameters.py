@@ -86,6 +86,11 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='latency_window'),
     _S('latency_percentile', DOUBLE, 90.0, 'Percentile of recent latencies planned with.',
        1.0, 100.0, config_field='latency_percentile'),
+    _S('point_time_from_start_s', DOUBLE, 0.0025,
+       'time_from_start of the streamed point (stamp 0 = now); the point is the trajectory at '
+       'now + this, so the lead adds no lag, s. Shared: the smoother freezes it too (every '
+       'sample sent ahead is committed). Read-only: the frozen window depends on it.',
+       0.0, 1.0, read_only=True, config_field='command_lead_s'),
     _S('commit_lookahead_s', DOUBLE, 0.01,
        'How far ahead of now the interpolator may have used the plan when a new one reaches '
        'it (raised on the fly to the measured chunk-to-plan time), s.', 0.0, 1.0,
@@ -170,9 +175,6 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
        read_only=True),
     _S('array_command_topic', STRING, '/forward_position_controller/commands',
        'Float64MultiArray position commands out.', read_only=True),
-    _S('point_time_from_start_s', DOUBLE, 0.0025,
-       'time_from_start of the streamed point (stamp 0 = now); the point is the trajectory at '
-       'now + this, so the lead adds no lag, s.', 0.0, 1.0),
     _S('realtime_thread', BOOL, True,
        'Run the loop in a dedicated thread with absolute-time scheduling (off with sim time).',
        read_only=True),

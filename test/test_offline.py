@@ -89,10 +89,12 @@ def test_closed_loop_answers_requests_and_never_starves(closed_loop):
     assert result.rejects_by_reason == {}
     # Every request but possibly the last was answered by an accepted chunk.
     assert result.request_times_s.size - len(result.accepted) in (0, 1)
-    # The observe hook saw the output position at each request.
+    # The observe hook saw the output position at each request: the latest command, which
+    # is the trajectory command_lead_s after its tick.
     assert [t for t, _ in policy.observed] == result.request_times_s.tolist()
     t_obs, q_obs = policy.observed[2]
-    index = int(np.flatnonzero(result.t_s <= t_obs + 1e-9)[-1])
+    lead = LipoConfig(joint_names=('a',)).command_lead_s
+    index = int(np.flatnonzero(result.t_s <= t_obs + lead + 1e-9)[-1])
     np.testing.assert_allclose(q_obs, result.q[index], atol=0.0)
 
 
@@ -139,8 +141,10 @@ def test_executed_plan_is_the_plan_in_force_at_each_step(closed_loop):
 
 def test_stream_passes_through_the_executed_samples(closed_loop):
     _, result = closed_loop
-    # 400 Hz and 30 Hz ticks coincide every 0.1 s; the spline is exact at its knots.
+    # 400 Hz and 30 Hz ticks coincide every 0.1 s; the spline is exact at its knots. (The
+    # samples are the trajectory command_lead_s after their ticks: none at the first action.)
     common = np.arange(0, result.action_t_s.size, 3)
+    common = common[result.action_t_s[common] >= result.t_s[0]]
     stream_index = np.rint((result.action_t_s[common] - result.t_s[0]) / TICK_S).astype(int)
     np.testing.assert_allclose(result.q[stream_index], result.action_q[common], atol=1e-9)
 

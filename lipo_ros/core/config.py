@@ -57,6 +57,10 @@ class LipoConfig:
     # when the new plan reaches it (processing, transport, one 400 Hz tick). The smoother node
     # raises it on the fly to its measured chunk-to-plan time when that is longer.
     commit_lookahead_s: float = 0.01
+    # How far ahead of its clock the interpolator samples the spline (a command reaches the
+    # controller this much later, so the sample is the trajectory there): part of what is
+    # committed when a plan switches in.
+    command_lead_s: float = 0.0025
     stop_tail_steps: int = 15
     max_future_stamp_s: float = 0.05
     max_chunk_jump_rad: float = 0.5
@@ -98,6 +102,7 @@ class LipoConfig:
             object.__setattr__(self, name, int(value))
         for name in ('action_period_s', 'request_margin_s', 'request_timeout_s',
                      'initial_latency_s', 'latency_percentile', 'commit_lookahead_s',
+                     'command_lead_s',
                      'max_future_stamp_s', 'max_chunk_jump_rad', 'limit_tolerance_rad',
                      'startup_max_velocity_rad_s', 'solver_time_limit_s',
                      'task_space_tolerance_mm'):
@@ -124,6 +129,7 @@ class LipoConfig:
         self._require(0 < self.latency_percentile <= 100, 'latency_percentile',
                       'must be in (0, 100]')
         self._require(self.commit_lookahead_s >= 0, 'commit_lookahead_s', 'must be >= 0')
+        self._require(self.command_lead_s >= 0, 'command_lead_s', 'must be >= 0')
         self._require(self.stop_tail_steps >= 3, 'stop_tail_steps',
                       'must be >= 3 to bring velocity and acceleration to zero')
         self._require(self.max_future_stamp_s >= 0, 'max_future_stamp_s', 'must be >= 0')

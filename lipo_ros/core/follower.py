@@ -1,23 +1,46 @@
 """The interpolator's state: the current spline, C2 plan switches and sampling at any time."""
 
+from dataclasses import dataclass
 import math
 
 import numpy as np
 
 from .spline import QuinticSpline
 
-# Knots closer than this to the running trajectory count as "the same plan" at a switch.
-SWITCH_AGREEMENT_RAD = 1e-6
+
+@dataclass(frozen=True)
+class PlanSwitch:
+    """A prepared plan switch: the new spline and the trajectory list that includes it."""
+
+    time_s: float
+    spline: QuinticSpline
+    splines: list
+    generation: int
+    plan_start_s: float
+    plan_dt_s: float
+    plan_positions: np.ndarray
 
 
 class PlanFollower:
     """
     What the 400 Hz interpolator runs: the current spline, C2 switches, an optional clamp.
 
-    ``set_plan(t_switch, ...)`` starts the new spline from the follower's own (q, qd, qdd) at
-    ``t_switch``, so the output is continuous in all three across the switch whatever the new
-    plan does later. Samples before ``t_switch`` keep coming from the spline that was in force
-    there, so a switch time a little after the caller's clock (its next tick) is fine.
+    ``set_plan(t_first_unused, ...)`` never changes the trajectory before the first plan knot at
+    or after ``t_first_unused`` (the earliest time the caller will sample from now on): up to
+    that knot the spline in force keeps running, bit for bit, and from the knot on a new spline
+    starts from its (q, qd, qdd) there and joins the new plan at the next knot. So everything
+    already sampled or sent ahead stays valid, the output is continuous in all three across
+    the switch whatever the new plan does, and the plan only has to agree with the running
+    one up to that knot (the timeline's frozen window, core/timeline.py).
+
+    Why at a knot, not at the caller's time: the knot derivatives are five-point stencils, so
+    the segment that contains a time t in [k, k+1] depends on the plan's samples k-2 .. k+3.
+    Starting a new spline at t itself (what this class did before) bends the trajectory right
+    after t unless the plan is frozen up to k+3, one step more than the commit horizon needs
+    (a review measured 1e-4 rad / 1.6 rad/s^2 against the old spline inside the frozen window
+    for a 0.01 rad offset, 3.3e-3 rad / 54 rad/s^2 for 0.1 rad). Keeping the old segment to the
+    next knot k+1 needs the plan frozen only up to k+1 = ceil(t / dt): zero overhead, and the
+    new spline equals the old one on everything used.
     """
 
     def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,
@@ -26,7 +49,8 @@ class PlanFollower:
         Create a follower for ``num_joints`` joints, without a trajectory yet.
 
         ``min_switch_gap_s`` is passed to ``QuinticSpline.from_state`` (None: a quarter of the
-        plan's dt). The optional limits clamp sampled positions as a last-resort guard.
+        plan's dt); a switch starts at a knot, so the first new segment is one step long. The
+        optional limits clamp sampled positions as a last-resort guard.
         """
         if int(num_joints) != num_joints or num_joints < 1:
             raise ValueError(f'num_joints must be a positive integer, got {num_joints}')
@@ -39,11 +63,14 @@ class PlanFollower:
         self._min_switch_gap_s = min_switch_gap_s
         self.set_limits(lower_limits, upper_limits)
         self._spline: QuinticSpline | None = None
-        self._previous_spline: QuinticSpline | None = None
-        self._switch_time_s = -math.inf
+        # Splines in force from their start times on, oldest first: a switch takes effect at
+        # a knot that may lie a few ticks ahead, and another plan may come before it.
+        self._splines: list[tuple[float, QuinticSpline]] = []
         self._has_plan = False
         self._num_switches = 0
         self._num_clamped_samples = 0
+        self._last_switch_time_s = -math.inf
+        self._generation = 0
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -69,63 +96,100 @@ class PlanFollower:
         if q.shape != (self._num_joints,):
             raise ValueError(f'q must have {self._num_joints} entries, got shape {q.shape}')
         self._spline = QuinticSpline.hold(t, q)
-        self._previous_spline = None
-        self._switch_time_s = -math.inf
+        self._splines = [(-math.inf, self._spline)]
+        self._generation += 1
         self._has_plan = False
+        self._last_switch_time_s = -math.inf
 
     def _active_spline(self, t: float) -> QuinticSpline:
         """Return the spline in force at time t."""
-        if t < self._switch_time_s and self._previous_spline is not None:
-            return self._previous_spline
-        return self._spline
+        splines = self._splines
+        for index in range(len(splines) - 1, 0, -1):
+            if t >= splines[index][0]:
+                return splines[index][1]
+        return splines[0][1]
 
-    def set_plan(self, t_switch: float, t0: float, dt: float, positions: np.ndarray) -> None:
+    def set_plan(self, t_first_unused: float, t0: float, dt: float,
+                 positions: np.ndarray) -> float:
         """
-        Follow the plan ``positions[i]`` at ``t0 + i * dt`` from ``t_switch`` on.
+        Follow the plan ``positions[i]`` at ``t0 + i * dt`` from its first knot >= t_first_unused.
 
-        The new spline starts from the current trajectory's (q, qd, qdd) at ``t_switch``
-        (unclamped). Without a previous ``reset`` or plan there is no state to continue from,
-        so the plan's own spline is followed as is. Raises ValueError for positions that are not
-        a finite (N, J) array with J = num_joints, or for non-finite times.
+        ``t_first_unused`` is the earliest time the caller samples after this call (for the
+        interpolator: its next tick plus the point lead); the trajectory before the switch knot
+        is the one already in force. Returns the switch time (that knot's time; the plan's end
+        if it ends before ``t_first_unused``, or ``t_first_unused`` itself for a first plan
+        without a previous ``reset``, which is then followed as is). Raises ValueError for
+        positions that are not a finite (N, J) array with J = num_joints, or for non-finite
+        times. Same as ``apply(prepare_switch(...))``.
+        """
+        switch = self.prepare_switch(t_first_unused, t0, dt, positions)
+        self.apply(switch)
+        return switch.time_s
+
+    def prepare_switch(self, t_first_unused: float, t0: float, dt: float,
+                       positions: np.ndarray) -> 'PlanSwitch':
+        """
+        Build the switch to a plan without changing what ``sample`` returns (see set_plan).
+
+        The expensive part (the new spline) happens here, so a caller can do it off its
+        real-time thread and hand the result to ``apply`` there, or under a lock. Only
+        ``apply`` (or ``reset``) changes the follower; a switch prepared before another
+        ``apply`` belongs to a stale trajectory and is refused by ``apply``.
         """
         positions = np.asarray(positions, dtype=float)
         if positions.ndim != 2 or positions.shape[1] != self._num_joints:
             raise ValueError(f'plan positions must have shape (N, {self._num_joints}), got '
                              f'{positions.shape}')
-        t_switch = float(t_switch)
-        if not math.isfinite(t_switch):
-            raise ValueError(f't_switch must be finite, got {t_switch}')
+        t_first_unused = float(t_first_unused)
+        if not math.isfinite(t_first_unused):
+            raise ValueError(f't_first_unused must be finite, got {t_first_unused}')
         if self._spline is None:
             new_spline = QuinticSpline.through_samples(t0, dt, positions)
-            old_spline = None
-        else:
-            old_spline = self._active_spline(t_switch)
-            q, qd, qdd = old_spline.evaluate(t_switch)
-            gap = self._min_switch_gap_s
-            if not self._agrees_ahead(old_spline, t_switch, t0, dt, positions):
-                # The new plan differs from the running trajectory right after the switch (it
-                # arrived after its frozen window, or it is unrelated): connect over at least
-                # one full step, so the mismatch costs a gentle curve, not a jerk spike.
-                gap = max(gap if gap is not None else 0.0, dt)
-            new_spline = QuinticSpline.from_state(t_switch, q, qd, qdd, t0, dt, positions,
-                                                  min_first_gap_s=gap)
-        self._previous_spline = old_spline
-        self._switch_time_s = t_switch if old_spline is not None else -math.inf
-        self._spline = new_spline
+            return PlanSwitch(t_first_unused, new_spline, [(-math.inf, new_spline)],
+                              self._generation, t0, dt, positions)
+        switch_s = self.switch_time_for(t_first_unused, t0, dt, positions.shape[0])
+        q, qd, qdd = self._active_spline(switch_s).evaluate(switch_s)
+        new_spline = QuinticSpline.from_state(switch_s, q, qd, qdd, t0, dt, positions,
+                                              min_first_gap_s=self._min_switch_gap_s)
+        # Splines that start at or after the switch are superseded; those whose successor
+        # starts before t_first_unused will never be sampled again.
+        kept = [entry for entry in self._splines if entry[0] < switch_s]
+        while len(kept) > 1 and kept[1][0] <= t_first_unused:
+            kept.pop(0)
+        kept.append((switch_s, new_spline))
+        return PlanSwitch(switch_s, new_spline, kept, self._generation, t0, dt, positions)
+
+    def apply(self, switch: 'PlanSwitch') -> None:
+        """Make a prepared switch the trajectory (cheap: safe on a real-time thread)."""
+        if switch.generation != self._generation:
+            raise RuntimeError('this switch was prepared before another switch or reset was '
+                               'applied; prepare it again')
+        self._splines = switch.splines
+        self._spline = switch.spline
+        self._generation += 1
         self._has_plan = True
         self._num_switches += 1
+        self._last_switch_time_s = switch.time_s
 
     @staticmethod
-    def _agrees_ahead(old_spline: QuinticSpline, t_switch: float, t0: float, dt: float,
-                      positions: np.ndarray) -> bool:
-        """Return True if the new plan's next two knots lie on the running trajectory."""
-        first = max(int(math.floor((t_switch - t0) / dt)) + 1, 0)
-        knots = positions[first:first + 2]
-        if knots.shape[0] == 0:
-            return True
-        times = t0 + dt * np.arange(first, first + knots.shape[0])
-        expected, _, _ = old_spline.evaluate_many(times)
-        return bool(np.max(np.abs(expected - knots)) <= SWITCH_AGREEMENT_RAD)
+    def switch_time_for(t_first_unused: float, t0: float, dt: float, num_samples: int) -> float:
+        """
+        Return when a plan at ``t0 + i * dt`` takes over if sampling resumes at t_first_unused.
+
+        The first knot at or after ``t_first_unused`` (knot times within 1e-9 s of it count as
+        at it: stamps are integer nanoseconds); the plan's last knot if that is earlier, or
+        ``t_first_unused`` when even that is in the past.
+        """
+        dt = float(dt)
+        index = max(math.ceil((t_first_unused - t0) / dt - 1e-9 / dt), 0)
+        # ceil() of a rounded quotient can be one off; fix it against the actual knot time.
+        while index > 0 and t0 + (index - 1) * dt >= t_first_unused - 1e-9:
+            index -= 1
+        while t0 + index * dt < t_first_unused - 1e-9:
+            index += 1
+        if index > num_samples - 1:
+            return t_first_unused
+        return t0 + index * dt
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """
@@ -182,5 +246,10 @@ class PlanFollower:
 
     @property
     def spline(self) -> QuinticSpline | None:
-        """Return the spline in force since the last switch (None before any reset or plan)."""
+        """Return the newest trajectory (None before any reset or plan); see last_switch_time_s."""
         return self._spline
+
+    @property
+    def last_switch_time_s(self) -> float:
+        """Return when the newest spline takes over (-inf before any switch)."""
+        return self._last_switch_time_s

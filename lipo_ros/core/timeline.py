@@ -29,11 +29,15 @@ from .task_space import MM_PER_M, TaskSpaceBound
 
 # Grid times closer than this to an observation time count as equal (float rounding of stamps).
 GRID_TOLERANCE_S = 1e-7
-# Samples beyond the one executing that count as committed: the interpolator's segment
-# [k, k+1] needs knots k and k+1 (frozen this way). Its five-point knot derivatives also touch
-# sample k+3 with weight 1/12; freezing that one too would cost a step of every blend zone,
-# and the switch is C2 by construction either way (core/follower.py).
-SPLINE_SUPPORT_STEPS = 2
+# The interpolator switches to a new plan at the first knot at or after the first time it has
+# not sampled yet (core/follower.py): up to that knot the running spline goes on unchanged, so
+# the new plan must equal the old one exactly up to it and nowhere else. The frozen window is
+# therefore ceil(commit horizon / dt) steps, with no extra support steps: the five-point knot
+# derivatives of the segments after the knot belong to the new plan alone.
+
+# Delay windows set up at reset: delay_steps and the next ones. A cold start's first chunk is
+# often several times slower than the rest; its window cannot be known ahead.
+STARTUP_PREPARED_DELAYS = 6
 
 STATE_WAITING = 'waiting'      # holding still, no chunk yet (start-up) or at rest after a stop
 STATE_MOVING = 'moving'        # following chunk-derived samples
@@ -162,6 +166,7 @@ class Timeline:
         self._operator_hold = False
         self._starved_plan_sequence = -1
         self._sequence = 0
+        self._last_handoff_s = 0.0
         self.starvation_events = 0
         self.task_space: Optional[TaskSpaceBound] = None
 
@@ -226,8 +231,10 @@ class Timeline:
         config = self._config
         joints = int(np.count_nonzero(config.smoothed_joint_mask))
         for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
-            for delay in range(config.delay_steps, config.delay_steps + 3):
-                self._smoother.prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
+            for delay in range(config.delay_steps, config.delay_steps + STARTUP_PREPARED_DELAYS):
+                if delay + config.min_blend_steps <= steps - 2:
+                    self._smoother.prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1,
+                                           joints)
 
     def _next_sequence(self) -> int:
         self._sequence += 1
@@ -237,11 +244,45 @@ class Timeline:
         return self._anchor_s + index * self._config.action_period_s
 
     def _commit_step(self, t: float, handoff_s: float = 0.0) -> int:
-        """First step of the current plan that the interpolator cannot have used yet."""
-        dt = self._config.action_period_s
-        t_commit = t + max(self._config.commit_lookahead_s, handoff_s)
-        return int(math.floor((t_commit - self.plan.start_time_s) / dt + GRID_TOLERANCE_S)) + (
-            SPLINE_SUPPORT_STEPS)
+        """
+        Return the last step of the current plan that a plan made at t can no longer change.
+
+        The new plan reaches the interpolator within max(commit_lookahead_s, handoff_s) of t;
+        it has sampled (and sent ahead by command_lead_s) everything before that, and it
+        switches at the first knot at or after it (core/follower.py). That knot is this step.
+        """
+        return self._commit_step_after(t + self._commit_horizon_s(handoff_s)
+                                       - self.plan.start_time_s)
+
+    def _commit_horizon_s(self, handoff_s: float) -> float:
+        config = self._config
+        return max(config.commit_lookahead_s, handoff_s) + config.command_lead_s
+
+    def _commit_step_after(self, elapsed_s: float) -> int:
+        """Return the first step whose time is at or after ``elapsed_s`` from a plan's start."""
+        return int(math.ceil(elapsed_s / self._config.action_period_s - GRID_TOLERANCE_S))
+
+    def blend_zone(self, delay: int, num_steps: int) -> int:
+        """
+        Return the blend end b' for a delay window of ``delay`` steps in a num_steps chunk.
+
+        The blend keeps its configured length (blend_end_steps - delay_steps) when the measured
+        window grows past delay_steps: it moves with the window. Only a chunk too short to hold
+        it gets a shorter blend, down to min_blend_steps; shorter than that raises
+        StaleChunkError. (With b fixed while d grows the blend shrank exactly when latency is
+        high: 24-27 % rougher than the paper's fixed window on real ACT data at L = 5 steps.)
+        """
+        config = self._config
+        blend_end = delay + config.blend_end_steps - config.delay_steps
+        last_usable = num_steps - 2
+        if blend_end > last_usable:
+            blend_end = max(last_usable, delay + config.min_blend_steps)
+        if blend_end > last_usable:
+            raise StaleChunkError(
+                f'the delay window ({delay} steps) and the shortest blend '
+                f'({self._config.min_blend_steps} steps) reach step {blend_end} of a '
+                f'{num_steps}-step chunk: no usable part is left')
+        return blend_end
 
     def state_at(self, t: float) -> str:
         """Describe what the arm is doing at time t."""
@@ -296,27 +337,32 @@ class Timeline:
 
     def _prepare_next_shapes(self) -> None:
         """
-        Set up the QP for the shapes the next chunk will likely have, outside the chunk path.
+        Set up the QP for the shapes the next chunk can have, outside the chunk path.
 
         reset() prepares the delays of a fast policy; a slower one (or a latency that grew)
-        needs longer delay windows, whose OSQP set-up, paid inside on_chunk, would cost about
-        the whole time budget. Shapes already set up cost a dictionary look-up here.
+        needs longer delay windows, whose OSQP set-up, paid inside on_chunk, costs about the
+        whole time budget (the demo's first chunk: 24 ms, a fallback to eps = 0). Every delay
+        the last latency and the estimate can give, one step either side for jitter and the
+        grid phase, is set up here; shapes already set up cost a dictionary look-up.
         """
         prepare = getattr(self._smoother, 'prepare', None)
         if prepare is None:
             return
         config = self._config
-        latency = self.latency.last_s if self.latency.last_s is not None else (
-            self.latency.estimate_s)
-        # The chunk's grid start lies up to one step after its observation: two delays.
-        commit = int(math.floor((latency + config.commit_lookahead_s)
-                                / config.action_period_s)) + SPLINE_SUPPORT_STEPS
+        latencies = [self.latency.estimate_s]
+        if self.latency.last_s is not None:
+            latencies.append(self.latency.last_s)
+        horizon = self._commit_horizon_s(self._last_handoff_s)
+        # The chunk's grid start lies up to one step after its observation.
+        lowest = self._commit_step_after(min(latencies) + horizon) - 1
+        highest = self._commit_step_after(max(latencies) + horizon) + 1
+        delays = range(max(config.delay_steps, lowest), max(config.delay_steps, highest) + 1)
         joints = int(np.count_nonzero(config.smoothed_joint_mask))
-        delays = sorted({max(config.delay_steps, commit - 1), max(config.delay_steps, commit)})
         for delay in delays:
             # On the grid the chunk keeps its length; resampled onto it, it loses one step.
             for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
-                prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
+                if delay + config.min_blend_steps <= steps - 2:
+                    prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
 
     # ---------------------------------------------------------------------- operator hold
     def hold(self, t: float) -> Plan:
@@ -350,6 +396,7 @@ class Timeline:
         the new plan (its measured processing time); the frozen window covers
         max(commit_lookahead_s, handoff_s), so a slow machine freezes more, never too little.
         """
+        self._last_handoff_s = float(handoff_s)
         try:
             return self._plan_from_chunk(t_arrival, chunk, handoff_s)
         except ChunkError as error:
@@ -387,13 +434,13 @@ class Timeline:
         latency_s = t_arrival - t_obs
 
         shift = grid_index - self._plan_grid_index
-        t_commit_step_new = self._commit_step(t_arrival, handoff_s) - shift
-        delay = max(config.delay_steps, t_commit_step_new)
-        blend_end = max(config.blend_end_steps, delay + config.min_blend_steps)
-        if blend_end > num_steps - 2:
-            raise StaleChunkError(
-                f'latency {latency_s:.3f} s leaves no usable part: the delay window '
-                f'({delay} steps) and blend reach step {blend_end} of a {num_steps}-step chunk')
+        committed = self._commit_step_after(t_arrival + self._commit_horizon_s(handoff_s)
+                                            - start_s)
+        delay = max(config.delay_steps, committed)
+        try:
+            blend_end = self.blend_zone(delay, num_steps)
+        except StaleChunkError as error:
+            raise StaleChunkError(f'latency {latency_s:.3f} s: {error}') from None
 
         past = plan.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + blend_end + 1)
         history, q_past = past[:HISTORY_STEPS], past[HISTORY_STEPS:]

@@ -4,7 +4,8 @@ Interpolator node: samples the quintic spline of the current plan at 400 Hz.
 Every tick samples the spline at the current clock time (a late tick is still on the
 trajectory) and publishes one JointTrajectory point with positions, velocities and
 accelerations (and/or a Float64MultiArray for forward_position_controller). A new plan is
-switched in at the next tick, C2-continuously (core PlanFollower).
+switched in at its first knot after everything already sampled, C2-continuously (core
+PlanFollower); its spline is built on the executor thread and handed to the loop under a lock.
 
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
@@ -13,6 +14,7 @@ clock drives it, so tests can step /clock deterministically.
 """
 
 from collections import deque
+import math
 import os
 import signal
 import sys
@@ -47,6 +49,9 @@ GAP_WARN_S = 0.005
 # plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
 # waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
 EXECUTOR_PRIORITY = 10
+# A plan switches in at the first knot after the last sampled time (strictly after it).
+SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
+MAX_SWITCH_ATTEMPTS = 3
 
 
 class TickStatistics:
@@ -110,7 +115,11 @@ class Interpolator(Node):
         self.plans_received = 0
         self.plans_rejected = 0
         self.last_command = None
-        self._pending_plan = None
+        # The follower is shared by the executor thread (plan switches) and the 400 Hz loop
+        # (samples): every access goes through this lock, held for microseconds.
+        self._follower_lock = threading.Lock()
+        self._last_sample_s = -math.inf    # latest spline time sampled (under the lock)
+        self.switch_times: Deque[tuple] = deque(maxlen=1000)   # (plan received, switch) s
         mode = value('output_mode')
         self._trajectory_publisher = None
         self._array_publisher = None
@@ -158,7 +167,8 @@ class Interpolator(Node):
 
     def _on_config(self, config) -> None:
         # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
-        self.follower.set_limits(*config.position_limits())
+        with self._follower_lock:
+            self.follower.set_limits(*config.position_limits())
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         try:
@@ -170,27 +180,46 @@ class Interpolator(Node):
         self.submit_plan(*plan)
 
     def submit_plan(self, start_s: float, dt: float, positions: np.ndarray) -> None:
-        """Take a plan (from /lipo/plan, or in-process in the one-process chain)."""
-        # Handed to the tick (the only place the follower is touched, whatever thread it
-        # runs on); a plan superseded before the tick is simply replaced.
-        self._pending_plan = (start_s, dt, positions)
+        """
+        Take a plan (from /lipo/plan, or in-process in the one-process chain).
+
+        Runs on the executor thread: the new spline is built here, off the 400 Hz loop, and
+        handed over under ``_follower_lock`` (the loop samples under the same lock). The switch
+        happens at the first plan knot after the latest time the loop has sampled (clock +
+        point lead), so the trajectory already sent never changes (core/follower.py). If the
+        loop sampled past that knot while the spline was being built, it is built again for
+        the next knot.
+        """
         self.plans_received += 1
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        for _ in range(MAX_SWITCH_ATTEMPTS):
+            with self._follower_lock:
+                sampled_until = self._last_sample_s
+            t_first_unused = max(sampled_until + SWITCH_AFTER_LAST_SAMPLE_S,
+                                 now_s + self._point_lead_s)
+            switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
+            with self._follower_lock:
+                if self._last_sample_s < switch.time_s:
+                    self.follower.apply(switch)
+                    self.switch_times.append((now_s, switch.time_s))
+                    return
+        self.plans_rejected += 1
+        self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
+                                'knot while the spline was built', throttle_duration_sec=2.0)
 
     def _tick(self, now: Time) -> None:
-        """Sample the current plan at ``now`` (+ the point lead) and publish the command."""
+        """Sample the current plan at ``now`` + the point lead and publish the command."""
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
-        plan, self._pending_plan = self._pending_plan, None
-        if plan is not None:
-            start_s, dt, positions = plan
-            self.follower.set_plan(t, start_s, dt, positions)
-        if not self.follower.has_plan:
-            return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
         # at that time: the lead smooths JTC's hand-over without adding a lag.
         sample_t = t + self._point_lead_s
-        q, qd, qdd = self.follower.sample(sample_t)
+        with self._follower_lock:
+            if not self.follower.has_plan:
+                return
+            q, qd, qdd = self.follower.sample(sample_t)
+            self._last_sample_s = max(self._last_sample_s, sample_t)
         self.last_command = (sample_t, q, qd, qdd)
         if self._trajectory_publisher is not None:
             self._trajectory_publisher.publish(self._command_encoder.encode(q, qd, qdd))
