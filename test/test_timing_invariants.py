@@ -174,12 +174,10 @@ def drive(config: LipoConfig, policy, duration_s: float, processing_s: float = 0
 def config_for(rate_hz: int, latency_steps: float) -> LipoConfig:
     """Return the package's settings for a policy like the ones at this rate."""
     if rate_hz == 10:     # Diffusion-Policy-like: 16 actions at 10 Hz
-        shape = dict(chunk_length_steps=16, delay_steps=1, blend_end_steps=4,
-                     execution_horizon_steps=8)
-    elif rate_hz == 50:   # pi0-like: 50 actions at 50 Hz
-        shape = dict(chunk_length_steps=50, delay_steps=5, blend_end_steps=10)
-    else:                 # ACT-like: 50 actions at 30 Hz (the defaults)
-        shape = dict(chunk_length_steps=50, delay_steps=5, blend_end_steps=10)
+        shape = {'chunk_length_steps': 16, 'delay_steps': 1, 'blend_end_steps': 4,
+                 'execution_horizon_steps': 8}
+    else:   # pi0-like (50 actions at 50 Hz) and ACT-like (50 at 30 Hz, the defaults)
+        shape = {'chunk_length_steps': 50, 'delay_steps': 5, 'blend_end_steps': 10}
     return LipoConfig(joint_names=JOINTS, action_period_s=1.0 / rate_hz,
                       passthrough_joints=('gripper',),
                       initial_latency_s=latency_steps / rate_hz, **shape)
