@@ -25,6 +25,7 @@ from .config import LipoConfig
 from .plan import Plan, stop_tail
 from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
 from .reference import build_reference
+from .resample import resample_by_fraction
 from .task_space import MM_PER_M, TaskSpaceBound
 
 # Grid times closer than this to an observation time count as equal (float rounding of stamps).
@@ -40,22 +41,6 @@ STATE_MOVING = 'moving'        # following chunk-derived samples
 STATE_RAMPING = 'ramping'      # start-up ramp from the measured state toward the first chunk
 STATE_STOPPING = 'stopping'    # in the stop tail: a chunk was late or the operator asked to hold
 STATE_HOLDING = 'holding'      # operator hold: chunks are ignored until resume
-
-
-def resample_by_fraction(samples: np.ndarray, fraction: float) -> np.ndarray:
-    """
-    Return samples at i + fraction (0 < fraction < 1) for i = 0 .. N-2, by cubic Lagrange.
-
-    Four-point interpolation is exact for cubics and local (no global spline solve, which
-    matters on the chunk-to-plan path); the ends are padded by linear extrapolation.
-    """
-    f = float(fraction)
-    padded = np.vstack([2 * samples[:1] - samples[1:2], samples,
-                        2 * samples[-1:] - samples[-2:-1]])
-    weights = (-f * (f - 1) * (f - 2) / 6, (f + 1) * (f - 1) * (f - 2) / 2,
-               -(f + 1) * f * (f - 2) / 2, (f + 1) * f * (f - 1) / 6)
-    count = samples.shape[0] - 1
-    return sum(w * padded[k:k + count] for k, w in enumerate(weights))
 
 
 @dataclass(frozen=True)
@@ -476,7 +461,12 @@ class Timeline:
         return result, eps
 
     def _chunk_on_grid(self, chunk: Chunk, offset_s: float) -> np.ndarray:
-        """Return the chunk's targets at start + i * dt, where start = obs time + offset_s."""
+        """
+        Return the chunk's targets at start + i * dt, where start = obs time + offset_s.
+
+        Off the grid the chunk is resampled by ``core.resample.resample_by_fraction``: the cubic,
+        limited so that steps and pass-through joints get no values outside those sent.
+        """
         if offset_s <= GRID_TOLERANCE_S:
             return np.array(chunk.positions)
         return resample_by_fraction(chunk.positions, offset_s / chunk.dt_s)
