@@ -1,6 +1,8 @@
 """Tests of the C2 quintic Hermite spline through uniformly sampled plans."""
 
-from lipo_ros.core.spline import knot_derivatives, quintic_hermite_coefficients, QuinticSpline
+from hypothesis import given, HealthCheck, settings, strategies as st
+from lipo_ros.core.spline import (knot_derivatives, limit_knot_derivatives,
+                                  quintic_hermite_coefficients, QuinticSpline)
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
@@ -270,8 +272,8 @@ def test_from_state_starts_exactly_in_the_given_state_and_is_c2(seed):
                   for x, scale in zip(on_plan, (0.02, 0.2, 2.0)))
     spline = QuinticSpline.from_state(t_start, q, qd, qdd, t0, DT, positions)
     start = spline.evaluate(t_start)
-    for got, given in zip(start, (q, qd, qdd)):
-        assert_allclose(got, given, rtol=0, atol=1e-12)
+    for got, requested in zip(start, (q, qd, qdd)):
+        assert_allclose(got, requested, rtol=0, atol=1e-12)
     # 0.31 s = 9.3 steps: knot 10 is 0.7 dt away (more than the 0.25 dt gap), so it comes first.
     times = knot_times(t0, len(positions))
     assert spline.start_time_s == t_start
@@ -360,3 +362,158 @@ def test_invalid_arguments_raise():
                                  min_first_gap_s=-1.0)
     with pytest.raises(ValueError):
         QuinticSpline.hold(np.nan, [0.0])
+
+
+# --- Limit-aware knot derivatives (issue 12, item 6) ---
+
+def segment_end_states(spline):
+    """Return (q, qd, qdd) at the start and at the end of every segment, each (M, J)."""
+    # Read from the coefficients: comparing both sides of a knot to 1e-9 relative needs the
+    # exact end values, which sampling at t_k -/+ eps cannot give.
+    coefficients = spline._coefficients
+    inverse_h = spline._segment_inverse_durations[:, None]
+    k = np.arange(6)[None, :, None]
+    start = (coefficients[:, 0], coefficients[:, 1] * inverse_h,
+             2.0 * coefficients[:, 2] * inverse_h ** 2)
+    end = (coefficients.sum(axis=1), (k * coefficients).sum(axis=1) * inverse_h,
+           (k * (k - 1) * coefficients).sum(axis=1) * inverse_h ** 2)
+    return start, end
+
+
+def assert_c2_at_knots(spline):
+    """Assert q, qd, qdd agree on both sides of every interior knot to 1e-9 relative."""
+    start, end = segment_end_states(spline)
+    for after, before in zip(start, end):
+        scale = 1.0 + np.abs(before[:-1])
+        assert np.all(np.abs(after[1:] - before[:-1]) <= 1e-9 * scale)
+
+
+def dense_times(spline, per_segment=40):
+    """Return times covering every segment densely, knots included."""
+    return np.linspace(spline.start_time_s, spline.end_time_s,
+                       per_segment * max(spline.num_segments, 1) + 1)
+
+
+@st.composite
+def plans_at_limits(draw):
+    """Return (positions, lower, upper): plans whose knots are inside and touch the limits."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    kind = draw(st.sampled_from(['clipped', 'touching', 'near', 'step to limit',
+                                 'stop at limit']))
+    num_joints = int(rng.integers(1, 5))
+    num_steps = int(rng.integers(3, 50))
+    _, positions = random_plan(rng, num_moving=num_steps, num_tail=int(rng.integers(0, 5)),
+                               num_joints=num_joints)
+    positions = positions + rng.normal(0.0, rng.uniform(0, 5e-3), positions.shape)
+    if kind == 'clipped':
+        lower = np.quantile(positions, rng.uniform(0, 0.3), axis=0)
+        upper = np.quantile(positions, rng.uniform(0.7, 1.0), axis=0)
+        positions = np.clip(positions, lower, upper)
+    elif kind == 'touching':
+        lower, upper = positions.min(axis=0), positions.max(axis=0)
+    elif kind == 'near':
+        lower = positions.min(axis=0) - rng.uniform(0, 2e-3, num_joints)
+        upper = positions.max(axis=0) + rng.uniform(0, 2e-3, num_joints)
+    elif kind == 'step to limit':
+        lower, upper = np.zeros(num_joints), np.full(num_joints, 0.04)
+        positions = np.zeros_like(positions)
+        positions[int(rng.integers(0, len(positions))):] = 0.04
+    else:
+        upper = positions.max(axis=0) - rng.uniform(0, 0.1, num_joints)
+        lower = np.minimum(positions.min(axis=0), upper)
+        positions = np.minimum(positions, upper)
+    return positions, lower, upper
+
+
+def assert_inside(q, lower, upper):
+    """Assert positions lie inside the limits up to float rounding."""
+    assert np.all(q <= upper + 1e-12) and np.all(q >= lower - 1e-12), (
+        f'leaves the limits by {max(np.max(q - upper), np.max(lower - q)):.3g} rad')
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=plans_at_limits(), t0=st.floats(-5.0, 100.0))
+def test_plans_that_touch_the_limits_stay_inside_them_and_c2(plan, t0):
+    positions, lower, upper = plan
+    spline = QuinticSpline.through_samples(t0, DT, positions, lower=lower, upper=upper)
+    q, _, _ = spline.evaluate_many(dense_times(spline))
+    assert_inside(q, lower, upper)
+    assert_c2_at_knots(spline)
+    # Still through the samples.
+    knots, _, _ = spline.evaluate_many(knot_times(t0, len(positions)))
+    assert_allclose(knots, positions, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=plans_at_limits(), offset_steps=st.floats(0.0, 0.7))
+def test_from_state_with_limits_equals_through_samples_on_the_plan(plan, offset_steps):
+    # Started from the limit-aware spline's own state, the new spline is that spline: the
+    # knots are limited the same way, so plan switches stay C2 and inside. (Offsets up to
+    # 0.7 dt: the next knot is not skipped by the quarter-step gap.)
+    positions, lower, upper = plan
+    if len(positions) < 4:
+        return
+    old = QuinticSpline.through_samples(0.0, DT, positions, lower=lower, upper=upper)
+    t_switch = (1.0 + offset_steps) * DT
+    new = QuinticSpline.from_state(t_switch, *old.evaluate(t_switch), 0.0, DT, positions,
+                                   lower=lower, upper=upper)
+    times = np.linspace(t_switch, old.end_time_s - 1e-9, 300)   # the end times round apart
+    for got, expected in zip(new.evaluate_many(times), old.evaluate_many(times)):
+        assert_allclose(got, expected, rtol=1e-9, atol=1e-9)
+    assert_inside(new.evaluate_many(dense_times(new))[0], lower, upper)
+    assert_c2_at_knots(new)
+
+
+def test_a_clean_chunk_reaching_a_limit_no_longer_overshoots_it():
+    # The issue's case: a clean motion that reaches the upper limit and stays there.
+    times = np.arange(30) * DT
+    upper = np.array([0.5])
+    positions = np.minimum(0.3 + 0.25 * np.sin(2 * np.pi * 0.8 * times), upper[0])[:, None]
+    unlimited = QuinticSpline.through_samples(0.0, DT, positions)
+    limited = QuinticSpline.through_samples(0.0, DT, positions, lower=[-1.0], upper=upper)
+    assert unlimited.evaluate_many(dense_times(unlimited))[0].max() > upper[0] + 1e-5
+    assert_inside(limited.evaluate_many(dense_times(limited))[0], np.array([-1.0]), upper)
+    assert_c2_at_knots(limited)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_limits_away_from_the_plan_change_nothing_bit_for_bit(seed):
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng)
+    num_joints = positions.shape[1]
+    lower = positions.min(axis=0) - 0.05
+    upper = positions.max(axis=0) + 0.05
+    plain = QuinticSpline.through_samples(t0, DT, positions)
+    times = dense_times(plain)
+    for limits in ({'lower': lower, 'upper': upper}, {'upper': upper}, {'lower': lower},
+                   {'lower': np.full(num_joints, -np.inf), 'upper': np.full(num_joints, np.inf)}):
+        limited = QuinticSpline.through_samples(t0, DT, positions, **limits)
+        for got, expected in zip(limited.evaluate_many(times), plain.evaluate_many(times)):
+            np.testing.assert_array_equal(got, expected)
+        state = plain.evaluate(t0 + 3.3 * DT)
+        started = QuinticSpline.from_state(t0 + 3.3 * DT, *state, t0, DT, positions, **limits)
+        reference = QuinticSpline.from_state(t0 + 3.3 * DT, *state, t0, DT, positions)
+        for got, expected in zip(started.evaluate_many(times), reference.evaluate_many(times)):
+            np.testing.assert_array_equal(got, expected)
+
+
+def test_limit_aware_derivatives_at_a_knot_on_the_limit():
+    positions = np.array([[0.40], [0.46], [0.49], [0.50], [0.495], [0.48]])
+    velocities, accelerations = knot_derivatives(positions, DT)
+    assert velocities[3, 0] > 0
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, DT,
+                                                  np.array([-1.0]), np.array([0.5]))
+    assert limited_v[3, 0] == 0.0 and limited_a[3, 0] <= 0.0
+    # Knots with room that meet the condition keep their values exactly.
+    np.testing.assert_array_equal(limited_v[:2], velocities[:2])
+
+
+@pytest.mark.parametrize('limits', [{'lower': [0.0]}, {'upper': [0.0, 1.0, 2.0]},
+                                    {'lower': [1.0, 1.0], 'upper': [0.0, 2.0]},
+                                    {'lower': [np.nan, 0.0]}])
+def test_invalid_limits_raise(limits):
+    with pytest.raises(ValueError):
+        QuinticSpline.through_samples(0.0, DT, np.zeros((4, 2)), **limits)
+    with pytest.raises(ValueError):
+        QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0, 0], 0.0, DT, np.zeros((4, 2)),
+                                 **limits)

@@ -7,6 +7,21 @@ and each segment is the unique quintic matching both ends' (p, v, a). The spline
 by construction, exact at the knots and local: segment ``[t_i, t_i+1]`` depends on
 ``p[i-1..i+2]`` only. That locality is what makes plan switches inside LiPo's frozen window
 invisible: two plans that agree on the samples around a time produce the same segments there.
+
+Limits (``lower``/``upper`` on ``through_samples`` and ``from_state``, passed by the follower):
+a quintic through knots inside the limits can still pass them between knots (measured before:
+2e-5 rad on a clean chunk reaching a limit, up to 1.6e-2 rad on random plans clipped to their
+limits with 0-5 mrad noise), and the follower's clamp then stopped the joint in one tick.
+``limit_knot_derivatives`` limits the velocity and acceleration of the knots near a limit by a
+per-knot condition that provably keeps both adjoining segments inside (its docstring has the
+proof), so it needs no iteration and keeps the support above. Knots that meet the condition,
+i.e. every knot not within about half a step of motion of a limit, keep their values bit for
+bit; with None (the default) nothing changes. Measured on the same random plans: at most
+1.1e-16 rad past a limit (rounding), C2 at the knots to 1e-9 relative. Cost on a 50x7 plan:
+``through_samples`` +25-75 % (about 0.1-0.3 ms on the loaded 2-core machine), once per plan.
+``from_state`` also checks its leading segment (65 points) and limits its end knot further only
+if that segment leaves the limits; a start state heading out of them is not changed (C2), so
+there the follower's guard remains the last resort.
 """
 
 import math
@@ -17,6 +32,11 @@ import numpy as np
 # coefficients stay of the order of the position change even for a very short first segment,
 # where coefficients in unscaled time would grow like 1 / h**5.
 _NUM_COEFFICIENTS = 6
+# Points at which from_state checks its leading segment against the limits (65: a spacing of
+# 1/64 of the segment, the check costs about 10 us).
+_LEADING_CHECK_POINTS = 65
+# Knots past a limit by at most this count as on it (a plan clipped to its limits in float).
+KNOT_LIMIT_ROUNDING = 1e-12
 
 
 def _validated_positions(positions) -> np.ndarray:
@@ -110,6 +130,106 @@ def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     return velocities, accelerations
 
 
+def _validated_limits(lower, upper, num_joints: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Return (lower, upper) as (J,) arrays (None: -inf / inf), or None if both are None."""
+    if lower is None and upper is None:
+        return None
+    arrays = []
+    for value, name, default in ((lower, 'lower', -np.inf), (upper, 'upper', np.inf)):
+        array = (np.full(num_joints, default) if value is None
+                 else np.array(value, dtype=float).reshape(-1))
+        if array.shape != (num_joints,) or np.any(np.isnan(array)):
+            raise ValueError(f'{name} must be {num_joints} numbers (no NaN), got {value}')
+        arrays.append(array)
+    if np.any(arrays[0] > arrays[1]):
+        raise ValueError('lower must be <= upper for every joint')
+    return arrays[0], arrays[1]
+
+
+def limit_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
+                           accelerations: np.ndarray, dt: float, lower: np.ndarray,
+                           upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return knot (velocities, accelerations) limited so that no segment leaves [lower, upper].
+
+    Knots inside the limits give segments inside the limits; a knot already meeting the
+    condition below keeps its values bit for bit (the inputs are returned when all do).
+
+    Why it is enough, per knot and without iterating: with room ``r = upper - p`` at both ends,
+    a quintic Hermite segment's room is ``r0 H0 - h v0 G0 - h^2 a0 K0`` (the first knot's part)
+    plus the mirrored part of the second knot, where H0 = (1-s)^3 (1 + 3s + 6s^2),
+    G0 = s (1-s)^3 (1 + 3s), K0 = s^2 (1-s)^3 / 2 are the Hermite basis functions on s in
+    [0, 1]. If each part is >= 0 the segment stays inside. Divided by (1-s)^3, a part is
+    ``r (1 + 3s + 6s^2) - h |v| s (1 + 3s) + h^2 alpha s^2 / 2`` with alpha the acceleration
+    away from the limit; since (1 + 3s + 6s^2) >= 2.5 s (1 + 3s) and s / (1 + 3s) <= 1/4 on
+    [0, 1], it is >= 0 whenever ``h |v| <= 2.5 r + h^2 min(alpha, 0) / 8``. The same holds for
+    the lower limit with the signs mirrored, and for a knot as the end of its left segment
+    (time reversed: the sign of v does not matter). So the condition is local: it uses the
+    knot's own (p, v, a) and keeps the spline's support, which plan switches rely on.
+
+    A knot that fails it is projected onto it continuously: the acceleration toward each limit
+    is capped at ``20 r / h^2`` (what the room can absorb), then |v| at the bound above. At a
+    knot on a limit that means v = 0 and no acceleration toward it. Knots outside the limits
+    (by more than ``KNOT_LIMIT_ROUNDING``) keep their values: their segments cannot be kept
+    inside, and stopping at each of them would only make the motion the guard sees rougher.
+    """
+    h = float(dt)
+    room_up = upper - positions
+    room_down = positions - lower
+    inside = (room_up >= -KNOT_LIMIT_ROUNDING) & (room_down >= -KNOT_LIMIT_ROUNDING)
+    room_up = np.maximum(room_up, 0.0)
+    room_down = np.maximum(room_down, 0.0)
+    speed_h = np.abs(velocities) * h
+    h2 = h * h
+
+    def speed_bound(acceleration):
+        """Return the largest allowed h |v| for each knot and joint given its acceleration."""
+        return np.minimum(2.5 * room_up + h2 * np.minimum(-acceleration, 0.0) / 8.0,
+                          2.5 * room_down + h2 * np.minimum(acceleration, 0.0) / 8.0)
+
+    failing = (speed_h > speed_bound(accelerations)) & inside
+    if not failing.any():
+        return velocities, accelerations
+    # The caps bracket 0 (rooms are >= 0), so both limits can be met at once.
+    capped = np.maximum(np.minimum(accelerations, 20.0 * room_up / h2), -20.0 * room_down / h2)
+    bound = np.maximum(speed_bound(capped), 0.0) / h
+    limited_v = np.clip(velocities, -bound, bound)
+    return (np.where(failing, limited_v, velocities),
+            np.where(failing, capped, accelerations))
+
+
+def _leaves_limits(coefficients: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> bool:
+    """Return True if the (6, J) segment, sampled densely, passes a limit by over 1e-12."""
+    s = np.linspace(0.0, 1.0, _LEADING_CHECK_POINTS)
+    q = np.vander(s, _NUM_COEFFICIENTS, increasing=True) @ coefficients
+    return bool(np.any(q > upper + 1e-12) or np.any(q < lower - 1e-12))
+
+
+def _limited_first_knot(start_state, lead_s: float, dt: float, knot_p: np.ndarray,
+                        knot_v: np.ndarray, knot_a: np.ndarray, lower: np.ndarray,
+                        upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return knot (v, a) with the first knot limited further if the leading segment leaves.
+
+    The leading segment of ``from_state`` lasts up to 1.25 dt (or longer after a skipped
+    knot), and the per-knot condition of ``limit_knot_derivatives`` depends on the duration.
+    Only if the segment, checked densely, does leave the limits is its end knot limited again
+    with the longer of the two durations (the condition only tightens with the duration, so
+    the next segment stays inside). A leading segment that continues an older spline through
+    the same knots is a piece of that spline and is left alone, which keeps switches C2.
+    """
+    if knot_p.shape[0] == 0 or lead_s <= 0.0:
+        return knot_v, knot_a
+    lead = quintic_hermite_coefficients(lead_s, *start_state, knot_p[0], knot_v[0], knot_a[0])
+    if not _leaves_limits(lead, lower, upper):
+        return knot_v, knot_a
+    first_v, first_a = limit_knot_derivatives(knot_p[:1], knot_v[:1], knot_a[:1],
+                                              max(lead_s, dt), lower, upper)
+    knot_v, knot_a = knot_v.copy(), knot_a.copy()
+    knot_v[0], knot_a[0] = first_v[0], first_a[0]
+    return knot_v, knot_a
+
+
 def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarray:
     """
     Return the (..., 6, J) coefficients b_k of q(s) = sum_k b_k s**k, s = (t - t_start) / h.
@@ -186,16 +306,24 @@ class QuinticSpline:
         return float(self._segment_start_times_s[last + 1])
 
     @classmethod
-    def through_samples(cls, t0: float, dt: float, positions: np.ndarray) -> 'QuinticSpline':
+    def through_samples(cls, t0: float, dt: float, positions: np.ndarray, *, lower=None,
+                        upper=None) -> 'QuinticSpline':
         """
         Return the spline through ``positions[i]`` at ``t0 + i * dt``.
 
-        Knot velocities and accelerations come from ``knot_derivatives``.
+        Knot velocities and accelerations come from ``knot_derivatives``. With ``lower`` and/or
+        ``upper`` ((J,) limits; None: none) they are limited by ``limit_knot_derivatives`` so
+        that knots inside the limits give a spline inside them; knots not near a limit keep
+        their values bit for bit.
         """
         p = _validated_positions(positions)
         t0 = _validated_time(t0, 't0')
         dt = _validated_period(dt)
+        limits = _validated_limits(lower, upper, p.shape[1])
         velocities, accelerations = knot_derivatives(p, dt)
+        if limits is not None:
+            velocities, accelerations = limit_knot_derivatives(p, velocities, accelerations,
+                                                               dt, *limits)
         num_segments = p.shape[0] - 1
         starts = t0 + np.arange(num_segments) * dt
         durations = np.full(num_segments, dt)
@@ -210,7 +338,8 @@ class QuinticSpline:
 
     @classmethod
     def from_state(cls, t: float, q, qd, qdd, t0: float, dt: float, positions: np.ndarray,
-                   min_first_gap_s: float | None = None) -> 'QuinticSpline':
+                   min_first_gap_s: float | None = None, *, lower=None,
+                   upper=None) -> 'QuinticSpline':
         """
         Return a spline that starts at time ``t`` in state (q, qd, qdd) and joins the plan.
 
@@ -226,6 +355,11 @@ class QuinticSpline:
         start state. If no plan knot is later than ``t + min_first_gap_s``, the plan is extended
         by holding its last sample (what a spline does after its end) and the spline comes to
         rest at the first such grid time.
+
+        ``lower``/``upper`` limit the plan's knot derivatives as in ``through_samples`` (the
+        same knots, so the C2 coincidence above still holds). The first segment starts from the
+        given state, which is not changed: if that state is heading out of the limits the first
+        segment may leave them (the follower's guard then acts).
         """
         p = _validated_positions(positions)
         num_samples, num_joints = p.shape
@@ -237,6 +371,7 @@ class QuinticSpline:
             raise ValueError(f'min_first_gap_s must be finite and >= 0, got {min_first_gap_s}')
         start_state = tuple(_validated_joint_vector(x, num_joints, name)
                             for x, name in ((q, 'q'), (qd, 'qd'), (qdd, 'qdd')))
+        limits = _validated_limits(lower, upper, num_joints)
 
         earliest = t + gap
         first = max(0, math.floor((earliest - t0) / dt) + 1)
@@ -252,6 +387,9 @@ class QuinticSpline:
             knot_a = np.zeros((1, num_joints))
         else:
             velocities, accelerations = knot_derivatives(p, dt)
+            if limits is not None:
+                velocities, accelerations = limit_knot_derivatives(p, velocities,
+                                                                   accelerations, dt, *limits)
             knot_p = p[first:]
             knot_v = velocities[first:]
             knot_a = accelerations[first:]
@@ -259,6 +397,9 @@ class QuinticSpline:
         num_uniform = knot_p.shape[0] - 1
         starts = np.concatenate(([t], first_knot_time + np.arange(num_uniform) * dt))
         durations = np.concatenate(([first_knot_time - t], np.full(num_uniform, dt)))
+        if limits is not None:
+            knot_v, knot_a = _limited_first_knot(start_state, durations[0], dt, knot_p,
+                                                 knot_v, knot_a, *limits)
         segment_p0 = np.vstack((start_state[0], knot_p[:-1]))
         segment_v0 = np.vstack((start_state[1], knot_v[:-1]))
         segment_a0 = np.vstack((start_state[2], knot_a[:-1]))
