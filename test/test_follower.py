@@ -1,6 +1,7 @@
 """Tests of PlanFollower: the interpolator's plan switches, sampling and position guard."""
 
-from lipo_ros.core.follower import PlanFollower
+from hypothesis import given, HealthCheck, settings, strategies as st
+from lipo_ros.core.follower import GUARD_FADE_S, PlanFollower
 from lipo_ros.core.spline import QuinticSpline
 import numpy as np
 from numpy.testing import assert_allclose
@@ -141,20 +142,98 @@ def test_streaming_switches_at_400_hz_never_jump(seed):
     assert follower.num_switches == 30
 
 
-def test_clamp_zeroes_motion_of_clamped_joints_only():
+def sample_at_400_hz(follower, start, end):
+    """Return the follower's (q, qd, qdd) at 400 Hz ticks in [start, end), each (K, J)."""
+    times = np.arange(start, end, TICK)
+    samples = [follower.sample(t) for t in times]
+    return times, tuple(np.array(part) for part in zip(*samples))
+
+
+def test_a_clamped_joint_fades_its_motion_and_back_continuously():
+    # A plan that leaves the upper limit of joint 0 (a plan bug the guard must survive): it
+    # goes through 0.5 at about 3 rad/s, stays out for 0.3 s and comes back.
     lower = np.array([-1.0, -1.0])
     upper = np.array([0.5, 1.0])
     follower = PlanFollower(2, lower_limits=lower, upper_limits=upper)
-    positions = np.column_stack([np.linspace(0.0, 0.9, 10), np.linspace(0.0, 0.3, 10)])
-    follower.set_plan(0.0, 0.0, DT, np.vstack([positions, positions[-1:]]))
-    q, qd, qdd = follower.sample(8.5 * DT)
-    unclamped = follower.spline.evaluate(8.5 * DT)
-    assert q[0] == 0.5 and qd[0] == 0.0 and qdd[0] == 0.0
-    assert_allclose(q[1], unclamped[0][1], rtol=0, atol=0)
-    assert qd[1] == unclamped[1][1] and qd[1] > 0
-    assert follower.num_clamped_samples == 1
-    follower.sample(2 * DT)
-    assert follower.num_clamped_samples == 1
+    times = np.arange(30) * DT                    # one peak, at 0.25 s
+    positions = np.column_stack([0.3 + 0.35 * np.sin(2 * np.pi * 1.0 * times),
+                                 np.linspace(0.0, 0.3, 30)])
+    follower.set_plan(0.0, 0.0, DT, positions)
+    spline = follower.spline
+    ticks, (q, qd, qdd) = sample_at_400_hz(follower, 0.0, spline.end_time_s)
+    raw_q, raw_qd, raw_qdd = spline.evaluate_many(ticks)
+    outside = raw_q[:, 0] > upper[0]
+    assert outside.sum() > 50
+    assert follower.num_clamped_samples == outside.sum()
+    first_out, last_out = np.flatnonzero(outside)[[0, -1]]
+    assert np.all(outside[first_out:last_out + 1])         # one excursion
+    assert np.all(q <= upper) and np.all(q >= lower)
+    assert_allclose(q[outside, 0], 0.5, rtol=0, atol=0)
+    # Joint 1 never reaches a limit and is not touched.
+    # (evaluate and evaluate_many round differently: 1e-12 relative.)
+    for got, expected in zip((q, qd, qdd), (raw_q, raw_qd, raw_qdd)):
+        assert_allclose(got[:, 1], expected[:, 1], rtol=1e-12, atol=1e-15)
+    # Bounded per-tick changes: the spline's own plus the fade (|qd| * tick / fade time).
+    fade = TICK / GUARD_FADE_S
+    for got, raw in ((qd, raw_qd), (qdd, raw_qdd)):
+        bound = np.abs(raw[:-1, 0]) * fade + np.abs(np.diff(raw[:, 0])) + 1e-12
+        assert np.all(np.abs(np.diff(got[:, 0])) <= bound)
+    # Zeroing would step qd by the full velocity at the limit (about 3 rad/s); the fade by an
+    # eighth of it per tick.
+    assert np.max(np.abs(np.diff(qd[:, 0]))) < 0.2 * np.max(np.abs(raw_qd[:, 0]))
+    # Once the fade is over the clamped joint reports no motion; after it left the limit and
+    # faded back it reports the spline's exactly.
+    fade_ticks = int(round(GUARD_FADE_S / TICK)) + 1     # + 1: the ratio rounds
+    assert np.all(qd[first_out + fade_ticks:last_out + 1, 0] == 0.0)
+    assert np.all(qdd[first_out + fade_ticks:last_out + 1, 0] == 0.0)
+    back = last_out + 1 + fade_ticks
+    assert_allclose(qd[back:, 0], raw_qd[back:, 0], rtol=1e-12, atol=1e-15)
+    assert_allclose(qdd[back:, 0], raw_qdd[back:, 0], rtol=1e-12, atol=1e-15)
+
+
+def test_rounding_at_a_touched_limit_is_not_a_clamp():
+    follower = PlanFollower(1, lower_limits=[0.0], upper_limits=[0.5])
+    follower.reset(0.0, [0.5])
+    q, qd, qdd = follower.sample(1.0)
+    assert q[0] == 0.5 and follower.num_clamped_samples == 0
+
+
+@st.composite
+def plans_touching_limits(draw):
+    """Return (positions, lower, upper): plans clipped to or touching their limits."""
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    num_joints = int(rng.integers(1, 5))
+    positions = random_plan(rng, num_joints, num_moving=int(rng.integers(8, 50)),
+                            num_tail=int(rng.integers(0, 5)))
+    positions = positions + rng.normal(0.0, rng.uniform(0, 5e-3), positions.shape)
+    if draw(st.booleans()):
+        lower = np.quantile(positions, rng.uniform(0, 0.3), axis=0)
+        upper = np.quantile(positions, rng.uniform(0.7, 1.0), axis=0)
+        positions = np.clip(positions, lower, upper)
+    else:
+        lower, upper = positions.min(axis=0), positions.max(axis=0)
+    return positions, lower, upper
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=plans_touching_limits(), shift=st.integers(1, 5), offset=st.floats(0.0, 0.7))
+def test_the_guard_never_fires_on_plans_inside_the_limits(plan, shift, offset):
+    # Knots inside the limits (some on them): the limit-aware splines stay inside, through a
+    # start from rest and through a switch to a successor that shares the samples.
+    positions, lower, upper = plan
+    follower = PlanFollower(positions.shape[1], lower_limits=lower, upper_limits=upper)
+    follower.reset(0.0, positions[0])
+    follower.set_plan(0.0, 0.0, DT, positions)
+    t_switch = (shift + offset) * DT
+    _, (q_before, _, _) = sample_at_400_hz(follower, 0.0, t_switch)
+    follower.set_plan(t_switch, shift * DT, DT, positions[shift:])
+    ticks, (q, qd, qdd) = sample_at_400_hz(follower, t_switch, follower.spline.end_time_s)
+    assert follower.num_clamped_samples == 0
+    assert np.all(q <= upper) and np.all(q >= lower)
+    assert np.all(q_before <= upper) and np.all(q_before >= lower)
+    # Nothing was changed by the guard.
+    for got, expected in zip((q, qd, qdd), follower.spline.evaluate_many(ticks)):
+        assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
 
 
 def test_invalid_limits_raise():

@@ -8,6 +8,13 @@ from .spline import QuinticSpline
 
 # Knots closer than this to the running trajectory count as "the same plan" at a switch.
 SWITCH_AGREEMENT_RAD = 1e-6
+# Positions past a limit by less than this are float rounding of a spline that touches it
+# (measured: 1.1e-16 on limit-aware splines): clipped, but not counted or treated as clamped.
+LIMIT_ROUNDING_RAD = 1e-12
+# When the position guard clamps a joint, its reported velocity and acceleration fade to zero
+# over this time (and back when the joint leaves the limit), instead of stepping in one tick:
+# at 400 Hz 8 ticks, so a joint clamped at 1 rad/s changes its qd by 0.125 rad/s per tick.
+GUARD_FADE_S = 0.02
 
 
 class PlanFollower:
@@ -44,6 +51,10 @@ class PlanFollower:
         self._has_plan = False
         self._num_switches = 0
         self._num_clamped_samples = 0
+        # The guard's per-joint fade factor for qd and qdd (1: not clamped) and the time of the
+        # sample that last updated it (see ``sample``).
+        self._guard_weights = np.ones(self._num_joints)
+        self._guard_time_s: float | None = None
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -96,7 +107,9 @@ class PlanFollower:
         if not math.isfinite(t_switch):
             raise ValueError(f't_switch must be finite, got {t_switch}')
         if self._spline is None:
-            new_spline = QuinticSpline.through_samples(t0, dt, positions)
+            new_spline = QuinticSpline.through_samples(t0, dt, positions,
+                                                       lower=self._lower_limits,
+                                                       upper=self._upper_limits)
             old_spline = None
         else:
             old_spline = self._active_spline(t_switch)
@@ -108,7 +121,8 @@ class PlanFollower:
                 # one full step, so the mismatch costs a gentle curve, not a jerk spike.
                 gap = max(gap if gap is not None else 0.0, dt)
             new_spline = QuinticSpline.from_state(t_switch, q, qd, qdd, t0, dt, positions,
-                                                  min_first_gap_s=gap)
+                                                  min_first_gap_s=gap, lower=self._lower_limits,
+                                                  upper=self._upper_limits)
         self._previous_spline = old_spline
         self._switch_time_s = t_switch if old_spline is not None else -math.inf
         self._spline = new_spline
@@ -131,8 +145,14 @@ class PlanFollower:
         """
         Return (q, qd, qdd) at time t, q clamped to the limits if any were given.
 
-        A clamped joint gets zero velocity and acceleration: the guard stops it at the limit
-        rather than report motion into it. Raises RuntimeError before any reset or plan.
+        The splines are built limit-aware, so plans whose knots are inside the limits never
+        reach this guard. If a plan does leave them, the clamped joint's q is held at the
+        limit and its qd and qdd (the spline's) are scaled by a factor that falls from 1 to 0
+        over ``GUARD_FADE_S`` while it is clamped and rises back at the same rate after it
+        leaves the limit: the output stays continuous (q by the clip, qd and qdd by the fade),
+        where zeroing them would step the velocity in one tick. The factor advances with the
+        time since the previous call (not with earlier times), so it is the only state here.
+        Raises RuntimeError before any reset or plan.
         """
         if self._spline is None:
             raise RuntimeError('PlanFollower.sample called before reset() or set_plan(): '
@@ -140,14 +160,22 @@ class PlanFollower:
         if not math.isfinite(t):
             raise ValueError(f'sample time must be finite, got {t}')
         q, qd, qdd = self._active_spline(t).evaluate(t)
-        if self._clamps:
-            clamped = (q < self._lower_limits) | (q > self._upper_limits)
-            if clamped.any():
-                self._num_clamped_samples += 1
-                q = np.clip(q, self._lower_limits, self._upper_limits)
-                qd = np.where(clamped, 0.0, qd)
-                qdd = np.where(clamped, 0.0, qdd)
-        return q, qd, qdd
+        if not self._clamps:
+            return q, qd, qdd
+        elapsed = 0.0 if self._guard_time_s is None else max(t - self._guard_time_s, 0.0)
+        self._guard_time_s = t if self._guard_time_s is None else max(t, self._guard_time_s)
+        weights = self._guard_weights
+        outside = (q < self._lower_limits) | (q > self._upper_limits)
+        if not outside.any() and weights.min() == 1.0:
+            return q, qd, qdd              # the normal path: inside, nothing fading back
+        q_inside = np.clip(q, self._lower_limits, self._upper_limits)
+        clamped = np.abs(q - q_inside) > LIMIT_ROUNDING_RAD
+        if clamped.any():
+            self._num_clamped_samples += 1
+        step = elapsed / GUARD_FADE_S
+        np.copyto(weights, np.where(clamped, np.maximum(weights - step, 0.0),
+                                    np.minimum(weights + step, 1.0)))
+        return q_inside, qd * weights, qdd * weights
 
     @property
     def num_joints(self) -> int:
