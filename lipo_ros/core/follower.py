@@ -51,9 +51,9 @@ class PlanFollower:
         self._has_plan = False
         self._num_switches = 0
         self._num_clamped_samples = 0
-        # The guard's per-joint fade factor for qd and qdd (1: not clamped) and the time of the
-        # sample that last updated it (see ``sample``).
-        self._guard_weights = np.ones(self._num_joints)
+        # The guard's per-joint fade factors for qd and qdd (None: all 1, nothing clamped or
+        # fading) and the time of the latest sample (see ``sample``).
+        self._guard_weights: np.ndarray | None = None
         self._guard_time_s: float | None = None
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
@@ -162,19 +162,25 @@ class PlanFollower:
         q, qd, qdd = self._active_spline(t).evaluate(t)
         if not self._clamps:
             return q, qd, qdd
-        elapsed = 0.0 if self._guard_time_s is None else max(t - self._guard_time_s, 0.0)
-        self._guard_time_s = t if self._guard_time_s is None else max(t, self._guard_time_s)
-        weights = self._guard_weights
         outside = (q < self._lower_limits) | (q > self._upper_limits)
-        if not outside.any() and weights.min() == 1.0:
+        weights = self._guard_weights
+        if weights is None and not outside.any():
+            self._guard_time_s = t
             return q, qd, qdd              # the normal path: inside, nothing fading back
+        previous = self._guard_time_s
+        elapsed = 0.0 if previous is None else max(t - previous, 0.0)
+        self._guard_time_s = t if previous is None else max(t, previous)
         q_inside = np.clip(q, self._lower_limits, self._upper_limits)
         clamped = np.abs(q - q_inside) > LIMIT_ROUNDING_RAD
         if clamped.any():
             self._num_clamped_samples += 1
+        if weights is None:
+            weights = np.ones(self._num_joints)
         step = elapsed / GUARD_FADE_S
-        np.copyto(weights, np.where(clamped, np.maximum(weights - step, 0.0),
-                                    np.minimum(weights + step, 1.0)))
+        weights = np.where(clamped, np.maximum(weights - step, 0.0),
+                           np.minimum(weights + step, 1.0))
+        # None: every factor back at 1, the normal path again.
+        self._guard_weights = None if weights.min() == 1.0 else weights
         return q_inside, qd * weights, qdd * weights
 
     @property

@@ -1,0 +1,39 @@
+"""End to end: chunks that reach the position limits never trip the interpolator's guard."""
+
+from lipo_ros.core.config import LipoConfig
+from lipo_ros.offline import OfflineRunner, RecordedChunk
+import numpy as np
+import pytest
+
+JOINTS = ('j1', 'j2', 'j3')
+DT = 1.0 / 30.0
+
+
+def stream_at_limits(limit_rad, count=6, latency_s=0.1, period_steps=25, seed=0):
+    """Chunks of a smooth motion plus a per-chunk bias, clipped to +-limit_rad (clean input)."""
+    rng = np.random.default_rng(seed)
+    phase = np.arange(3) * 0.7
+    chunks = []
+    for k in range(count):
+        obs = 0.5 + k * period_steps * DT
+        t = (obs + DT * np.arange(50))[:, None]
+        actions = (0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)
+                   + rng.uniform(-0.03, 0.03, 3))
+        chunks.append(RecordedChunk(arrival_s=obs + latency_s, obs_s=obs,
+                                    positions=np.clip(actions, -limit_rad, limit_rad)))
+    return chunks
+
+
+@pytest.mark.parametrize('limit_rad', [0.55, 0.5, 0.4])
+def test_chunks_clipped_to_the_limits_are_followed_without_clamping(limit_rad):
+    # Before the limit-aware splines the 400 Hz output passed the limits between knots and the
+    # guard clamped 37, 51 and 164 samples here (stopping the joint in one tick each time).
+    config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0,
+                        position_lower_rad=(-limit_rad,) * 3,
+                        position_upper_rad=(limit_rad,) * 3)
+    result = OfflineRunner(config).run_recorded(stream_at_limits(limit_rad))
+    assert len(result.accepted) == 6
+    assert result.num_clamped_samples == 0
+    assert np.all(np.abs(result.q) <= limit_rad)
+    # The plans do reach the limits (the test is about something).
+    assert np.sum(np.abs(result.q) >= limit_rad - 1e-6) > 50
