@@ -16,7 +16,9 @@ values they were never sent. ``resample_by_fraction`` keeps the cubic and limits
   value may pass ``[p_i, p_i+1]`` by at most ``KAPPA f (1 - f) / 2 m``, where ``m`` is the
   smallest ``|D_k|`` over ``k = i-1 .. i+2`` if all four agree in sign, else 0 (a minmod).
   A step, a pulse, a plateau or noise has curvatures of both signs within six samples and gets
-  no overshoot; a sinusoid has one sign around its peak up to about 5 Hz at 30 Hz.
+  no overshoot; a sinusoid at 30 Hz has one sign around its peaks up to 3 Hz (measured: equal
+  to the cubic up to 3 Hz; at 3.5 Hz peaks are cut by up to 0.14 % of the amplitude, at 4 Hz
+  by 2.4 %).
 - The ends are padded by linear extrapolation (as the cubic always was); padded curvatures
   are 0, so the first and last intervals never overshoot.
 
@@ -41,8 +43,8 @@ repetitions, median, on the 2-core development machine under load):
 import numpy as np
 
 # Allowed overshoot at a turning point, in units of the smallest curvature's parabola. The cubic
-# on a sinusoid near its peak needs up to about 1.2 (its curvature mean exceeds the minimum over
-# the wider stencil); 2 leaves margin so that smooth peaks are never flattened.
+# on 0.1-2 Hz sinusoids at 30 Hz needs up to 1.20 (measured: its curvature mean exceeds the
+# minimum over the wider stencil); 2 leaves margin so that smooth peaks are never flattened.
 KAPPA = 2.0
 
 

@@ -14,11 +14,12 @@ a quintic through knots inside the limits can still pass them between knots (mea
 limits with 0-5 mrad noise), and the follower's clamp then stopped the joint in one tick.
 ``limit_knot_derivatives`` limits the velocity and acceleration of the knots near a limit by a
 per-knot condition that provably keeps both adjoining segments inside (its docstring has the
-proof), so it needs no iteration and keeps the support above. Knots that meet the condition,
-i.e. every knot not within about half a step of motion of a limit, keep their values bit for
-bit; with None (the default) nothing changes. Measured on the same random plans: at most
-1.1e-16 rad past a limit (rounding), C2 at the knots to 1e-9 relative. Cost on a 50x7 plan:
-``through_samples`` +25-75 % (about 0.1-0.3 ms on the loaded 2-core machine), once per plan.
+proof), so it needs no iteration and keeps the support above. Knots that meet the condition
+(room to the limit at least 0.4 h |v| plus h^2 / 20 times any acceleration toward it) keep
+their values bit for bit; with None (the default) nothing changes. Measured on the same
+random plans: at most 1.1e-16 rad past a limit (rounding), C2 at the knots to 1e-9 relative.
+Cost on a 50x7 plan: ``through_samples`` +25-75 % (about 0.1-0.3 ms on the loaded 2-core
+machine), once per plan.
 ``from_state`` also checks its leading segment (65 points) and limits its end knot further only
 if that segment leaves the limits; a start state heading out of them is not changed (C2), so
 there the follower's guard remains the last resort.
