@@ -35,10 +35,11 @@ import pytest
 TICK_S = 1.0 / 400.0
 JOINTS = ('j1', 'j2', 'j3', 'gripper')
 # The trajectory is probed this far either side of a switch: a C2 switch changes q, qd, qdd
-# there by what 2e-7 s of the spline's own motion does (< 5 rad/s, 500 rad/s^2, 1e4 rad/s^3), a
-# switch that is not C2 by the size of the offsets (0.02-0.2 rad: rad/s and tens of rad/s^2).
-SWITCH_PROBE_S = 1e-7
-SWITCH_TOLERANCES = (1e-6, 1e-4, 5e-3)
+# there by what 2e-9 s of the spline's own motion does (< 5 rad/s, 500 rad/s^2 and, on a
+# gripper step at 50 Hz, 3e5 rad/s^3), a switch that is not C2 by the size of the offsets
+# (0.02-0.2 rad: rad/s and tens of rad/s^2).
+SWITCH_PROBE_S = 1e-9
+SWITCH_TOLERANCES = (2e-8, 2e-6, 2e-3)
 
 
 def motion(t):
@@ -185,7 +186,7 @@ def config_for(rate_hz: int, latency_steps: float) -> LipoConfig:
 
 timing_cases = st.tuples(
     st.sampled_from([10, 30, 50]),
-    st.floats(0.0, 12.0),           # latency in action steps
+    st.floats(0.0, 1.0),            # latency: fraction of the longest the chunk supports
     st.sampled_from([0.0, 1.0]),    # +- jitter in steps
     st.floats(0.0, 0.004),          # processing time, s
     st.floats(0.0, 0.99),           # observation phase off the grid, in steps
@@ -193,9 +194,14 @@ timing_cases = st.tuples(
 
 
 def _checks_for(case, latest_handoff=False):
-    rate, latency_steps, jitter, processing, phase, seed = case
-    config = config_for(rate, latency_steps)
+    rate, latency_fraction, jitter, processing, phase, seed = case
+    config = config_for(rate, 0.0)
     dt = config.action_period_s
+    # Up to 12 steps, or as long as the chunk leaves a blend and a step after it.
+    longest = min(12.0, config.chunk_length_steps - 3 - config.min_blend_steps - jitter
+                  - (config.commit_lookahead_s + processing + config.command_lead_s) / dt)
+    latency_steps = latency_fraction * longest
+    config = config.replace(initial_latency_s=latency_steps * dt)
     policy = RealLookingPolicy(config, latency_steps * dt, jitter, seed)
     run = drive(config, policy, 60 * dt + 1.0, processing, obs_phase_s=phase * dt,
                 latest_handoff=latest_handoff)

@@ -7,6 +7,14 @@ import numpy as np
 
 from .spline import QuinticSpline
 
+# Positions past a limit by less than this are float rounding of a spline that touches it
+# (measured: 1.1e-16 on limit-aware splines): clipped, but not counted or treated as clamped.
+LIMIT_ROUNDING_RAD = 1e-12
+# When the position guard clamps a joint, its reported velocity and acceleration fade to zero
+# over this time (and back when the joint leaves the limit), instead of stepping in one tick:
+# at 400 Hz 8 ticks, so a joint clamped at 1 rad/s changes its qd by 0.125 rad/s per tick.
+GUARD_FADE_S = 0.02
+
 
 @dataclass(frozen=True)
 class PlanSwitch:
@@ -71,6 +79,10 @@ class PlanFollower:
         self._num_clamped_samples = 0
         self._last_switch_time_s = -math.inf
         self._generation = 0
+        # The guard's per-joint fade factors for qd and qdd (None: all 1, nothing clamped or
+        # fading) and the time of the latest sample (see ``sample``).
+        self._guard_weights: np.ndarray | None = None
+        self._guard_time_s: float | None = None
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -144,13 +156,16 @@ class PlanFollower:
         if not math.isfinite(t_first_unused):
             raise ValueError(f't_first_unused must be finite, got {t_first_unused}')
         if self._spline is None:
-            new_spline = QuinticSpline.through_samples(t0, dt, positions)
+            new_spline = QuinticSpline.through_samples(t0, dt, positions,
+                                                       lower=self._lower_limits,
+                                                       upper=self._upper_limits)
             return PlanSwitch(t_first_unused, new_spline, [(-math.inf, new_spline)],
                               self._generation, t0, dt, positions)
         switch_s = self.switch_time_for(t_first_unused, t0, dt, positions.shape[0])
         q, qd, qdd = self._active_spline(switch_s).evaluate(switch_s)
         new_spline = QuinticSpline.from_state(switch_s, q, qd, qdd, t0, dt, positions,
-                                              min_first_gap_s=self._min_switch_gap_s)
+                                              min_first_gap_s=self._min_switch_gap_s,
+                                              lower=self._lower_limits, upper=self._upper_limits)
         # Splines that start at or after the switch are superseded; those whose successor
         # starts before t_first_unused will never be sampled again.
         kept = [entry for entry in self._splines if entry[0] < switch_s]
@@ -195,8 +210,14 @@ class PlanFollower:
         """
         Return (q, qd, qdd) at time t, q clamped to the limits if any were given.
 
-        A clamped joint gets zero velocity and acceleration: the guard stops it at the limit
-        rather than report motion into it. Raises RuntimeError before any reset or plan.
+        The splines are built limit-aware, so plans whose knots are inside the limits never
+        reach this guard. If a plan does leave them, the clamped joint's q is held at the
+        limit and its qd and qdd (the spline's) are scaled by a factor that falls from 1 to 0
+        over ``GUARD_FADE_S`` while it is clamped and rises back at the same rate after it
+        leaves the limit: the output stays continuous (q by the clip, qd and qdd by the fade),
+        where zeroing them would step the velocity in one tick. The factor advances with the
+        time since the previous call (not with earlier times), so it is the only state here.
+        Raises RuntimeError before any reset or plan.
         """
         if self._spline is None:
             raise RuntimeError('PlanFollower.sample called before reset() or set_plan(): '
@@ -204,14 +225,28 @@ class PlanFollower:
         if not math.isfinite(t):
             raise ValueError(f'sample time must be finite, got {t}')
         q, qd, qdd = self._active_spline(t).evaluate(t)
-        if self._clamps:
-            clamped = (q < self._lower_limits) | (q > self._upper_limits)
-            if clamped.any():
-                self._num_clamped_samples += 1
-                q = np.clip(q, self._lower_limits, self._upper_limits)
-                qd = np.where(clamped, 0.0, qd)
-                qdd = np.where(clamped, 0.0, qdd)
-        return q, qd, qdd
+        if not self._clamps:
+            return q, qd, qdd
+        outside = (q < self._lower_limits) | (q > self._upper_limits)
+        weights = self._guard_weights
+        if weights is None and not outside.any():
+            self._guard_time_s = t
+            return q, qd, qdd              # the normal path: inside, nothing fading back
+        previous = self._guard_time_s
+        elapsed = 0.0 if previous is None else max(t - previous, 0.0)
+        self._guard_time_s = t if previous is None else max(t, previous)
+        q_inside = np.clip(q, self._lower_limits, self._upper_limits)
+        clamped = np.abs(q - q_inside) > LIMIT_ROUNDING_RAD
+        if clamped.any():
+            self._num_clamped_samples += 1
+        if weights is None:
+            weights = np.ones(self._num_joints)
+        step = elapsed / GUARD_FADE_S
+        weights = np.where(clamped, np.maximum(weights - step, 0.0),
+                           np.minimum(weights + step, 1.0))
+        # None: every factor back at 1, the normal path again.
+        self._guard_weights = None if weights.min() == 1.0 else weights
+        return q_inside, qd * weights, qdd * weights
 
     @property
     def num_joints(self) -> int:
