@@ -16,6 +16,7 @@ from lipo_ros.core.chunk import (Chunk, ChunkError, ChunkShapeError, EmptyChunkE
                                  map_joint_names, validate_chunk)
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.spline import knot_derivatives
+from lipo_ros.sim.jtc import JtcPoint, JtcTrajectory
 import numpy as np
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
@@ -526,3 +527,14 @@ class CommandEncoder:
         doubles[velocities] = qd
         doubles[accelerations] = qdd
         return bytes(self._buffer)
+
+
+def jtc_trajectory_from_msg(msg: JointTrajectory) -> JtcTrajectory:
+    """Return a JointTrajectory as the JTC double's message (empty fields become None)."""
+    def field(values):
+        return np.asarray(values, dtype=float) if len(values) else None
+
+    points = tuple(JtcPoint(time_to_seconds(p.time_from_start), np.asarray(p.positions, float),
+                            field(p.velocities), field(p.accelerations), field(p.effort))
+                   for p in msg.points)
+    return JtcTrajectory(tuple(msg.joint_names), time_to_seconds(msg.header.stamp), points)

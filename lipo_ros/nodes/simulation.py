@@ -97,12 +97,14 @@ class SimulatedArm(Node):
     """
     A position-controlled arm: follows streamed commands with a first-order lag.
 
-    Publishes /joint_states at ``rate_hz``; reads single-point JointTrajectory commands.
+    Publishes /joint_states at ``rate_hz``; reads single-point JointTrajectory commands,
+    or, with ``command_topic=None``, takes ``target`` from a controller double in-process
+    (lipo_ros/sim/jtc_node.py).
     """
 
     def __init__(self, joint_names: Sequence[str], initial_positions, *, rate_hz: float = 100.0,
                  time_constant_s: float = 0.02, node_name: str = 'simulated_arm',
-                 command_topic: str = '/arm_controller/joint_trajectory',
+                 command_topic: Optional[str] = '/arm_controller/joint_trajectory',
                  joint_states_topic: str = '/joint_states', **kwargs):
         super().__init__(node_name, **kwargs)
         self.joint_names = list(joint_names)
@@ -112,12 +114,21 @@ class SimulatedArm(Node):
         self.commands: Deque[Tuple[float, np.ndarray]] = deque(maxlen=100000)
         self._last_s: Optional[float] = None
         self._publisher = self.create_publisher(JointState, joint_states_topic, 10)
-        self.command_subscription = self.create_subscription(
-            JointTrajectory, command_topic, self._on_command, COMMAND_QOS)
+        self.command_subscription = None
+        if command_topic is not None:
+            self.command_subscription = self.create_subscription(
+                JointTrajectory, command_topic, self._on_command, COMMAND_QOS)
         self.create_timer(1.0 / rate_hz, self._step)
 
     def _now_s(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Return the joint velocities of the first-order lag (zero before any target)."""
+        if self.target is None:
+            return np.zeros_like(self.position)
+        return (self.target - self.position) / self.time_constant_s
 
     def _on_command(self, msg: JointTrajectory) -> None:
         if not msg.points:
