@@ -538,3 +538,29 @@ def jtc_trajectory_from_msg(msg: JointTrajectory) -> JtcTrajectory:
                             field(p.velocities), field(p.accelerations), field(p.effort))
                    for p in msg.points)
     return JtcTrajectory(tuple(msg.joint_names), time_to_seconds(msg.header.stamp), points)
+
+
+class WindowEncoder:
+    """
+    JointTrajectory windows (the next stretch of the spline) as serialized bytes.
+
+    Points at ``k * spacing_s`` for k = 0..N with positions, velocities and accelerations;
+    the stamp is set per message (0 = start at the controller's first sample).
+    """
+
+    def __init__(self, joint_names: Sequence[str], num_points: int, spacing_s: float):
+        times = [seconds_to_duration(k * spacing_s) for k in range(num_points)]
+        writer, self._slots = _trajectory_layout(Time(), '', joint_names, times,
+                                                 filled_fields=3)
+        self._buffer = writer.buffer
+        self._doubles = writer.doubles_view()
+
+    def encode(self, stamp_s: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> bytes:
+        """Return the window with (points, joints) arrays q, qd, qdd stamped ``stamp_s``."""
+        stamp = seconds_to_time(stamp_s) if stamp_s else Time()
+        _STAMP.pack_into(self._buffer, 4, stamp.sec, stamp.nanosec)
+        doubles = self._doubles
+        doubles[self._slots[0]] = q
+        doubles[self._slots[1]] = qd
+        doubles[self._slots[2]] = qdd
+        return bytes(self._buffer)

@@ -6,7 +6,7 @@ benchmarks) read the same YAML file into the same LipoConfig through it.
 """
 
 from dataclasses import dataclass
-from typing import Any, Dict, Iterable, Optional, Tuple
+from typing import Any, Dict, Iterable, Optional, Sequence, Tuple
 
 from lipo_ros.core.config import LipoConfig
 
@@ -182,6 +182,123 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')
+
+# Output groups: one policy, several controllers (README -> Connecting the controller).
+OUTPUT_GROUP_PARAMETERS: Tuple[ParameterSpec, ...] = (
+    _S('output_groups', STRING_ARRAY, [],
+       'Names of the output groups, each with <group>.joints, <group>.topic and '
+       '<group>.mode; together they publish every joint once. Empty = one group with every '
+       'joint, as output_mode / command_topic / array_command_topic say.', read_only=True),
+    _S('window_duration_s', DOUBLE, 0.1,
+       'jtc_window: the stretch of the spline each message carries, s.', 0.005, 2.0,
+       read_only=True),
+    _S('window_point_spacing_s', DOUBLE, 0.01,
+       'jtc_window: time between the points of a window, s.', 0.001, 0.5, read_only=True),
+    _S('window_time_base', STRING, 'absolute',
+       "jtc_window: 'absolute' (header.stamp = the tick's time, exact when the controller "
+       "shares the clock) or 'zero' (stamp 0 = start at the controller's first sample).",
+       read_only=True),
+)
+INTERPOLATOR_PARAMETERS = INTERPOLATOR_PARAMETERS + OUTPUT_GROUP_PARAMETERS
+
+OUTPUT_GROUP_MODES = ('jtc_point', 'jtc_window', 'float64_array')
+WINDOW_TIME_BASES = ('absolute', 'zero')
+GROUP_FIELDS = ('joints', 'topic', 'mode')
+
+
+@dataclass(frozen=True)
+class OutputGroup:
+    """One controller the interpolator feeds: its joints, topic and message mode."""
+
+    name: str
+    joints: Tuple[str, ...]
+    topic: str
+    mode: str
+
+
+def output_group_specs(group: str) -> Tuple[ParameterSpec, ...]:
+    """Return the parameters of one output group (declared once output_groups is known)."""
+    return (
+        _S(f'{group}.joints', STRING_ARRAY, [],
+           f'Joints output group {group!r} publishes (a subset of joint_names).',
+           read_only=True),
+        _S(f'{group}.topic', STRING, '',
+           f'Topic of output group {group!r} (e.g. /arm_controller/joint_trajectory).',
+           read_only=True),
+        _S(f'{group}.mode', STRING, 'jtc_window',
+           f"Mode of output group {group!r}: {', '.join(OUTPUT_GROUP_MODES)}.",
+           read_only=True),
+    )
+
+
+def output_groups_from_values(values: Dict[str, Any],
+                              joint_names: Sequence[str]) -> Tuple[OutputGroup, ...]:
+    """
+    Return the output groups the parameter values describe.
+
+    With no ``output_groups`` the legacy single group: every joint, as ``output_mode`` says
+    ('both' = a JTC and a Float64MultiArray group with every joint). Otherwise the groups
+    must partition ``joint_names``: a joint in no group, in two groups or not configured
+    raises ValueError naming it and the rule.
+    """
+    names = [str(n) for n in values.get('output_groups') or []]
+    joint_names = tuple(joint_names)
+    if not names:
+        mode = values.get('output_mode', 'joint_trajectory')
+        groups = []
+        if mode in ('joint_trajectory', 'both'):
+            groups.append(OutputGroup('joint_trajectory', joint_names,
+                                      values.get('command_topic',
+                                                 '/arm_controller/joint_trajectory'),
+                                      'jtc_point'))
+        if mode in ('float64_array', 'both'):
+            groups.append(OutputGroup('float64_array', joint_names,
+                                      values.get('array_command_topic',
+                                                 '/forward_position_controller/commands'),
+                                      'float64_array'))
+        return tuple(groups)
+    if len(set(names)) != len(names):
+        raise ValueError(f'output_groups: names must be unique, got {names}')
+    owner: Dict[str, str] = {}
+    groups = []
+    for name in names:
+        joints = tuple(str(j) for j in values.get(f'{name}.joints') or [])
+        topic = str(values.get(f'{name}.topic') or '')
+        mode = str(values.get(f'{name}.mode') or 'jtc_window')
+        if not joints:
+            raise ValueError(f'{name}.joints: output group {name!r} needs at least one joint')
+        if not topic:
+            raise ValueError(f'{name}.topic: output group {name!r} needs a topic')
+        if mode not in OUTPUT_GROUP_MODES:
+            raise ValueError(f'{name}.mode: must be one of {OUTPUT_GROUP_MODES}, got {mode!r}')
+        for joint in joints:
+            if joint not in joint_names:
+                raise ValueError(f'{name}.joints: {joint!r} is not in joint_names '
+                                 f'{list(joint_names)}')
+            if joint in owner:
+                raise ValueError(f'{name}.joints: {joint!r} is already published by output group '
+                                 f'{owner[joint]!r}; the groups must partition joint_names')
+            owner[joint] = name
+        groups.append(OutputGroup(name, joints, topic, mode))
+    missing = [j for j in joint_names if j not in owner]
+    if missing:
+        raise ValueError(f'output_groups: joints {missing} are in no output group, so no '
+                         "controller would receive their commands; add them to a group's "
+                         '<group>.joints')
+    return tuple(groups)
+
+
+def check_window(values: Dict[str, Any]) -> str:
+    """Return why the window parameters are inconsistent, or ''."""
+    base = values.get('window_time_base', 'absolute')
+    if base not in WINDOW_TIME_BASES:
+        return f'window_time_base: must be one of {WINDOW_TIME_BASES}, got {base!r}'
+    duration = float(values.get('window_duration_s', 0.1))
+    spacing = float(values.get('window_point_spacing_s', 0.01))
+    if spacing > duration:
+        return (f'window_point_spacing_s: {spacing} is longer than window_duration_s '
+                f'{duration}; a window needs at least two points')
+    return ''
 
 
 def specs_by_name(*groups: Iterable[ParameterSpec]) -> Dict[str, ParameterSpec]:

@@ -2,9 +2,24 @@
 Interpolator node: samples the quintic spline of the current plan at 400 Hz.
 
 Every tick samples the spline at the current clock time (a late tick is still on the
-trajectory) and publishes one JointTrajectory point with positions, velocities and
-accelerations (and/or a Float64MultiArray for forward_position_controller). A new plan is
-switched in at the next tick, C2-continuously (core PlanFollower).
+trajectory) and publishes it to each output group (parameters.output_groups_from_values),
+every group of a tick from the same spline time:
+
+- ``jtc_point``: one JointTrajectory point with positions, velocities and accelerations,
+  ``point_time_from_start_s`` ahead (stamp 0);
+- ``jtc_window``: the next ``window_duration_s`` of the spline, one point every
+  ``window_point_spacing_s`` from the tick's time, with positions, velocities and
+  accelerations, so a late tick finds the controller still moving along the previous window;
+- ``float64_array``: positions only, for forward_position_controller and gripper controllers.
+
+A new plan is switched in at the next tick, C2-continuously (core PlanFollower).
+
+Window time base (``window_time_base``), chosen by test/test_jtc_stalls.py with the JTC
+double (lipo_ros/sim): 'absolute' stamps each window with the tick's time, so JTC executes
+point k at exactly tick + k * spacing whatever the transport delay and whichever of its
+updates first samples the message. With 'zero' JTC starts the window at its first sample
+after arrival, so each window is shifted by that delay (transport + up to one controller
+period) and every replacement moves the reference by velocity x the change of that delay.
 
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
@@ -22,13 +37,15 @@ from typing import Deque, Optional, Union
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
-                                  seconds_to_duration)
+                                  seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, DIAGNOSTICS_QOS, LipoParameters, PLAN_QOS,
+from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+                                   LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    spin_node_main)
-from lipo_ros.parameters import INTERPOLATOR_PARAMETERS, OUTPUT_MODES
+from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
+                                 output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
 from rclpy.node import Node
@@ -88,6 +105,41 @@ class TickStatistics:
         }
 
 
+class GroupOutput:
+    """One output group's publisher and message encoder, and its columns of joint_names."""
+
+    def __init__(self, node: Node, group: OutputGroup, joint_names, point_lead_s: float,
+                 window_points: int, window_spacing_s: float):
+        self.group = group
+        self.columns = np.array([list(joint_names).index(j) for j in group.joints], dtype=int)
+        self.messages = 0
+        if group.mode == 'float64_array':
+            self.publisher = node.create_publisher(Float64MultiArray, group.topic, COMMAND_QOS)
+            self._array_msg = Float64MultiArray()
+        else:
+            self.publisher = node.create_publisher(JointTrajectory, group.topic, COMMAND_QOS)
+        if group.mode == 'jtc_point':
+            self.encoder = CommandEncoder(group.joints, seconds_to_duration(point_lead_s))
+        elif group.mode == 'jtc_window':
+            self.encoder = WindowEncoder(group.joints, window_points, window_spacing_s)
+
+    def publish_point(self, q, qd, qdd) -> None:
+        """Publish the tick's sample (jtc_point and float64_array groups)."""
+        c = self.columns
+        if self.group.mode == 'float64_array':
+            self._array_msg.data = q[c].tolist()
+            self.publisher.publish(self._array_msg)
+        else:
+            self.publisher.publish(self.encoder.encode(q[c], qd[c], qdd[c]))
+        self.messages += 1
+
+    def publish_window(self, stamp_s: float, q, qd, qdd) -> None:
+        """Publish the tick's window, (points, joints) arrays of every joint."""
+        c = self.columns
+        self.publisher.publish(self.encoder.encode(stamp_s, q[:, c], qd[:, c], qdd[:, c]))
+        self.messages += 1
+
+
 class Interpolator(Node):
     """Streams the smoothed plan to the arm controller at the command rate."""
 
@@ -111,19 +163,19 @@ class Interpolator(Node):
         self.plans_rejected = 0
         self.last_command = None
         self._pending_plan = None
-        mode = value('output_mode')
-        self._trajectory_publisher = None
-        self._array_publisher = None
-        if mode in ('joint_trajectory', 'both'):
-            self._trajectory_publisher = self.create_publisher(
-                JointTrajectory, value('command_topic'), COMMAND_QOS)
-        if mode in ('float64_array', 'both'):
-            self._array_publisher = self.create_publisher(
-                Float64MultiArray, value('array_command_topic'), COMMAND_QOS)
         self._point_lead_s = value('point_time_from_start_s')
-        self._command_encoder = CommandEncoder(self.joint_names,
-                                               seconds_to_duration(self._point_lead_s))
-        self._array_msg = Float64MultiArray()
+        self.output_groups = self._declare_output_groups()
+        spacing = value('window_point_spacing_s')
+        # Points at 0, spacing, ..., window_duration_s (rounded to whole spacings).
+        window_points = int(round(value('window_duration_s') / spacing)) + 1
+        self._window_offsets_s = spacing * np.arange(window_points)
+        self._window_stamped = value('window_time_base') == 'absolute'
+        self.outputs = [GroupOutput(self, group, self.joint_names, self._point_lead_s,
+                                    window_points, spacing) for group in self.output_groups]
+        self._point_outputs = [o for o in self.outputs if o.group.mode != 'jtc_window']
+        self._window_outputs = [o for o in self.outputs if o.group.mode == 'jtc_window']
+        # Test hook (stall injection): ticks before this time are late, they publish nothing.
+        self.delay_ticks_until_s = -np.inf
         if subscribe_plans:
             # raw: the callback decodes the bytes with numpy (far less GIL time than rclpy's
             # conversion to one Python object per point, taken from the 400 Hz loop).
@@ -150,7 +202,19 @@ class Interpolator(Node):
     def _check_output_mode(self, values) -> str:
         if values.get('output_mode', OUTPUT_MODES[0]) not in OUTPUT_MODES:
             return f'output_mode: must be one of {OUTPUT_MODES}, got {values["output_mode"]!r}'
-        return ''
+        return check_window(values)
+
+    def _declare_output_groups(self):
+        """Declare <group>.joints/topic/mode and return the groups (ValueError if no partition)."""
+        specs = [spec for name in self.parameters.value('output_groups')
+                 for spec in output_group_specs(name)]
+        declare_specs(self, specs)
+        values = parameter_values(self, list(INTERPOLATOR_PARAMETERS) + specs)
+        try:
+            return output_groups_from_values(values, self.joint_names)
+        except ValueError as error:
+            self.get_logger().fatal(f'output groups: {error}')
+            raise
 
     def _make_follower(self, config) -> PlanFollower:
         lower, upper = config.position_limits()
@@ -181,6 +245,8 @@ class Interpolator(Node):
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
+        if t < self.delay_ticks_until_s:
+            return
         plan, self._pending_plan = self._pending_plan, None
         if plan is not None:
             start_s, dt, positions = plan
@@ -189,14 +255,18 @@ class Interpolator(Node):
             return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
         # at that time: the lead smooths JTC's hand-over without adding a lag.
+        # Every group of this tick is sampled from the same spline time t (+ its offsets).
         sample_t = t + self._point_lead_s
         q, qd, qdd = self.follower.sample(sample_t)
         self.last_command = (sample_t, q, qd, qdd)
-        if self._trajectory_publisher is not None:
-            self._trajectory_publisher.publish(self._command_encoder.encode(q, qd, qdd))
-        if self._array_publisher is not None:
-            self._array_msg.data = q.tolist()
-            self._array_publisher.publish(self._array_msg)
+        for output in self._point_outputs:
+            output.publish_point(q, qd, qdd)
+        if self._window_outputs:
+            window = [self.follower.sample(t + offset) for offset in self._window_offsets_s]
+            wq, wqd, wqdd = (np.array(field) for field in zip(*window))
+            stamp_s = t if self._window_stamped else 0.0
+            for output in self._window_outputs:
+                output.publish_window(stamp_s, wq, wqd, wqdd)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
                                time.thread_time() - cpu)
 

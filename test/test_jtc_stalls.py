@@ -1,0 +1,132 @@
+"""
+The proof of issue 14: what Jazzy's JTC (the double) commands at 500 Hz when ticks are late.
+
+The interpolator's real ticks and encoders (jtc_stall_harness) feed the JTC double with a
+seeded 0.3-0.7 ms transport delay; stalls of 5, 10, 30 and 50 ms are injected with the node's
+own hook. Measured on the controller's commanded positions (what a position-interface robot
+is driven with): the per-update velocity change and the lowest speed during the stall, with
+a plan whose joints never stop (0.15-0.45 rad/s).
+"""
+
+from jtc_stall_harness import make_interpolator, run, START_S
+from lipo_ros.parameters import output_groups_from_values
+from lipo_ros.sim.jtc import JtcSettings
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+
+JOINTS = ['j1', 'j2', 'j3']
+STALL_AT_S = 0.4
+SETTLED_S = 0.15     # after the controller's start from rest
+# The streaming settings README -> Connecting the controller gives for both JTC modes.
+STREAMING = {'allow_nonzero_velocity_at_trajectory_end': True,
+             'interpolate_from_desired_state': True}
+
+
+def arm_group(mode, time_base='absolute', window_s=0.1):
+    return [Parameter('output_groups', value=['arm']), Parameter('arm.joints', value=JOINTS),
+            Parameter('arm.topic', value='/arm_controller/joint_trajectory'),
+            Parameter('arm.mode', value=mode),
+            Parameter('window_time_base', value=time_base),
+            Parameter('window_duration_s', value=window_s)]
+
+
+def controller_run(ros_env, mode, stall_s, time_base='absolute', **settings):
+    node = make_interpolator(ros_env, JOINTS, arm_group(mode, time_base),
+                             name=f'interp_{mode}_{time_base}_{int(stall_s * 1e3)}')
+    try:
+        stalls = [(STALL_AT_S, stall_s)] if stall_s else []
+        jtc = JtcSettings(tuple(JOINTS), **{**STREAMING, **settings})
+        return run(node, {'arm': jtc}, 0.8, stalls=stalls)['arm']
+    finally:
+        node.destroy_node()
+
+
+def measures(result, stall_s):
+    """Return max per-update velocity change and the lowest j1 speed around the stall."""
+    velocity = result.velocity_from_positions()
+    times = result.times[1:]
+    settled = times > START_S + SETTLED_S
+    max_change = float(np.max(np.abs(np.diff(velocity[settled], axis=0))))
+    around = (times >= START_S + STALL_AT_S) & (times <= START_S + STALL_AT_S + stall_s + 0.01)
+    lowest_speed = float(np.min(np.abs(velocity[around, 0])))
+    return max_change, lowest_speed
+
+
+@pytest.mark.parametrize('stall_s', [0.005, 0.01, 0.03, 0.05])
+def test_window_mode_has_no_stop_and_the_same_per_update_change(ros_env, stall_s):
+    baseline_change, _ = measures(controller_run(ros_env, 'jtc_window', 0.0), 0.0)
+    result = controller_run(ros_env, 'jtc_window', stall_s)
+    change, lowest_speed = measures(result, stall_s)
+    assert result.rejected == 0 and result.accepted > 250
+    # Nominal speed of j1 is 0.15-0.45 rad/s: no stop, not even a dip.
+    assert lowest_speed > 0.14
+    # Measured: 0.0009 rad/s per 2 ms update with and without stalls (acceleration x 2 ms);
+    # single points: 0.44 without stalls, 1.2 / 2.1 / 5.5 / 8.8 with 5 / 10 / 30 / 50 ms.
+    assert change <= 1.05 * baseline_change
+    assert baseline_change < 0.005
+
+
+@pytest.mark.parametrize('stall_s', [0.005, 0.01, 0.03, 0.05])
+def test_single_point_mode_shows_the_stop(ros_env, stall_s):
+    result = controller_run(ros_env, 'jtc_point', stall_s)
+    window_change, _ = measures(controller_run(ros_env, 'jtc_window', 0.0), 0.0)
+    change, lowest_speed = measures(result, stall_s)
+    assert result.rejected == 0
+    # Each message is a 2.5 ms trajectory: during the stall JTC holds its point (speed 0),
+    # then jumps back to speed; even without stalls the 400 Hz points on 500 Hz updates jerk.
+    assert lowest_speed < 0.01
+    assert change > 50 * window_change
+
+
+def test_a_stall_longer_than_the_window_ends_in_the_hold_or_cmd_timeout(ros_env):
+    result = controller_run(ros_env, 'jtc_window', 0.15)
+    _, lowest_speed = measures(result, 0.15)
+    assert lowest_speed < 1e-9           # the last point of the last window is held
+    assert result.timeouts == 0
+    timed_out = controller_run(ros_env, 'jtc_window', 0.15, cmd_timeout_s=0.02)
+    assert timed_out.timeouts == 1
+    # Windows shorter than the stall but cmd_timeout never fires for stalls within them.
+    assert controller_run(ros_env, 'jtc_window', 0.05, cmd_timeout_s=0.02).timeouts == 0
+    # Single points: any stall over the timeout aborts.
+    assert controller_run(ros_env, 'jtc_point', 0.03, cmd_timeout_s=0.02).timeouts == 1
+
+
+def test_absolute_time_base_beats_stamp_zero_under_transport_jitter(ros_env):
+    absolute, _ = measures(controller_run(ros_env, 'jtc_window', 0.0, 'absolute'), 0.0)
+    zero, _ = measures(controller_run(ros_env, 'jtc_window', 0.0, 'zero'), 0.0)
+    # Stamp 0: each window starts at JTC's first sample after arrival, so every replacement
+    # shifts the reference by speed x (change of delay): measured 0.43 vs 0.0009 rad/s.
+    assert zero > 20 * absolute
+
+
+def test_default_settings_reject_every_streamed_message(ros_env):
+    for mode in ('jtc_point', 'jtc_window'):
+        result = controller_run(ros_env, mode, 0.0,
+                                allow_nonzero_velocity_at_trajectory_end=False)
+        assert result.accepted == 0 and result.rejected > 250
+        assert 'is not zero' in result.rejections[0]
+
+
+def test_output_groups_must_partition_the_joints():
+    joints = ['a', 'b', 'g']
+    base = {'output_groups': ['arm', 'hand'], 'arm.joints': ['a', 'b'], 'arm.topic': '/x',
+            'hand.joints': ['g'], 'hand.topic': '/y', 'hand.mode': 'float64_array'}
+    groups = output_groups_from_values(base, joints)
+    assert [(g.name, g.joints, g.mode) for g in groups] == [
+        ('arm', ('a', 'b'), 'jtc_window'), ('hand', ('g',), 'float64_array')]
+    with pytest.raises(ValueError, match=r"joints \['g2'\] are in no output group"):
+        output_groups_from_values(base, joints + ['g2'])
+    with pytest.raises(ValueError, match='hand.joints: output group .hand. needs at least'):
+        output_groups_from_values({**base, 'hand.joints': []}, joints)
+    with pytest.raises(ValueError, match=r"\['g'\] are in no output group"):
+        output_groups_from_values({**base, 'output_groups': ['arm']}, joints)
+    with pytest.raises(ValueError, match="'b' is already published by output group 'arm'"):
+        output_groups_from_values({**base, 'hand.joints': ['b', 'g']}, joints)
+    with pytest.raises(ValueError, match="'z' is not in joint_names"):
+        output_groups_from_values({**base, 'hand.joints': ['g', 'z']}, joints)
+    with pytest.raises(ValueError, match='hand.mode: must be one of'):
+        output_groups_from_values({**base, 'hand.mode': 'effort'}, joints)
+    legacy = output_groups_from_values({'output_mode': 'both'}, joints)
+    assert [(g.mode, g.joints) for g in legacy] == [('jtc_point', tuple(joints)),
+                                                    ('float64_array', tuple(joints))]
