@@ -12,7 +12,12 @@ every group of a tick from the same spline time:
   accelerations, so a late tick finds the controller still moving along the previous window;
 - ``float64_array``: positions only, for forward_position_controller and gripper controllers.
 
-A new plan is switched in at the next tick, C2-continuously (core PlanFollower).
+A new plan is switched in at its first knot after everything already sampled, C2-continuously
+(core PlanFollower); its spline is built on the executor thread and handed to the loop under a
+lock. "Sampled" is the tick's time + the point lead also for windows: a window's points past
+the next tick are provisional, JTC replaces the window with the next message before it gets
+there (unless that tick is late: then it runs on the window it has, which is the point).
+Committing whole windows would delay every plan switch by the window length.
 
 Window time base (``window_time_base``), chosen by test/test_jtc_stalls.py with the JTC
 double (lipo_ros/sim): 'absolute' stamps each window with the tick's time, so JTC executes
@@ -28,6 +33,7 @@ clock drives it, so tests can step /clock deterministically.
 """
 
 from collections import deque
+import math
 import os
 import signal
 import sys
@@ -64,6 +70,9 @@ GAP_WARN_S = 0.005
 # plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
 # waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
 EXECUTOR_PRIORITY = 10
+# A plan switches in at the first knot after the last sampled time (strictly after it).
+SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
+MAX_SWITCH_ATTEMPTS = 3
 
 
 class TickStatistics:
@@ -162,7 +171,11 @@ class Interpolator(Node):
         self.plans_received = 0
         self.plans_rejected = 0
         self.last_command = None
-        self._pending_plan = None
+        # The follower is shared by the executor thread (plan switches) and the 400 Hz loop
+        # (samples): every access goes through this lock, held for microseconds.
+        self._follower_lock = threading.Lock()
+        self._last_sample_s = -math.inf    # latest spline time sampled (under the lock)
+        self.switch_times: Deque[tuple] = deque(maxlen=1000)   # (plan received, switch) s
         self._point_lead_s = value('point_time_from_start_s')
         self.output_groups = self._declare_output_groups()
         spacing = value('window_point_spacing_s')
@@ -222,7 +235,8 @@ class Interpolator(Node):
 
     def _on_config(self, config) -> None:
         # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
-        self.follower.set_limits(*config.position_limits())
+        with self._follower_lock:
+            self.follower.set_limits(*config.position_limits())
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         try:
@@ -234,35 +248,57 @@ class Interpolator(Node):
         self.submit_plan(*plan)
 
     def submit_plan(self, start_s: float, dt: float, positions: np.ndarray) -> None:
-        """Take a plan (from /lipo/plan, or in-process in the one-process chain)."""
-        # Handed to the tick (the only place the follower is touched, whatever thread it
-        # runs on); a plan superseded before the tick is simply replaced.
-        self._pending_plan = (start_s, dt, positions)
+        """
+        Take a plan (from /lipo/plan, or in-process in the one-process chain).
+
+        Runs on the executor thread: the new spline is built here, off the 400 Hz loop, and
+        handed over under ``_follower_lock`` (the loop samples under the same lock). The switch
+        happens at the first plan knot after the latest time the loop has sampled (clock +
+        point lead), so the trajectory already sent never changes (core/follower.py). If the
+        loop sampled past that knot while the spline was being built, it is built again for
+        the next knot.
+        """
         self.plans_received += 1
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        for _ in range(MAX_SWITCH_ATTEMPTS):
+            with self._follower_lock:
+                sampled_until = self._last_sample_s
+            t_first_unused = max(sampled_until + SWITCH_AFTER_LAST_SAMPLE_S,
+                                 now_s + self._point_lead_s)
+            switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
+            with self._follower_lock:
+                if self._last_sample_s < switch.time_s:
+                    self.follower.apply(switch)
+                    self.switch_times.append((now_s, switch.time_s))
+                    return
+        self.plans_rejected += 1
+        self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
+                                'knot while the spline was built', throttle_duration_sec=2.0)
 
     def _tick(self, now: Time) -> None:
-        """Sample the current plan at ``now`` (+ the point lead) and publish the command."""
+        """Sample the current plan at ``now`` + the point lead and publish the command."""
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
         if t < self.delay_ticks_until_s:
             return
-        plan, self._pending_plan = self._pending_plan, None
-        if plan is not None:
-            start_s, dt, positions = plan
-            self.follower.set_plan(t, start_s, dt, positions)
-        if not self.follower.has_plan:
-            return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
         # at that time: the lead smooths JTC's hand-over without adding a lag.
         # Every group of this tick is sampled from the same spline time t (+ its offsets).
         sample_t = t + self._point_lead_s
-        q, qd, qdd = self.follower.sample(sample_t)
+        window = None
+        with self._follower_lock:
+            if not self.follower.has_plan:
+                return
+            q, qd, qdd = self.follower.sample(sample_t)
+            if self._window_outputs:
+                # Under the same lock: a plan switch cannot land between a tick's samples.
+                window = [self.follower.sample(t + offset) for offset in self._window_offsets_s]
+            self._last_sample_s = max(self._last_sample_s, sample_t)
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
-        if self._window_outputs:
-            window = [self.follower.sample(t + offset) for offset in self._window_offsets_s]
+        if window is not None:
             wq, wqd, wqdd = (np.array(field) for field in zip(*window))
             stamp_s = t if self._window_stamped else 0.0
             for output in self._window_outputs:
