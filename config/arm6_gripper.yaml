@@ -11,9 +11,18 @@
     eps_path_rad: [0.003, 0.003, 0.003, 0.005, 0.005, 0.005, 0.0]
     position_lower_rad: [-3.14, -3.14, -3.14, -3.14, -3.14, -6.28, 0.0]
     position_upper_rad: [3.14, 3.14, 3.14, 3.14, 3.14, 6.28, 0.085]
-    output_mode: both
-    command_topic: /arm_controller/joint_trajectory
-    array_command_topic: /forward_position_controller/commands
+    # The arm's six joints to joint_trajectory_controller (a window of the spline per message,
+    # which a late tick cannot stop), the gripper to a forward command controller: JTC rejects
+    # a message with a joint it does not control, so the two cannot share one topic.
+    output_groups: [arm, gripper]
+    arm:
+      joints: [shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3]
+      topic: /arm_controller/joint_trajectory
+      mode: jtc_window
+    gripper:
+      joints: [gripper]
+      topic: /gripper_controller/commands
+      mode: float64_array
     # Task-space bound of the tool flange (diagnostics and /lipo/metrics, in mm). The URDF
     # comes from robot_description (robot_state_publisher); for the example robot set
     # urdf_path to the installed share/lipo_ros/config/arm6_gripper.urdf.

@@ -80,5 +80,12 @@
     command_topic: /arm_controller/joint_trajectory
     array_command_topic: /forward_position_controller/commands
     point_time_from_start_s: 0.0025 # JTC: stamp 0, the point is the trajectory at now + this
+    output_groups: []               # [] = one group with every joint, as output_mode says;
+                                    # else names, each with <name>.joints / .topic / .mode
+                                    # (jtc_point | jtc_window | float64_array), see
+                                    # arm6_gripper.yaml and aloha_bimanual.yaml
+    window_duration_s: 0.1          # jtc_window: stretch of the spline per message
+    window_point_spacing_s: 0.01    # jtc_window: time between its points
+    window_time_base: absolute      # jtc_window: absolute (stamp = tick) | zero (stamp 0)
     realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)
     realtime_priority: 50           # SCHED_FIFO priority of that thread; 0 = normal

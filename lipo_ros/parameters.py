@@ -345,6 +345,18 @@ def config_from_values(values: Dict[str, Any]) -> LipoConfig:
     return LipoConfig(**kwargs)
 
 
+def _flattened(section: Dict[str, Any], prefix: str = '') -> Dict[str, Any]:
+    """Turn nested mappings into dotted names, as rcl reads them (arm: {joints: ..})."""
+    flat: Dict[str, Any] = {}
+    for key, value in section.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            flat.update(_flattened(value, name + '.'))
+        else:
+            flat[name] = value
+    return flat
+
+
 def load_parameters_yaml(path: str, node_name: str = '') -> Dict[str, Any]:
     """
     Read ``ros__parameters`` from a ROS 2 params file for ``node_name``.
@@ -368,7 +380,7 @@ def load_parameters_yaml(path: str, node_name: str = '') -> Dict[str, Any]:
             continue
         if not isinstance(section, dict) or 'ros__parameters' not in section:
             raise ValueError(f'{path}: section {key!r} has no ros__parameters')
-        values.update(section['ros__parameters'] or {})
+        values.update(_flattened(section['ros__parameters'] or {}))
     if not values and document:
         raise ValueError(f'{path}: no ros__parameters for /** or {node_name!r}')
     return values

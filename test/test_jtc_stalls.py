@@ -8,14 +8,17 @@ is driven with): the per-update velocity change and the lowest speed during the 
 a plan whose joints never stop (0.15-0.45 rad/s).
 """
 
+import os
+
 from jtc_stall_harness import make_interpolator, run, START_S
-from lipo_ros.parameters import output_groups_from_values
+from lipo_ros.parameters import load_parameters_yaml, output_groups_from_values
 from lipo_ros.sim.jtc import JtcSettings
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 
 JOINTS = ['j1', 'j2', 'j3']
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STALL_AT_S = 0.4
 SETTLED_S = 0.15     # after the controller's start from rest
 # The streaming settings README -> Connecting the controller gives for both JTC modes.
@@ -130,3 +133,32 @@ def test_output_groups_must_partition_the_joints():
     legacy = output_groups_from_values({'output_mode': 'both'}, joints)
     assert [(g.mode, g.joints) for g in legacy] == [('jtc_point', tuple(joints)),
                                                     ('float64_array', tuple(joints))]
+
+
+@pytest.mark.parametrize('config', ['arm6_gripper.yaml', 'aloha_bimanual.yaml'])
+def test_every_message_of_the_shipped_configs_is_accepted(ros_env, config):
+    values = load_parameters_yaml(os.path.join(REPO, 'config', config), 'lipo_interpolator')
+    joints = values['joint_names']
+    groups = output_groups_from_values(values, joints)
+    names = ['joint_names', 'passthrough_joints', 'action_rate_hz', 'chunk_length_steps',
+             'execution_horizon_steps', 'eps_blend_rad', 'eps_path_rad', 'output_groups']
+    names += [f'{g.name}.{field}' for g in groups for field in ('joints', 'topic', 'mode')]
+    node = make_interpolator(ros_env, joints, [Parameter(n, value=values[n]) for n in names
+                                               if n in values and n != 'joint_names'],
+                             name=f'interp_{config[:4]}')
+    try:
+        jtc_groups = [g for g in groups if g.mode.startswith('jtc')]
+        array_groups = [g for g in groups if g.mode == 'float64_array']
+        assert jtc_groups and array_groups
+        # Each JTC double controls its own joints only, as a real arm controller does.
+        controllers = {g.name: JtcSettings(g.joints, **STREAMING) for g in jtc_groups}
+        runs = run(node, controllers, 0.5, stalls=[(0.2, 0.03)])
+        for name, result in runs.items():
+            assert result.rejected == 0, (name, result.rejections[:1])
+            assert result.accepted > 150
+        for output in node.outputs:
+            if output.group.mode == 'float64_array':
+                assert output.messages > 150
+                assert len(output._array_msg.data) == len(output.group.joints)
+    finally:
+        node.destroy_node()

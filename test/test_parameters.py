@@ -6,6 +6,7 @@ import os
 from lipo_ros.nodes.bringup import make_chain
 from lipo_ros.parameters import (config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  INTERPOLATOR_PARAMETERS, LIPO_PARAMETERS, load_parameters_yaml,
+                                 output_group_specs, output_groups_from_values,
                                  RECEIVER_PARAMETERS, SMOOTHER_PARAMETERS)
 import pytest
 from rcl_interfaces.msg import ParameterType
@@ -25,9 +26,12 @@ def test_every_spec_has_a_description_and_numeric_ones_a_range():
 def test_shipped_yaml_files_give_valid_configs_and_name_only_known_parameters(path):
     values = load_parameters_yaml(path, 'lipo_smoother')
     known = {spec.name for spec in ALL_SPECS} | {'use_sim_time'}
+    known |= {spec.name for group in values.get('output_groups', [])
+              for spec in output_group_specs(group)}
     assert set(values) <= known, set(values) - known
     config = config_from_values(values)
     assert config.num_joints == len(values['joint_names'])
+    assert output_groups_from_values(values, config.joint_names)   # a partition, or raises
 
 
 def test_default_yaml_equals_the_built_in_defaults():
