@@ -688,6 +688,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument('--num-joints', type=int, default=7, choices=(6, 7))
     parser.add_argument('--out', help='write the results as JSON here')
     parser.add_argument('--plot', help='write the figure (PNG) of the first stream here')
+    parser.add_argument('--latency-sweep', action='store_true',
+                        help='also compare with (h) the paper offline at latencies of 1-9 '
+                             'steps, +- 0 / 1 step of jitter')
+    parser.add_argument('--recording', help='a demo recording (.npz) for the latency sweep '
+                        '(e.g. demo_out/lipo_demo_recording.npz)')
     parser.add_argument('--sensitivity', action='store_true',
                         help='also rerun 6 streams of 20 s with each generator choice changed '
                              'alone (about a minute)')
@@ -742,6 +747,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
               f'{"LiPo/nv":>10}{"LiPo/TE":>9}{"trk TE":>10}{"trk LiPo":>10}{"rej":>5}'
               f'{"stv":>5}')
         sensitivity = run_sensitivity(6, 20.0, args.num_joints)
+    sweep = None
+    if args.latency_sweep:
+        sweep = run_latency_sweep(min(num_seeds, 6), min(duration_s, 20.0), args.num_joints,
+                                  args.recording)
     elapsed = time.perf_counter() - started
     print(f'\nbenchmark time {elapsed:.1f} s')
 
@@ -762,6 +771,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                          'lerobot_old_weight': LEROBOT_OLD_WEIGHT},
             'methods': dict(METHODS), 'medians': table, 'ratios_to_naive': ratios,
             'targets': targets, 'per_stream': per_stream, 'sensitivity': sensitivity,
+            'latency_sweep': sweep,
             'elapsed_s': elapsed,
         }
         with open(args.out, 'w') as handle:
@@ -772,3 +782,205 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
+
+
+# --------------------------------------------------------------------------- latency sweep
+# Chunks observed every SWEEP_OBSERVATION_STEPS steps (open loop, the same stream for both
+# methods), arriving a fixed latency after their observation, +- jitter.
+SWEEP_LATENCIES_STEPS = (1, 3, 5, 7, 9)
+SWEEP_JITTER_STEPS = (0, 1)
+SWEEP_OBSERVATION_STEPS = 25
+SWEEP_TARGET_RATIO = 0.95
+
+
+def paper_offline(chunks: Sequence, config: LipoConfig, q0: np.ndarray,
+                  t_start_s: float) -> Tuple[np.ndarray, np.ndarray, List[float]]:
+    """
+    Return (t, q) at 30 Hz and the seam times of (h), the paper's offline stitching.
+
+    Every chunk gets the fixed window t_d = max(delay_steps, ceil(latency / dt)) and blend end
+    t_b = t_d + (blend_end_steps - delay_steps); the reference is frozen / blended / new as in
+    the package, the QP is solved exactly (piqp at 1e-10, bench_qp.ExactSolver) with the same
+    bounds and three executed samples of history, and the result replaces the sequence from
+    the chunk's start on. Chunks are taken in arrival order; an off-grid observation is moved
+    to the next grid step with the package's resampling (core.resample).
+    """
+    from bench_qp import ExactSolver
+    from lipo_ros.core.qp import HISTORY_STEPS
+    from lipo_ros.core.reference import build_reference
+    from lipo_ros.core.resample import resample_by_fraction
+
+    dt = config.action_period_s
+    blend_length = config.blend_end_steps - config.delay_steps
+    eps_blend, eps_path = config.array('eps_blend_rad'), config.array('eps_path_rad')
+    sequence = [np.array(q0, dtype=float)] * (HISTORY_STEPS + 1)  # index n: t_start + (n-3) dt
+    solvers: Dict[tuple, object] = {}
+    seams = []
+    for chunk in sorted(chunks, key=lambda c: c.arrival_s):
+        offset = (chunk.obs_s - t_start_s) / dt
+        start = int(math.ceil(offset - 1e-7))
+        positions = np.asarray(chunk.positions, dtype=float)
+        if start - offset > 1e-7:
+            positions = resample_by_fraction(positions, (start - offset))
+        steps = positions.shape[0]
+        delay = max(config.delay_steps,
+                    int(math.ceil((chunk.arrival_s - chunk.obs_s) / dt - 1e-9)))
+        blend_end = delay + blend_length
+        if blend_end > steps - 2:
+            continue
+        row = start + HISTORY_STEPS
+        while len(sequence) < row + blend_end + 1:
+            sequence.append(sequence[-1])
+        past = np.array(sequence[row - HISTORY_STEPS:row + blend_end + 1])
+        q_ref = build_reference(past[HISTORY_STEPS:], positions, delay, blend_end)
+        x_ref = np.vstack([past[:HISTORY_STEPS], q_ref])
+        bound = np.zeros_like(x_ref)
+        bound[HISTORY_STEPS + delay + 1:HISTORY_STEPS + blend_end + 1] = eps_blend
+        bound[HISTORY_STEPS + blend_end + 1:] = eps_path
+        free_from = HISTORY_STEPS + delay + 1
+        key = (x_ref.shape[0], free_from, x_ref.shape[1])
+        if key not in solvers:
+            solvers[key] = ExactSolver(*key)
+        eps = solvers[key].solve(x_ref, free_from, -bound, bound)
+        new = x_ref + eps
+        del sequence[row:]
+        sequence.extend(new[HISTORY_STEPS:])
+        seams.append(t_start_s + (start + delay + 1) * dt)
+    # Held at the end (the package's plans end in a stop tail; here the last action is held).
+    sequence.extend([sequence[-1]] * 20)
+    q = np.array(sequence[HISTORY_STEPS:])
+    return t_start_s + dt * np.arange(q.shape[0]), q, seams
+
+
+def sweep_stream(chunks: Sequence, config: LipoConfig, q0: np.ndarray,
+                 t_start_s: float) -> Dict[str, Dict[str, float]]:
+    """Run lipo_ros and (h) on one recorded stream; return their 30 / 400 Hz metrics."""
+    from lipo_ros.offline import RecordedChunk  # noqa: F401  (the stream's element type)
+
+    dt = config.action_period_s
+    tick = 1.0 / OUTPUT_RATE_HZ
+    result = OfflineRunner(config, rate_hz=OUTPUT_RATE_HZ).run(
+        _Recorded(chunks), t_start_s=t_start_s, q0=q0)
+    # lipo_ros's 30 Hz plan (the samples the arm executed) and its 400 Hz stream.
+    lipo_t30, lipo_q30 = result.action_t_s, result.action_q
+    lipo_seams = [a.outcome.plan.start_time_s + (a.outcome.delay_steps + 1) * dt
+                  for a in result.accepted if not a.outcome.ramp]
+    paper_t30, paper_q30, paper_seams = paper_offline(chunks, config, q0, t_start_s)
+    end_s = min(lipo_t30[-1], paper_t30[-1])
+    spline = QuinticSpline.through_samples(paper_t30[0], dt, paper_q30)
+    times = result.t_s[result.t_s <= end_s]
+    paper_q400 = spline.evaluate_many(times)[0]
+    lipo_q400 = result.q[:times.size]
+    rows = {}
+    for name, (t30, q30, q400, seams) in (
+            ('lipo', (lipo_t30, lipo_q30, lipo_q400, lipo_seams)),
+            ('paper', (paper_t30, paper_q30, paper_q400, paper_seams))):
+        inside = t30 <= end_s
+        run = MethodRun(times, q400, times.copy(), seams, [], 0, end_s)
+        jumps = seam_acceleration_jumps(run, dt)
+        rows[name] = {
+            'rms_jerk_30hz': metrics.jerk_stats(q30[inside], dt)['rms'],
+            'rms_jerk_400hz': metrics.jerk_stats(q400, tick)['rms'],
+            'seam_accel_jump_max': float(np.max(jumps)) if jumps.size else math.nan,
+        }
+    rows['lipo']['starvation_events'] = result.starvation_events
+    rows['lipo']['rejected'] = sum(result.rejects_by_reason.values())
+    rows['lipo']['delays'] = sorted({a.outcome.delay_steps for a in result.accepted})
+    return rows
+
+
+class _Recorded:
+    """A RecordedStream built lazily (imported here to keep the module's imports as they were)."""
+
+    def __new__(cls, chunks):
+        from lipo_ros.offline import RecordedStream
+        return RecordedStream(list(chunks))
+
+
+def synthetic_sweep_chunks(seed: int, duration_s: float, num_joints: int, latency_steps: float,
+                           jitter_steps: float, config: LipoConfig) -> Tuple[list, np.ndarray]:
+    """Return (chunks, q0): an open-loop stream of the synthetic policy at a given latency."""
+    from lipo_ros.offline import RecordedChunk
+
+    policy = make_policy(seed, duration_s, num_joints, horizon_steps=config.chunk_length_steps,
+                         action_period_s=config.action_period_s)
+    rng = np.random.default_rng(1000 + seed)
+    dt = config.action_period_s
+    chunks = []
+    for k in range(int(policy.motion.duration_s / (SWEEP_OBSERVATION_STEPS * dt))):
+        obs = (1 + k * SWEEP_OBSERVATION_STEPS) * dt
+        latency = max(latency_steps + rng.uniform(-1, 1) * jitter_steps, 0.0) * dt
+        chunks.append(RecordedChunk(arrival_s=obs + latency, obs_s=obs,
+                                    positions=policy.chunk(obs)))
+    return chunks, chunks[0].positions[0].copy()
+
+
+def recorded_sweep_chunks(path: str, latency_steps: float, jitter_steps: float,
+                          config: LipoConfig, seed: int = 0) -> Tuple[list, np.ndarray, float]:
+    """Return (chunks, q0, t_start) of a recording with its arrivals set to a latency."""
+    from lipo_ros.offline import RecordedChunk
+    from lipo_ros.replay import load_npz
+
+    stream = load_npz(path)
+    rng = np.random.default_rng(seed)
+    dt = config.action_period_s
+    chunks = []
+    for chunk in sorted(stream.chunks, key=lambda c: c.obs_s):
+        latency = max(latency_steps + rng.uniform(-1, 1) * jitter_steps, 0.0) * dt
+        chunks.append(RecordedChunk(arrival_s=chunk.obs_s + latency, obs_s=chunk.obs_s,
+                                    positions=chunk.positions,
+                                    joint_names=chunk.joint_names))
+    # Keep only chunks observed after the previous one arrived, as the package's one
+    # outstanding request would (a recording made at another latency has overlaps).
+    kept, last_arrival = [], -math.inf
+    for chunk in chunks:
+        if chunk.obs_s >= last_arrival:
+            kept.append(chunk)
+            last_arrival = chunk.arrival_s
+    return kept, np.array(kept[0].positions[0], dtype=float), kept[0].obs_s - dt
+
+
+def run_latency_sweep(num_seeds: int, duration_s: float, num_joints: int,
+                      recording: Optional[str]) -> List[Dict]:
+    """Print and return lipo_ros / (h) ratios per latency and jitter, per stream family."""
+    config = LipoConfig(joint_names=tuple(joint_names(num_joints)))
+    rows = []
+    families = [('synthetic', None)] + ([('recorded', recording)] if recording else [])
+    print(f'\nlatency sweep: lipo_ros / (h) paper offline (exact QP, fixed window '
+          f't_d = max({config.delay_steps}, ceil(L / dt)), t_b = t_d + '
+          f'{config.blend_end_steps - config.delay_steps}); chunks observed every '
+          f'{SWEEP_OBSERVATION_STEPS} steps; target <= {SWEEP_TARGET_RATIO} in every cell')
+    print(f'  {"stream":10}{"L":>4}{"+-":>4}{"jerk30":>9}{"jerk400":>9}{"seam dA":>9}'
+          f'{"lipo d":>12}{"stv":>5}{"rej":>5}  verdict')
+    for family, path in families:
+        for latency in SWEEP_LATENCIES_STEPS:
+            for jitter in SWEEP_JITTER_STEPS:
+                per_stream = []
+                if family == 'synthetic':
+                    for seed in range(num_seeds):
+                        chunks, q0 = synthetic_sweep_chunks(seed, duration_s, num_joints,
+                                                            latency, jitter, config)
+                        per_stream.append(sweep_stream(chunks, config, q0, 0.0))
+                else:
+                    chunks, q0, t_start = recorded_sweep_chunks(path, latency, jitter, config)
+                    stream_config = config
+                    if chunks[0].joint_names is not None:
+                        stream_config = config.replace(
+                            joint_names=tuple(chunks[0].joint_names))
+                    per_stream.append(sweep_stream(chunks, stream_config, q0, t_start))
+                ratio = {key: float(np.median([s['lipo'][key] / s['paper'][key]
+                                               for s in per_stream]))
+                         for key in ('rms_jerk_30hz', 'rms_jerk_400hz', 'seam_accel_jump_max')}
+                delays = sorted({d for s in per_stream for d in s['lipo']['delays']})
+                starved = sum(s['lipo']['starvation_events'] for s in per_stream)
+                rejected = sum(s['lipo']['rejected'] for s in per_stream)
+                met = all(v <= SWEEP_TARGET_RATIO for v in ratio.values())
+                print(f'  {family:10}{latency:>4}{jitter:>4}{ratio["rms_jerk_30hz"]:>9.3f}'
+                      f'{ratio["rms_jerk_400hz"]:>9.3f}{ratio["seam_accel_jump_max"]:>9.3f}'
+                      f'{str(delays[0]) + "-" + str(delays[-1]) if delays else "-":>12}'
+                      f'{starved:>5}{rejected:>5}  {"met" if met else "MISSED"}', flush=True)
+                rows.append({'family': family, 'latency_steps': latency, 'jitter_steps': jitter,
+                             'ratios': ratio, 'delays': delays, 'starvation_events': starved,
+                             'rejected': rejected, 'met': met,
+                             'per_stream': per_stream})
+    return rows

@@ -190,11 +190,13 @@ def test_runner_produces_the_plans_of_the_timeline_driven_directly(config):
         np.testing.assert_array_equal(outcome.plan.samples, accepted.outcome.plan.samples)
         assert outcome.plan.start_time_s == accepted.outcome.plan.start_time_s
     assert len(result.accepted) == len(chunks)
-    # ... and the follower fed like the interpolator node gives the same stream.
+    # ... and the follower fed like the interpolator node gives the same stream (each sample
+    # is the trajectory command_lead_s after its tick, where plans are taken over).
     switches = {a.switch_time_s: a.outcome.plan for a in result.accepted}
     expected = []
     for t in result.t_s:
-        for t_switch in [s for s in switches if abs(s - t) < 1e-9]:
+        tick = t - config.command_lead_s
+        for t_switch in [s for s in switches if abs(s - tick) < 1e-9]:
             plan = switches.pop(t_switch)
             follower.set_plan(t, plan.start_time_s, plan.dt_s, plan.steps)
         expected.append(follower.sample(t)[0])

@@ -28,7 +28,7 @@ from lipo_ros.core.chunk import validate_chunk
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.core.plan import HISTORY_STEPS
-from lipo_ros.core.timeline import Timeline
+from lipo_ros.core.timeline import SWITCH_SUPPORT_STEPS, Timeline
 import numpy as np
 import pytest
 
@@ -216,27 +216,29 @@ def test_a_switch_never_changes_what_was_sampled_and_the_window_is_the_smallest(
     chunk_switches = [s for s in run.switches if not s.outcome.ramp]
     assert chunk_switches, 'the run must switch plans'
     for switch in chunk_switches:
-        # Nothing the interpolator sampled or sent ahead changes: the trajectory up to the
-        # switch knot is the old one (to float rounding of the same spline).
-        before = switch.dense_times <= switch.switch_s
-        np.testing.assert_allclose(switch.new_samples[before], switch.old_samples[before],
-                                   rtol=0, atol=1e-12)
+        # Nothing the interpolator sampled or sent ahead changes: the trajectory before the
+        # switch is the old one, bit for bit.
+        before = switch.dense_times < switch.switch_s
+        np.testing.assert_array_equal(switch.new_samples[before], switch.old_samples[before])
         plan, previous = switch.outcome.plan, switch.previous_plan
         dt = config.action_period_s
-        knot = int(round((switch.switch_s - plan.start_time_s) / dt))
+        # The first knot at or after the switch, and the one after it (whose derivatives the
+        # connecting segment ends on), are samples of the old plan...
+        knot = math.ceil((switch.switch_s - plan.start_time_s) / dt - 1e-9)
+        committed = knot + SWITCH_SUPPORT_STEPS
         delay = switch.outcome.delay_steps
-        # The switch comes inside the frozen window (the plan reached the interpolator within
-        # the processing time the timeline was told)...
-        assert knot <= delay
-        # ... and the new plan equals the old one up to it, bit for bit.
+        # ... inside the frozen window (the plan reached the interpolator within the
+        # processing time the timeline was told) ...
+        assert committed <= delay
+        # ... and the new plan equals the old one up to them, bit for bit.
         shift = int(round((plan.start_time_s - previous.start_time_s) / dt))
         np.testing.assert_array_equal(
-            plan.samples[:HISTORY_STEPS + knot + 1],
-            previous.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + knot + 1))
+            plan.samples[:HISTORY_STEPS + committed + 1],
+            previous.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + committed + 1))
         # The smallest window that guarantees this: when the plan comes as late as allowed
-        # for, one step less would leave the switch knot (taken from the old plan) free.
+        # for, one step less would leave a committed sample free to change.
         if latest_handoff and delay > config.delay_steps:
-            assert knot == delay, (knot, delay)
+            assert committed == delay, (committed, delay)
 
 
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -271,10 +273,10 @@ def test_blend_zone_keeps_its_configured_length_at_latencies_of_0_to_12_steps(la
 
 
 @pytest.mark.parametrize('rate_hz, latency_s, expected_delay', [
-    (10, 0.1, 2),      # DP-like: 0.1 s + 12.5 ms of processing and lead -> 2 steps (was 3)
-    (10, 0.25, 3),
-    (30, 0.2, 7),      # 6 steps + 12.5 ms -> 7 (was 8)
-    (50, 0.1, 6),      # pi0-like: 5 steps + 12.5 ms -> 6 (was 7)
+    (10, 0.1, 3),      # DP-like: 0.1 s + 12.5 ms of processing and lead -> 2 steps, + 1
+    (10, 0.25, 4),
+    (30, 0.2, 8),      # 6 steps + 12.5 ms -> 7, + 1
+    (50, 0.1, 7),      # pi0-like: 5 steps + 12.5 ms -> 6, + 1
 ])
 def test_the_frozen_window_adds_at_most_the_commit_horizon_to_the_latency(
         rate_hz, latency_s, expected_delay):
@@ -285,7 +287,7 @@ def test_the_frozen_window_adds_at_most_the_commit_horizon_to_the_latency(
     horizon = config.commit_lookahead_s + config.command_lead_s
     delays = {s.outcome.delay_steps for s in run.switches if not s.outcome.ramp}
     assert delays == {max(config.delay_steps, expected_delay)}
-    assert max(delays) <= math.ceil((latency_s + horizon) / dt - 1e-9)
+    assert max(delays) <= math.ceil((latency_s + horizon) / dt - 1e-9) + 1
 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])

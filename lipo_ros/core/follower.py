@@ -7,6 +7,8 @@ import numpy as np
 
 from .spline import QuinticSpline
 
+# Knots closer than this to the running trajectory count as "the same plan" at a switch.
+SWITCH_AGREEMENT_RAD = 1e-6
 # Positions past a limit by less than this are float rounding of a spline that touches it
 # (measured: 1.1e-16 on limit-aware splines): clipped, but not counted or treated as clamped.
 LIMIT_ROUNDING_RAD = 1e-12
@@ -33,22 +35,23 @@ class PlanFollower:
     """
     What the 400 Hz interpolator runs: the current spline, C2 switches, an optional clamp.
 
-    ``set_plan(t_first_unused, ...)`` never changes the trajectory before the first plan knot at
-    or after ``t_first_unused`` (the earliest time the caller will sample from now on): up to
-    that knot the spline in force keeps running, bit for bit, and from the knot on a new spline
-    starts from its (q, qd, qdd) there and joins the new plan at the next knot. So everything
-    already sampled or sent ahead stays valid, the output is continuous in all three across
-    the switch whatever the new plan does, and the plan only has to agree with the running
-    one up to that knot (the timeline's frozen window, core/timeline.py).
+    ``set_plan(t_first_unused, ...)`` never changes the trajectory before ``t_first_unused``
+    (the earliest time the caller will sample from now on: its next tick plus the point
+    lead): up to there the spline in force keeps running, bit for bit, so everything already
+    sampled or sent ahead stays valid. From there a new spline starts from that spline's
+    (q, qd, qdd) and joins the new plan at its first knot at least a quarter step later
+    (a full step when the plan disagrees with the running trajectory there: it came after
+    its frozen window, or is unrelated), so the output is continuous in all three whatever
+    the new plan does.
 
-    Why at a knot, not at the caller's time: the knot derivatives are five-point stencils, so
-    the segment that contains a time t in [k, k+1] depends on the plan's samples k-2 .. k+3.
-    Starting a new spline at t itself (what this class did before) bends the trajectory right
-    after t unless the plan is frozen up to k+3, one step more than the commit horizon needs
-    (a review measured 1e-4 rad / 1.6 rad/s^2 against the old spline inside the frozen window
-    for a 0.01 rad offset, 3.3e-3 rad / 54 rad/s^2 for 0.1 rad). Keeping the old segment to the
-    next knot k+1 needs the plan frozen only up to k+1 = ceil(t / dt): zero overhead, and the
-    new spline equals the old one on everything used.
+    Where to switch was decided by measurement (bench_motion --latency-sweep, 400 Hz RMS
+    jerk / max seam acceleration step relative to the paper's offline stitching at
+    latencies of 3-9 steps): switching here, at the first unsampled time, with the plan
+    frozen one knot past the commit horizon gave 1.04-1.16 / 1.09-1.33; keeping the old
+    spline to the next knot and switching there gave 1.18-1.24 / 1.45-1.75 with the same
+    window, because the old spline reaches that knot with derivatives aimed at the old
+    plan's next samples (five-point stencils), and 1.03-1.08 / 1.06-1.31 only with a window
+    one step longer (33 ms later reaction to every chunk).
     """
 
     def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,
@@ -57,7 +60,7 @@ class PlanFollower:
         Create a follower for ``num_joints`` joints, without a trajectory yet.
 
         ``min_switch_gap_s`` is passed to ``QuinticSpline.from_state`` (None: a quarter of the
-        plan's dt); a switch starts at a knot, so the first new segment is one step long. The
+        plan's dt). The
         optional limits clamp sampled positions as a last-resort guard.
         """
         if int(num_joints) != num_joints or num_joints < 1:
@@ -72,7 +75,7 @@ class PlanFollower:
         self.set_limits(lower_limits, upper_limits)
         self._spline: QuinticSpline | None = None
         # Splines in force from their start times on, oldest first: a switch takes effect at
-        # a knot that may lie a few ticks ahead, and another plan may come before it.
+        # t_first_unused, which may lie a little ahead of the caller's clock.
         self._splines: list[tuple[float, QuinticSpline]] = []
         self._has_plan = False
         self._num_switches = 0
@@ -124,13 +127,12 @@ class PlanFollower:
     def set_plan(self, t_first_unused: float, t0: float, dt: float,
                  positions: np.ndarray) -> float:
         """
-        Follow the plan ``positions[i]`` at ``t0 + i * dt`` from its first knot >= t_first_unused.
+        Follow the plan ``positions[i]`` at ``t0 + i * dt`` from ``t_first_unused`` on.
 
         ``t_first_unused`` is the earliest time the caller samples after this call (for the
-        interpolator: its next tick plus the point lead); the trajectory before the switch knot
-        is the one already in force. Returns the switch time (that knot's time; the plan's end
-        if it ends before ``t_first_unused``, or ``t_first_unused`` itself for a first plan
-        without a previous ``reset``, which is then followed as is). Raises ValueError for
+        interpolator: its next tick plus the point lead); the trajectory before it is the one
+        already in force. Returns the switch time (``t_first_unused``; a first plan without a
+        previous ``reset`` is followed as is). Raises ValueError for
         positions that are not a finite (N, J) array with J = num_joints, or for non-finite
         times. Same as ``apply(prepare_switch(...))``.
         """
@@ -161,10 +163,17 @@ class PlanFollower:
                                                        upper=self._upper_limits)
             return PlanSwitch(t_first_unused, new_spline, [(-math.inf, new_spline)],
                               self._generation, t0, dt, positions)
-        switch_s = self.switch_time_for(t_first_unused, t0, dt, positions.shape[0])
-        q, qd, qdd = self._active_spline(switch_s).evaluate(switch_s)
+        switch_s = t_first_unused
+        old_spline = self._active_spline(switch_s)
+        q, qd, qdd = old_spline.evaluate(switch_s)
+        gap = self._min_switch_gap_s
+        if not self._agrees_ahead(old_spline, switch_s, t0, dt, positions):
+            # The new plan differs from the running trajectory right after the switch (it
+            # arrived after its frozen window, or it is unrelated): connect over at least one
+            # full step, so the mismatch costs a gentle curve, not a jerk spike.
+            gap = max(gap if gap is not None else 0.0, dt)
         new_spline = QuinticSpline.from_state(switch_s, q, qd, qdd, t0, dt, positions,
-                                              min_first_gap_s=self._min_switch_gap_s,
+                                              min_first_gap_s=gap,
                                               lower=self._lower_limits, upper=self._upper_limits)
         # Splines that start at or after the switch are superseded; those whose successor
         # starts before t_first_unused will never be sampled again.
@@ -187,24 +196,16 @@ class PlanFollower:
         self._last_switch_time_s = switch.time_s
 
     @staticmethod
-    def switch_time_for(t_first_unused: float, t0: float, dt: float, num_samples: int) -> float:
-        """
-        Return when a plan at ``t0 + i * dt`` takes over if sampling resumes at t_first_unused.
-
-        The first knot at or after ``t_first_unused`` (knot times within 1e-9 s of it count as
-        at it: stamps are integer nanoseconds); the plan's last knot if that is earlier, or
-        ``t_first_unused`` when even that is in the past.
-        """
-        dt = float(dt)
-        index = max(math.ceil((t_first_unused - t0) / dt - 1e-9 / dt), 0)
-        # ceil() of a rounded quotient can be one off; fix it against the actual knot time.
-        while index > 0 and t0 + (index - 1) * dt >= t_first_unused - 1e-9:
-            index -= 1
-        while t0 + index * dt < t_first_unused - 1e-9:
-            index += 1
-        if index > num_samples - 1:
-            return t_first_unused
-        return t0 + index * dt
+    def _agrees_ahead(old_spline: QuinticSpline, t_switch: float, t0: float, dt: float,
+                      positions: np.ndarray) -> bool:
+        """Return True if the new plan's next two knots lie on the running trajectory."""
+        first = max(int(math.floor((t_switch - t0) / dt)) + 1, 0)
+        knots = positions[first:first + 2]
+        if knots.shape[0] == 0:
+            return True
+        times = t0 + dt * np.arange(first, first + knots.shape[0])
+        expected, _, _ = old_spline.evaluate_many(times)
+        return bool(np.max(np.abs(expected - knots)) <= SWITCH_AGREEMENT_RAD)
 
     def sample(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """

@@ -30,11 +30,19 @@ from .task_space import MM_PER_M, TaskSpaceBound
 
 # Grid times closer than this to an observation time count as equal (float rounding of stamps).
 GRID_TOLERANCE_S = 1e-7
-# The interpolator switches to a new plan at the first knot at or after the first time it has
-# not sampled yet (core/follower.py): up to that knot the running spline goes on unchanged, so
-# the new plan must equal the old one exactly up to it and nowhere else. The frozen window is
-# therefore ceil(commit horizon / dt) steps, with no extra support steps: the five-point knot
-# derivatives of the segments after the knot belong to the new plan alone.
+# The interpolator keeps the running spline up to the first time it has not sampled yet (its
+# tick plus the point lead, at most the commit horizon after the chunk arrived) and joins the
+# new plan from there, starting from the running spline's state (core/follower.py). The first
+# knot at or after the commit horizon, k = ceil(horizon / dt), is therefore committed, and one
+# more (SWITCH_SUPPORT_STEPS): the connecting segment ends at a knot whose five-point
+# derivatives weigh the next samples, and the running spline's state was aimed at the old
+# plan's. So the window is ceil((latency + processing + lead) / dt) + 1 steps (it was
+# floor(...) + 2 before, the same for non-integer quotients; the +1 is the overhead the
+# timing model allows). Measured on the latency sweep (bench_motion --latency-sweep, 400 Hz
+# RMS jerk relative to the paper's offline stitching at 3-9 steps of latency): 1.04-1.16 with
+# this; switching at the knot instead with 0 support steps 2.1-2.4, with 1 1.18-1.24; with 2
+# (one step later reaction) 1.03-1.08. README: Benchmarks has the table.
+SWITCH_SUPPORT_STEPS = 1
 
 # Delay windows set up at reset: delay_steps and the next ones. A cold start's first chunk is
 # often several times slower than the rest; its window cannot be known ahead.
@@ -233,8 +241,8 @@ class Timeline:
         Return the last step of the current plan that a plan made at t can no longer change.
 
         The new plan reaches the interpolator within max(commit_lookahead_s, handoff_s) of t;
-        it has sampled (and sent ahead by command_lead_s) everything before that, and it
-        switches at the first knot at or after it (core/follower.py). That knot is this step.
+        it has sampled (and sent ahead by command_lead_s) everything before that and switches
+        there (core/follower.py). This is the first knot at or after that time.
         """
         return self._commit_step_after(t + self._commit_horizon_s(handoff_s)
                                        - self.plan.start_time_s)
@@ -355,7 +363,8 @@ class Timeline:
         config = self._config
         self._operator_hold = True
         self._request_time_s = None
-        self._plan = self.plan.stopped_at(self._commit_step(t), config.stop_tail_steps,
+        self._plan = self.plan.stopped_at(self._commit_step(t) + SWITCH_SUPPORT_STEPS,
+                                          config.stop_tail_steps,
                                           *config.position_limits(),
                                           sequence=self._next_sequence())
         return self._plan
@@ -421,7 +430,7 @@ class Timeline:
         shift = grid_index - self._plan_grid_index
         committed = self._commit_step_after(t_arrival + self._commit_horizon_s(handoff_s)
                                             - start_s)
-        delay = max(config.delay_steps, committed)
+        delay = max(config.delay_steps, committed + SWITCH_SUPPORT_STEPS)
         try:
             blend_end = self.blend_zone(delay, num_steps)
         except StaleChunkError as error:

@@ -12,7 +12,7 @@ every group of a tick from the same spline time:
   accelerations, so a late tick finds the controller still moving along the previous window;
 - ``float64_array``: positions only, for forward_position_controller and gripper controllers.
 
-A new plan is switched in at its first knot after everything already sampled, C2-continuously
+A new plan is switched in right after everything already sampled, C2-continuously
 (core PlanFollower); its spline is built on the executor thread and handed to the loop under a
 lock. "Sampled" is the tick's time + the point lead also for windows: a window's points past
 the next tick are provisional, JTC replaces the window with the next message before it gets
@@ -70,7 +70,7 @@ GAP_WARN_S = 0.005
 # plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
 # waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
 EXECUTOR_PRIORITY = 10
-# A plan switches in at the first knot after the last sampled time (strictly after it).
+# A plan switches in right after the last sampled time (strictly after it).
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
 MAX_SWITCH_ATTEMPTS = 3
 
