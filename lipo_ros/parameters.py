@@ -59,19 +59,19 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='eps_path_rad'),
     _S('position_lower_rad', DOUBLE_ARRAY, [],
        'Joint lower position limits, rad, one per joint; empty = no limits.', -100.0, 100.0,
-       config_field='position_lower_rad'),
+       read_only=True, config_field='position_lower_rad'),
     _S('position_upper_rad', DOUBLE_ARRAY, [],
        'Joint upper position limits, rad, one per joint; empty = no limits.', -100.0, 100.0,
-       config_field='position_upper_rad'),
+       read_only=True, config_field='position_upper_rad'),
     _S('limit_tolerance_rad', DOUBLE, 0.02,
        'Chunk targets this far beyond a limit are clamped; farther rejects the chunk.', 0.0, 1.0,
-       config_field='limit_tolerance_rad'),
+       read_only=True, config_field='limit_tolerance_rad'),
     _S('velocity_limit_rad_s', DOUBLE_ARRAY, [],
        'Optional joint velocity limits inside the QP, rad/s; empty = none.', 0.0, 1000.0,
-       config_field='velocity_limit_rad_s'),
+       read_only=True, config_field='velocity_limit_rad_s'),
     _S('acceleration_limit_rad_s2', DOUBLE_ARRAY, [],
        'Optional joint acceleration limits inside the QP, rad/s^2; empty = none.', 0.0, 1e5,
-       config_field='acceleration_limit_rad_s2'),
+       read_only=True, config_field='acceleration_limit_rad_s2'),
     _S('execution_horizon_steps', INT, 25,
        'Request the next chunk after this many steps of the current one (closed-loop rate).',
        1, 2000, config_field='execution_horizon_steps'),
@@ -97,10 +97,10 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='max_future_stamp_s'),
     _S('max_chunk_jump_rad', DOUBLE, 0.5,
        'Reject a chunk whose first usable action is this far from the plan, rad.', 0.001, 10.0,
-       config_field='max_chunk_jump_rad'),
+       read_only=True, config_field='max_chunk_jump_rad'),
     _S('startup_max_velocity_rad_s', DOUBLE, 0.5,
        'Peak joint speed of the start-up ramp to a far first chunk, rad/s.', 0.001, 100.0,
-       config_field='startup_max_velocity_rad_s'),
+       read_only=True, config_field='startup_max_velocity_rad_s'),
     _S('solver_time_limit_s', DOUBLE, 0.02,
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
@@ -112,6 +112,19 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        'With a kinematic chain (kinematics_tip_link), shrink eps per step so the worst-case '
        'tip deviation stays within this, mm; 0 = only report it.', 0.0, 10000.0,
        config_field='task_space_tolerance_mm'),
+    _S('max_abs_position_rad', DOUBLE, 12.57,
+       'Plausibility bound that holds without limits: a chunk target beyond +-this on any '
+       'joint (1e3 rad, degrees for radians) is rejected, rad.', 0.1, 1000.0, read_only=True,
+       config_field='max_abs_position_rad'),
+    _S('max_ramp_distance_rad', DOUBLE, 3.2,
+       'At rest, a chunk starting farther from the arm than this is rejected, not ramped to, '
+       'rad.', 0.001, 100.0, read_only=True, config_field='max_ramp_distance_rad'),
+    _S('max_ramp_duration_s', DOUBLE, 15.0,
+       'A start-up / resume ramp that would take longer is rejected, s.', 0.1, 600.0,
+       read_only=True, config_field='max_ramp_duration_s'),
+    _S('startup_max_acceleration_rad_s2', DOUBLE, 1.0,
+       'Peak joint acceleration of the start-up / resume ramp, rad/s^2.', 0.001, 1e4,
+       read_only=True, config_field='startup_max_acceleration_rad_s2'),
 )
 
 RECEIVER_PARAMETERS: Tuple[ParameterSpec, ...] = (
@@ -156,6 +169,12 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
        'SCHED_FIFO priority of the thread that spins the smoother executable (the chunk -> '
        "plan path; keep it below the interpolator's realtime_priority); 0 = normal "
        'scheduling; falls back with a warning when not permitted.', 0, 98, read_only=True),
+    _S('allow_bypass', BOOL, False,
+       'Whether ~/bypass may switch the smoothing off (limits hold in bypass too).',
+       read_only=True),
+    _S('limits_from_urdf', BOOL, False,
+       'Take position and velocity limits from the URDF (urdf_path or robot_description_topic);'
+       ' a non-empty limit parameter overrides the URDF for every joint.', read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (

@@ -62,6 +62,24 @@ class JointLimitError(ChunkError):
     reason = 'beyond_limits'
 
 
+class ImplausibleChunkError(ChunkError):
+    """A target exceeds max_abs_position_rad: not a joint angle (wrong units, garbage)."""
+
+    reason = 'implausible_position'
+
+
+class RampTooFarError(ChunkError):
+    """At rest, the chunk starts farther from the arm than a ramp may go."""
+
+    reason = 'ramp_too_far'
+
+
+class RampTooLongError(ChunkError):
+    """At rest, the rate-bounded ramp to the chunk would take longer than allowed."""
+
+    reason = 'ramp_too_long'
+
+
 class StaleChunkError(ChunkError):
     """The chunk is older than the running plan, or arrived too late to be used."""
 
@@ -152,6 +170,13 @@ def validate_chunk(positions, obs_time_s: float, config: LipoConfig,
     if not math.isfinite(float(array.sum())) and not np.all(np.isfinite(array)):
         bad_rows = np.unique(np.nonzero(~np.isfinite(array))[0])
         raise NonFiniteChunkError(f'NaN or inf in actions {bad_rows[:10].tolist()}')
+    largest = float(np.max(np.abs(array)))
+    if largest > config.max_abs_position_rad:
+        joints = [config.joint_names[j] for j in np.unique(
+            np.nonzero(np.abs(array) > config.max_abs_position_rad)[1])]
+        raise ImplausibleChunkError(
+            f'target {largest:.4g} rad on {joints} exceeds max_abs_position_rad '
+            f'{config.max_abs_position_rad:g}: not a joint angle in rad (degrees? garbage?)')
     if not isinstance(obs_time_s, (int, float, np.floating)) or not math.isfinite(obs_time_s):
         raise ChunkTimingError(f'observation time is not finite: {obs_time_s!r}')
 

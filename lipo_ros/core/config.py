@@ -70,6 +70,17 @@ class LipoConfig:
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).
     task_space_tolerance_mm: float = 0.0
+    # Plausibility bound that holds with no limits configured: a chunk target beyond it on any
+    # joint (1e3 rad, degrees sent as radians) is rejected. 4 pi rounded up: two turns of a
+    # continuous joint and the +-2 pi of arms such as UR's pass.
+    max_abs_position_rad: float = 12.57
+    # A start-up / resume ramp longer than this (largest joint distance) or lasting longer is
+    # rejected: the policy and the arm disagree too much to move there unattended.
+    max_ramp_distance_rad: float = 3.2
+    max_ramp_duration_s: float = 15.0
+    # Peak acceleration of the start-up / resume ramp and of the ramp back inside the limits
+    # (with acceleration_limit_rad_s2 the smaller one counts).
+    startup_max_acceleration_rad_s2: float = 1.0
 
     def __post_init__(self):
         # Arrays derived from the (immutable) fields, made on first use: they are read on
@@ -100,7 +111,8 @@ class LipoConfig:
                      'initial_latency_s', 'latency_percentile', 'commit_lookahead_s',
                      'max_future_stamp_s', 'max_chunk_jump_rad', 'limit_tolerance_rad',
                      'startup_max_velocity_rad_s', 'solver_time_limit_s',
-                     'task_space_tolerance_mm'):
+                     'task_space_tolerance_mm', 'max_abs_position_rad', 'max_ramp_distance_rad',
+                     'max_ramp_duration_s', 'startup_max_acceleration_rad_s2'):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value):
                 raise ValueError(f'{name}: must be a finite number, got {value!r}')
@@ -135,6 +147,9 @@ class LipoConfig:
         self._require(1 <= self.qp_max_rounds <= 10, 'qp_max_rounds', 'must be in [1, 10]')
         self._require(self.task_space_tolerance_mm >= 0, 'task_space_tolerance_mm',
                       'must be >= 0 (0 = report only)')
+        for name in ('max_abs_position_rad', 'max_ramp_distance_rad', 'max_ramp_duration_s',
+                     'startup_max_acceleration_rad_s2'):
+            self._require(getattr(self, name) > 0, name, 'must be > 0')
 
         object.__setattr__(self, 'eps_blend_rad', self._per_joint('eps_blend_rad',
                                                                   self.eps_blend_rad))

@@ -265,5 +265,45 @@ def chain_columns(chain_joints: Sequence[str], configured_joints: Sequence[str])
     return np.array([list(configured_joints).index(name) for name in chain_joints], dtype=int)
 
 
-__all__ = ['chain_columns', 'joint_tree', 'KinematicsError', 'rpy_matrix', 'SerialChain',
-           'UrdfJoint']
+@dataclass(frozen=True)
+class JointLimits:
+    """Per-joint limits read from a URDF, NaN where it gives none (see urdf_joint_limits)."""
+
+    lower_rad: np.ndarray
+    upper_rad: np.ndarray
+    velocity_rad_s: np.ndarray
+
+
+def urdf_joint_limits(urdf_xml: str, joint_names: Sequence[str]) -> JointLimits:
+    """
+    Return the position and velocity limits the URDF gives for each of ``joint_names``.
+
+    A joint missing from the URDF, a continuous joint (no position limits), or a <limit>
+    without a velocity attribute gets NaN there. Raises KinematicsError for a malformed
+    description or a joint whose lower limit exceeds its upper one (or velocity is not > 0).
+    """
+    by_child, _ = joint_tree(urdf_xml)
+    by_name = {element.get('name'): element for element in by_child.values()}
+    lower, upper, velocity = (np.full(len(joint_names), np.nan) for _ in range(3))
+    for index, name in enumerate(joint_names):
+        element = by_name.get(name)
+        if element is None:
+            continue
+        joint = _parse_joint(element)
+        if joint.lower is not None:
+            if not joint.lower < joint.upper:
+                raise KinematicsError(f'joint {name!r}: limit lower {joint.lower} is not < '
+                                      f'upper {joint.upper}')
+            lower[index], upper[index] = joint.lower, joint.upper
+        limit = element.find('limit')
+        if limit is not None and limit.get('velocity') is not None and (
+                joint.joint_type in MOVABLE_TYPES):
+            value = float(_floats(limit.get('velocity'), 1, f'joint {name!r} limit velocity')[0])
+            if value <= 0:
+                raise KinematicsError(f'joint {name!r}: limit velocity {value} is not > 0')
+            velocity[index] = value
+    return JointLimits(lower, upper, velocity)
+
+
+__all__ = ['chain_columns', 'joint_tree', 'JointLimits', 'KinematicsError', 'rpy_matrix',
+           'SerialChain', 'UrdfJoint', 'urdf_joint_limits']

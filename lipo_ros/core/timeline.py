@@ -20,9 +20,10 @@ from typing import Deque, Optional
 import numpy as np
 
 from .chunk import (Chunk, ChunkError, ChunkJumpError, FutureChunkError, HoldingError,
-                    OutOfOrderChunkError, StaleChunkError)
+                    OutOfOrderChunkError, RampTooFarError, RampTooLongError, StaleChunkError)
 from .config import LipoConfig
-from .plan import Plan, stop_tail
+from .plan import (DEFAULT_STOP_ACCELERATION_RAD_S2, minimum_jerk_ramp, Plan, ramp_duration_s,
+                   RateLimits, stop_tail)
 from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
 from .reference import build_reference
 from .task_space import MM_PER_M, TaskSpaceBound
@@ -34,6 +35,14 @@ GRID_TOLERANCE_S = 1e-7
 # sample k+3 with weight 1/12; freezing that one too would cost a step of every blend zone,
 # and the switch is C2 by construction either way (core/follower.py).
 SPLINE_SUPPORT_STEPS = 2
+
+# Bypass tracks the raw chunk with at most these fractions of the limits on its samples. Its
+# acceleration switches in one step (bang-bang), and the 400 Hz quintic spline through such
+# samples overshoots their second differences by up to 2.43x and their first differences by
+# up to 1.71x (worst of 300 random +-1 / 0 sequences, five-point knot derivatives); an
+# acceleration-limited sequence changes velocity slowly, so 0.8 leaves room for that.
+BYPASS_VELOCITY_MARGIN = 0.8
+BYPASS_ACCELERATION_MARGIN = 0.4
 
 STATE_WAITING = 'waiting'      # holding still, no chunk yet (start-up) or at rest after a stop
 STATE_MOVING = 'moving'        # following chunk-derived samples
@@ -204,22 +213,119 @@ class Timeline:
         self._config = config
 
     def reset(self, t: float, q) -> Plan:
-        """Start (or restart) holding at the measured position q from time t."""
+        """
+        Start (or restart) at the measured position q from time t, holding there.
+
+        A q outside the position limits is where the arm is, so the plan starts there (no
+        jump) and ramps inside with bounded velocity and acceleration (source 'ramp').
+        """
         q = np.asarray(q, dtype=float)
         if q.shape != (self._config.num_joints,) or not np.all(np.isfinite(q)):
             raise ValueError(f'reset position must be {self._config.num_joints} finite values, '
                              f'got {q}')
-        lower, upper = self._config.position_limits()
-        if lower is not None:
-            q = np.clip(q, lower, upper)
         self._anchor_s = float(t)
         self._plan_grid_index = 0
         self._origin_s = float(t)
         self._last_obs_s = None
         self._request_time_s = None
-        self._plan = Plan.hold(t, self._config.action_period_s, q, sequence=self._next_sequence())
+        lower, upper = self._config.position_limits()
+        inside = q if lower is None else np.clip(q, lower, upper)
+        if np.array_equal(inside, q):
+            self._plan = Plan.hold(t, self._config.action_period_s, q,
+                                   sequence=self._next_sequence())
+        else:
+            history = np.repeat(q[None, :], HISTORY_STEPS, axis=0)
+            self._plan = self._ramp_plan(float(t), history, q, inside,
+                                         self._ramp_steps(inside - q))
         self._prepare_solver()
         return self._plan
+
+    # ------------------------------------------------------------ rate-bounded stops, ramps
+    def stop_limits(self) -> RateLimits:
+        """
+        Return the bounds of every stop tail: the configured rate limits.
+
+        With no acceleration limit the tail decelerates at most at
+        DEFAULT_STOP_ACCELERATION_RAD_S2; with no velocity limit its speed is not checked (a
+        stop only slows down what the plan did).
+        """
+        config = self._config
+        velocity = (None if config.velocity_limit_rad_s is None
+                    else config.array('velocity_limit_rad_s'))
+        acceleration = (np.full(config.num_joints, DEFAULT_STOP_ACCELERATION_RAD_S2)
+                        if config.acceleration_limit_rad_s2 is None
+                        else config.array('acceleration_limit_rad_s2'))
+        return RateLimits(config.action_period_s, velocity, acceleration)
+
+    def _stop_tail(self, positions: np.ndarray) -> np.ndarray:
+        """Return the rate-bounded stop tail after ``positions`` (module plan.py)."""
+        config = self._config
+        return stop_tail(positions, config.stop_tail_steps, *config.position_limits(),
+                         limits=self.stop_limits())
+
+    def ramp_limits(self):
+        """Return the per-joint (velocity, acceleration) bounds of ramps."""
+        config = self._config
+        velocity = np.full(config.num_joints, config.startup_max_velocity_rad_s)
+        acceleration = np.full(config.num_joints, config.startup_max_acceleration_rad_s2)
+        if config.velocity_limit_rad_s is not None:
+            velocity = np.minimum(velocity, config.array('velocity_limit_rad_s'))
+        if config.acceleration_limit_rad_s2 is not None:
+            acceleration = np.minimum(acceleration, config.array('acceleration_limit_rad_s2'))
+        return velocity, acceleration
+
+    def _bypass_reference(self, history: np.ndarray, q_past: np.ndarray, q_new: np.ndarray,
+                          delay: int) -> np.ndarray:
+        """
+        Return the raw chunk after the frozen window, within the position and rate limits.
+
+        Bypass skips the blend and the QP, not the envelope: with velocity / acceleration
+        limits the chunk is tracked by a rate limiter that brakes in time (it never asks for
+        more than the acceleration limit to stop at the target).
+        """
+        q_ref = q_new.copy()
+        q_ref[:delay + 1] = q_past[:delay + 1]
+        lower, upper = self._config.position_limits()
+        if lower is not None:
+            q_ref[delay + 1:] = np.clip(q_ref[delay + 1:], lower, upper)
+        config = self._config
+        if config.velocity_limit_rad_s is None and config.acceleration_limit_rad_s2 is None:
+            return q_ref
+        dt = config.action_period_s
+        velocity_limit = BYPASS_VELOCITY_MARGIN * (
+            np.inf if config.velocity_limit_rad_s is None
+            else config.array('velocity_limit_rad_s'))
+        acceleration_limit = BYPASS_ACCELERATION_MARGIN * (
+            np.inf if config.acceleration_limit_rad_s2 is None
+            else config.array('acceleration_limit_rad_s2'))
+        x = np.vstack([history, q_ref])
+        for row in range(HISTORY_STEPS + delay + 1, x.shape[0]):
+            previous_velocity = (x[row - 1] - x[row - 2]) / dt
+            error = x[row] - x[row - 1]
+            wanted = np.sign(error) * np.minimum.reduce([
+                np.abs(error) / dt, velocity_limit,
+                np.sqrt(2.0 * acceleration_limit * np.abs(error))])
+            velocity = np.clip(wanted, previous_velocity - acceleration_limit * dt,
+                               previous_velocity + acceleration_limit * dt)
+            x[row] = x[row - 1] + np.clip(velocity, -velocity_limit, velocity_limit) * dt
+        return x[HISTORY_STEPS:]
+
+    def _ramp_steps(self, distance: np.ndarray) -> int:
+        """Return the samples of the minimum-jerk ramp over ``distance`` (at least four)."""
+        duration = ramp_duration_s(distance, *self.ramp_limits())
+        return max(int(math.ceil(duration / self._config.action_period_s)) + 1, 4)
+
+    def _ramp_plan(self, start_s: float, history: np.ndarray, start: np.ndarray,
+                   target: np.ndarray, num_steps: int) -> Plan:
+        ramp = minimum_jerk_ramp(start, target, num_steps)
+        lower, upper = self._config.position_limits()
+        if lower is not None:
+            # Toward a target inside the limits the path only leaves them where it started.
+            ramp[1:] = np.clip(ramp[1:], np.minimum(lower, ramp[0]), np.maximum(upper, ramp[0]))
+        samples = np.vstack([history, ramp, np.repeat(ramp[-1:], 2, axis=0)])
+        return Plan(start_time_s=start_s, dt_s=self._config.action_period_s, samples=samples,
+                    motion_steps=num_steps, frozen_steps=1, source='ramp',
+                    sequence=self._next_sequence())
 
     def _prepare_solver(self) -> None:
         """Set up the QP for the shapes the first chunks will have (setup is the slow part)."""
@@ -326,7 +432,8 @@ class Timeline:
         self._request_time_s = None
         self._plan = self.plan.stopped_at(self._commit_step(t), config.stop_tail_steps,
                                           *config.position_limits(),
-                                          sequence=self._next_sequence())
+                                          sequence=self._next_sequence(),
+                                          limits=self.stop_limits())
         return self._plan
 
     def resume(self, t: float) -> None:
@@ -412,8 +519,7 @@ class Timeline:
             q_ref = build_reference(q_past, q_new, delay, blend_end)
         else:
             # Bypass for A/B comparison: the raw chunk after the frozen window, no blend, no QP.
-            q_ref = q_new.copy()
-            q_ref[:delay + 1] = q_past[:delay + 1]
+            q_ref = self._bypass_reference(history, q_past, q_new, delay)
         if lower is not None:
             q_ref[delay + 1:] = np.clip(q_ref[delay + 1:], lower, upper)
 
@@ -433,7 +539,7 @@ class Timeline:
         positions[:delay + 1] = q_past[:delay + 1]
 
         samples = np.vstack([history, positions,
-                             stop_tail(positions, config.stop_tail_steps, lower, upper)])
+                             self._stop_tail(positions)])
         new_plan = Plan(start_time_s=start_s, dt_s=dt, samples=samples, motion_steps=num_steps,
                         frozen_steps=delay + 1, source='chunk', sequence=self._next_sequence())
         self._accept(new_plan, grid_index, t_obs, latency_s)
@@ -490,13 +596,15 @@ class Timeline:
 
     def _startup_ramp(self, t_arrival, t_obs, grid_index, q_new, latency_s) -> ChunkOutcome:
         """
-        Move from rest to the chunk's first action with bounded velocity, then wait.
+        Move from rest to the chunk's first action, velocity- and acceleration-bounded.
 
         The chunk's timing cannot be honoured from this far away; the arm goes to where the
         policy wants to start and a fresh chunk (inferred near the arm) continues from there.
+        Only at rest (start-up, after a hold or a starvation stop), and only up to
+        max_ramp_distance_rad and max_ramp_duration_s: farther is a reject, so a plan stays
+        short and its spline cheap (450 steps at the defaults).
         """
         config = self._config
-        dt = config.action_period_s
         plan = self.plan
         start_index = max(grid_index, self._plan_grid_index
                           + self._commit_step(t_arrival))
@@ -505,21 +613,20 @@ class Timeline:
         start_q = past[-1]
         target = q_new[0]
         distance = float(np.max(np.abs(target - start_q)))
-        # A minimum-jerk move peaks at 1.875 times its mean speed.
-        duration = max(1.875 * distance / config.startup_max_velocity_rad_s, 3 * dt)
-        num_steps = int(math.ceil(duration / dt)) + 1
-        s = np.linspace(0.0, 1.0, num_steps)[:, None]
-        profile = 10 * s ** 3 - 15 * s ** 4 + 6 * s ** 5
-        ramp = start_q + profile * (target - start_q)
-        lower, upper = self._config.position_limits()
-        if lower is not None:
-            ramp = np.clip(ramp, lower, upper)
-        samples = np.vstack([past[:HISTORY_STEPS], ramp, np.repeat(ramp[-1:], 2, axis=0)])
-        new_plan = Plan(start_time_s=self._grid_time(start_index), dt_s=dt, samples=samples,
-                        motion_steps=num_steps, frozen_steps=1, source='ramp',
-                        sequence=self._next_sequence())
+        if distance > config.max_ramp_distance_rad:
+            raise RampTooFarError(
+                f'at rest, the chunk starts {distance:.3f} rad from the arm: farther than a '
+                f'ramp may go (max_ramp_distance_rad {config.max_ramp_distance_rad:g})')
+        duration_s = ramp_duration_s(target - start_q, *self.ramp_limits())
+        if duration_s > config.max_ramp_duration_s:
+            raise RampTooLongError(
+                f'the rate-bounded ramp to the chunk would take {duration_s:.1f} s '
+                f'(max_ramp_duration_s {config.max_ramp_duration_s:g})')
+        new_plan = self._ramp_plan(self._grid_time(start_index), past[:HISTORY_STEPS], start_q,
+                                   target, self._ramp_steps(target - start_q))
         self._accept(new_plan, start_index, t_obs, latency_s)
         self._origin_s = new_plan.start_time_s
+        ramp = np.array(new_plan.steps[:new_plan.motion_steps])
         zeros = np.zeros_like(ramp)
         return ChunkOutcome(plan=new_plan, delay_steps=0, blend_end_steps=0,
                             latency_s=latency_s, q_new=q_new, q_ref=ramp, eps_bound=zeros,

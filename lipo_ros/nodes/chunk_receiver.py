@@ -51,6 +51,18 @@ class ChunkReceiver(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_trajectory(self, msg: Union[JointTrajectory, bytes]) -> None:
+        try:
+            self._take_trajectory(msg)
+        except Exception:  # one message must never end the node
+            self.rejects.internal_error('chunk')
+
+    def _on_array(self, msg: Float64MultiArray) -> None:
+        try:
+            self._take_array(msg)
+        except Exception:  # one message must never end the node
+            self.rejects.internal_error('chunk')
+
+    def _take_trajectory(self, msg: Union[JointTrajectory, bytes]) -> None:
         config = self.parameters.config
         try:
             chunk, unstamped = chunk_from_joint_trajectory(
@@ -66,7 +78,7 @@ class ChunkReceiver(Node):
                 throttle_duration_sec=5.0)
         self._forward(chunk)
 
-    def _on_array(self, msg: Float64MultiArray) -> None:
+    def _take_array(self, msg: Float64MultiArray) -> None:
         config = self.parameters.config
         try:
             chunk = chunk_from_float64_array(msg, config, self._now_s(),

@@ -6,6 +6,7 @@ import gc
 import os
 import signal
 import time
+import traceback
 from typing import Callable, Dict, Iterable, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -164,6 +165,10 @@ class LipoParameters:
         self._on_config(self.config)
 
 
+# Reject reason of a message whose processing raised an unexpected exception.
+INTERNAL_ERROR = 'internal_error'
+
+
 class RejectCounter:
     """Counts rejects by reason and throttles their log lines per reason."""
 
@@ -181,6 +186,22 @@ class RejectCounter:
             self._last_log[reason] = now
             self._node.get_logger().warning(
                 f'chunk rejected ({reason}, {self.counts[reason]} so far): {message}')
+
+    def internal_error(self, what: str) -> None:
+        """
+        Count the exception being handled as an ``internal_error`` reject of ``what``.
+
+        The first one logs its traceback (a bug to report), later ones one throttled line:
+        a message that trips the same bug at 30 Hz must not flood the log.
+        """
+        self.counts[INTERNAL_ERROR] += 1
+        if self.counts[INTERNAL_ERROR] == 1:
+            self._node.get_logger().error(
+                f'{what} rejected (internal_error): the node keeps running; please report '
+                f'this traceback:\n{traceback.format_exc()}')
+            self._last_log[INTERNAL_ERROR] = time.monotonic()
+            return
+        self.reject(INTERNAL_ERROR, f'{what}: {traceback.format_exc(limit=0).strip()}')
 
     @property
     def total(self) -> int:

@@ -18,6 +18,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from typing import Deque, Optional, Union
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -109,6 +110,7 @@ class Interpolator(Node):
         self.statistics = TickStatistics()
         self.plans_received = 0
         self.plans_rejected = 0
+        self.plan_internal_errors = 0
         self.last_command = None
         self._pending_plan = None
         mode = value('output_mode')
@@ -166,6 +168,18 @@ class Interpolator(Node):
         except ChunkError as error:
             self.plans_rejected += 1
             self.get_logger().error(f'plan rejected: {error}', throttle_duration_sec=2.0)
+            return
+        except Exception:  # one message must never end the node (and its 400 Hz stream)
+            self.plans_rejected += 1
+            self.plan_internal_errors += 1
+            if self.plan_internal_errors == 1:
+                self.get_logger().error('plan rejected (internal_error); streaming on; please '
+                                        f'report this traceback:\n{traceback.format_exc()}')
+            else:
+                self.get_logger().error('plan rejected (internal_error, '
+                                        f'{self.plan_internal_errors} so far): '
+                                        f'{traceback.format_exc(limit=0).strip()}',
+                                        throttle_duration_sec=2.0)
             return
         self.submit_plan(*plan)
 
@@ -257,6 +271,7 @@ class Interpolator(Node):
         values = self.statistics.summary()
         values.update({'plans_received': self.plans_received,
                        'plans_rejected': self.plans_rejected,
+                       'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,

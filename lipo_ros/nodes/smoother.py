@@ -14,7 +14,8 @@ from typing import Deque, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
 from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
-from lipo_ros.core.kinematics import KinematicsError, SerialChain
+from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
+                                      urdf_joint_limits)
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
@@ -41,6 +42,31 @@ HANDOFF_MARGIN_S = 0.005
 RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
+# limits_from_urdf: velocity of a joint the URDF gives none for while it does for others
+# (LipoConfig takes one value per joint): the parameter range's top, i.e. unbounded.
+UNBOUNDED_VELOCITY_RAD_S = 1000.0
+
+
+def with_urdf_limits(config, limits: JointLimits, positions_given: bool,
+                     velocity_given: bool):
+    """
+    Return config with the URDF's limits where the parameters give none.
+
+    A non-empty limit parameter wins for every joint (it holds one value per joint). A joint
+    without URDF position limits (continuous, or not in the URDF) is bounded by
+    +-max_abs_position_rad only.
+    """
+    changes = {}
+    if not positions_given and not np.all(np.isnan(limits.lower_rad)):
+        bound = config.max_abs_position_rad
+        changes['position_lower_rad'] = tuple(np.where(np.isnan(limits.lower_rad), -bound,
+                                                       limits.lower_rad))
+        changes['position_upper_rad'] = tuple(np.where(np.isnan(limits.upper_rad), bound,
+                                                       limits.upper_rad))
+    if not velocity_given and not np.all(np.isnan(limits.velocity_rad_s)):
+        changes['velocity_limit_rad_s'] = tuple(np.where(
+            np.isnan(limits.velocity_rad_s), UNBOUNDED_VELOCITY_RAD_S, limits.velocity_rad_s))
+    return config.replace(**changes) if changes else config
 
 
 def seconds(stamp: Time) -> float:
@@ -58,6 +84,11 @@ class Smoother(Node):
         config = self.parameters.config
         self.timeline = Timeline(config)
         self.rejects = RejectCounter(self)
+        # limits_from_urdf: the URDF's limits (None until read); the node does not start
+        # (no plan, every chunk rejected as not_started) before they are known.
+        self.urdf_limits: Optional[JointLimits] = None
+        self.urdf_limits_status = 'off (limits_from_urdf is false)'
+
         self.accepted = 0
         self.chunks_received = 0
         self.chunks_superseded = 0
@@ -106,6 +137,8 @@ class Smoother(Node):
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
         self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
         self._set_up_kinematics()
+        if self.parameters.value('limits_from_urdf'):
+            self._set_up_urdf_limits()
 
     # ------------------------------------------------------------------------ parameters
     def _check_initial_positions(self, values) -> str:
@@ -118,8 +151,64 @@ class Smoother(Node):
     def _on_config(self, config) -> None:
         # Called between callbacks of this single-threaded node: the swap is atomic with
         # respect to chunk processing, and the running plan is kept (no jump).
-        self.timeline.set_config(config)
+        self.timeline.set_config(self._merged_config(config))
         self.get_logger().info('parameters updated; they apply from the next chunk')
+
+    # ----------------------------------------------------------------------- URDF limits
+    def _merged_config(self, config):
+        if self.urdf_limits is None:
+            return config
+        value = self.parameters.value
+        return with_urdf_limits(config, self.urdf_limits,
+                                bool(value('position_lower_rad') or value('position_upper_rad')),
+                                bool(value('velocity_limit_rad_s')))
+
+    @property
+    def waiting_for_urdf_limits(self) -> bool:
+        """Return True while limits_from_urdf is on and the URDF's limits are not known."""
+        return self.urdf_limits is None and self.parameters.value('limits_from_urdf')
+
+    def _set_up_urdf_limits(self) -> None:
+        path = self.parameters.value('urdf_path')
+        if path:
+            try:
+                with open(path, 'r', encoding='utf-8') as stream:
+                    urdf = stream.read()
+            except OSError as error:
+                self.urdf_limits_status = f'error: cannot read urdf_path: {error}'
+                self.get_logger().error(f'limits_from_urdf: cannot read urdf_path ({error}): '
+                                        'not starting')
+                return
+            self.load_urdf_limits(urdf, f'urdf_path {path}')
+            return
+        topic = self.parameters.value('robot_description_topic')
+        self.urdf_limits_status = f'waiting for the URDF on {topic}'
+        self.create_subscription(String, topic, lambda msg: self.load_urdf_limits(
+            msg.data, topic), ROBOT_DESCRIPTION_QOS)
+
+    def load_urdf_limits(self, urdf: str, source: str) -> bool:
+        """Merge the URDF's joint limits into the configuration (parameters win)."""
+        if self.timeline.started:
+            # The envelope of a running arm does not change under it (README: SROS2).
+            self.get_logger().warning(f'new URDF from {source} ignored for limits: they are '
+                                      'fixed once the arm started')
+            return False
+        try:
+            limits = urdf_joint_limits(urdf, self.timeline.config.joint_names)
+            self.urdf_limits = limits
+            config = self._merged_config(self.parameters.config)
+        except (KinematicsError, ValueError) as error:
+            self.urdf_limits = None
+            self.urdf_limits_status = f'error: {error}'
+            self.get_logger().error(f'limits_from_urdf: URDF from {source} unusable ({error}): '
+                                    'not starting')
+            return False
+        self.timeline.set_config(config)
+        self.urdf_limits_status = (
+            f'from {source}: position {config.position_lower_rad} .. '
+            f'{config.position_upper_rad}, velocity {config.velocity_limit_rad_s}')
+        self.get_logger().info(f'limits_from_urdf: {self.urdf_limits_status}')
+        return True
 
     # ------------------------------------------------------------------------ kinematics
     def _set_up_kinematics(self) -> None:
@@ -180,6 +269,10 @@ class Smoother(Node):
     def _on_joint_state(self, msg: JointState) -> None:
         if self.timeline.started:
             return
+        if self.waiting_for_urdf_limits:
+            self.get_logger().warning('limits_from_urdf: waiting for the URDF before starting '
+                                      f'({self.urdf_limits_status})', throttle_duration_sec=5.0)
+            return
         config = self.timeline.config
         try:
             columns = map_joint_names(list(msg.name), config.joint_names)
@@ -236,6 +329,12 @@ class Smoother(Node):
         if msg is None:
             return
         self._last_processed_s = now_s
+        try:
+            self._process(msg, now_s)
+        except Exception:  # one message must never end the node (or the 400 Hz stream)
+            self.rejects.internal_error('chunk')
+
+    def _process(self, msg, now_s: float) -> None:
         started = time.perf_counter()
         if not self.timeline.started:
             self.rejects.reject('not_started', 'no joint state yet: the start position is '
@@ -342,6 +441,8 @@ class Smoother(Node):
             self.last_state = result.state
 
     def _check_start_timeout(self, now_s: float) -> None:
+        if self.waiting_for_urdf_limits:
+            return
         timeout = self.parameters.value('joint_state_timeout_s')
         if now_s - self._started_s < timeout:
             return
@@ -378,6 +479,12 @@ class Smoother(Node):
         return response
 
     def _on_bypass(self, request, response):
+        if request.data and not self.parameters.value('allow_bypass'):
+            response.success = False
+            response.message = ('bypass refused: allow_bypass is false (read-only; set it at '
+                                'start-up to allow A/B comparisons)')
+            self.get_logger().warning(response.message)
+            return response
         self.timeline.smoothing_enabled = not request.data
         response.success = True
         response.message = ('bypass on: raw chunks after the frozen window' if request.data
@@ -412,6 +519,7 @@ class Smoother(Node):
             'starvation_events': self.timeline.starvation_events,
             'holding': self.timeline.holding,
             'bypass': not self.timeline.smoothing_enabled,
+            'urdf_limits': self.urdf_limits_status,
         }
         values['task_space_chain'] = self.kinematics_status
         if self.task_reports:
