@@ -27,7 +27,7 @@
     # tip deviation stays within this many mm. 0 = only report it (diagnostics, /lipo/metrics).
     task_space_tolerance_mm: 0.0
 
-    # --- limits (optional) --------------------------------------------------------------
+    # --- limits (optional; read-only at runtime) ----------------------------------------
     # Joint position limits, one per joint; they always hold at the output. Uncomment:
     # position_lower_rad: [-2.9, -1.8, -2.9, -3.0, -2.9, -0.1, -2.9]
     # position_upper_rad: [2.9, 1.8, 2.9, 0.0, 2.9, 3.7, 2.9]
@@ -35,6 +35,9 @@
     # Velocity / acceleration limits inside the QP (rad/s, rad/s^2). Uncomment:
     # velocity_limit_rad_s: [2.0]
     # acceleration_limit_rad_s2: [20.0]
+    # Position and velocity limits from the URDF (urdf_path, else robot_description_topic);
+    # a limit list given above wins over the URDF for every joint. No start before the URDF.
+    limits_from_urdf: false
 
     # --- scheduling ---------------------------------------------------------------------
     execution_horizon_steps: 25     # request the next chunk after this many steps
@@ -51,6 +54,11 @@
     max_future_stamp_s: 0.05        # reject chunks stamped further in the future
     max_chunk_jump_rad: 0.5         # reject a chunk this far from the running plan
     startup_max_velocity_rad_s: 0.5 # peak speed of the start-up ramp to a far first chunk
+    startup_max_acceleration_rad_s2: 1.0  # peak acceleration of that ramp
+    max_abs_position_rad: 12.57     # plausibility bound (4 pi): farther targets are rejected
+    max_ramp_distance_rad: 3.2      # at rest, a chunk farther away is rejected, not ramped to
+    max_ramp_duration_s: 15.0       # a ramp that would take longer is rejected
+    allow_bypass: false             # ~/bypass may switch smoothing off (limits still hold)
     joint_state_timeout_s: 5.0      # ERROR diagnostic when no joint state came by then
     # Start without joint states (simulation only) from here. Uncomment:
     # initial_positions: [0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0]

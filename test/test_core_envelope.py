@@ -159,15 +159,16 @@ def moving_timeline(config, speed):
     return timeline, outcome
 
 
-@pytest.mark.parametrize('velocity, acceleration', [(2.0, 6.0), (None, None)])
-def test_stop_tails_stay_within_the_limits_or_the_default_deceleration(velocity, acceleration):
-    # A line at 1.8 rad/s: the 15-step tail decelerates at 7.2 rad/s^2 (old code), past a
-    # 6 rad/s^2 limit and past the 5 rad/s^2 used without limits.
+@pytest.mark.parametrize('velocity, acceleration, speed', [(3.0, 4.0, 1.8), (None, None, 2.2)])
+def test_stop_tails_stay_within_the_limits_or_the_default_deceleration(velocity, acceleration,
+                                                                      speed):
+    # Old code: the 15-step tail always, decelerating at 2.65 rad/s^2 per rad/s on its
+    # samples: 4.8 rad/s^2 from 1.8 rad/s (limit 4), 5.8 from 2.2 (5 without limits).
     config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=velocity,
                         acceleration_limit_rad_s2=acceleration, solver_time_limit_s=1.0)
     v_max = np.inf if velocity is None else velocity
     a_max = DEFAULT_STOP_ACCELERATION_RAD_S2 if acceleration is None else acceleration
-    timeline, outcome = moving_timeline(config, 1.8)
+    timeline, outcome = moving_timeline(config, speed)
     plan = outcome.plan
     tail_from = HISTORY_STEPS + plan.motion_steps
     # Starvation: the chunk plan's own tail.

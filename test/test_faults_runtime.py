@@ -208,8 +208,10 @@ def test_first_chunk_far_from_the_arm_is_reached_by_a_velocity_bounded_ramp(ros_
     start = good_actions(START_S, steps=1)[0]
     pose = start + np.array([0.6, -0.4, 0.25])
     max_speed = 1.0
+    # An acceleration bound that leaves the velocity bound the one that counts here.
     receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
-        ros_env, extra=(Parameter('startup_max_velocity_rad_s', value=max_speed),),
+        ros_env, extra=(Parameter('startup_max_velocity_rad_s', value=max_speed),
+                        Parameter('startup_max_acceleration_rad_s2', value=10.0)),
         policy_kwargs=kw(infer=FarPose(pose)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
@@ -316,13 +318,26 @@ def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visi
     _, _, qd, _ = probe.arrays()
     assert np.max(np.abs(qd)) <= limit * 1.01
 
+    # The limits are read-only at runtime: nobody on the domain can loosen (or remove) them.
+    result, = smoother.set_parameters([Parameter('velocity_limit_rad_s', value=[100.0])])
+    assert not result.successful and 'read-only' in result.reason
+    assert smoother.timeline.config.velocity_limit_rad_s == (limit,) * 3
+    assert_continuous(recorder, probe)
+    assert_within_eps(outcomes)
+
+
+def test_velocity_limits_the_stream_cannot_meet_are_dropped_visibly(ros_env):
     # A limit the stream cannot meet within eps: the QP is infeasible, the box-only problem is
     # solved instead (eps bounds and position limits hold), and that is counted and shown.
-    result, = smoother.set_parameters([Parameter('velocity_limit_rad_s', value=[0.3])])
-    assert result.successful
-    dropped_from = len(outcomes)
-    run_for(ros_env, clock, 2.0)
-    dropped = [o for o in outcomes[dropped_from:] if o.smooth.status == RATE_LIMITS_DROPPED]
+    receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
+        ros_env, extra=(Parameter('velocity_limit_rad_s', value=[0.3]),),
+        policy_kwargs=kw(infer=Biased(bias=0.005)))
+    probe = OutputProbe(interpolator)
+    outcomes = record_outcomes(smoother)
+    diagnostics = DiagnosticsRecorder(ros_env, clock)
+    logs = LogCapture(smoother)
+    run_for(ros_env, clock, 3.0)
+    dropped = [o for o in outcomes if o.smooth.status == RATE_LIMITS_DROPPED]
     assert dropped and smoother.rate_limit_fallbacks == len(dropped)
     assert smoother.qp_fallbacks == 0
     assert logs.having('warning', 'velocity/acceleration limits infeasible for this chunk')
@@ -589,7 +604,8 @@ def test_hold_brings_the_arm_to_rest_ignores_chunks_and_resume_moves_again(ros_e
 def test_bypass_switches_without_a_jump_and_passes_the_raw_chunk_after_the_frozen_window(
         ros_env):
     receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
-        ros_env, policy_kwargs=kw(infer=Biased(bias=0.01)))
+        ros_env, extra=(Parameter('allow_bypass', value=True),),
+        policy_kwargs=kw(infer=Biased(bias=0.01)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     operator = ros_env.create_node('operator')

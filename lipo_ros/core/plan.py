@@ -32,7 +32,7 @@ def third_difference_matrix(num_samples: int) -> np.ndarray:
 
 
 # With no acceleration limit configured, a stop decelerates at most this hard (about a third
-# of what a typical 7-dof arm allows): 15 steps suffice up to about 1.3 rad/s at 30 Hz.
+# of what a typical 7-dof arm allows): 15 steps suffice up to about 1.7 rad/s at 30 Hz.
 DEFAULT_STOP_ACCELERATION_RAD_S2 = 5.0
 # The longest stop tail (10 s at 30 Hz): a plan's length stays bounded whatever its speed.
 MAX_STOP_TAIL_STEPS = 300

@@ -194,8 +194,8 @@ class RejectCounter:
         The first one logs its traceback (a bug to report), later ones one throttled line:
         a message that trips the same bug at 30 Hz must not flood the log.
         """
-        self.counts[INTERNAL_ERROR] += 1
-        if self.counts[INTERNAL_ERROR] == 1:
+        if not self.counts[INTERNAL_ERROR]:
+            self.counts[INTERNAL_ERROR] += 1
             self._node.get_logger().error(
                 f'{what} rejected (internal_error): the node keeps running; please report '
                 f'this traceback:\n{traceback.format_exc()}')
