@@ -160,8 +160,8 @@ def moving_timeline(config, speed):
 
 
 @pytest.mark.parametrize('velocity, acceleration, speed', [(3.0, 4.0, 1.8), (None, None, 2.2)])
-def test_stop_tails_stay_within_the_limits_or_the_default_deceleration(velocity, acceleration,
-                                                                      speed):
+def test_stop_tails_stay_within_the_limits_or_the_default_deceleration(
+        velocity, acceleration, speed):
     # Old code: the 15-step tail always, decelerating at 2.65 rad/s^2 per rad/s on its
     # samples: 4.8 rad/s^2 from 1.8 rad/s (limit 4), 5.8 from 2.2 (5 without limits).
     config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=velocity,

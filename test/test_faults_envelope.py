@@ -1,7 +1,8 @@
 """
-The safety envelope through the nodes (issue 13): no message ends a node, absurd chunks at
-rest are refused, limits come from the URDF and cannot be loosened at runtime, bypass is off
-unless allowed, and the one-process chain follows only its own plans.
+The safety envelope through the nodes (issue 13): no message ends a node.
+
+Also: absurd chunks at rest are refused, limits come from the URDF and cannot be loosened at
+runtime, bypass is off unless allowed, and the one-process chain follows only its own plans.
 
 Sim time, a fresh Context per test on its own domain (node_harness.py, faults_harness.py).
 """
@@ -9,8 +10,8 @@ Sim time, a fresh Context per test on its own domain (node_harness.py, faults_ha
 from faults_harness import (assert_continuous, ChunkInjector, ClosedLoop, good_actions,
                             LogCapture, OutputProbe, run_until, trajectory, unhurried_chain)
 import lipo_ros.nodes.chunk_receiver as chunk_receiver_module
-import lipo_ros.nodes.interpolator as interpolator_module
 from lipo_ros.nodes.common import PLAN_QOS, ROBOT_DESCRIPTION_QOS
+import lipo_ros.nodes.interpolator as interpolator_module
 from lipo_ros.nodes.interpolator import Interpolator
 from node_harness import chain, DT, JOINTS, kw, run_for, START_S, truth
 import numpy as np
@@ -62,7 +63,7 @@ def test_an_exception_while_processing_a_chunk_rejects_it_and_the_stream_goes_on
         injector.publish(trajectory(t_obs, good_actions(t_obs)))
         assert ros_env.spin_until(lambda: len(failures) == attempt + 1, 5.0)
         run_for(ros_env, clock, 0.1)
-    assert smoother.rejects.counts["internal_error"] == 3
+    assert smoother.rejects.counts['internal_error'] == 3
     assert smoother.diagnostics_values()['rejected_internal_error'] == 3
     tracebacks = [m for m in logs.having('error', 'internal_error') if 'Traceback' in m]
     assert len(tracebacks) == 1 and 'Maximum allowed size exceeded' in tracebacks[0]
@@ -243,4 +244,3 @@ def test_the_one_process_chain_ignores_plans_it_did_not_make(ros_env):
     assert interpolator.plans_received == plans
     assert np.max(np.abs(interpolator.last_command[1])) < 1.5
     assert not [s for s in interpolator.subscriptions if s.topic_name == '/lipo/plan']
-

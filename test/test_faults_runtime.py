@@ -301,8 +301,6 @@ def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visi
         policy_kwargs=kw(infer=Biased(bias=0.005)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
-    diagnostics = DiagnosticsRecorder(ros_env, clock)
-    logs = LogCapture(smoother)
     assert run_until(ros_env, clock, lambda: smoother.accepted >= 3, 3.0)
     run_for(ros_env, clock, 4 * TICK)
 
