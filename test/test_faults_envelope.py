@@ -108,10 +108,10 @@ def test_an_exception_while_decoding_a_plan_rejects_it_and_the_interpolator_stre
         broken_decode, interpolator_module.plan_from_joint_trajectory)
     try:
         publisher.publish(trajectory(START_S, good_actions(START_S)))
-        assert ros_env.spin_until(lambda: interpolator.plan_internal_errors == 1, 5.0)
+        assert ros_env.spin_until(lambda: interpolator.plans_rejected == 1, 5.0)
     finally:
         interpolator_module.plan_from_joint_trajectory = decode
-    assert interpolator.plans_rejected == 1 and interpolator.plans_received == 0
+    assert interpolator.plan_internal_errors == 1 and interpolator.plans_received == 0
     # Still alive: the next (good) plan is taken.
     publisher.publish(trajectory(START_S, good_actions(START_S)))
     assert ros_env.spin_until(lambda: interpolator.plans_received == 1, 5.0)

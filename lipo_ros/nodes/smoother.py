@@ -289,7 +289,12 @@ class Smoother(Node):
 
     def _start(self, now_s: float, q, source: str) -> None:
         plan = self.timeline.reset(now_s, q)
-        self.get_logger().info(f'holding at the {source}; requesting chunks')
+        if plan.source == 'ramp':
+            self.get_logger().warning(
+                f'the {source} is outside the position limits: starting there and ramping '
+                'inside (velocity- and acceleration-bounded); requesting chunks')
+        else:
+            self.get_logger().info(f'holding at the {source}; requesting chunks')
         self._publish_plan(plan)
 
     def prioritise_executor_thread(self, below: Optional[int] = None) -> None:
