@@ -287,3 +287,22 @@ def test_a_late_plan_that_disagrees_is_joined_over_a_full_step():
                                QuinticSpline.from_state(t_switch, *state, 0.0, DT, late,
                                                         min_first_gap_s=DT).evaluate(
                                    t_switch + 1.5 * DT)[0], atol=1e-9)
+
+
+def test_a_start_outside_the_limits_comes_back_in_without_a_jump_and_never_goes_farther():
+    # The smoother starts from the measured state (1.3 rad, upper limit 1.0) and ramps
+    # inside; clipping the first sample to 1.0 would be a 0.3 rad step at the output.
+    follower = PlanFollower(1, lower_limits=[-1.0], upper_limits=[1.0])
+    ramp = np.linspace(1.3, 0.9, 20)[:, None]
+    follower.set_plan(0.0, 0.0, DT, np.vstack([ramp, ramp[-1:], ramp[-1:]]))
+    q = np.array([follower.sample(k / 400.0)[0][0] for k in range(300)])
+    assert q[0] == 1.3
+    assert np.max(np.abs(np.diff(q))) < 0.01
+    assert follower.num_clamped_samples == 0
+    # A plan that turns outward again is held where it was, not let farther out.
+    follower = PlanFollower(1, lower_limits=[-1.0], upper_limits=[1.0])
+    out_and_back = np.concatenate([np.linspace(1.3, 1.1, 6), np.linspace(1.1, 1.5, 10)])
+    follower.set_plan(0.0, 0.0, DT, np.vstack([out_and_back[:, None]] + [[[1.5]]] * 2))
+    q = np.array([follower.sample(k / 400.0)[0][0] for k in range(200)])
+    assert q[0] == 1.3 and np.max(q) <= 1.3 + 1e-12
+    assert follower.num_clamped_samples > 0

@@ -86,6 +86,10 @@ class PlanFollower:
         # fading) and the time of the latest sample (see ``sample``).
         self._guard_weights: np.ndarray | None = None
         self._guard_time_s: float | None = None
+        # Where the output last was while outside the limits (None: inside): the guard lets a
+        # trajectory that starts outside (a measured start beyond a limit) come back in, and
+        # only stops it from going farther out.
+        self._outside_q: np.ndarray | None = None
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -113,6 +117,8 @@ class PlanFollower:
         self._spline = QuinticSpline.hold(t, q)
         self._splines = [(-math.inf, self._spline)]
         self._generation += 1
+        self._outside_q = None
+        self._guard_time_s = None
         self._has_plan = False
         self._last_switch_time_s = -math.inf
 
@@ -228,15 +234,25 @@ class PlanFollower:
         q, qd, qdd = self._active_spline(t).evaluate(t)
         if not self._clamps:
             return q, qd, qdd
-        outside = (q < self._lower_limits) | (q > self._upper_limits)
+        lower, upper = self._lower_limits, self._upper_limits
+        if self._guard_time_s is None:
+            # The first sample is where the arm starts (the smoother starts from the
+            # measured state): clipping it would jump, so outside the limits it is the
+            # envelope the trajectory may come back in from.
+            self._outside_q = np.where((q < lower) | (q > upper), q, np.nan)
+        if self._outside_q is not None:
+            lower = np.fmin(lower, self._outside_q)
+            upper = np.fmax(upper, self._outside_q)
+        outside = (q < lower) | (q > upper)
         weights = self._guard_weights
         if weights is None and not outside.any():
             self._guard_time_s = t
+            self._track_outside(q)
             return q, qd, qdd              # the normal path: inside, nothing fading back
         previous = self._guard_time_s
         elapsed = 0.0 if previous is None else max(t - previous, 0.0)
         self._guard_time_s = t if previous is None else max(t, previous)
-        q_inside = np.clip(q, self._lower_limits, self._upper_limits)
+        q_inside = np.clip(q, lower, upper)
         clamped = np.abs(q - q_inside) > LIMIT_ROUNDING_RAD
         if clamped.any():
             self._num_clamped_samples += 1
@@ -247,7 +263,15 @@ class PlanFollower:
                            np.minimum(weights + step, 1.0))
         # None: every factor back at 1, the normal path again.
         self._guard_weights = None if weights.min() == 1.0 else weights
+        self._track_outside(q_inside)
         return q_inside, qd * weights, qdd * weights
+
+    def _track_outside(self, q: np.ndarray) -> None:
+        """Record the output where it is outside the limits (NaN where inside), or None."""
+        if self._outside_q is None:
+            return
+        beyond = (q < self._lower_limits) | (q > self._upper_limits)
+        self._outside_q = np.where(beyond, q, np.nan) if beyond.any() else None
 
     @property
     def num_joints(self) -> int:
