@@ -67,6 +67,72 @@ def lipo_instance(rng, chunk_steps, num_joints):
     return qp_instance(rng, chunk_steps, num_joints, delay_steps=DELAY_STEPS)
 
 
+# Transitions like those between consecutive chunks of a real ACT policy (issue 12): smooth
+# chunks whose successor is offset by 0.02-0.2 rad on one or two joints, a gripper column that
+# steps 0 -> 0.04 rad over 1-2 steps (at a time the two chunks disagree on by up to 3 steps),
+# 0-5 mrad of noise; delay window 5-9 steps, a 5-step blend, the default bounds.
+TRANSITION_FAMILIES = ('offset 1 joint', 'offset 2 joints', 'gripper step', 'ACT mix')
+GRIPPER_CLOSED_RAD = 0.04
+# The example limits of config/lipo.yaml.
+VELOCITY_LIMIT_RAD_S = 2.0
+ACCELERATION_LIMIT_RAD_S2 = 20.0
+RATE_LIMITED = 'limits on'
+
+
+def transition_instance(rng, family, chunk_steps=50, num_joints=7, delay_steps=None,
+                        dt=DT_S, peak_velocity_rad_s=None):
+    """
+    Return (x_ref, free_from, eps_lower, eps_upper) for one real-looking chunk transition.
+
+    The reference is built as the timeline builds it (``build_reference``: frozen window, linear
+    blend over the 5 steps after it, then the new chunk). ``peak_velocity_rad_s`` scales the
+    smooth motion so that its fastest joint peaks at that speed (for the rate-limited rows).
+    """
+    from lipo_ros.core.qp import HISTORY_STEPS
+    from lipo_ros.core.reference import build_reference
+
+    if family not in TRANSITION_FAMILIES:
+        raise ValueError(f'unknown transition family {family!r}')
+    delay = int(rng.integers(5, 10)) if delay_steps is None else int(delay_steps)
+    num_rows = HISTORY_STEPS + chunk_steps
+    t = (np.arange(num_rows) - HISTORY_STEPS) * dt
+    amplitude = rng.uniform(0.05, 0.5, (2, num_joints))
+    frequency = rng.uniform(0.1, 1.0, (2, num_joints))
+    phase = rng.uniform(0.0, 2 * np.pi, (2, num_joints))
+    past = np.sum(amplitude * np.sin(2 * np.pi * frequency * t[:, None, None] + phase), axis=1)
+    if peak_velocity_rad_s is not None:
+        speed = np.max(np.abs(np.diff(past, axis=0))) / dt
+        past *= peak_velocity_rad_s / speed
+    # The successor re-plans: a small drift and bias on every joint ...
+    new = past + rng.normal(0.0, 0.02, num_joints) * t[:, None] + rng.normal(0.0, 0.003,
+                                                                             num_joints)
+    gripper = family in ('gripper step', 'ACT mix')
+    arm_joints = num_joints - 1 if gripper else num_joints
+    # ... and a real offset on one or two joints.
+    count = {'offset 1 joint': 1, 'offset 2 joints': 2, 'gripper step': 0,
+             'ACT mix': int(rng.integers(1, 3))}[family]
+    offset_joints = rng.choice(arm_joints, count, replace=False)
+    new[:, offset_joints] += rng.uniform(0.02, 0.2, count) * rng.choice([-1.0, 1.0], count)
+    free_from = HISTORY_STEPS + delay + 1
+    if gripper:
+        closing_row = int(rng.integers(free_from - 2, free_from + 15))
+        for samples, row in ((past, closing_row),
+                             (new, closing_row + int(rng.integers(-3, 4)))):
+            steps = int(rng.integers(1, 3))
+            samples[:, -1] = GRIPPER_CLOSED_RAD * np.clip((np.arange(num_rows) - row + 1)
+                                                          / steps, 0.0, 1.0)
+    noise = rng.uniform(0.0, 0.005)
+    past += rng.normal(0.0, noise, past.shape)
+    new += rng.normal(0.0, noise, new.shape)
+    blend_end = delay + BLEND_ROWS
+    q_ref = build_reference(past[HISTORY_STEPS:], new[HISTORY_STEPS:], delay, blend_end)
+    x_ref = np.vstack([past[:HISTORY_STEPS], q_ref])
+    bound = np.zeros((num_rows, num_joints))
+    bound[free_from:free_from + BLEND_ROWS] = EPS_BLEND_RAD
+    bound[free_from + BLEND_ROWS:] = EPS_PATH_RAD
+    return x_ref, free_from, -bound, bound
+
+
 def third_difference(num_rows):
     """Return the dense third-difference operator, (num_rows - 3) x num_rows."""
     return np.diff(np.eye(num_rows), 3, axis=0)
@@ -153,6 +219,69 @@ class ExactSolver:
         status = self.solver.solve()
         if status != piqp.PIQP_SOLVED:
             raise RuntimeError(f'exact reference failed: {status}')
+        eps = np.zeros((self.rows, self.joints))
+        eps[free_from:] = self.solver.result.x.reshape(self.joints, -1).T
+        return eps
+
+
+def difference_rows(num_rows, free_from, order):
+    """Return (D, first): the order-th differences of rows first.. that touch a free row."""
+    first = max(free_from - order, 0)
+    full = np.diff(np.eye(num_rows), order, axis=0)[first:]
+    return full, first
+
+
+def rate_limit_excess(x, free_from, step_limit, second_limit):
+    """Return how far x (N, J) breaks the limits on differences touching free rows, rad."""
+    excess = 0.0
+    for order, limit in ((1, step_limit), (2, second_limit)):
+        if limit is None:
+            continue
+        first = max(free_from - order, 0)
+        differences = np.abs(np.diff(x, order, axis=0)[first:])
+        excess = max(excess, float(np.max(differences - limit, initial=0.0)))
+    return excess
+
+
+class ExactRateSolver:
+    """piqp on the reduced QP with the velocity and acceleration rows as inequalities."""
+
+    def __init__(self, rows, free_from, joints):
+        jerk_rows = third_difference(rows)[free_from - 3:]
+        free_block = jerk_rows[:, free_from:]
+        self.linear_map = free_block.T @ jerk_rows
+        size = (rows - free_from) * joints
+        P = sparse.kron(sparse.identity(joints), sparse.csc_matrix(free_block.T @ free_block))
+        blocks = []
+        for order in (1, 2):
+            full, _ = difference_rows(rows, free_from, order)
+            blocks.append(sparse.kron(sparse.identity(joints),
+                                      sparse.csc_matrix(full[:, free_from:])))
+        self.G = sparse.vstack(blocks, format='csc')
+        self.solver = piqp.SparseSolver()
+        options = self.solver.settings
+        options.eps_abs = options.eps_rel = 1e-10
+        options.eps_duality_gap_abs = options.eps_duality_gap_rel = 1e-10
+        options.max_iter = 500
+        self.solver.setup(sparse.triu(P, format='csc'), np.zeros(size), G=self.G,
+                          h_l=-np.ones(self.G.shape[0]), h_u=np.ones(self.G.shape[0]),
+                          x_l=-np.ones(size), x_u=np.ones(size))
+        self.rows, self.joints, self.free_from = rows, joints, free_from
+
+    def solve(self, x_ref, free_from, lower, upper, step_limit, second_limit):
+        """Return eps, or None when the limits make the QP infeasible."""
+        low, high = [], []
+        for order, limit in ((1, step_limit), (2, second_limit)):
+            _, first = difference_rows(self.rows, free_from, order)
+            reference = np.diff(x_ref, order, axis=0)[first:]
+            low.append((-limit - reference).T.ravel())
+            high.append((limit - reference).T.ravel())
+        self.solver.update(c=(self.linear_map @ x_ref).T.ravel(), h_l=np.concatenate(low),
+                           h_u=np.concatenate(high), x_l=lower[free_from:].T.ravel(),
+                           x_u=upper[free_from:].T.ravel())
+        status = self.solver.solve()
+        if status != piqp.PIQP_SOLVED:
+            return None
         eps = np.zeros((self.rows, self.joints))
         eps[free_from:] = self.solver.result.x.reshape(self.joints, -1).T
         return eps

@@ -6,6 +6,7 @@ problem: every row is a variable, the frozen rows are equality constraints. It t
 checks the smoother's elimination of the frozen rows, not only its solver.
 """
 
+import importlib.util
 import os
 import signal
 import threading
@@ -27,6 +28,19 @@ DT_S = 1.0 / 30.0
 EPS_BLEND_RAD = 0.02
 EPS_PATH_RAD = 0.003
 BLEND_ROWS = 5
+
+
+def _load_bench_qp():
+    """Import benchmarks/bench_qp.py: its instance generator is the one the benchmark uses."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        'benchmarks', 'bench_qp.py')
+    spec = importlib.util.spec_from_file_location('bench_qp', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+bench_qp = _load_bench_qp()
 
 
 def smooth_instance(rng, chunk_steps=50, num_joints=7):
@@ -133,29 +147,71 @@ def tiny_optimum_gaps(smoother):
     return np.array(gaps)
 
 
-def test_objective_within_one_percent_when_the_optimum_is_tiny_with_two_rounds():
-    gaps = tiny_optimum_gaps(JerkSmoother(max_rounds=2))
+def test_objective_within_one_percent_when_the_optimum_is_tiny():
+    gaps = tiny_optimum_gaps(JerkSmoother())
     assert gaps.max() <= 0.01, f'worst gap {gaps.max():.2e}'
 
 
-def test_one_round_keeps_a_few_percent_of_a_tiny_optimum():
-    # The default budget: the gap is relative to a jerk already < 10 % of the reference's
-    # (measured on closed-loop QPs: median 3e-3, worst 3.8e-2), and two rounds do better.
-    one = tiny_optimum_gaps(JerkSmoother())
-    two = tiny_optimum_gaps(JerkSmoother(max_rounds=2))
-    assert one.max() <= 0.06, f'worst gap {one.max():.2e}'
-    assert np.median(one) <= 0.01
-    assert np.median(two) < np.median(one)
+def test_one_round_is_a_fixed_budget_and_says_how_far_it_may_be():
+    # max_rounds=1: 40 iterations whatever the certificate says; the bound it reports is honest.
+    smoother = JerkSmoother(max_rounds=1)
+    rng = np.random.default_rng(20240603)
+    for _ in range(20):
+        instance = smooth_instance(rng)
+        result = smoother.solve(*instance)
+        assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+        optimum = jerk_objective(instance[0] + exact_eps(*instance))
+        assert (result.objective - optimum) / optimum <= result.gap_bound + 1e-6
 
 
-def test_more_rounds_only_when_the_optimum_is_small():
+def test_rounds_continue_until_the_gap_is_certified():
     rng = np.random.default_rng(18)
-    hard = smooth_instance(rng)
-    easy = lipo_instance(rng)
     budget = qp.DEFAULT_OSQP_SETTINGS['max_iter']
-    assert JerkSmoother(max_rounds=2).solve(*easy).iterations == budget
-    assert budget < JerkSmoother(max_rounds=2).solve(*hard).iterations <= 2 * budget
-    assert JerkSmoother().solve(*hard).iterations == budget   # the default: one round
+    easy = JerkSmoother().solve(*lipo_instance(rng))
+    assert easy.iterations == budget and easy.gap_bound <= qp.GAP_TARGET
+    hard_instance = smooth_instance(rng)
+    assert JerkSmoother(max_rounds=1).solve(*hard_instance).gap_bound > qp.GAP_TARGET
+    hard = JerkSmoother().solve(*hard_instance)
+    assert budget < hard.iterations <= qp.DEFAULT_MAX_ROUNDS * budget
+    assert hard.gap_bound <= qp.GAP_TARGET
+
+
+@pytest.mark.parametrize('family', ['lipo', 'tiny optimum'] + list(
+    bench_qp.TRANSITION_FAMILIES))
+def test_gap_bound_is_an_upper_bound_of_the_true_gap(family):
+    # The certificate is what decides when to stop: it must never claim less than the truth.
+    rng = np.random.default_rng(20240604)
+    smoother = JerkSmoother()
+    one_round = JerkSmoother(max_rounds=1)
+    for _ in range(15):
+        if family == 'lipo':
+            instance = lipo_instance(rng)
+        elif family == 'tiny optimum':
+            instance = smooth_instance(rng)
+        else:
+            instance = bench_qp.transition_instance(rng, family)
+        optimum = jerk_objective(instance[0] + exact_eps(*instance))
+        for result in (smoother.solve(*instance), one_round.solve(*instance)):
+            gap = (result.objective - optimum) / optimum
+            # Clarabel's own tolerance (~1e-8 relative here) is the slack.
+            assert gap <= result.gap_bound + 1e-6, (gap, result.gap_bound)
+
+
+@pytest.mark.parametrize('family', bench_qp.TRANSITION_FAMILIES)
+def test_objective_within_one_percent_on_real_transitions(family):
+    # Issue 12: one OSQP round left up to 9.7 % on such transitions (the gripper step here: 8.6 %
+    # with the previous rule, which stopped after one round).
+    rng = np.random.default_rng(20240605)
+    smoother = JerkSmoother()
+    gaps = []
+    for _ in range(40):
+        instance = bench_qp.transition_instance(rng, family)
+        result = smoother.solve(*instance)
+        assert result.status == 'solved'
+        assert_box_and_frozen(result, *instance[1:])
+        optimum = jerk_objective(instance[0] + exact_eps(*instance))
+        gaps.append((result.objective - optimum) / optimum)
+    assert max(gaps) <= 0.01, f'worst gap {max(gaps):.2e}'
 
 
 def test_default_rounds_are_the_configuration_default():
@@ -289,13 +345,53 @@ def test_same_input_gives_the_same_answer():
     np.testing.assert_array_equal(first.eps, again.eps)
 
 
-def test_tiny_time_limit_falls_back_to_the_reference():
+def test_tiny_time_limit_gives_a_checked_answer_or_the_reference():
     x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(11))
     result = JerkSmoother(time_limit_s=1e-9).solve(x_ref, free_from, lower, upper)
-    assert result.status == 'fallback_time_limit'
-    assert result.used_fallback
-    assert np.all(result.eps == 0.0)
-    np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
+    # OSQP stops at its first check; that iterate is used only if it passes the checks.
+    assert result.status in ('solved', 'fallback_time_limit')
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert result.objective <= jerk_objective(x_ref)
+    if result.used_fallback:
+        assert np.all(result.eps == 0.0)
+        np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
+
+
+class _SlowClock:
+    """A perf_counter whose every reading is ``step_s`` after the previous one."""
+
+    def __init__(self, step_s):
+        self.now = 0.0
+        self.step_s = step_s
+
+    def __call__(self):
+        self.now += self.step_s
+        return self.now
+
+
+def test_an_answer_finished_past_the_budget_is_used_not_thrown_away(monkeypatch):
+    # Issue 12 item 4: the check of the whole call against the budget discarded a finished,
+    # checked solution (eps = 0) once the wall time had passed the budget.
+    instance = bench_qp.transition_instance(np.random.default_rng(21), 'ACT mix')
+    unhurried = JerkSmoother(max_rounds=1).solve(*instance)
+    monkeypatch.setattr(qp.time, 'perf_counter', _SlowClock(0.025))  # the budget gone at once
+    result = JerkSmoother(time_limit_s=0.02, max_rounds=1).solve(*instance)
+    assert result.status == 'solved' and not result.used_fallback
+    assert_box_and_frozen(result, *instance[1:])
+    assert result.solve_time_s > 0.02
+    # OSQP's own time limit reads the real clock: the same 40 iterations, the same answer.
+    np.testing.assert_array_equal(result.eps, unhurried.eps)
+
+
+def test_a_slow_round_ends_the_rounds_with_the_best_answer(monkeypatch):
+    instance = smooth_instance(np.random.default_rng(22))
+    monkeypatch.setattr(qp.time, 'perf_counter', _SlowClock(0.004))
+    result = JerkSmoother(time_limit_s=0.02).solve(*instance)
+    assert result.status == 'solved'
+    assert_box_and_frozen(result, *instance[1:])
+    # Each round "takes" several readings of 4 ms: not all six rounds fit in 20 ms.
+    assert result.iterations < qp.DEFAULT_MAX_ROUNDS * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert result.objective <= jerk_objective(instance[0])
 
 
 def _fake_solve(x=None, status=osqp.SolverStatus.OSQP_SOLVED, error=None):
@@ -337,7 +433,9 @@ def _smoother_with(fake_solver, instance):
     (_fake_solve(error=RuntimeError('boom')), 'fallback_solver_error'),
     (_fake_solve(status=osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE), 'fallback_not_converged'),
     (_fake_solve(status=osqp.SolverStatus.OSQP_UNSOLVED), 'fallback_not_converged'),
-    (_fake_solve(status=osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED), 'fallback_time_limit'),
+    # Out of time with an iterate that fails the checks (one that passes is used, see below).
+    (_fake_solve(status=osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+                 x=lambda size: 1e3 * (-1.0) ** np.arange(size)), 'fallback_time_limit'),
     (_fake_solve(x=lambda size: np.full(size, np.nan)), 'fallback_nonfinite'),
     (_fake_solve(x=lambda size: np.full(size, np.inf)), 'fallback_nonfinite'),
     # A wildly oscillating iterate is clipped into the box but is jerkier than the reference.

@@ -62,11 +62,10 @@ class LipoConfig:
     max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
-    # Rounds of 40 OSQP iterations per QP (a second runs only when the answer keeps < 10 %
-    # of the reference's jerk, see core/qp.py). One: the same 400 Hz motion as two on the
-    # motion benchmark, 0.25-0.5 ms less per chunk (README: Benchmarks); 2 for a QP nearer
-    # its optimum on closed-loop chunks.
-    qp_max_rounds: int = 1
+    # Most rounds of 40 OSQP iterations per QP; rounds stop as soon as a duality-gap bound
+    # certifies the answer within 1 % of the optimum (core/qp.py: qp.DEFAULT_MAX_ROUNDS).
+    # 1 = a fixed 40-iteration budget.
+    qp_max_rounds: int = 6
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).
     task_space_tolerance_mm: float = 0.0

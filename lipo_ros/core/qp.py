@@ -25,18 +25,26 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation (~15 us).
   OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
 * Rounds of 40 iterations, one termination check at the end of each (a check costs about as
-  much as two iterations): ~0.25 ms of OSQP plus ~0.07 ms of Python per round. On chunk
-  switches like the issue's (smooth motion, jumps of 0.01-0.1 rad, policy jitter; bounds 0.02 /
-  0.003 rad) one round leaves an objective gap to an exact solver of median 9e-5, worst 2.6e-3
-  in 1500 instances. When the optimum removes nearly all of the reference's jerk (closed-loop
-  runs of ``lipo_ros.synthetic``'s policy: the optimum keeps ~1 % of it) the gap is relative to
-  a tiny number and ADMM's slow smooth modes show: after one round median 3e-3, worst 3.8e-2,
-  11 % of the QPs above 1 %; even the best rho per instance leaves 5e-3. A second round
-  (``max_rounds=2``), continuing from the iterate with rho halved, runs when the answer keeps
-  less than 10 % of the reference's jerk: then median 5e-4, worst 5.8e-3 on 120 such QPs, for
-  ~0.3 ms more. The default is one round: that gap is relative to a jerk already ~1 % of the
-  reference's, and the 400 Hz output is the same (motion benchmark, 12 streams: RMS jerk
-  26.62 vs 26.66 rad/s^3 with two), while the chunk -> plan path is 0.25-0.5 ms shorter.
+  much as two iterations): ~0.25 ms of OSQP plus ~0.07 ms of Python per round. What ends the
+  rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
+  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
+  Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
+  best bound over the rounds, from both the projected and the raw iterate (the raw one is
+  often the better dual point), and the best projected iterate are kept; rounds continue
+  until ``best - bound <= GAP_TARGET * bound`` (1 %) or ``max_rounds`` or the time budget is
+  used. The bound is 2-5x the true gap once ADMM is near the optimum (measured on 2000 QPs).
+  It replaced "continue while the answer keeps < 10 % of the reference's jerk", which never
+  fired on real transitions (their optimum keeps 15-25 %) and left gaps up to 9 % there.
+* rho per round. Round 1 uses the fit above on the RMS stiffness. On real transitions one
+  joint is often far stiffer than the rest (a gripper step fights a 3 mrad box): one round at
+  the RMS rho left up to 9.3 % on a gripper step, 2.9 % on a mixed transition (150 QPs per
+  family); at twice the rho fitted to the stiffest joint, 0.9 % / 1.4 %. Smooth closed-loop
+  chunks (the optimum keeps ~1 % of the reference's jerk) want the opposite: a smaller rho for
+  ADMM's slow smooth modes. So round 2, 4, ... use 2x the stiffest joint's rho and round 3,
+  5, ... half the RMS rho; each change is one refactorisation (~15 us). Rounds needed for a
+  certified 1 % (60 QPs per family, at most): offsets on 1-2 joints 2, gripper step 2, mixed
+  2, closed-loop 5; the same with a constant RMS rho: 2, 6, 4, 4; with alternating RMS and
+  stiffest rho without the halving: 2, 2, 2, 6.
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
   jerk on one instance out of 40; starting from zero never did. Same input, same answer.
@@ -50,8 +58,11 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   larger, the reference then being about optimal; as a fallback beyond that).
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
-is not a failure, the iterate is accepted after the checks above. ``JerkSmoother(max_rounds=1)``
-is a fixed 40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
+is not a failure, the best iterate is accepted after the checks above, and so is an iterate
+that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
+answer is never replaced by eps = 0 for the clock; the budget only stops further rounds (one
+starts only if a round like the last fits). ``JerkSmoother(max_rounds=1)`` is a fixed
+40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
 accuracy: ``max_iter=4000, check_termination=25, eps_abs=1e-7, eps_rel=1e-7`` gives a near-exact
 answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 """
@@ -87,15 +98,18 @@ DEFAULT_OSQP_SETTINGS = {
     'scaling': 10,
 }
 
-# OSQP runs in rounds of max_iter iterations. Another round, continuing from the iterate, follows
-# while the answer keeps less than this fraction of the reference's jerk: the optimum is then
-# small, and so must be the absolute error for the same relative gap. What is left then are
-# slow, smooth modes, which a smaller rho moves faster.
-CONTINUE_BELOW_JERK_RATIO = 0.1
-CONTINUE_RHO_FACTOR = 0.5
-# One round by default: on the motion benchmark the 400 Hz output is as smooth as with two
-# (RMS jerk 26.62 vs 26.66 rad/s^3), for 0.25-0.5 ms less on the chunk -> plan path.
-DEFAULT_MAX_ROUNDS = 1
+# OSQP runs in rounds of max_iter iterations, continuing from its iterate, until the duality
+# gap certifies the answer (see the module docstring) or the rounds or the time are used up.
+# A certified relative gap of at most GAP_TARGET; the gap estimate is an upper bound.
+GAP_TARGET = 0.01
+# Gaps below this fraction of the reference's own jerk count as certified whatever the optimum
+# (an optimum of ~0, e.g. a reference without jerk, has no meaningful relative gap).
+ABSOLUTE_GAP_FRACTION = 1e-9
+# Round k > 0 uses rho times STIFF_JOINT_RHO_FACTOR of the stiffest joint on odd k and the
+# overall rho times SMOOTH_MODES_RHO_FACTOR on even k (slow smooth modes move faster).
+STIFF_JOINT_RHO_FACTOR = 2.0
+SMOOTH_MODES_RHO_FACTOR = 0.5
+DEFAULT_MAX_ROUNDS = 6
 
 # rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
 RHO_GAIN = 0.0168
@@ -181,6 +195,14 @@ class SmoothResult:
     solve_time_s: float      # wall time of the whole solve() call, for metrics only
     iterations: int
     objective: float         # sum of squared third differences of x_ref + eps over all rows
+    # Certified upper bound on (objective - optimum) / optimum; inf when none was computed
+    # (fallbacks, the rate-limited path, a round budget used up before the bound got finite).
+    gap_bound: float = math.inf
+
+
+def _third_differences(x: np.ndarray) -> np.ndarray:
+    """Return the jerk rows x[k+3] - 3 x[k+2] + 3 x[k+1] - x[k] of x (N, J), N >= 4."""
+    return x[3:] - x[:-3] + 3.0 * (x[1:-2] - x[2:-1])
 
 
 def jerk_objective(x: np.ndarray) -> float:
@@ -209,6 +231,7 @@ class _ShapeProblem:
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
         self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
         self.num_free = num_free
+        self.free_block = free_block.toarray()     # L, for the gap certificate
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
         hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
@@ -262,13 +285,88 @@ class _ShapeProblem:
             self.rho = rho
 
 
+class _GapCertificate:
+    """
+    The best projected iterate so far and a lower bound on the optimum, per joint.
+
+    For any point e (in the box or not) the objective F is convex, so
+    ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, and the minimum over a box is
+    closed-form: per sample ``min(g * lower, g * upper)``. This is the Lagrangian dual of the box
+    QP at the multipliers ``-grad F(e)``. The joints are independent, so each joint keeps its own
+    best iterate and its own best bound over the rounds; the sum of the bounds is a bound on the
+    optimum and ``best - bound`` bounds the objective gap of the answer.
+    On the free part, F = const + |r + L e|^2 per joint (L the (n, n) jerk block of the free
+    samples, r the reference's jerk on the rows that touch them), so one evaluation is two small
+    matrix products, both points of a round at once.
+    """
+
+    def __init__(self, free_block: np.ndarray, reference_jerk: np.ndarray,
+                 reference_objective: np.ndarray, lower_free: np.ndarray,
+                 upper_free: np.ndarray):
+        num_free, num_joints = reference_jerk.shape
+        self._free_block = free_block
+        self._reference_jerk = np.hstack([reference_jerk, reference_jerk])
+        # The jerk of rows that touch no free sample is fixed.
+        fixed = reference_objective - np.einsum('ij,ij->j', reference_jerk, reference_jerk)
+        self._fixed = np.concatenate([fixed, fixed])
+        self._lower, self._upper = lower_free, upper_free
+        # min(g * lower, g * upper) = g * middle - |g| * half_width, summed per joint.
+        self._middle = np.hstack([0.5 * (lower_free + upper_free)] * 2)
+        self._half_width = np.hstack([0.5 * (upper_free - lower_free)] * 2)
+        self._points = np.empty((num_free, 2 * num_joints))
+        self._num_joints = num_joints
+        self.best_eps = np.zeros_like(lower_free)
+        self.best_objective = np.full(num_joints, np.inf)
+        self.lower_bound = np.full(num_joints, -np.inf)
+        self.count = 0
+
+    def add(self, iterate: np.ndarray) -> None:
+        """Take one OSQP iterate (n, J): its projection competes, both points give bounds."""
+        joints = self._num_joints
+        # Columns: the projection (a candidate and a bound), then the iterate itself (often the
+        # better dual point: its gradient is ADMM's).
+        points = self._points
+        projected = points[:, :joints]
+        np.minimum(np.maximum(iterate, self._lower), self._upper, out=projected)
+        points[:, joints:] = iterate
+        jerk = self._free_block @ points
+        jerk += self._reference_jerk
+        objective = self._fixed + np.einsum('ij,ij->j', jerk, jerk)
+        half_gradient = self._free_block.T @ jerk
+        bound = objective + 2.0 * (
+            np.einsum('ij,ij->j', half_gradient, self._middle - points)
+            - np.einsum('ij,ij->j', np.abs(half_gradient), self._half_width))
+        np.maximum(self.lower_bound, np.maximum(bound[:joints], bound[joints:]),
+                   out=self.lower_bound)
+        objective = objective[:joints]
+        better = objective < self.best_objective
+        if better.any():
+            self.best_objective[better] = objective[better]
+            self.best_eps[:, better] = projected[:, better]
+        self.count += 1
+
+    def relative_gap_bound(self, objective: float) -> float:
+        """Return an upper bound on (objective - optimum) / optimum (inf if there is none)."""
+        bound = float(self.lower_bound.sum())
+        if not bound > 0.0:
+            return 0.0 if objective <= bound else math.inf
+        return max(objective - bound, 0.0) / bound
+
+    def certified(self, relative_gap: float, absolute_gap: float) -> bool:
+        """Tell whether the best iterate is within the gap of the optimum, for sure."""
+        bound = float(self.lower_bound.sum())
+        gap = float(self.best_objective.sum()) - bound
+        return gap <= absolute_gap or gap <= relative_gap * bound
+
+
 class JerkSmoother:
     """
     The jerk QP behind one adapter: set up once per problem shape, then update and solve.
 
     ``time_limit_s`` bounds the wall time of a ``solve`` call (OSQP's ``time_limit`` plus a check
     of the whole call): past it the reference is used. ``max_rounds`` caps the rounds of
-    ``max_iter`` iterations (see ``CONTINUE_BELOW_JERK_RATIO``; 1 = a fixed budget). Other keyword
+    ``max_iter`` iterations (they stop once the gap is certified, see ``GAP_TARGET``; 1 = a fixed
+    budget). Other keyword
     arguments are OSQP settings that override ``DEFAULT_OSQP_SETTINGS``; passing ``rho`` fixes
     the step size instead of choosing it per instance.
     """
@@ -324,68 +422,110 @@ class JerkSmoother:
         num_free = num_rows - free_from
         eps = np.zeros((num_rows, num_joints))
         if num_free == 0 or num_joints == 0 or num_rows < 4:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
         lower_free = lower[free_from:]
         upper_free = upper[free_from:]
-        width = (upper_free - lower_free).ravel()
+        width = upper_free - lower_free
         # Half-widths' RMS: scaling eps by it leaves ADMM's iterates unchanged but gives OSQP's
         # absolute tolerances the same meaning for any bound size.
-        half_width = 0.5 * math.sqrt(float(width @ width) / width.size)
+        half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
         if half_width == 0.0:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
         scale = 1.0 / half_width
 
         try:
             problem = self._problem(num_rows, free_from, num_joints)
             data = problem.data_map @ x_ref
-            rho = self._fixed_rho
-            if rho is None:
-                reference_jerk = data[num_free:].ravel()
-                stiffness = math.sqrt(float(reference_jerk @ reference_jerk)
-                                      / reference_jerk.size) * scale
-                rho = _rho_for(stiffness)
-                problem.set_rho(rho)
+            round_rho = self._round_rho_schedule(data[num_free:], width, scale)
+            problem.set_rho(round_rho(0))
             problem.load(data[:num_free].ravel() * scale, lower_free.ravel() * scale,
                          upper_free.ravel() * scale)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
 
-        reference_objective = jerk_objective(x_ref)
-        eps_free = eps[free_from:]
+        jerk = _third_differences(x_ref)
+        reference_objective_per_joint = np.einsum('ij,ij->j', jerk, jerk)
+        reference_objective = float(reference_objective_per_joint.sum())
+        certificate = _GapCertificate(problem.free_block, data[num_free:],
+                                      reference_objective_per_joint, lower_free, upper_free)
         iterations = 0
+        stop_reason = None      # why iterating ended before an answer was certified
         for round_index in range(self.max_rounds):
+            round_start = time.perf_counter()
             try:
-                if round_index == 1 and self._fixed_rho is None:
-                    problem.set_rho(rho * CONTINUE_RHO_FACTOR)
+                if round_index > 0:
+                    problem.set_rho(round_rho(round_index))
                 status, round_iterations, x = problem.iterate()
             except Exception:  # as above
-                return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
+                stop_reason = 'fallback_solver_error'
+                break
             iterations += round_iterations
-            if status in _NAMED_FALLBACKS:
-                return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
-            if status not in _ACCEPTED_STATUSES:
-                return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+            if status == osqp.SolverStatus.OSQP_SIGINT:
+                # The program is being stopped: no answer, whatever is at hand.
+                return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+            time_limited = status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+            if not (status in _ACCEPTED_STATUSES or time_limited):
+                stop_reason = 'fallback_not_converged'
+                break
             if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
-                return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
-            np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
-                    out=eps_free)
-            objective = jerk_objective(x_ref + eps)
-            stopped_early = round_iterations < self._settings['max_iter']   # OSQP converged
-            if (stopped_early or objective >= CONTINUE_BELOW_JERK_RATIO * reference_objective
-                    or not self._time_left(start, 0.5)):
+                stop_reason = 'fallback_nonfinite'
+                break
+            # The iterate is kept even when OSQP ran out of time: projected and checked below,
+            # a finished answer is never thrown away for the clock.
+            certificate.add(x.reshape(num_free, num_joints) * half_width)
+            if time_limited:
+                stop_reason = 'fallback_time_limit'
+                break
+            if certificate.certified(GAP_TARGET, ABSOLUTE_GAP_FRACTION * reference_objective):
+                break
+            # Another round only if it fits in the budget (rounds take about the same time).
+            if self.time_limit_s is not None and (
+                    2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
                 break
 
+        if not certificate.count:
+            return self._fallback(start, x_ref, stop_reason or 'fallback_not_converged',
+                                  iterations)
+        eps[free_from:] = certificate.best_eps
+        objective = jerk_objective(x_ref + eps)
         if not objective <= reference_objective:
             if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
                 # Only an iterate far from converged is clearly jerkier than doing nothing.
-                return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
+                return self._fallback(start, x_ref, stop_reason or 'fallback_no_improvement',
+                                      iterations)
             # The reference is already (nearly) optimal, e.g. when the box only lets eps move
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
-            eps_free[:] = 0.0
+            eps[free_from:] = 0.0
             objective = reference_objective
-        if not self._time_left(start, 1.0):
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        return self._result(start, eps, 'solved', iterations, objective)
+        return self._result(start, eps, 'solved', iterations, objective,
+                            certificate.relative_gap_bound(objective))
+
+    def _round_rho_schedule(self, reference_jerk: np.ndarray, width: np.ndarray,
+                            scale: float) -> Callable[[int], float]:
+        """
+        Return rho per round: the overall fit, then alternately the stiffest joint's and less.
+
+        ``reference_jerk`` (n, J) is the reference's jerk on the rows that touch a free sample,
+        ``width`` (n, J) the box widths, ``scale`` one over the RMS half-width.
+        """
+        if self._fixed_rho is not None:
+            fixed = float(self._fixed_rho)
+            return lambda round_index: fixed
+        overall = _rho_for(math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
+                                     / reference_jerk.size) * scale)
+        joint_half_width = 0.5 * np.sqrt(np.einsum('ij,ij->j', width, width) / width.shape[0])
+        joint_jerk = np.sqrt(np.einsum('ij,ij->j', reference_jerk, reference_jerk)
+                             / reference_jerk.shape[0])
+        boxed = joint_half_width > 0.0
+        stiffest = float(np.max(joint_jerk[boxed] / joint_half_width[boxed]))
+        stiff_rho = min(_rho_for(stiffest) * STIFF_JOINT_RHO_FACTOR, RHO_RANGE[1])
+        smooth_rho = max(overall * SMOOTH_MODES_RHO_FACTOR, RHO_RANGE[0])
+
+        def rho(round_index: int) -> float:
+            if round_index == 0:
+                return overall
+            return stiff_rho if round_index % 2 else smooth_rho
+        return rho
 
     def solve_rate_limited(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
                            eps_upper: np.ndarray, max_step_change=None,
@@ -486,10 +626,10 @@ class JerkSmoother:
         return problem
 
     @staticmethod
-    def _result(start, eps, status, iterations, objective) -> SmoothResult:
+    def _result(start, eps, status, iterations, objective, gap_bound=math.inf) -> SmoothResult:
         return SmoothResult(eps=eps, status=status, used_fallback=status != 'solved',
                             solve_time_s=time.perf_counter() - start, iterations=iterations,
-                            objective=objective)
+                            objective=objective, gap_bound=gap_bound)
 
     def _fallback(self, start, x_ref, status, iterations) -> SmoothResult:
         return self._result(start, np.zeros(x_ref.shape), status, iterations,
