@@ -3,14 +3,17 @@
 Benchmark the LiPo jerk QP: lipo_ros's JerkSmoother against Clarabel, an exact solver, a floor.
 
     python benchmarks/bench_qp.py [--quick] [--out results.json] [--instances N]
+                                  [--compare-with OTHER/lipo_ros/core/qp.py]
 
 Solvers, all on the same random LiPo-like instances (smooth motion, a chunk switch that jumps by
 0.01-0.1 rad per joint plus policy jitter, blended over 5 steps; the paper's delay window of 5
 steps, blend bound 0.02 rad, path bound 0.003 rad):
 
-* ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP, one round).
-* ``lipo r2``: the same with ``max_rounds=2`` (``qp_max_rounds: 2``): a second round where the
-  optimum keeps under 10 % of the reference's jerk.
+* ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP rounds until the
+  duality gap is certified within 1 %).
+* ``lipo r1``: the same with ``max_rounds=1`` (``qp_max_rounds: 1``): a fixed 40 iterations.
+* ``compare``: with ``--compare-with``, the defaults of the ``JerkSmoother`` in another copy of
+  ``core/qp.py`` (e.g. the previous commit's), for before/after numbers from one run.
 * ``clarabel``: the paper's solver at its default settings on the paper's form of the QP (every
   step a variable, the delay window as equality constraints), set up once per shape and then
   only updated, as a fair deployment would.
@@ -19,10 +22,18 @@ steps, blend bound 0.02 rad, path bound 0.003 rad):
 * ``floor``: a prefactored banded Cholesky solve of the unconstrained problem (bounds ignored),
   i.e. the least work any method needs; its gap and violation are not meaningful.
 
-A last row, ``policy``, repeats the comparison on the QPs that the timeline actually poses
-while following ``lipo_ros.synthetic``'s closed-loop policy (run through
-``lipo_ros.offline.OfflineRunner``): smooth chunks whose optimum removes nearly all of the
-reference's jerk, the hardest case for a relative objective gap.
+Rows of 50 x 7 real-looking transitions follow (``transition_instance``: offsets of
+0.02-0.2 rad on one or two joints, a gripper step, 0-5 mrad noise, delay 5-9 steps), then
+``policy``: the QPs that the timeline actually poses while following ``lipo_ros.synthetic``'s
+closed-loop policy (run through ``lipo_ros.offline.OfflineRunner``): smooth chunks whose
+optimum removes nearly all of the reference's jerk, the hardest case for a relative gap.
+
+The last row, ``limits on``, solves 50 x 7 transitions (offsets on one or two joints, noise)
+with the example limits of config/lipo.yaml (2 rad/s, 20 rad/s^2 at 30 Hz) and motion whose
+fastest joint peaks at 0.5-1.05x the velocity limit, so that many references break a limit a
+little: ``JerkSmoother.solve_rate_limited`` at the default 20 ms budget against piqp with the
+limits as inequalities (gaps over the instances piqp finds feasible), with the fallbacks, the
+times the limits had to be dropped, and the largest limit excess of any answer that kept them.
 
 Timing is interleaved: every instance is solved by every solver, in an order that rotates from
 instance to instance, so that background load affects all solvers alike. Times are wall times
@@ -31,7 +42,6 @@ of one call from Python (``time.perf_counter``), including each method's own dat
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 import platform
@@ -44,7 +54,7 @@ import piqp
 from scipy import linalg, sparse
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from lipo_ros.core.qp import DEFAULT_MAX_ROUNDS, jerk_objective, JerkSmoother  # noqa: E402, I100
+from lipo_ros.core.qp import jerk_objective, JerkSmoother  # noqa: E402, I100
 from lipo_ros.synthetic import qp_instance  # noqa: E402, I100
 
 DT_S = 1.0 / 30.0
@@ -55,10 +65,13 @@ EPS_PATH_RAD = 0.003
 SIZES = [(50, 6), (50, 7), (100, 6), (100, 7), (200, 6), (200, 7)]
 QUICK_SIZES = [(50, 7), (100, 6)]
 TARGET_SIZE = (50, 7)
-TARGETS = {'median_ms': 0.4, 'p99_ms': 1.0, 'speedup_vs_clarabel': 5.0, 'max_gap': 0.01,
-           'max_violation_rad': 0.0}
-# 'lipo r2': the same smoother with qp_max_rounds 2 (a second round on QPs whose optimum is small).
-SOLVERS = ('lipo_ros', 'lipo r2', 'clarabel', 'exact', 'floor')
+# Issue 12 item 3: on every 50 x 7 row, gap <= 1 %, no bound excess, median time no slower
+# than the exact solver (time_vs_exact <= 1), p99 <= 2 ms.
+TARGETS = {'p99_ms': 2.0, 'time_vs_exact': 1.0, 'max_gap': 0.01, 'max_violation_rad': 0.0}
+RATE_TARGETS = {'p99_ms': 2.0, 'fallbacks': 0, 'max_limit_excess_rad': 0.0,
+                'max_violation_rad': 0.0}
+SOLVER_TIME_LIMIT_S = 0.02     # the default solver_time_limit_s
+SOLVERS = ('lipo_ros', 'lipo r1', 'compare', 'clarabel', 'exact', 'floor')
 CLOSED_LOOP = 'policy'   # QPs posed while following lipo_ros.synthetic's policy, 50 x 7
 
 
@@ -139,24 +152,23 @@ def third_difference(num_rows):
 
 
 class LipoSolver:
-    """The package's smoother; also recovers OSQP's iterate before the projection."""
+    """A JerkSmoother behind the benchmark's solve(x_ref, free_from, lower, upper) -> eps."""
 
-    def __init__(self, max_rounds=DEFAULT_MAX_ROUNDS):
-        self.smoother = JerkSmoother(max_rounds=max_rounds)
+    def __init__(self, smoother):
+        self.smoother = smoother
 
     def solve(self, x_ref, free_from, lower, upper):
         return self.smoother.solve(x_ref, free_from, lower, upper).eps
 
-    def unclipped(self, x_ref, free_from, lower, upper):
-        """Re-run OSQP's last solve (deterministic: cold start) and undo the box scaling."""
-        rows, joints = x_ref.shape
-        problem = self.smoother._problems[(rows, free_from, joints)]
-        width = (upper[free_from:] - lower[free_from:]).ravel()
-        half_width = 0.5 * math.sqrt(float(width @ width) / width.size)
-        x = problem.solver.solve(raise_error=False).x
-        eps = np.zeros_like(x_ref)
-        eps[free_from:] = x.reshape(rows - free_from, joints) * half_width
-        return eps
+
+def load_smoother_class(path):
+    """Return the JerkSmoother class of another copy of core/qp.py (for --compare-with)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location('compared_qp', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.JerkSmoother
 
 
 class ClarabelSolver:
@@ -316,50 +328,125 @@ def violation(eps, free_from, lower, upper):
     return max(frozen, float(np.max(over, initial=0.0)), 0.0)
 
 
-def run_instances(instances):
+def run_instances(instances, compare_class=None):
     """Solve every instance with every solver, interleaved; return the stats per solver."""
-    lipo = LipoSolver()
-    two_rounds = LipoSolver(max_rounds=2)
+    lipo = LipoSolver(JerkSmoother())
+    one_round = LipoSolver(JerkSmoother(max_rounds=1))
+    compare = None if compare_class is None else LipoSolver(compare_class())
+    names = [name for name in SOLVERS if name != 'compare' or compare is not None]
     per_shape = {}
     for instance in instances:
         rows, joints = instance[0].shape
         key = (rows, instance[1], joints)
         if key not in per_shape:
-            per_shape[key] = {'lipo_ros': lipo, 'lipo r2': two_rounds,
+            per_shape[key] = {'lipo_ros': lipo, 'lipo r1': one_round, 'compare': compare,
                               'clarabel': ClarabelSolver(*key),
                               'exact': ExactSolver(*key), 'floor': FloorSolver(*key)}
-            for solver in per_shape[key].values():   # set-up and first calls are not measured
-                solver.solve(*instance)
-    times = {name: [] for name in SOLVERS}
-    objectives = {name: [] for name in SOLVERS}
-    violations = {name: [] for name in SOLVERS}
-    raw_violations = []
+            for name in names:   # set-up and first calls are not measured
+                per_shape[key][name].solve(*instance)
+    times = {name: [] for name in names}
+    objectives = {name: [] for name in names}
+    violations = {name: [] for name in names}
     for index, instance in enumerate(instances):
         rows, joints = instance[0].shape
         solvers = per_shape[(rows, instance[1], joints)]
-        order = SOLVERS[index % len(SOLVERS):] + SOLVERS[:index % len(SOLVERS)]
+        order = names[index % len(names):] + names[:index % len(names)]
         for name in order:
             start = time.perf_counter()
             eps = solvers[name].solve(*instance)
             times[name].append(time.perf_counter() - start)
             objectives[name].append(jerk_objective(instance[0] + eps))
             violations[name].append(violation(eps, *instance[1:]))
-        raw_violations.append(violation(lipo.unclipped(*instance), *instance[1:]))
     optimum = np.array(objectives['exact'])
     reference = np.array([jerk_objective(instance[0]) for instance in instances])
     stats = {}
-    for name in SOLVERS:
+    for name in names:
         t_ms = 1e3 * np.array(times[name])
         gaps = (np.array(objectives[name]) - optimum) / optimum
         stats[name] = {'median_ms': float(np.median(t_ms)),
                        'p99_ms': float(np.percentile(t_ms, 99)),
                        'median_gap': float(np.median(gaps)), 'max_gap': float(np.max(gaps)),
                        'max_violation_rad': float(np.max(violations[name]))}
-    stats['lipo_ros']['max_violation_before_clip_rad'] = float(np.max(raw_violations))
     stats['lipo_ros']['median_optimum_over_reference_jerk'] = float(np.median(optimum / reference))
-    for name in SOLVERS:
+    for name in names:
         stats[name]['speedup_vs_clarabel'] = (stats['clarabel']['median_ms']
                                               / stats[name]['median_ms'])
+        stats[name]['time_vs_exact'] = stats[name]['median_ms'] / stats['exact']['median_ms']
+    return stats
+
+
+def rate_limited_instances(rng, num_instances):
+    """Return (x_ref, free_from, lower, upper, step_limit, second_limit) tuples, 50 x 7."""
+    instances = []
+    for index in range(num_instances):
+        family = TRANSITION_FAMILIES[index % 2]   # offsets on one or two joints
+        peak = rng.uniform(0.5, 1.05) * VELOCITY_LIMIT_RAD_S
+        x_ref, free_from, lower, upper = transition_instance(rng, family,
+                                                             peak_velocity_rad_s=peak)
+        joints = x_ref.shape[1]
+        instances.append((x_ref, free_from, lower, upper,
+                          np.full(joints, VELOCITY_LIMIT_RAD_S * DT_S),
+                          np.full(joints, ACCELERATION_LIMIT_RAD_S2 * DT_S ** 2)))
+    return instances
+
+
+def run_rate_limited(instances, compare_class=None):
+    """Solve with the limits by the package (default budget) and by piqp, interleaved."""
+    smoothers = {'lipo_ros': JerkSmoother(time_limit_s=SOLVER_TIME_LIMIT_S)}
+    if compare_class is not None:
+        smoothers['compare'] = compare_class(time_limit_s=SOLVER_TIME_LIMIT_S)
+    exact = {}
+    names = list(smoothers) + ['exact']
+    for instance in instances:    # set-up and first calls are not measured
+        key = (instance[0].shape[0], instance[1], instance[0].shape[1])
+        if key not in exact:
+            exact[key] = ExactRateSolver(*key)
+            exact[key].solve(*instance)
+            for smoother in smoothers.values():
+                smoother.solve_rate_limited(*instance)
+    records = {name: [] for name in names}
+    for index, instance in enumerate(instances):
+        key = (instance[0].shape[0], instance[1], instance[0].shape[1])
+        order = names[index % len(names):] + names[:index % len(names)]
+        for name in order:
+            start = time.perf_counter()
+            if name == 'exact':
+                eps, status = exact[key].solve(*instance), 'solved'
+                status = 'infeasible' if eps is None else status
+                eps = np.zeros_like(instance[0]) if eps is None else eps
+            else:
+                result = smoothers[name].solve_rate_limited(*instance)
+                eps, status = result.eps, result.status
+            elapsed = time.perf_counter() - start
+            records[name].append((elapsed, status, eps))
+    stats = {}
+    feasible = [status == 'solved' for _, status, _ in records['exact']]
+    optimum = np.array([jerk_objective(instance[0] + eps) for instance, (_, _, eps)
+                        in zip(instances, records['exact'])])
+    for name in names:
+        t_ms = 1e3 * np.array([elapsed for elapsed, _, _ in records[name]])
+        statuses = [status for _, status, _ in records[name]]
+        gaps, excess = [], [0.0]
+        rows = zip(instances, feasible, optimum, records[name])
+        for instance, ok, best, (_, status, eps) in rows:
+            if status == 'solved':
+                excess.append(rate_limit_excess(instance[0] + eps, instance[1], *instance[4:]))
+                if ok:
+                    gaps.append((jerk_objective(instance[0] + eps) - best) / best)
+        stats[name] = {
+            'median_ms': float(np.median(t_ms)), 'p99_ms': float(np.percentile(t_ms, 99)),
+            'fallbacks': sum(status.startswith('fallback') for status in statuses),
+            'limits_dropped': sum(status == 'solved_without_rate_limits'
+                                  for status in statuses),
+            'infeasible': sum(status == 'infeasible' for status in statuses),
+            'median_gap': float(np.median(gaps)) if gaps else float('nan'),
+            'max_gap': float(np.max(gaps)) if gaps else float('nan'),
+            'max_limit_excess_rad': float(max(excess)),
+            'max_violation_rad': float(max(violation(eps, *instance[1:4]) for instance,
+                                           (_, _, eps) in zip(instances, records[name]))),
+            'references_over_a_limit': sum(rate_limit_excess(instance[0], instance[1],
+                                                             *instance[4:]) > 0.0
+                                           for instance in instances)}
     return stats
 
 
@@ -422,16 +509,15 @@ def machine_description():
             'python': platform.python_version(), 'platform': platform.platform()}
 
 
-def missed_targets(stats):
-    """Return the names of the TARGET_SIZE targets that the package solver misses."""
+def missed_targets(stats, targets=TARGETS):
+    """Return the names of the targets that the package solver misses on one row."""
     ours = stats['lipo_ros']
-    missed = []
-    for key, limit in TARGETS.items():
-        value = ours[key]
-        ok = value >= limit if key == 'speedup_vs_clarabel' else value <= limit
-        if not ok:
-            missed.append(key)
-    return missed
+    return [key for key, limit in targets.items() if not ours[key] <= limit]
+
+
+def is_target_row(key):
+    """Tell whether a result row is one the 50 x 7 targets apply to."""
+    return key not in ('%dx%d' % size for size in SIZES if size != TARGET_SIZE)
 
 
 def print_table(results, machine):
@@ -440,33 +526,57 @@ def print_table(results, machine):
           f"{machine['load_average_1_5_15_min']} (1/5/15 min), Python {machine['python']}")
     print('caveat: wall times from Python on a shared machine; other processes add noise, '
           'mostly to the p99. Solvers are interleaved so that load affects all alike.')
-    header = (f"{'size':>7} {'solver':>9} {'median ms':>10} {'p99 ms':>8} {'vs clarabel':>12} "
+    header = (f"{'rows':>15} {'solver':>9} {'median ms':>10} {'p99 ms':>8} {'vs exact':>9} "
               f"{'median gap':>11} {'max gap':>9} {'max viol rad':>13}")
     print(header)
     print('-' * len(header))
     for key, stats in results.items():
-        missed = missed_targets(stats) if key == '%dx%d' % TARGET_SIZE else []
+        if key == RATE_LIMITED:
+            continue
+        missed = missed_targets(stats) if is_target_row(key) else []
         for name in SOLVERS:
+            if name not in stats:
+                continue
             row = stats[name]
             meaningful = name != 'floor'
             gap_text = (f"{row['median_gap']:>11.1e} {row['max_gap']:>9.1e}" if meaningful
                         else f"{'-':>11} {'-':>9}")
-            line = (f"{key:>7} {name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
-                    f"{row['speedup_vs_clarabel']:>11.1f}x {gap_text} "
+            line = (f"{key:>15} {name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
+                    f"{row['time_vs_exact']:>8.2f}x {gap_text} "
                     f"{row['max_violation_rad']:>13.1e}")
-            if name == 'lipo_ros':
-                line += f"  (before clipping {row['max_violation_before_clip_rad']:.1e})"
-                if missed:
-                    line += '  MISSED: ' + ', '.join(missed)
+            if name == 'lipo_ros' and missed:
+                line += '  MISSED: ' + ', '.join(missed)
             print(line)
     if CLOSED_LOOP in results:
         ratio = results[CLOSED_LOOP]['lipo_ros']['median_optimum_over_reference_jerk']
         print(f'{CLOSED_LOOP}: the QPs of 20 s closed-loop runs with lipo_ros.synthetic policy '
               f'(50 x 7, delay from the measured latency); the optimum keeps a median '
               f'{ratio:.1%} of the reference jerk, so gaps are relative to a small number.')
-    print(f"targets at {'%dx%d' % TARGET_SIZE}: median <= {TARGETS['median_ms']} ms, p99 <= "
-          f"{TARGETS['p99_ms']} ms, >= {TARGETS['speedup_vs_clarabel']:.0f}x faster than "
-          f"Clarabel, max gap <= {TARGETS['max_gap']:.0%}, violation 0")
+    print(f"targets on every 50x7 row: max gap <= {TARGETS['max_gap']:.0%}, violation 0, "
+          f"median time <= exact's, p99 <= {TARGETS['p99_ms']} ms")
+    if RATE_LIMITED in results:
+        stats = results[RATE_LIMITED]
+        exact = stats['exact']
+        print(f'\n{RATE_LIMITED} (50x7, {VELOCITY_LIMIT_RAD_S} rad/s, '
+              f'{ACCELERATION_LIMIT_RAD_S2} rad/s^2, budget {SOLVER_TIME_LIMIT_S * 1e3:.0f} ms; '
+              f'{exact["references_over_a_limit"]} references over a limit, '
+              f'{exact["infeasible"]} infeasible for piqp)')
+        header = (f"{'solver':>9} {'median ms':>10} {'p99 ms':>8} {'fallbacks':>10} "
+                  f"{'dropped':>8} {'median gap':>11} {'max gap':>9} {'limit excess':>13} "
+                  f"{'max viol rad':>13}")
+        print(header)
+        print('-' * len(header))
+        for name, row in stats.items():
+            line = (f"{name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
+                    f"{row['fallbacks']:>10d} {row['limits_dropped']:>8d} "
+                    f"{row['median_gap']:>11.1e} {row['max_gap']:>9.1e} "
+                    f"{row['max_limit_excess_rad']:>13.1e} {row['max_violation_rad']:>13.1e}")
+            missed = missed_targets(stats, RATE_TARGETS) if name == 'lipo_ros' else []
+            if missed:
+                line += '  MISSED: ' + ', '.join(missed)
+            print(line)
+        print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
+              f"violation 0 ('dropped': limits dropped as infeasible from this start)")
 
 
 def main(argv=None):
@@ -476,27 +586,39 @@ def main(argv=None):
     parser.add_argument('--out', type=Path, help='write the numbers to this JSON file')
     parser.add_argument('--instances', type=int, help='instances per size (default 300, quick 20)')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--compare-with', type=Path,
+                        help="another core/qp.py whose JerkSmoother defaults become 'compare'")
     args = parser.parse_args(argv)
     sizes = QUICK_SIZES if args.quick else SIZES
     num_instances = args.instances or (20 if args.quick else 300)
+    compare_class = None if args.compare_with is None else load_smoother_class(args.compare_with)
     machine = machine_description()
     results = {}
     for chunk_steps, num_joints in sizes:
         instances = random_instances(chunk_steps, num_joints, num_instances, args.seed)
-        results['%dx%d' % (chunk_steps, num_joints)] = run_instances(instances)
+        results['%dx%d' % (chunk_steps, num_joints)] = run_instances(instances, compare_class)
+    rng = np.random.default_rng(args.seed + 1)
+    for family in TRANSITION_FAMILIES:
+        instances = [transition_instance(rng, family, *TARGET_SIZE)
+                     for _ in range(num_instances)]
+        results[family] = run_instances(instances, compare_class)
     try:
         instances = closed_loop_instances(1 if args.quick else 5, 20.0)
     except Exception as error:  # the offline tools are optional for this benchmark
         print(f'closed-loop scenario skipped: {error!r}')
     else:
-        results[CLOSED_LOOP] = run_instances(instances)
+        results[CLOSED_LOOP] = run_instances(instances, compare_class)
+    results[RATE_LIMITED] = run_rate_limited(rate_limited_instances(rng, num_instances),
+                                             compare_class)
     machine['load_average_after'] = machine_description()['load_average_1_5_15_min']
     print_table(results, machine)
     if args.out is not None:
         payload = {'machine': machine, 'instances_per_size': num_instances, 'seed': args.seed,
                    'targets': {'size': '%dx%d' % TARGET_SIZE, **TARGETS},
-                   'missed': {key: missed_targets(stats) for key, stats in results.items()
-                              if key == '%dx%d' % TARGET_SIZE},
+                   'rate_limited_targets': RATE_TARGETS,
+                   'missed': {key: missed_targets(stats, RATE_TARGETS if key == RATE_LIMITED
+                                                  else TARGETS)
+                              for key, stats in results.items() if is_target_row(key)},
                    'results': results}
         args.out.write_text(json.dumps(payload, indent=2) + '\n')
         print(f'wrote {args.out}')

@@ -105,8 +105,9 @@ GAP_TARGET = 0.01
 # Gaps below this fraction of the reference's own jerk count as certified whatever the optimum
 # (an optimum of ~0, e.g. a reference without jerk, has no meaningful relative gap).
 ABSOLUTE_GAP_FRACTION = 1e-9
-# Round k > 0 uses rho times STIFF_JOINT_RHO_FACTOR of the stiffest joint on odd k and the
-# overall rho times SMOOTH_MODES_RHO_FACTOR on even k (slow smooth modes move faster).
+# Round 0 uses STIFF_JOINT_RHO_FACTOR times the rho fitted to the stiffest joint, round k > 0
+# the rho fitted to the RMS stiffness times SMOOTH_MODES_RHO_FACTOR ** k (ADMM's slow smooth
+# modes move faster at a smaller rho).
 STIFF_JOINT_RHO_FACTOR = 2.0
 SMOOTH_MODES_RHO_FACTOR = 0.5
 DEFAULT_MAX_ROUNDS = 6
@@ -121,16 +122,14 @@ RHO_RANGE = (1e-5, 1e2)
 # optimal: eps = 0 is returned as the solution. Beyond it the solver has failed.
 NO_GAIN_TOLERANCE = 0.01
 
-# The rate-limited path has general constraints: OSQP with tight tolerances and polishing.
-RATE_LIMITED_OSQP_SETTINGS = {
-    'adaptive_rho': True,
-    'max_iter': 20000,
-    'check_termination': 25,
-    'eps_abs': 1e-8,
-    'eps_rel': 1e-8,
-    'polishing': True,
-    'warm_starting': False,
-}
+# The rate-limited path: the box path's settings, a fixed number of rounds on limits tightened
+# by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
+RATE_LIMITED_OSQP_SETTINGS = {}
+RATE_LIMITED_ROUNDS = 2        # before the first repair
+RATE_LIMITED_MAX_ROUNDS = 6    # while the repair finds no way through
+RATE_LIMIT_MARGIN = 0.0
+# The repair keeps this far inside every rate limit, so rounding cannot cross it.
+REPAIR_MARGIN_RAD = 1e-10
 
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
@@ -231,7 +230,7 @@ class _ShapeProblem:
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
         self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
         self.num_free = num_free
-        self.free_block = free_block.toarray()     # L, for the gap certificate
+        self.free_hessian = (free_block.T @ free_block).toarray()   # H, for the certificate
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
         hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
@@ -295,26 +294,27 @@ class _GapCertificate:
     QP at the multipliers ``-grad F(e)``. The joints are independent, so each joint keeps its own
     best iterate and its own best bound over the rounds; the sum of the bounds is a bound on the
     optimum and ``best - bound`` bounds the objective gap of the answer.
-    On the free part, F = const + |r + L e|^2 per joint (L the (n, n) jerk block of the free
-    samples, r the reference's jerk on the rows that touch them), so one evaluation is two small
-    matrix products, both points of a round at once.
+    Per joint F(e) = F(0) + e . (2 L^T r + H e) (L the (n, n) jerk block of the free samples,
+    H = L^T L, r the reference's jerk on the rows that touch them) and grad F = 2 (L^T r + H e):
+    one small matrix product evaluates both points of a round.
     """
 
-    def __init__(self, free_block: np.ndarray, reference_jerk: np.ndarray,
-                 reference_objective: np.ndarray, lower_free: np.ndarray,
-                 upper_free: np.ndarray):
-        num_free, num_joints = reference_jerk.shape
-        self._free_block = free_block
-        self._reference_jerk = np.hstack([reference_jerk, reference_jerk])
-        # The jerk of rows that touch no free sample is fixed.
-        fixed = reference_objective - np.einsum('ij,ij->j', reference_jerk, reference_jerk)
-        self._fixed = np.concatenate([fixed, fixed])
+    def __init__(self, free_hessian: np.ndarray, linear: np.ndarray, reference_objective: float,
+                 lower_free: np.ndarray, upper_free: np.ndarray):
+        num_free, num_joints = linear.shape
+        self._hessian = free_hessian
+        self._linear = linear[:, None, :]
+        # F(e) = F(0) + e . (2 L^T r + H e) per joint: F(0), the reference's jerk, cancels in
+        # every comparison and only enters the relative gap.
+        self._fixed = reference_objective
         self._lower, self._upper = lower_free, upper_free
-        # min(g * lower, g * upper) = g * middle - |g| * half_width, summed per joint.
-        self._middle = np.hstack([0.5 * (lower_free + upper_free)] * 2)
-        self._half_width = np.hstack([0.5 * (upper_free - lower_free)] * 2)
-        self._points = np.empty((num_free, 2 * num_joints))
-        self._num_joints = num_joints
+        # min(g * lower, g * upper) = g * middle - |g| * half_width; middle is 0 for the usual
+        # symmetric box.
+        middle = 0.5 * (lower_free + upper_free)
+        self._middle = middle[:, None, :] if middle.any() else None
+        self._half_width = (upper_free - middle)[:, None, :]
+        # Two points per round, (n, 2, J): the projection, then the raw iterate.
+        self._points = np.empty((num_free, 2, num_joints))
         self.best_eps = np.zeros_like(lower_free)
         self.best_objective = np.full(num_joints, np.inf)
         self.lower_bound = np.full(num_joints, -np.inf)
@@ -322,32 +322,35 @@ class _GapCertificate:
 
     def add(self, iterate: np.ndarray) -> None:
         """Take one OSQP iterate (n, J): its projection competes, both points give bounds."""
-        joints = self._num_joints
-        # Columns: the projection (a candidate and a bound), then the iterate itself (often the
-        # better dual point: its gradient is ADMM's).
         points = self._points
-        projected = points[:, :joints]
+        projected = points[:, 0]
         np.minimum(np.maximum(iterate, self._lower), self._upper, out=projected)
-        points[:, joints:] = iterate
-        jerk = self._free_block @ points
-        jerk += self._reference_jerk
-        objective = self._fixed + np.einsum('ij,ij->j', jerk, jerk)
-        half_gradient = self._free_block.T @ jerk
-        bound = objective + 2.0 * (
-            np.einsum('ij,ij->j', half_gradient, self._middle - points)
-            - np.einsum('ij,ij->j', np.abs(half_gradient), self._half_width))
-        np.maximum(self.lower_bound, np.maximum(bound[:joints], bound[joints:]),
-                   out=self.lower_bound)
-        objective = objective[:joints]
-        better = objective < self.best_objective
+        # The raw iterate is often the better dual point: its gradient is ADMM's.
+        points[:, 1] = iterate
+        shape = points.shape
+        half_gradient = (self._hessian @ points.reshape(shape[0], -1)).reshape(shape)
+        half_gradient += self._linear                      # L^T (r + L e)
+        along = np.einsum('ikj,ikj->kj', points, half_gradient)
+        objective = along + np.einsum('ikj,ikj->kj', points, self._linear)
+        # F(e) + grad . (argmin over the box - e), grad = 2 * half_gradient.
+        bound = objective - 2.0 * (along + np.einsum('ikj,ikj->kj', np.abs(half_gradient),
+                                                     self._half_width))
+        if self._middle is not None:
+            bound += 2.0 * np.einsum('ikj,ikj->kj', half_gradient, self._middle)
+        np.maximum(self.lower_bound, bound.max(axis=0), out=self.lower_bound)
+        better = objective[0] < self.best_objective
         if better.any():
-            self.best_objective[better] = objective[better]
+            self.best_objective[better] = objective[0, better]
             self.best_eps[:, better] = projected[:, better]
         self.count += 1
 
+    def objective(self) -> float:
+        """Return the jerk objective over all rows of the best iterate so far."""
+        return self._fixed + float(self.best_objective.sum())
+
     def relative_gap_bound(self, objective: float) -> float:
         """Return an upper bound on (objective - optimum) / optimum (inf if there is none)."""
-        bound = float(self.lower_bound.sum())
+        bound = self._fixed + float(self.lower_bound.sum())
         if not bound > 0.0:
             return 0.0 if objective <= bound else math.inf
         return max(objective - bound, 0.0) / bound
@@ -356,7 +359,7 @@ class _GapCertificate:
         """Tell whether the best iterate is within the gap of the optimum, for sure."""
         bound = float(self.lower_bound.sum())
         gap = float(self.best_objective.sum()) - bound
-        return gap <= absolute_gap or gap <= relative_gap * bound
+        return gap <= absolute_gap or gap <= relative_gap * (self._fixed + bound)
 
 
 class JerkSmoother:
@@ -393,17 +396,26 @@ class JerkSmoother:
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
 
-    def prepare(self, num_rows: int, free_from: int, num_joints: int) -> None:
+    def prepare(self, num_rows: int, free_from: int, num_joints: int,
+                rate_limit_orders=()) -> None:
         """
         Set up the OSQP workspace for a shape ahead of time (the first solve pays otherwise).
 
-        A shape with nothing to solve (no free row, no joint) needs nothing and is ignored.
+        ``rate_limit_orders`` (1 = step limits, 2 = second differences) also sets up the
+        rate-limited problem with those limits: its set-up takes several ms, and OSQP counts a
+        set-up into the first solve's time limit. A shape with nothing to solve (no free row,
+        no joint) needs nothing and is ignored.
         """
         if free_from < HISTORY_STEPS:
             raise ValueError(f'cannot prepare free_from={free_from}: the {HISTORY_STEPS} history '
                              f'rows are always frozen')
         if num_rows - free_from > 0 and num_joints > 0 and num_rows >= 4:
             self._problem(int(num_rows), int(free_from), int(num_joints))
+            orders = tuple(sorted({int(order) for order in rate_limit_orders}))
+            if not set(orders) <= {1, 2}:
+                raise ValueError(f'rate_limit_orders must be 1 and/or 2, got {rate_limit_orders}')
+            if orders:
+                self._rate_problem(int(num_rows), int(free_from), int(num_joints), orders)
 
     def solve(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
               eps_upper: np.ndarray) -> SmoothResult:
@@ -426,9 +438,10 @@ class JerkSmoother:
         lower_free = lower[free_from:]
         upper_free = upper[free_from:]
         width = upper_free - lower_free
+        joint_width_squared = np.einsum('ij,ij->j', width, width)
         # Half-widths' RMS: scaling eps by it leaves ADMM's iterates unchanged but gives OSQP's
         # absolute tolerances the same meaning for any bound size.
-        half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
+        half_width = 0.5 * math.sqrt(float(joint_width_squared.sum()) / width.size)
         if half_width == 0.0:
             return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
         scale = 1.0 / half_width
@@ -436,18 +449,16 @@ class JerkSmoother:
         try:
             problem = self._problem(num_rows, free_from, num_joints)
             data = problem.data_map @ x_ref
-            round_rho = self._round_rho_schedule(data[num_free:], width, scale)
+            round_rho = self._round_rho_schedule(data[num_free:], joint_width_squared)
             problem.set_rho(round_rho(0))
             problem.load(data[:num_free].ravel() * scale, lower_free.ravel() * scale,
                          upper_free.ravel() * scale)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
 
-        jerk = _third_differences(x_ref)
-        reference_objective_per_joint = np.einsum('ij,ij->j', jerk, jerk)
-        reference_objective = float(reference_objective_per_joint.sum())
-        certificate = _GapCertificate(problem.free_block, data[num_free:],
-                                      reference_objective_per_joint, lower_free, upper_free)
+        reference_objective = jerk_objective(x_ref)
+        certificate = _GapCertificate(problem.free_hessian, data[:num_free], reference_objective,
+                                      lower_free, upper_free)
         iterations = 0
         stop_reason = None      # why iterating ended before an answer was certified
         for round_index in range(self.max_rounds):
@@ -487,7 +498,7 @@ class JerkSmoother:
             return self._fallback(start, x_ref, stop_reason or 'fallback_not_converged',
                                   iterations)
         eps[free_from:] = certificate.best_eps
-        objective = jerk_objective(x_ref + eps)
+        objective = certificate.objective()
         if not objective <= reference_objective:
             if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
                 # Only an iterate far from converged is clearly jerkier than doing nothing.
@@ -500,31 +511,29 @@ class JerkSmoother:
         return self._result(start, eps, 'solved', iterations, objective,
                             certificate.relative_gap_bound(objective))
 
-    def _round_rho_schedule(self, reference_jerk: np.ndarray, width: np.ndarray,
-                            scale: float) -> Callable[[int], float]:
+    def _round_rho_schedule(self, reference_jerk: np.ndarray,
+                            joint_width_squared: np.ndarray) -> Callable[[int], float]:
         """
-        Return rho per round: the overall fit, then alternately the stiffest joint's and less.
+        Return rho per round: twice the stiffest joint's fit, then the RMS fit halved per round.
 
         ``reference_jerk`` (n, J) is the reference's jerk on the rows that touch a free sample,
-        ``width`` (n, J) the box widths, ``scale`` one over the RMS half-width.
+        ``joint_width_squared`` (J,) the sums of the squared box widths per joint. Stiffness is
+        the RMS jerk over the RMS half-width: ``2 sqrt(sum r^2 / sum width^2)``.
         """
         if self._fixed_rho is not None:
             fixed = float(self._fixed_rho)
             return lambda round_index: fixed
-        overall = _rho_for(math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
-                                     / reference_jerk.size) * scale)
-        joint_half_width = 0.5 * np.sqrt(np.einsum('ij,ij->j', width, width) / width.shape[0])
-        joint_jerk = np.sqrt(np.einsum('ij,ij->j', reference_jerk, reference_jerk)
-                             / reference_jerk.shape[0])
-        boxed = joint_half_width > 0.0
-        stiffest = float(np.max(joint_jerk[boxed] / joint_half_width[boxed]))
-        stiff_rho = min(_rho_for(stiffest) * STIFF_JOINT_RHO_FACTOR, RHO_RANGE[1])
-        smooth_rho = max(overall * SMOOTH_MODES_RHO_FACTOR, RHO_RANGE[0])
+        joint_jerk_squared = np.einsum('ij,ij->j', reference_jerk, reference_jerk)
+        stiffest = float(np.max(joint_jerk_squared / np.maximum(joint_width_squared, 1e-300)
+                                * (joint_width_squared > 0.0)))
+        first = min(_rho_for(2.0 * math.sqrt(stiffest)) * STIFF_JOINT_RHO_FACTOR, RHO_RANGE[1])
+        overall = _rho_for(2.0 * math.sqrt(float(joint_jerk_squared.sum())
+                                           / float(joint_width_squared.sum())))
 
         def rho(round_index: int) -> float:
             if round_index == 0:
-                return overall
-            return stiff_rho if round_index % 2 else smooth_rho
+                return first
+            return max(overall * SMOOTH_MODES_RHO_FACTOR ** round_index, RHO_RANGE[0])
         return rho
 
     def solve_rate_limited(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
@@ -547,58 +556,87 @@ class JerkSmoother:
         free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
-        if num_free == 0 or num_rows < 4 or (max_step_change is None
-                                             and max_second_difference is None):
+        limits = _validated_limits(num_joints, max_step_change, max_second_difference)
+        if num_free == 0 or num_joints == 0 or num_rows < 4 or not limits:
             return self.solve(x_ref, free_from, lower, upper)
-        blocks, lows, highs = [sparse.identity(num_free * num_joints, format='csr')], [
-            lower[free_from:].ravel()], [upper[free_from:].ravel()]
-        for order, limit in ((1, max_step_change), (2, max_second_difference)):
-            if limit is None:
-                continue
-            limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
-            first = max(free_from - order, 0)
-            stencil = np.array([-1.0, 1.0]) if order == 1 else np.array([1.0, -2.0, 1.0])
-            count = num_rows - order - first
-            rows = sparse.diags(list(stencil), list(range(order + 1)),
-                                shape=(count, num_rows - first)).tocsc()[:, free_from - first:]
-            blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
-            reference = np.diff(x_ref, n=order, axis=0)[first:]
-            lows.append((-limit - reference).ravel())
-            highs.append((limit - reference).ravel())
-        try:
-            problem = self._rate_problem(num_rows, free_from, num_joints, blocks)
-            data = problem.data_map @ x_ref
-            problem.load(data[:num_free].ravel(), np.concatenate(lows), np.concatenate(highs))
-            status, iterations, x = problem.iterate()
-        except Exception:  # as in solve(): nothing may escape into a control loop
-            return self._fallback(start, x_ref, 'fallback_solver_error', 0)
-        if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-                      osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
+        lower_free, upper_free = lower[free_from:], upper[free_from:]
+        width = upper_free - lower_free
+        half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
+        iterations = 0
+        eps = None
+        if half_width > 0.0:
+            scale = 1.0 / half_width
+            lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
+            for order, limit in sorted(limits.items()):
+                reference = np.diff(x_ref[free_from - order:], n=order, axis=0)
+                # OSQP's answer is only near-feasible: a slightly tighter QP leaves the exact
+                # repair below less to do.
+                tight = limit * (1.0 - RATE_LIMIT_MARGIN)
+                lows.append(((-tight - reference) * scale).ravel())
+                highs.append(((tight - reference) * scale).ravel())
+            try:
+                problem = self._rate_problem(num_rows, free_from, num_joints,
+                                             tuple(sorted(limits)))
+                data = problem.data_map @ x_ref
+                reference_jerk = data[num_free:]
+                problem.set_rho(_rho_for(math.sqrt(float(np.vdot(reference_jerk,
+                                                                 reference_jerk))
+                                                   / reference_jerk.size) * scale))
+                problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
+                             np.concatenate(highs))
+                for round_index in range(RATE_LIMITED_MAX_ROUNDS):
+                    round_start = time.perf_counter()
+                    status, round_iterations, x = problem.iterate()
+                    iterations += round_iterations
+                    if status == osqp.SolverStatus.OSQP_SIGINT:
+                        return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+                    if x is None or not math.isfinite(float(x.sum())):
+                        break
+                    accepted = status in _ACCEPTED_STATUSES
+                    if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
+                        # The limits hold exactly only after the repair; if it finds no way
+                        # from this iterate, the next one is nearer the feasible set.
+                        eps = _repair_rate_limits(x_ref, free_from,
+                                                  x.reshape(num_free, num_joints) * half_width,
+                                                  lower_free, upper_free, limits)
+                        if eps is not None or not accepted:
+                            break
+                    if self.time_limit_s is not None and (
+                            2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
+                        break
+            except Exception:  # as in solve(): nothing may escape into a control loop
+                eps = None
+        if eps is None:
+            # The reference itself, repaired, when the QP gave nothing usable.
+            eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
+                                      lower_free, upper_free, limits)
+        if eps is None:
+            # No point meets the box and the limits from this start (the frozen samples or the
+            # reference break them by more than the box can fix): the limits are dropped.
             result = self.solve(x_ref, free_from, lower, upper)
             if result.used_fallback:
                 return result
             return SmoothResult(eps=result.eps, status='solved_without_rate_limits',
-                                used_fallback=False,
-                                solve_time_s=time.perf_counter() - start,
-                                iterations=result.iterations, objective=result.objective)
-        if status in _NAMED_FALLBACKS:
-            return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
-        if (status not in _ACCEPTED_STATUSES or x is None
-                or not math.isfinite(float(np.sum(x)))):
-            return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
-        if not self._time_left(start, 1.0):
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        eps = np.zeros((num_rows, num_joints))
-        np.clip(x.reshape(num_free, num_joints), lower[free_from:], upper[free_from:],
-                out=eps[free_from:])
-        return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
+                                used_fallback=False, solve_time_s=time.perf_counter() - start,
+                                iterations=iterations + result.iterations,
+                                objective=result.objective)
+        objective = jerk_objective(x_ref + eps)
+        return self._result(start, eps, 'solved', iterations, objective)
 
-    def _rate_problem(self, num_rows, free_from, num_joints, blocks) -> '_ShapeProblem':
-        """Set up (once per shape and constraint set) the rate-limited OSQP problem."""
-        key = ('rate', num_rows, free_from, num_joints, len(blocks),
-               tuple(b.shape[0] for b in blocks))
+    def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
+        """Set up (once per shape and limit orders) the rate-limited OSQP problem."""
+        key = ('rate', num_rows, free_from, num_joints, orders)
         problem = self._problems.get(key)
         if problem is None:
+            num_free = num_rows - free_from
+            blocks = [sparse.identity(num_free * num_joints, format='csr')]
+            for order in orders:
+                # The differences of rows free_from - order .. that touch a free sample: the
+                # first ones cross the seam with the frozen rows.
+                stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
+                rows = sparse.diags(list(stencil), list(range(order + 1)),
+                                    shape=(num_free, num_free + order)).tocsc()[:, order:]
+                blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
             settings = dict(self._settings)
             settings.update(RATE_LIMITED_OSQP_SETTINGS)
             problem = _ShapeProblem(num_rows, free_from, num_joints, settings,
@@ -606,6 +644,8 @@ class JerkSmoother:
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
+        else:
+            self._problems.move_to_end(key)
         return problem
 
     def _time_left(self, start: float, fraction: float) -> bool:
@@ -634,6 +674,83 @@ class JerkSmoother:
     def _fallback(self, start, x_ref, status, iterations) -> SmoothResult:
         return self._result(start, np.zeros(x_ref.shape), status, iterations,
                             jerk_objective(x_ref))
+
+
+def _validated_limits(num_joints, max_step_change, max_second_difference) -> dict:
+    """Return {difference order: (J,) limit} for the limits given; ValueError if invalid."""
+    limits = {}
+    for order, name, limit in ((1, 'max_step_change', max_step_change),
+                               (2, 'max_second_difference', max_second_difference)):
+        if limit is None:
+            continue
+        limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
+        if not (np.all(np.isfinite(limit)) and np.all(limit >= 0.0)):
+            raise ValueError(f'{name} must be finite and >= 0, got {limit}')
+        limits[order] = limit
+    return limits
+
+
+def _rate_excess_rows(positions, free_from, limits, room):
+    """Return a (rows, J) mask: differences ending at that row exceed ``room`` (per order)."""
+    num_rows, num_joints = positions.shape
+    over = np.zeros((num_rows, num_joints), dtype=bool)
+    for order, limit in limits.items():
+        differences = np.diff(positions[free_from - order:], n=order, axis=0)
+        over[free_from:] |= np.abs(differences) > room[order]
+    return over
+
+
+def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limits):
+    """
+    Return eps (N, J) near ``eps_free`` that meets the box and the limits exactly, or None.
+
+    From the first difference that breaks a limit, each sample is clamped into the interval
+    that the box, the step limit from the previous sample and the second-difference limit from
+    the two before allow (all joints that need it at once); samples that already fit are left
+    as they are, so the sweep ends two unchanged rows after the last violation. The limits are
+    met with a margin of ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross
+    them; the result is checked as the tests check it. None when some interval is empty
+    (greedy clamping found no way through).
+    """
+    num_rows = x_ref.shape[0]
+    eps = np.zeros_like(x_ref)
+    eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
+    room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
+    over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
+    joints = np.flatnonzero(over.any(axis=0))
+    if joints.size:
+        x = x_ref[:, joints] + eps[:, joints]
+        low_box = x_ref[free_from:, joints] + lower_free[:, joints]
+        high_box = x_ref[free_from:, joints] + upper_free[:, joints]
+        rows = np.flatnonzero(over[:, joints].any(axis=1))
+        last_violation = int(rows[-1])
+        step, second = room.get(1), room.get(2)
+        step = None if step is None else step[joints]
+        second = None if second is None else second[joints]
+        unchanged = 0
+        for row in range(int(rows[0]), num_rows):
+            if row > last_violation and unchanged >= 2:
+                break
+            low = low_box[row - free_from]
+            high = high_box[row - free_from]
+            if step is not None:
+                low = np.maximum(low, x[row - 1] - step)
+                high = np.minimum(high, x[row - 1] + step)
+            if second is not None:
+                predicted = 2.0 * x[row - 1] - x[row - 2]
+                low = np.maximum(low, predicted - second)
+                high = np.minimum(high, predicted + second)
+            if np.any(low > high):
+                return None
+            clamped = np.minimum(np.maximum(x[row], low), high)
+            unchanged = unchanged + 1 if np.array_equal(clamped, x[row]) else 0
+            x[row] = clamped
+        eps[free_from:, joints] = np.minimum(np.maximum(
+            x[free_from:] - x_ref[free_from:, joints], lower_free[:, joints]),
+            upper_free[:, joints])
+    if _rate_excess_rows(x_ref + eps, free_from, limits, limits).any():
+        return None
+    return eps
 
 
 def _rho_for(stiffness: float) -> float:

@@ -1,0 +1,168 @@
+"""
+The rate-limited jerk QP: every velocity / acceleration limit holds exactly, at the default budget.
+
+"Every step" includes the seam with the frozen part: the first differences that touch a free
+sample reach back to the frozen rows (and, right after a switch, to the history rows). The
+exact reference is piqp with the limits as inequalities (benchmarks/bench_qp.py).
+"""
+
+import importlib.util
+import os
+
+from lipo_ros.core import qp
+from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
+import numpy as np
+import pytest
+
+DEFAULT_BUDGET_S = 0.02      # LipoConfig.solver_time_limit_s
+
+
+def _load_bench_qp():
+    """Import benchmarks/bench_qp.py: its instance generators are the benchmark's."""
+    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                        'benchmarks', 'bench_qp.py')
+    spec = importlib.util.spec_from_file_location('bench_qp', path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+bench_qp = _load_bench_qp()
+
+
+def limit_excess(positions, free_from, step_limit, second_limit):
+    """Return the largest excess over the limits of any difference touching a free row."""
+    excess = 0.0
+    for order, limit in ((1, step_limit), (2, second_limit)):
+        if limit is None:
+            continue
+        # Differences that end at row free_from .. N-1: the first ones start in frozen rows.
+        differences = np.diff(positions[free_from - order:], n=order, axis=0)
+        excess = max(excess, float(np.max(np.abs(differences) - limit, initial=-np.inf)))
+    return excess
+
+
+def assert_box_and_frozen(result, free_from, eps_lower, eps_upper):
+    assert np.all(result.eps[:free_from] == 0.0)
+    assert np.all(result.eps[free_from:] >= eps_lower[free_from:])
+    assert np.all(result.eps[free_from:] <= eps_upper[free_from:])
+
+
+def test_limits_hold_exactly_on_realistic_transitions_at_the_default_budget():
+    # Issue 13 item 3: every chunk ended in fallback_time_limit at the default 20 ms budget.
+    rng = np.random.default_rng(20241301)
+    instances = bench_qp.rate_limited_instances(rng, 60)
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    for x_ref, free_from, *_ in instances:     # as the timeline prepares its shapes
+        smoother.prepare(*x_ref.shape[:1], free_from, x_ref.shape[1], rate_limit_orders=(1, 2))
+    exact = {}
+    over_a_limit = solved = feasible = 0
+    gaps = []
+    for instance in instances:
+        x_ref, free_from, lower, upper, step, second = instance
+        key = (x_ref.shape[0], free_from, x_ref.shape[1])
+        exact.setdefault(key, bench_qp.ExactRateSolver(*key))
+        optimum_eps = exact[key].solve(*instance)
+        over_a_limit += limit_excess(x_ref, free_from, step, second) > 0.0
+        result = smoother.solve_rate_limited(*instance)
+        assert not result.used_fallback, result.status
+        assert_box_and_frozen(result, free_from, lower, upper)
+        if result.status == 'solved':
+            solved += 1
+            # Exactly: no tolerance, every difference that touches a free row.
+            assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+        if optimum_eps is not None:
+            feasible += 1
+            if result.status == 'solved':
+                optimum = jerk_objective(x_ref + optimum_eps)
+                gaps.append((result.objective - optimum) / optimum)
+    assert over_a_limit >= 20        # the references themselves break the limits, a little
+    # Dropping the limits is for problems nothing can make feasible; greedy repair may miss a
+    # barely feasible one (measured: 1 of 80).
+    assert solved >= feasible - 2
+    assert max(gaps) <= 0.01, f'worst gap {max(gaps):.2e}'
+
+
+def _seam_instance(num_joints=3, free_from=HISTORY_STEPS + 6, num_rows=HISTORY_STEPS + 50):
+    """Return a frozen part at 0.95 of the step limit and a reference that steps past it."""
+    step, second = np.full(num_joints, 0.06), np.full(num_joints, 0.02)
+    rows = np.arange(num_rows, dtype=float)[:, None]
+    x_ref = 0.95 * step * rows * np.ones((1, num_joints))
+    # The reference's first free sample is 5 mrad too far: step and second difference both
+    # break at the seam (and only there); the 20 mrad box can fix it.
+    x_ref[free_from:] += 0.005
+    bound = np.zeros_like(x_ref)
+    bound[free_from:] = 0.02
+    return x_ref, free_from, -bound, bound, step, second
+
+
+def test_the_seam_with_the_frozen_rows_is_limited_too():
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    assert limit_excess(x_ref, free_from, step, second) > 1e-3
+    # Inside the free part alone the reference keeps the limits: only the seam can fail.
+    assert np.max(np.abs(np.diff(x_ref[free_from:], axis=0))) < step.min()
+    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
+        x_ref, free_from, lower, upper, step, second)
+    assert result.status == 'solved'
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+
+
+@pytest.mark.parametrize('orders', [(1,), (2,), (1, 2)])
+def test_each_limit_alone_holds(orders):
+    rng = np.random.default_rng(20241302)
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    for instance in bench_qp.rate_limited_instances(rng, 12):
+        x_ref, free_from, lower, upper, step, second = instance
+        step = step if 1 in orders else None
+        second = second if 2 in orders else None
+        result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
+        assert not result.used_fallback
+        assert_box_and_frozen(result, free_from, lower, upper)
+        if result.status == 'solved':
+            assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+
+
+def test_repair_reaches_back_to_the_frozen_rows():
+    # The last guarantee is the repair: from an answer that breaks the seam, it must fix it.
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    eps = qp._repair_rate_limits(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
+                                 lower[free_from:], upper[free_from:], {1: step, 2: second})
+    assert eps is not None
+    assert limit_excess(x_ref + eps, free_from, step, second) <= 0.0
+    assert np.all(eps[free_from:] >= lower[free_from:])
+    assert np.all(eps[free_from:] <= upper[free_from:])
+
+
+def test_prepare_sets_up_the_rate_limited_problem(monkeypatch):
+    import osqp
+
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother.prepare(x_ref.shape[0], free_from, x_ref.shape[1], rate_limit_orders=(1, 2))
+    setups = []
+    monkeypatch.setattr(osqp.OSQP, 'setup', lambda self, *args, **kwargs: setups.append(1))
+    assert smoother.solve_rate_limited(x_ref, free_from, lower, upper, step,
+                                       second).status == 'solved'
+    assert setups == []
+    with pytest.raises(ValueError, match='rate_limit_orders'):
+        smoother.prepare(x_ref.shape[0], free_from, x_ref.shape[1], rate_limit_orders=(3,))
+
+
+def test_limits_nothing_can_meet_are_dropped_visibly():
+    # The frozen part already moves at twice the step limit: no free sample can follow it.
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    x_ref = 2.0 * x_ref
+    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
+        x_ref, free_from, lower, upper, step, second)
+    assert result.status == 'solved_without_rate_limits'
+    assert not result.used_fallback
+    assert_box_and_frozen(result, free_from, lower, upper)
+
+
+@pytest.mark.parametrize('limit', [np.nan, np.inf, -1.0])
+def test_invalid_limits_raise_value_error(limit):
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    with pytest.raises(ValueError, match='max_step_change'):
+        JerkSmoother().solve_rate_limited(x_ref, free_from, lower, upper,
+                                          np.full_like(step, limit), second)
