@@ -433,8 +433,11 @@ def run_rate_limited(instances, compare_class=None):
                 excess.append(rate_limit_excess(instance[0] + eps, instance[1], *instance[4:]))
                 if ok:
                     gaps.append((jerk_objective(instance[0] + eps) - best) / best)
+        feasible_ms = t_ms[np.array(feasible)]
         stats[name] = {
             'median_ms': float(np.median(t_ms)), 'p99_ms': float(np.percentile(t_ms, 99)),
+            'p99_feasible_ms': float(np.percentile(feasible_ms, 99)) if feasible_ms.size
+            else float('nan'),
             'fallbacks': sum(status.startswith('fallback') for status in statuses),
             'limits_dropped': sum(status == 'solved_without_rate_limits'
                                   for status in statuses),
@@ -561,14 +564,15 @@ def print_table(results, machine):
               f'{ACCELERATION_LIMIT_RAD_S2} rad/s^2, budget {SOLVER_TIME_LIMIT_S * 1e3:.0f} ms; '
               f'{exact["references_over_a_limit"]} references over a limit, '
               f'{exact["infeasible"]} infeasible for piqp)')
-        header = (f"{'solver':>9} {'median ms':>10} {'p99 ms':>8} {'fallbacks':>10} "
-                  f"{'dropped':>8} {'median gap':>11} {'max gap':>9} {'limit excess':>13} "
-                  f"{'max viol rad':>13}")
+        header = (f"{'solver':>9} {'median ms':>10} {'p99 ms':>8} {'p99 feas':>9} "
+                  f"{'fallbacks':>10} {'dropped':>8} {'median gap':>11} {'max gap':>9} "
+                  f"{'limit excess':>13} {'max viol rad':>13}")
         print(header)
         print('-' * len(header))
         for name, row in stats.items():
             line = (f"{name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
-                    f"{row['fallbacks']:>10d} {row['limits_dropped']:>8d} "
+                    f"{row['p99_feasible_ms']:>9.3f} {row['fallbacks']:>10d} "
+                    f"{row['limits_dropped']:>8d} "
                     f"{row['median_gap']:>11.1e} {row['max_gap']:>9.1e} "
                     f"{row['max_limit_excess_rad']:>13.1e} {row['max_violation_rad']:>13.1e}")
             missed = missed_targets(stats, RATE_TARGETS) if name == 'lipo_ros' else []
@@ -576,7 +580,8 @@ def print_table(results, machine):
                 line += '  MISSED: ' + ', '.join(missed)
             print(line)
         print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
-              f"violation 0 ('dropped': limits dropped as infeasible from this start)")
+              f"violation 0 ('dropped': limits dropped as infeasible; 'p99 feas': over the "
+              f"instances piqp finds feasible)")
 
 
 def main(argv=None):

@@ -24,9 +24,9 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps. It is rounded
   to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation (~15 us).
   OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
-* Rounds of 40 iterations, one termination check at the end of each (a check costs about as
-  much as two iterations): ~0.25 ms of OSQP plus ~0.07 ms of Python per round. What ends the
-  rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
+* Rounds of 40 iterations, no OSQP termination check (a check costs about two iterations;
+  8 % less time per round, the same iterates): ~0.25 ms of OSQP plus ~0.1 ms of Python per
+  round. What ends the rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
   ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
   Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
   best bound over the rounds, from both the projected and the raw iterate (the raw one is
@@ -56,6 +56,26 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   bounds then hold exactly) and checked: if it is not finite, or its jerk is larger than the
   reference's own, the reference is used instead (as the solution when it is at most 1 %
   larger, the reference then being about optimal; as a fallback beyond that).
+
+Velocity / acceleration limits (``solve_rate_limited``) are general linear constraints on the
+differences of x_ref + eps. Measured at 50 x 7 with 2 rad/s and 20 rad/s^2 at 30 Hz on
+transitions whose fastest joint peaks at 0.5-1.05x the velocity limit (most references break a
+limit somewhere, by a little), at the default 20 ms budget:
+
+* The previous method, OSQP at 1e-8 tolerances with adaptive rho and polishing, needed 2 500 -
+  6 750 iterations (median 24 ms here): 47 of 60 QPs ended in fallback_time_limit.
+* Now: the box path's settings with ``RATE_LIMITED_RHO_FACTOR`` (2) times its rho fit, then an
+  exact repair: forward over the free rows (from the first difference that breaks a limit),
+  each sample is clamped into what the box, the step limit from the previous sample and the
+  second-difference limit from the two before allow, with ``REPAIR_MARGIN_RAD`` to spare for
+  rounding, and the result is checked. Another round follows only while the repair finds no way
+  through or adds more than ``RATE_REPAIR_TOLERANCE`` (1 %) to the iterate's jerk, up to
+  ``RATE_LIMITED_MAX_ROUNDS``. On 96 feasible QPs: mean 42 iterations (at most 160), gap to
+  piqp median 2.5e-4, worst 4.4e-3, no limits dropped. With the plain rho fit: the same
+  iterations but one repair 3.4x the optimal jerk (greedy clamping from a poor iterate); with
+  half of it, gaps up to 2.4 %; limits tightened by 1-5 % inside the QP (so that less repair is
+  needed) only made the worst gaps larger. The limits become infeasible from this start for
+  about one QP in five of this family (piqp agrees); those are solved without the limits.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -91,7 +111,9 @@ DEFAULT_OSQP_SETTINGS = {
     'alpha': 1.8,
     'adaptive_rho': False,
     'max_iter': 40,
-    'check_termination': 40,   # checking costs as much as a few iterations: once, at the end
+    # OSQP's own termination check costs about two iterations and decides nothing: the gap
+    # certificate does (8 % less time per round, the same iterates).
+    'check_termination': 0,
     'eps_abs': 1e-3,
     'eps_rel': 1e-3,
     'polishing': False,
@@ -125,8 +147,11 @@ NO_GAIN_TOLERANCE = 0.01
 # The rate-limited path: the box path's settings, a fixed number of rounds on limits tightened
 # by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
 RATE_LIMITED_OSQP_SETTINGS = {}
-RATE_LIMITED_ROUNDS = 2        # before the first repair
-RATE_LIMITED_MAX_ROUNDS = 6    # while the repair finds no way through
+RATE_LIMITED_ROUNDS = 1        # before the first repair
+RATE_LIMITED_MAX_ROUNDS = 4    # while the repair finds no way through or costs too much
+RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
+# A repair that adds more than this (relative) to the iterate's jerk asks for another round.
+RATE_REPAIR_TOLERANCE = 0.01
 RATE_LIMIT_MARGIN = 0.0
 # The repair keeps this far inside every rate limit, so rounding cannot cross it.
 REPAIR_MARGIN_RAD = 1e-10
@@ -230,7 +255,10 @@ class _ShapeProblem:
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
         self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
         self.num_free = num_free
-        self.free_hessian = (free_block.T @ free_block).toarray()   # H, for the certificate
+        # H, for the certificate; sparse (7 diagonals) on large shapes, where a dense product
+        # would start BLAS threads (a few ms on a loaded machine).
+        free_hessian = (free_block.T @ free_block).tocsr()
+        self.free_hessian = free_hessian.toarray() if num_free <= 64 else free_hessian
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
         hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
@@ -328,20 +356,20 @@ class _GapCertificate:
         # The raw iterate is often the better dual point: its gradient is ADMM's.
         points[:, 1] = iterate
         shape = points.shape
-        half_gradient = (self._hessian @ points.reshape(shape[0], -1)).reshape(shape)
-        half_gradient += self._linear                      # L^T (r + L e)
-        along = np.einsum('ikj,ikj->kj', points, half_gradient)
-        objective = along + np.einsum('ikj,ikj->kj', points, self._linear)
-        # F(e) + grad . (argmin over the box - e), grad = 2 * half_gradient.
-        bound = objective - 2.0 * (along + np.einsum('ikj,ikj->kj', np.abs(half_gradient),
-                                                     self._half_width))
+        curvature = (self._hessian @ points.reshape(shape[0], -1)).reshape(shape)    # H e
+        e_h_e = np.einsum('ikj,ikj->kj', points, curvature)
+        objective = e_h_e + 2.0 * np.einsum('ikj,ikj->kj', points, self._linear)
+        curvature += self._linear                     # half the gradient, L^T (r + L e)
+        # F(e) + grad . (argmin over the box - e) = -e.He - 2 |g/2| . half_width (+ middle).
+        bound = -e_h_e - 2.0 * np.einsum('ikj,ikj->kj', np.abs(curvature), self._half_width)
         if self._middle is not None:
-            bound += 2.0 * np.einsum('ikj,ikj->kj', half_gradient, self._middle)
-        np.maximum(self.lower_bound, bound.max(axis=0), out=self.lower_bound)
+            bound += 2.0 * np.einsum('ikj,ikj->kj', curvature, self._middle)
+        lower_bound = self.lower_bound
+        np.maximum(lower_bound, bound[0], out=lower_bound)
+        np.maximum(lower_bound, bound[1], out=lower_bound)
         better = objective[0] < self.best_objective
-        if better.any():
-            self.best_objective[better] = objective[0, better]
-            self.best_eps[:, better] = projected[:, better]
+        np.copyto(self.best_objective, objective[0], where=better)
+        np.copyto(self.best_eps, projected, where=better)
         self.count += 1
 
     def objective(self) -> float:
@@ -524,16 +552,18 @@ class JerkSmoother:
             fixed = float(self._fixed_rho)
             return lambda round_index: fixed
         joint_jerk_squared = np.einsum('ij,ij->j', reference_jerk, reference_jerk)
-        stiffest = float(np.max(joint_jerk_squared / np.maximum(joint_width_squared, 1e-300)
-                                * (joint_width_squared > 0.0)))
-        first = min(_rho_for(2.0 * math.sqrt(stiffest)) * STIFF_JOINT_RHO_FACTOR, RHO_RANGE[1])
-        overall = _rho_for(2.0 * math.sqrt(float(joint_jerk_squared.sum())
-                                           / float(joint_width_squared.sum())))
+        ratio = np.divide(joint_jerk_squared, joint_width_squared,
+                          out=np.zeros_like(joint_jerk_squared), where=joint_width_squared > 0.0)
+        first = min(_rho_for(2.0 * math.sqrt(float(ratio.max()))) * STIFF_JOINT_RHO_FACTOR,
+                    RHO_RANGE[1])
+        overall_stiffness = 2.0 * math.sqrt(float(joint_jerk_squared.sum())
+                                            / float(joint_width_squared.sum()))
 
         def rho(round_index: int) -> float:
             if round_index == 0:
                 return first
-            return max(overall * SMOOTH_MODES_RHO_FACTOR ** round_index, RHO_RANGE[0])
+            return max(_rho_for(overall_stiffness) * SMOOTH_MODES_RHO_FACTOR ** round_index,
+                       RHO_RANGE[0])
         return rho
 
     def solve_rate_limited(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
@@ -544,10 +574,12 @@ class JerkSmoother:
 
         ``max_step_change`` (J,) bounds |x[i+1] - x[i]| (velocity limit * dt) and
         ``max_second_difference`` (J,) bounds |x[i+1] - 2 x[i] + x[i-1]| (acceleration limit *
-        dt**2) on every difference that touches a free row. These are general linear
-        constraints, so this path uses OSQP with tight tolerances and polishing instead of the
-        tuned box-only iteration budget. If the limits make the problem infeasible (the
-        reference or the frozen samples themselves break them by more than the box can fix),
+        dt**2) on every difference that touches a free row, including the first ones, which
+        reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
+        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, rounds of 40
+        iterations) goes through ``_repair_rate_limits`` and is checked (see the module
+        docstring). ValueError for a limit that is negative or not finite. If no repair is found
+        (the reference or the frozen samples break the limits by more than the box can fix),
         the box-only problem is solved instead and the status says
         ``solved_without_rate_limits``: the bounds on eps still hold, the rate limits do not.
         """
@@ -579,11 +611,12 @@ class JerkSmoother:
                                              tuple(sorted(limits)))
                 data = problem.data_map @ x_ref
                 reference_jerk = data[num_free:]
-                problem.set_rho(_rho_for(math.sqrt(float(np.vdot(reference_jerk,
-                                                                 reference_jerk))
-                                                   / reference_jerk.size) * scale))
+                problem.set_rho(RATE_LIMITED_RHO_FACTOR * _rho_for(
+                    math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
+                              / reference_jerk.size) * scale))
                 problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
                              np.concatenate(highs))
+                best_objective = math.inf
                 for round_index in range(RATE_LIMITED_MAX_ROUNDS):
                     round_start = time.perf_counter()
                     status, round_iterations, x = problem.iterate()
@@ -594,12 +627,22 @@ class JerkSmoother:
                         break
                     accepted = status in _ACCEPTED_STATUSES
                     if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
-                        # The limits hold exactly only after the repair; if it finds no way
-                        # from this iterate, the next one is nearer the feasible set.
-                        eps = _repair_rate_limits(x_ref, free_from,
-                                                  x.reshape(num_free, num_joints) * half_width,
-                                                  lower_free, upper_free, limits)
-                        if eps is not None or not accepted:
+                        # The limits hold exactly only after the repair. It is kept when it
+                        # costs little jerk over the iterate (itself about optimal, a little
+                        # outside the limits); otherwise the next iterate is nearer to them.
+                        iterate = x.reshape(num_free, num_joints) * half_width
+                        repaired = _repair_rate_limits(x_ref, free_from, iterate, lower_free,
+                                                       upper_free, limits)
+                        if repaired is not None:
+                            objective = jerk_objective(x_ref + repaired)
+                            if objective < best_objective:
+                                eps, best_objective = repaired, objective
+                            projected = np.zeros_like(x_ref)
+                            projected[free_from:] = np.clip(iterate, lower_free, upper_free)
+                            if objective <= (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(
+                                    x_ref + projected):
+                                break
+                        if not accepted:
                             break
                     if self.time_limit_s is not None and (
                             2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
@@ -620,8 +663,7 @@ class JerkSmoother:
                                 used_fallback=False, solve_time_s=time.perf_counter() - start,
                                 iterations=iterations + result.iterations,
                                 objective=result.objective)
-        objective = jerk_objective(x_ref + eps)
-        return self._result(start, eps, 'solved', iterations, objective)
+        return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
 
     def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
         """Set up (once per shape and limit orders) the rate-limited OSQP problem."""
