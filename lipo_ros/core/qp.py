@@ -24,19 +24,27 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps. It is rounded
   to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation (~15 us).
   OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
-* Rounds of 40 iterations, one termination check at the end of each (a check costs about as
-  much as two iterations): ~0.25 ms of OSQP plus ~0.07 ms of Python per round. On chunk
-  switches like the issue's (smooth motion, jumps of 0.01-0.1 rad, policy jitter; bounds 0.02 /
-  0.003 rad) one round leaves an objective gap to an exact solver of median 9e-5, worst 2.6e-3
-  in 1500 instances. When the optimum removes nearly all of the reference's jerk (closed-loop
-  runs of ``lipo_ros.synthetic``'s policy: the optimum keeps ~1 % of it) the gap is relative to
-  a tiny number and ADMM's slow smooth modes show: after one round median 3e-3, worst 3.8e-2,
-  11 % of the QPs above 1 %; even the best rho per instance leaves 5e-3. A second round
-  (``max_rounds=2``), continuing from the iterate with rho halved, runs when the answer keeps
-  less than 10 % of the reference's jerk: then median 5e-4, worst 5.8e-3 on 120 such QPs, for
-  ~0.3 ms more. The default is one round: that gap is relative to a jerk already ~1 % of the
-  reference's, and the 400 Hz output is the same (motion benchmark, 12 streams: RMS jerk
-  26.62 vs 26.66 rad/s^3 with two), while the chunk -> plan path is 0.25-0.5 ms shorter.
+* Rounds of 40 iterations, no OSQP termination check (a check costs about two iterations;
+  8 % less time per round, the same iterates): ~0.25 ms of OSQP plus ~0.1 ms of Python per
+  round. What ends the rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
+  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
+  Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
+  best bound over the rounds, from both the projected and the raw iterate (the raw one is
+  often the better dual point), and the best projected iterate are kept; rounds continue
+  until ``best - bound <= GAP_TARGET * bound`` (1 %) or ``max_rounds`` or the time budget is
+  used. The bound is 2-5x the true gap once ADMM is near the optimum (measured on 2000 QPs).
+  It replaced "continue while the answer keeps < 10 % of the reference's jerk", which never
+  fired on real transitions (their optimum keeps 15-25 %) and left gaps up to 9 % there.
+* rho per round. Round 1 uses the fit above on the RMS stiffness. On real transitions one
+  joint is often far stiffer than the rest (a gripper step fights a 3 mrad box): one round at
+  the RMS rho left up to 9.3 % on a gripper step, 2.9 % on a mixed transition (150 QPs per
+  family); at twice the rho fitted to the stiffest joint, 0.9 % / 1.4 %. Smooth closed-loop
+  chunks (the optimum keeps ~1 % of the reference's jerk) want the opposite: a smaller rho for
+  ADMM's slow smooth modes. So round 2, 4, ... use 2x the stiffest joint's rho and round 3,
+  5, ... half the RMS rho; each change is one refactorisation (~15 us). Rounds needed for a
+  certified 1 % (60 QPs per family, at most): offsets on 1-2 joints 2, gripper step 2, mixed
+  2, closed-loop 5; the same with a constant RMS rho: 2, 6, 4, 4; with alternating RMS and
+  stiffest rho without the halving: 2, 2, 2, 6.
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
   jerk on one instance out of 40; starting from zero never did. Same input, same answer.
@@ -49,9 +57,32 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   reference's own, the reference is used instead (as the solution when it is at most 1 %
   larger, the reference then being about optimal; as a fallback beyond that).
 
+Velocity / acceleration limits (``solve_rate_limited``) are general linear constraints on the
+differences of x_ref + eps. Measured at 50 x 7 with 2 rad/s and 20 rad/s^2 at 30 Hz on
+transitions whose fastest joint peaks at 0.5-1.05x the velocity limit (most references break a
+limit somewhere, by a little), at the default 20 ms budget:
+
+* The previous method, OSQP at 1e-8 tolerances with adaptive rho and polishing, needed 2 500 -
+  6 750 iterations (median 24 ms here): 47 of 60 QPs ended in fallback_time_limit.
+* Now: the box path's settings with ``RATE_LIMITED_RHO_FACTOR`` (2) times its rho fit, then an
+  exact repair: forward over the free rows (from the first difference that breaks a limit),
+  each sample is clamped into what the box, the step limit from the previous sample and the
+  second-difference limit from the two before allow, with ``REPAIR_MARGIN_RAD`` to spare for
+  rounding, and the result is checked. Another round follows only while the repair finds no way
+  through or adds more than ``RATE_REPAIR_TOLERANCE`` (1 %) to the iterate's jerk, up to
+  ``RATE_LIMITED_MAX_ROUNDS``. On 96 feasible QPs: mean 42 iterations (at most 160), gap to
+  piqp median 2.5e-4, worst 4.4e-3, no limits dropped. With the plain rho fit: the same
+  iterations but one repair 3.4x the optimal jerk (greedy clamping from a poor iterate); with
+  half of it, gaps up to 2.4 %; limits tightened by 1-5 % inside the QP (so that less repair is
+  needed) only made the worst gaps larger. The limits become infeasible from this start for
+  about one QP in five of this family (piqp agrees); those are solved without the limits.
+
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
-is not a failure, the iterate is accepted after the checks above. ``JerkSmoother(max_rounds=1)``
-is a fixed 40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
+is not a failure, the best iterate is accepted after the checks above, and so is an iterate
+that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
+answer is never replaced by eps = 0 for the clock; the budget only stops further rounds (one
+starts only if a round like the last fits). ``JerkSmoother(max_rounds=1)`` is a fixed
+40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
 accuracy: ``max_iter=4000, check_termination=25, eps_abs=1e-7, eps_rel=1e-7`` gives a near-exact
 answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 """
@@ -80,22 +111,28 @@ DEFAULT_OSQP_SETTINGS = {
     'alpha': 1.8,
     'adaptive_rho': False,
     'max_iter': 40,
-    'check_termination': 40,   # checking costs as much as a few iterations: once, at the end
+    # OSQP's own termination check costs about two iterations and decides nothing: the gap
+    # certificate does (8 % less time per round, the same iterates).
+    'check_termination': 0,
     'eps_abs': 1e-3,
     'eps_rel': 1e-3,
     'polishing': False,
     'scaling': 10,
 }
 
-# OSQP runs in rounds of max_iter iterations. Another round, continuing from the iterate, follows
-# while the answer keeps less than this fraction of the reference's jerk: the optimum is then
-# small, and so must be the absolute error for the same relative gap. What is left then are
-# slow, smooth modes, which a smaller rho moves faster.
-CONTINUE_BELOW_JERK_RATIO = 0.1
-CONTINUE_RHO_FACTOR = 0.5
-# One round by default: on the motion benchmark the 400 Hz output is as smooth as with two
-# (RMS jerk 26.62 vs 26.66 rad/s^3), for 0.25-0.5 ms less on the chunk -> plan path.
-DEFAULT_MAX_ROUNDS = 1
+# OSQP runs in rounds of max_iter iterations, continuing from its iterate, until the duality
+# gap certifies the answer (see the module docstring) or the rounds or the time are used up.
+# A certified relative gap of at most GAP_TARGET; the gap estimate is an upper bound.
+GAP_TARGET = 0.01
+# Gaps below this fraction of the reference's own jerk count as certified whatever the optimum
+# (an optimum of ~0, e.g. a reference without jerk, has no meaningful relative gap).
+ABSOLUTE_GAP_FRACTION = 1e-9
+# Round 0 uses STIFF_JOINT_RHO_FACTOR times the rho fitted to the stiffest joint, round k > 0
+# the rho fitted to the RMS stiffness times SMOOTH_MODES_RHO_FACTOR ** k (ADMM's slow smooth
+# modes move faster at a smaller rho).
+STIFF_JOINT_RHO_FACTOR = 2.0
+SMOOTH_MODES_RHO_FACTOR = 0.5
+DEFAULT_MAX_ROUNDS = 6
 
 # rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
 RHO_GAIN = 0.0168
@@ -107,16 +144,17 @@ RHO_RANGE = (1e-5, 1e2)
 # optimal: eps = 0 is returned as the solution. Beyond it the solver has failed.
 NO_GAIN_TOLERANCE = 0.01
 
-# The rate-limited path has general constraints: OSQP with tight tolerances and polishing.
-RATE_LIMITED_OSQP_SETTINGS = {
-    'adaptive_rho': True,
-    'max_iter': 20000,
-    'check_termination': 25,
-    'eps_abs': 1e-8,
-    'eps_rel': 1e-8,
-    'polishing': True,
-    'warm_starting': False,
-}
+# The rate-limited path: the box path's settings, a fixed number of rounds on limits tightened
+# by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
+RATE_LIMITED_OSQP_SETTINGS = {}
+RATE_LIMITED_ROUNDS = 1        # before the first repair
+RATE_LIMITED_MAX_ROUNDS = 4    # while the repair finds no way through or costs too much
+RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
+# A repair that adds more than this (relative) to the iterate's jerk asks for another round.
+RATE_REPAIR_TOLERANCE = 0.01
+RATE_LIMIT_MARGIN = 0.0
+# The repair keeps this far inside every rate limit, so rounding cannot cross it.
+REPAIR_MARGIN_RAD = 1e-10
 
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
@@ -181,6 +219,14 @@ class SmoothResult:
     solve_time_s: float      # wall time of the whole solve() call, for metrics only
     iterations: int
     objective: float         # sum of squared third differences of x_ref + eps over all rows
+    # Certified upper bound on (objective - optimum) / optimum; inf when none was computed
+    # (fallbacks, the rate-limited path, a round budget used up before the bound got finite).
+    gap_bound: float = math.inf
+
+
+def _third_differences(x: np.ndarray) -> np.ndarray:
+    """Return the jerk rows x[k+3] - 3 x[k+2] + 3 x[k+1] - x[k] of x (N, J), N >= 4."""
+    return x[3:] - x[:-3] + 3.0 * (x[1:-2] - x[2:-1])
 
 
 def jerk_objective(x: np.ndarray) -> float:
@@ -209,6 +255,10 @@ class _ShapeProblem:
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
         self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
         self.num_free = num_free
+        # H, for the certificate; sparse (7 diagonals) on large shapes, where a dense product
+        # would start BLAS threads (a few ms on a loaded machine).
+        free_hessian = (free_block.T @ free_block).tocsr()
+        self.free_hessian = free_hessian.toarray() if num_free <= 64 else free_hessian
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
         # row-major (n, J) arrays as they are: no transposes per solve.
         hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
@@ -262,13 +312,92 @@ class _ShapeProblem:
             self.rho = rho
 
 
+class _GapCertificate:
+    """
+    The best projected iterate so far and a lower bound on the optimum, per joint.
+
+    For any point e (in the box or not) the objective F is convex, so
+    ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, and the minimum over a box is
+    closed-form: per sample ``min(g * lower, g * upper)``. This is the Lagrangian dual of the box
+    QP at the multipliers ``-grad F(e)``. The joints are independent, so each joint keeps its own
+    best iterate and its own best bound over the rounds; the sum of the bounds is a bound on the
+    optimum and ``best - bound`` bounds the objective gap of the answer.
+    Per joint F(e) = F(0) + e . (2 L^T r + H e) (L the (n, n) jerk block of the free samples,
+    H = L^T L, r the reference's jerk on the rows that touch them) and grad F = 2 (L^T r + H e):
+    one small matrix product evaluates both points of a round.
+    """
+
+    def __init__(self, free_hessian: np.ndarray, linear: np.ndarray, reference_objective: float,
+                 lower_free: np.ndarray, upper_free: np.ndarray):
+        num_free, num_joints = linear.shape
+        self._hessian = free_hessian
+        self._linear = linear[:, None, :]
+        # F(e) = F(0) + e . (2 L^T r + H e) per joint: F(0), the reference's jerk, cancels in
+        # every comparison and only enters the relative gap.
+        self._fixed = reference_objective
+        self._lower, self._upper = lower_free, upper_free
+        # min(g * lower, g * upper) = g * middle - |g| * half_width; middle is 0 for the usual
+        # symmetric box.
+        middle = 0.5 * (lower_free + upper_free)
+        self._middle = middle[:, None, :] if middle.any() else None
+        self._half_width = (upper_free - middle)[:, None, :]
+        # Two points per round, (n, 2, J): the projection, then the raw iterate.
+        self._points = np.empty((num_free, 2, num_joints))
+        self.best_eps = np.zeros_like(lower_free)
+        self.best_objective = np.full(num_joints, np.inf)
+        self.lower_bound = np.full(num_joints, -np.inf)
+        self.count = 0
+
+    def add(self, iterate: np.ndarray) -> None:
+        """Take one OSQP iterate (n, J): its projection competes, both points give bounds."""
+        points = self._points
+        projected = points[:, 0]
+        np.minimum(np.maximum(iterate, self._lower), self._upper, out=projected)
+        # The raw iterate is often the better dual point: its gradient is ADMM's.
+        points[:, 1] = iterate
+        shape = points.shape
+        curvature = (self._hessian @ points.reshape(shape[0], -1)).reshape(shape)    # H e
+        e_h_e = np.einsum('ikj,ikj->kj', points, curvature)
+        objective = e_h_e + 2.0 * np.einsum('ikj,ikj->kj', points, self._linear)
+        curvature += self._linear                     # half the gradient, L^T (r + L e)
+        # F(e) + grad . (argmin over the box - e) = -e.He - 2 |g/2| . half_width (+ middle).
+        bound = -e_h_e - 2.0 * np.einsum('ikj,ikj->kj', np.abs(curvature), self._half_width)
+        if self._middle is not None:
+            bound += 2.0 * np.einsum('ikj,ikj->kj', curvature, self._middle)
+        lower_bound = self.lower_bound
+        np.maximum(lower_bound, bound[0], out=lower_bound)
+        np.maximum(lower_bound, bound[1], out=lower_bound)
+        better = objective[0] < self.best_objective
+        np.copyto(self.best_objective, objective[0], where=better)
+        np.copyto(self.best_eps, projected, where=better)
+        self.count += 1
+
+    def objective(self) -> float:
+        """Return the jerk objective over all rows of the best iterate so far."""
+        return self._fixed + float(self.best_objective.sum())
+
+    def relative_gap_bound(self, objective: float) -> float:
+        """Return an upper bound on (objective - optimum) / optimum (inf if there is none)."""
+        bound = self._fixed + float(self.lower_bound.sum())
+        if not bound > 0.0:
+            return 0.0 if objective <= bound else math.inf
+        return max(objective - bound, 0.0) / bound
+
+    def certified(self, relative_gap: float, absolute_gap: float) -> bool:
+        """Tell whether the best iterate is within the gap of the optimum, for sure."""
+        bound = float(self.lower_bound.sum())
+        gap = float(self.best_objective.sum()) - bound
+        return gap <= absolute_gap or gap <= relative_gap * (self._fixed + bound)
+
+
 class JerkSmoother:
     """
     The jerk QP behind one adapter: set up once per problem shape, then update and solve.
 
     ``time_limit_s`` bounds the wall time of a ``solve`` call (OSQP's ``time_limit`` plus a check
     of the whole call): past it the reference is used. ``max_rounds`` caps the rounds of
-    ``max_iter`` iterations (see ``CONTINUE_BELOW_JERK_RATIO``; 1 = a fixed budget). Other keyword
+    ``max_iter`` iterations (they stop once the gap is certified, see ``GAP_TARGET``; 1 = a fixed
+    budget). Other keyword
     arguments are OSQP settings that override ``DEFAULT_OSQP_SETTINGS``; passing ``rho`` fixes
     the step size instead of choosing it per instance.
     """
@@ -295,17 +424,26 @@ class JerkSmoother:
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
 
-    def prepare(self, num_rows: int, free_from: int, num_joints: int) -> None:
+    def prepare(self, num_rows: int, free_from: int, num_joints: int,
+                rate_limit_orders=()) -> None:
         """
         Set up the OSQP workspace for a shape ahead of time (the first solve pays otherwise).
 
-        A shape with nothing to solve (no free row, no joint) needs nothing and is ignored.
+        ``rate_limit_orders`` (1 = step limits, 2 = second differences) also sets up the
+        rate-limited problem with those limits: its set-up takes several ms, and OSQP counts a
+        set-up into the first solve's time limit. A shape with nothing to solve (no free row,
+        no joint) needs nothing and is ignored.
         """
         if free_from < HISTORY_STEPS:
             raise ValueError(f'cannot prepare free_from={free_from}: the {HISTORY_STEPS} history '
                              f'rows are always frozen')
         if num_rows - free_from > 0 and num_joints > 0 and num_rows >= 4:
             self._problem(int(num_rows), int(free_from), int(num_joints))
+            orders = tuple(sorted({int(order) for order in rate_limit_orders}))
+            if not set(orders) <= {1, 2}:
+                raise ValueError(f'rate_limit_orders must be 1 and/or 2, got {rate_limit_orders}')
+            if orders:
+                self._rate_problem(int(num_rows), int(free_from), int(num_joints), orders)
 
     def solve(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
               eps_upper: np.ndarray) -> SmoothResult:
@@ -324,68 +462,109 @@ class JerkSmoother:
         num_free = num_rows - free_from
         eps = np.zeros((num_rows, num_joints))
         if num_free == 0 or num_joints == 0 or num_rows < 4:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
         lower_free = lower[free_from:]
         upper_free = upper[free_from:]
-        width = (upper_free - lower_free).ravel()
+        width = upper_free - lower_free
+        joint_width_squared = np.einsum('ij,ij->j', width, width)
         # Half-widths' RMS: scaling eps by it leaves ADMM's iterates unchanged but gives OSQP's
         # absolute tolerances the same meaning for any bound size.
-        half_width = 0.5 * math.sqrt(float(width @ width) / width.size)
+        half_width = 0.5 * math.sqrt(float(joint_width_squared.sum()) / width.size)
         if half_width == 0.0:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref))
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
         scale = 1.0 / half_width
 
         try:
             problem = self._problem(num_rows, free_from, num_joints)
             data = problem.data_map @ x_ref
-            rho = self._fixed_rho
-            if rho is None:
-                reference_jerk = data[num_free:].ravel()
-                stiffness = math.sqrt(float(reference_jerk @ reference_jerk)
-                                      / reference_jerk.size) * scale
-                rho = _rho_for(stiffness)
-                problem.set_rho(rho)
+            round_rho = self._round_rho_schedule(data[num_free:], joint_width_squared)
+            problem.set_rho(round_rho(0))
             problem.load(data[:num_free].ravel() * scale, lower_free.ravel() * scale,
                          upper_free.ravel() * scale)
         except Exception:  # OSQP raises several types; none may escape into a control loop
             return self._fallback(start, x_ref, 'fallback_solver_error', 0)
 
         reference_objective = jerk_objective(x_ref)
-        eps_free = eps[free_from:]
+        certificate = _GapCertificate(problem.free_hessian, data[:num_free], reference_objective,
+                                      lower_free, upper_free)
         iterations = 0
+        stop_reason = None      # why iterating ended before an answer was certified
         for round_index in range(self.max_rounds):
+            round_start = time.perf_counter()
             try:
-                if round_index == 1 and self._fixed_rho is None:
-                    problem.set_rho(rho * CONTINUE_RHO_FACTOR)
+                if round_index > 0:
+                    problem.set_rho(round_rho(round_index))
                 status, round_iterations, x = problem.iterate()
             except Exception:  # as above
-                return self._fallback(start, x_ref, 'fallback_solver_error', iterations)
+                stop_reason = 'fallback_solver_error'
+                break
             iterations += round_iterations
-            if status in _NAMED_FALLBACKS:
-                return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
-            if status not in _ACCEPTED_STATUSES:
-                return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
+            if status == osqp.SolverStatus.OSQP_SIGINT:
+                # The program is being stopped: no answer, whatever is at hand.
+                return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+            time_limited = status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+            if not (status in _ACCEPTED_STATUSES or time_limited):
+                stop_reason = 'fallback_not_converged'
+                break
             if x is None or x.size != num_free * num_joints or not math.isfinite(float(x.sum())):
-                return self._fallback(start, x_ref, 'fallback_nonfinite', iterations)
-            np.clip(x.reshape(num_free, num_joints) * half_width, lower_free, upper_free,
-                    out=eps_free)
-            objective = jerk_objective(x_ref + eps)
-            stopped_early = round_iterations < self._settings['max_iter']   # OSQP converged
-            if (stopped_early or objective >= CONTINUE_BELOW_JERK_RATIO * reference_objective
-                    or not self._time_left(start, 0.5)):
+                stop_reason = 'fallback_nonfinite'
+                break
+            # The iterate is kept even when OSQP ran out of time: projected and checked below,
+            # a finished answer is never thrown away for the clock.
+            certificate.add(x.reshape(num_free, num_joints) * half_width)
+            if time_limited:
+                stop_reason = 'fallback_time_limit'
+                break
+            if certificate.certified(GAP_TARGET, ABSOLUTE_GAP_FRACTION * reference_objective):
+                break
+            # Another round only if it fits in the budget (rounds take about the same time).
+            if self.time_limit_s is not None and (
+                    2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
                 break
 
+        if not certificate.count:
+            return self._fallback(start, x_ref, stop_reason or 'fallback_not_converged',
+                                  iterations)
+        eps[free_from:] = certificate.best_eps
+        objective = certificate.objective()
         if not objective <= reference_objective:
             if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
                 # Only an iterate far from converged is clearly jerkier than doing nothing.
-                return self._fallback(start, x_ref, 'fallback_no_improvement', iterations)
+                return self._fallback(start, x_ref, stop_reason or 'fallback_no_improvement',
+                                      iterations)
             # The reference is already (nearly) optimal, e.g. when the box only lets eps move
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
-            eps_free[:] = 0.0
+            eps[free_from:] = 0.0
             objective = reference_objective
-        if not self._time_left(start, 1.0):
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        return self._result(start, eps, 'solved', iterations, objective)
+        return self._result(start, eps, 'solved', iterations, objective,
+                            certificate.relative_gap_bound(objective))
+
+    def _round_rho_schedule(self, reference_jerk: np.ndarray,
+                            joint_width_squared: np.ndarray) -> Callable[[int], float]:
+        """
+        Return rho per round: twice the stiffest joint's fit, then the RMS fit halved per round.
+
+        ``reference_jerk`` (n, J) is the reference's jerk on the rows that touch a free sample,
+        ``joint_width_squared`` (J,) the sums of the squared box widths per joint. Stiffness is
+        the RMS jerk over the RMS half-width: ``2 sqrt(sum r^2 / sum width^2)``.
+        """
+        if self._fixed_rho is not None:
+            fixed = float(self._fixed_rho)
+            return lambda round_index: fixed
+        joint_jerk_squared = np.einsum('ij,ij->j', reference_jerk, reference_jerk)
+        ratio = np.divide(joint_jerk_squared, joint_width_squared,
+                          out=np.zeros_like(joint_jerk_squared), where=joint_width_squared > 0.0)
+        first = min(_rho_for(2.0 * math.sqrt(float(ratio.max()))) * STIFF_JOINT_RHO_FACTOR,
+                    RHO_RANGE[1])
+        overall_stiffness = 2.0 * math.sqrt(float(joint_jerk_squared.sum())
+                                            / float(joint_width_squared.sum()))
+
+        def rho(round_index: int) -> float:
+            if round_index == 0:
+                return first
+            return max(_rho_for(overall_stiffness) * SMOOTH_MODES_RHO_FACTOR ** round_index,
+                       RHO_RANGE[0])
+        return rho
 
     def solve_rate_limited(self, x_ref: np.ndarray, free_from: int, eps_lower: np.ndarray,
                            eps_upper: np.ndarray, max_step_change=None,
@@ -395,10 +574,12 @@ class JerkSmoother:
 
         ``max_step_change`` (J,) bounds |x[i+1] - x[i]| (velocity limit * dt) and
         ``max_second_difference`` (J,) bounds |x[i+1] - 2 x[i] + x[i-1]| (acceleration limit *
-        dt**2) on every difference that touches a free row. These are general linear
-        constraints, so this path uses OSQP with tight tolerances and polishing instead of the
-        tuned box-only iteration budget. If the limits make the problem infeasible (the
-        reference or the frozen samples themselves break them by more than the box can fix),
+        dt**2) on every difference that touches a free row, including the first ones, which
+        reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
+        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, rounds of 40
+        iterations) goes through ``_repair_rate_limits`` and is checked (see the module
+        docstring). ValueError for a limit that is negative or not finite. If no repair is found
+        (the reference or the frozen samples break the limits by more than the box can fix),
         the box-only problem is solved instead and the status says
         ``solved_without_rate_limits``: the bounds on eps still hold, the rate limits do not.
         """
@@ -407,58 +588,97 @@ class JerkSmoother:
         free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
-        if num_free == 0 or num_rows < 4 or (max_step_change is None
-                                             and max_second_difference is None):
+        limits = _validated_limits(num_joints, max_step_change, max_second_difference)
+        if num_free == 0 or num_joints == 0 or num_rows < 4 or not limits:
             return self.solve(x_ref, free_from, lower, upper)
-        blocks, lows, highs = [sparse.identity(num_free * num_joints, format='csr')], [
-            lower[free_from:].ravel()], [upper[free_from:].ravel()]
-        for order, limit in ((1, max_step_change), (2, max_second_difference)):
-            if limit is None:
-                continue
-            limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
-            first = max(free_from - order, 0)
-            stencil = np.array([-1.0, 1.0]) if order == 1 else np.array([1.0, -2.0, 1.0])
-            count = num_rows - order - first
-            rows = sparse.diags(list(stencil), list(range(order + 1)),
-                                shape=(count, num_rows - first)).tocsc()[:, free_from - first:]
-            blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
-            reference = np.diff(x_ref, n=order, axis=0)[first:]
-            lows.append((-limit - reference).ravel())
-            highs.append((limit - reference).ravel())
-        try:
-            problem = self._rate_problem(num_rows, free_from, num_joints, blocks)
-            data = problem.data_map @ x_ref
-            problem.load(data[:num_free].ravel(), np.concatenate(lows), np.concatenate(highs))
-            status, iterations, x = problem.iterate()
-        except Exception:  # as in solve(): nothing may escape into a control loop
-            return self._fallback(start, x_ref, 'fallback_solver_error', 0)
-        if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-                      osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
+        lower_free, upper_free = lower[free_from:], upper[free_from:]
+        width = upper_free - lower_free
+        half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
+        iterations = 0
+        eps = None
+        if half_width > 0.0:
+            scale = 1.0 / half_width
+            lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
+            for order, limit in sorted(limits.items()):
+                reference = np.diff(x_ref[free_from - order:], n=order, axis=0)
+                # OSQP's answer is only near-feasible: a slightly tighter QP leaves the exact
+                # repair below less to do.
+                tight = limit * (1.0 - RATE_LIMIT_MARGIN)
+                lows.append(((-tight - reference) * scale).ravel())
+                highs.append(((tight - reference) * scale).ravel())
+            try:
+                problem = self._rate_problem(num_rows, free_from, num_joints,
+                                             tuple(sorted(limits)))
+                data = problem.data_map @ x_ref
+                reference_jerk = data[num_free:]
+                problem.set_rho(RATE_LIMITED_RHO_FACTOR * _rho_for(
+                    math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
+                              / reference_jerk.size) * scale))
+                problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
+                             np.concatenate(highs))
+                best_objective = math.inf
+                for round_index in range(RATE_LIMITED_MAX_ROUNDS):
+                    round_start = time.perf_counter()
+                    status, round_iterations, x = problem.iterate()
+                    iterations += round_iterations
+                    if status == osqp.SolverStatus.OSQP_SIGINT:
+                        return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+                    if x is None or not math.isfinite(float(x.sum())):
+                        break
+                    accepted = status in _ACCEPTED_STATUSES
+                    if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
+                        # The limits hold exactly only after the repair. It is kept when it
+                        # costs little jerk over the iterate (itself about optimal, a little
+                        # outside the limits); otherwise the next iterate is nearer to them.
+                        iterate = x.reshape(num_free, num_joints) * half_width
+                        repaired = _repair_rate_limits(x_ref, free_from, iterate, lower_free,
+                                                       upper_free, limits)
+                        if repaired is not None:
+                            objective = jerk_objective(x_ref + repaired)
+                            if objective < best_objective:
+                                eps, best_objective = repaired, objective
+                            projected = np.zeros_like(x_ref)
+                            projected[free_from:] = np.clip(iterate, lower_free, upper_free)
+                            if objective <= (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(
+                                    x_ref + projected):
+                                break
+                        if not accepted:
+                            break
+                    if self.time_limit_s is not None and (
+                            2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
+                        break
+            except Exception:  # as in solve(): nothing may escape into a control loop
+                eps = None
+        if eps is None:
+            # The reference itself, repaired, when the QP gave nothing usable.
+            eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
+                                      lower_free, upper_free, limits)
+        if eps is None:
+            # No point meets the box and the limits from this start (the frozen samples or the
+            # reference break them by more than the box can fix): the limits are dropped.
             result = self.solve(x_ref, free_from, lower, upper)
             if result.used_fallback:
                 return result
             return SmoothResult(eps=result.eps, status='solved_without_rate_limits',
-                                used_fallback=False,
-                                solve_time_s=time.perf_counter() - start,
-                                iterations=result.iterations, objective=result.objective)
-        if status in _NAMED_FALLBACKS:
-            return self._fallback(start, x_ref, _NAMED_FALLBACKS[status], iterations)
-        if (status not in _ACCEPTED_STATUSES or x is None
-                or not math.isfinite(float(np.sum(x)))):
-            return self._fallback(start, x_ref, 'fallback_not_converged', iterations)
-        if not self._time_left(start, 1.0):
-            return self._fallback(start, x_ref, 'fallback_time_limit', iterations)
-        eps = np.zeros((num_rows, num_joints))
-        np.clip(x.reshape(num_free, num_joints), lower[free_from:], upper[free_from:],
-                out=eps[free_from:])
+                                used_fallback=False, solve_time_s=time.perf_counter() - start,
+                                iterations=iterations + result.iterations,
+                                objective=result.objective)
         return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
 
-    def _rate_problem(self, num_rows, free_from, num_joints, blocks) -> '_ShapeProblem':
-        """Set up (once per shape and constraint set) the rate-limited OSQP problem."""
-        key = ('rate', num_rows, free_from, num_joints, len(blocks),
-               tuple(b.shape[0] for b in blocks))
+    def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
+        """Set up (once per shape and limit orders) the rate-limited OSQP problem."""
+        key = ('rate', num_rows, free_from, num_joints, orders)
         problem = self._problems.get(key)
         if problem is None:
+            num_free = num_rows - free_from
+            blocks = [sparse.identity(num_free * num_joints, format='csr')]
+            for order in orders:
+                # The differences of rows free_from - order .. that touch a free sample: the
+                # first ones cross the seam with the frozen rows.
+                stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
+                rows = sparse.diags(list(stencil), list(range(order + 1)),
+                                    shape=(num_free, num_free + order)).tocsc()[:, order:]
+                blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
             settings = dict(self._settings)
             settings.update(RATE_LIMITED_OSQP_SETTINGS)
             problem = _ShapeProblem(num_rows, free_from, num_joints, settings,
@@ -466,6 +686,8 @@ class JerkSmoother:
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
+        else:
+            self._problems.move_to_end(key)
         return problem
 
     def _time_left(self, start: float, fraction: float) -> bool:
@@ -486,14 +708,91 @@ class JerkSmoother:
         return problem
 
     @staticmethod
-    def _result(start, eps, status, iterations, objective) -> SmoothResult:
+    def _result(start, eps, status, iterations, objective, gap_bound=math.inf) -> SmoothResult:
         return SmoothResult(eps=eps, status=status, used_fallback=status != 'solved',
                             solve_time_s=time.perf_counter() - start, iterations=iterations,
-                            objective=objective)
+                            objective=objective, gap_bound=gap_bound)
 
     def _fallback(self, start, x_ref, status, iterations) -> SmoothResult:
         return self._result(start, np.zeros(x_ref.shape), status, iterations,
                             jerk_objective(x_ref))
+
+
+def _validated_limits(num_joints, max_step_change, max_second_difference) -> dict:
+    """Return {difference order: (J,) limit} for the limits given; ValueError if invalid."""
+    limits = {}
+    for order, name, limit in ((1, 'max_step_change', max_step_change),
+                               (2, 'max_second_difference', max_second_difference)):
+        if limit is None:
+            continue
+        limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
+        if not (np.all(np.isfinite(limit)) and np.all(limit >= 0.0)):
+            raise ValueError(f'{name} must be finite and >= 0, got {limit}')
+        limits[order] = limit
+    return limits
+
+
+def _rate_excess_rows(positions, free_from, limits, room):
+    """Return a (rows, J) mask: differences ending at that row exceed ``room`` (per order)."""
+    num_rows, num_joints = positions.shape
+    over = np.zeros((num_rows, num_joints), dtype=bool)
+    for order, limit in limits.items():
+        differences = np.diff(positions[free_from - order:], n=order, axis=0)
+        over[free_from:] |= np.abs(differences) > room[order]
+    return over
+
+
+def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limits):
+    """
+    Return eps (N, J) near ``eps_free`` that meets the box and the limits exactly, or None.
+
+    From the first difference that breaks a limit, each sample is clamped into the interval
+    that the box, the step limit from the previous sample and the second-difference limit from
+    the two before allow (all joints that need it at once); samples that already fit are left
+    as they are, so the sweep ends two unchanged rows after the last violation. The limits are
+    met with a margin of ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross
+    them; the result is checked as the tests check it. None when some interval is empty
+    (greedy clamping found no way through).
+    """
+    num_rows = x_ref.shape[0]
+    eps = np.zeros_like(x_ref)
+    eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
+    room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
+    over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
+    joints = np.flatnonzero(over.any(axis=0))
+    if joints.size:
+        x = x_ref[:, joints] + eps[:, joints]
+        low_box = x_ref[free_from:, joints] + lower_free[:, joints]
+        high_box = x_ref[free_from:, joints] + upper_free[:, joints]
+        rows = np.flatnonzero(over[:, joints].any(axis=1))
+        last_violation = int(rows[-1])
+        step, second = room.get(1), room.get(2)
+        step = None if step is None else step[joints]
+        second = None if second is None else second[joints]
+        unchanged = 0
+        for row in range(int(rows[0]), num_rows):
+            if row > last_violation and unchanged >= 2:
+                break
+            low = low_box[row - free_from]
+            high = high_box[row - free_from]
+            if step is not None:
+                low = np.maximum(low, x[row - 1] - step)
+                high = np.minimum(high, x[row - 1] + step)
+            if second is not None:
+                predicted = 2.0 * x[row - 1] - x[row - 2]
+                low = np.maximum(low, predicted - second)
+                high = np.minimum(high, predicted + second)
+            if np.any(low > high):
+                return None
+            clamped = np.minimum(np.maximum(x[row], low), high)
+            unchanged = unchanged + 1 if np.array_equal(clamped, x[row]) else 0
+            x[row] = clamped
+        eps[free_from:, joints] = np.minimum(np.maximum(
+            x[free_from:] - x_ref[free_from:, joints], lower_free[:, joints]),
+            upper_free[:, joints])
+    if _rate_excess_rows(x_ref + eps, free_from, limits, limits).any():
+        return None
+    return eps
 
 
 def _rho_for(stiffness: float) -> float:
