@@ -85,8 +85,11 @@ def _trajectory_arrays_from_cdr(data: bytes) -> TrajectoryArrays:
     def read_string(offset):
         offset += _padding(offset, 4)
         length, = _UINT32.unpack_from(data, offset)
+        if length == 0:
+            # '' without its terminator: Fast CDR (so rclpy) reads it as the empty string.
+            return '', offset + 4
         end = offset + 4 + length
-        if length == 0 or end > size or data[end - 1] != 0:
+        if end > size or data[end - 1] != 0:
             raise _malformed(f'string of {length} bytes at offset {offset}')
         return data[offset + 4:end - 1].decode('utf-8'), end
 

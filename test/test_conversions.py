@@ -239,3 +239,34 @@ def test_truncated_or_corrupted_bytes_raise_chunk_errors_only():
             trajectory_arrays(bytes(corrupted))
         except ChunkError:
             pass
+
+
+class _EmptyStringsWithoutTerminator(conversions._CdrWriter):
+    """Writes '' as a CDR string of length 0 (no terminator), which rclpy reads as ''."""
+
+    def string(self, text):
+        if text:
+            super().string(text)
+        else:
+            self.uint32(0)
+
+
+@pytest.mark.parametrize('width', [2, 3])
+def test_a_zero_length_frame_id_decodes_as_rclpy_reads_it(monkeypatch, width):
+    # Writers other than Fast DDS's (and hand-made bridges) may send an empty string as length
+    # 0 without the terminator; rclpy accepts that, so the fast path must too. Widths 2 and 3
+    # put the doubles on both 8-byte phases after the 4 bytes the terminator would have used.
+    rng = np.random.default_rng(40 + width)
+    names = [f'joint_{i}' for i in range(width)]
+    monkeypatch.setattr(conversions, '_CdrWriter', _EmptyStringsWithoutTerminator)
+    data = chunk_to_serialized_trajectory(Chunk(rng.normal(size=(7, width)), 12.5, 0.1), names)
+    assert struct.unpack_from('<I', data, 12) == (0,)     # header.frame_id: length 0
+    reference = deserialize_message(data, JointTrajectory)
+    assert reference.header.frame_id == ''
+    from_bytes = trajectory_arrays(data)
+    from_message = trajectory_arrays(reference)
+    assert from_bytes.joint_names == from_message.joint_names == names
+    assert (from_bytes.stamp_sec, from_bytes.stamp_nanosec) == (
+        reference.header.stamp.sec, reference.header.stamp.nanosec)
+    assert np.array_equal(from_bytes.positions, from_message.positions)
+    assert np.array_equal(from_bytes.times_from_start_s, from_message.times_from_start_s)

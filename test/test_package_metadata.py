@@ -12,7 +12,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_NAME = 'lipo_ros'
 REQUIRED_EXEC_DEPENDS = {
     'rclpy', 'trajectory_msgs', 'sensor_msgs', 'std_msgs', 'std_srvs', 'diagnostic_msgs',
-    'builtin_interfaces', 'rosgraph_msgs', 'python3-numpy', 'python3-scipy',
+    'builtin_interfaces', 'rosgraph_msgs', 'rcl_interfaces', 'python3-numpy', 'python3-scipy',
 }
 REQUIRED_TEST_DEPENDS = {'ament_flake8', 'ament_pep257', 'python3-pytest'}
 EXPECTED_EXECUTABLES = {'smoother', 'chunk_receiver', 'interpolator', 'replay', 'demo',
@@ -95,3 +95,21 @@ def test_console_script_resolves_to_a_callable(executable):
     module = importlib.import_module(module_name)
     entry = getattr(module, attribute, None)
     assert callable(entry), f'{executable} = {target}: {attribute} is not a callable'
+
+
+def test_every_ros_package_the_code_imports_is_an_exec_depend():
+    # rosdep installs only what package.xml names; an interface package imported but not
+    # listed works here (the wheels bring it along) and fails on a clean ROS install.
+    imported = set()
+    for path in (REPO_ROOT / PACKAGE_NAME).rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                imported.add(node.module.split('.')[0])
+            elif isinstance(node, ast.Import):
+                imported.update(alias.name.split('.')[0] for alias in node.names)
+    ros_packages = {name for name in imported
+                    if name == 'rclpy' or name.endswith(('_msgs', '_srvs', '_interfaces'))}
+    assert {'rclpy', 'rcl_interfaces', 'trajectory_msgs'} <= ros_packages
+    exec_depends = {dependency.name
+                    for dependency in parse_package(str(REPO_ROOT / 'package.xml')).exec_depends}
+    assert ros_packages <= exec_depends, ros_packages - exec_depends
