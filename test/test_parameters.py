@@ -9,6 +9,9 @@ from lipo_ros.parameters import (config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  RECEIVER_PARAMETERS, SMOOTHER_PARAMETERS)
 import pytest
 from rcl_interfaces.msg import ParameterType
+from rcl_interfaces.srv import GetParameters, ListParameters
+from rclpy.parameter import parameter_value_to_python
+from ros_helpers import spin_future
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALL_SPECS = LIPO_PARAMETERS + RECEIVER_PARAMETERS + SMOOTHER_PARAMETERS + INTERPOLATOR_PARAMETERS
@@ -72,3 +75,47 @@ def test_nodes_declare_every_parameter_with_a_descriptor(ros_env):
                 assert descriptor.floating_point_range, descriptor.name
             if descriptor.type == ParameterType.PARAMETER_INTEGER:
                 assert descriptor.integer_range, descriptor.name
+
+
+def _plain(value):
+    """Return array values (lists, tuples, array.array, numpy) as lists, others unchanged."""
+    return list(value) if hasattr(value, '__len__') and not isinstance(value, str) else value
+
+
+def _dump_parameters(ros_env, client_node, node):
+    """Do what ``ros2 param dump`` does: list every name, then get every value; return both."""
+    base = node.get_fully_qualified_name()
+    lister = client_node.create_client(ListParameters, f'{base}/list_parameters')
+    getter = client_node.create_client(GetParameters, f'{base}/get_parameters')
+    for client in (lister, getter):
+        assert ros_env.spin_until(client.service_is_ready, 10.0), client.srv_name
+    listed = spin_future(ros_env.executor, lister.call_async(ListParameters.Request()), 10.0)
+    names = list(listed.result.names)
+    answer = spin_future(ros_env.executor,
+                         getter.call_async(GetParameters.Request(names=names)), 10.0)
+    return names, list(answer.values)
+
+
+@pytest.mark.parametrize('yaml_name', ['lipo.yaml', 'arm6_gripper.yaml'])
+def test_parameter_services_return_every_value(ros_env, yaml_name):
+    # rclpy answers get_parameters with an empty list if any requested parameter is unset, so
+    # one array declared by type only hid every parameter from ros2 param dump and rqt.
+    path = os.path.join(REPO, 'config', yaml_name)
+    nodes = [ros_env.add_node(node) for node in make_chain(
+        context=ros_env.context, cli_args=['--ros-args', '--params-file', path])]
+    client_node = ros_env.create_node('param_dump_client')
+    expected = load_parameters_yaml(path, 'lipo_smoother')
+    for node in nodes:
+        names, values = _dump_parameters(ros_env, client_node, node)
+        own = {spec.name for spec in ALL_SPECS if node.has_parameter(spec.name)}
+        assert own <= set(names), (node.get_name(), own - set(names))
+        assert len(values) == len(names), (node.get_name(), len(values), len(names))
+        for name, value in zip(names, values):
+            assert value.type != ParameterType.PARAMETER_NOT_SET, (node.get_name(), name)
+        by_name = {name: _plain(parameter_value_to_python(value))
+                   for name, value in zip(names, values)}
+        for name in own & set(expected):
+            assert by_name[name] == expected[name], (node.get_name(), name)
+        for name in own - set(expected):
+            spec = next(spec for spec in ALL_SPECS if spec.name == name)
+            assert by_name[name] == spec.default, (node.get_name(), name)

@@ -70,14 +70,37 @@ def descriptor_for(spec: ParameterSpec) -> ParameterDescriptor:
 
 
 def declare_specs(node: Node, specs: Iterable[ParameterSpec]) -> None:
-    """Declare every spec with its descriptor (empty array defaults are declared by type)."""
+    """Declare every spec with its descriptor and a value (empty arrays typed, not unset)."""
     for spec in specs:
         if node.has_parameter(spec.name):  # declared by another group already
             continue
         if isinstance(spec.default, list) and not spec.default:
-            node.declare_parameter(spec.name, _TYPES[spec.kind], descriptor_for(spec))
+            _declare_empty_array(node, spec)
         else:
             node.declare_parameter(spec.name, spec.default, descriptor_for(spec))
+
+
+def _declare_empty_array(node: Node, spec: ParameterSpec) -> None:
+    """
+    Declare an array parameter whose default is empty, initialised to a typed empty array.
+
+    rclpy infers [] as a byte array, so such a parameter is declared by type; left like that
+    it stays unset, and rclpy's get_parameters service then answers the whole request with an
+    empty list: ``ros2 param dump`` printed ``{}`` and rqt_reconfigure showed nothing. rclpy
+    cannot declare a typed empty value directly (Jazzy's declare_parameter rejects a
+    ParameterValue) and refuses to set a read-only one, so the value is set while the
+    parameter is still writable and the read-only descriptor applied afterwards.
+    """
+    descriptor = descriptor_for(spec)
+    writable = ParameterDescriptor()
+    writable.description = descriptor.description
+    node.declare_parameter(spec.name, _TYPES[spec.kind], writable)
+    try:
+        node.get_parameter(spec.name)
+    except ParameterUninitializedException:  # no override from a params file or the caller
+        node.set_parameters([Parameter(spec.name, _TYPES[spec.kind], [])])
+    descriptor.type = _TYPES[spec.kind].value
+    node.set_descriptor(spec.name, descriptor)
 
 
 def parameter_values(node: Node, specs: Iterable[ParameterSpec],
