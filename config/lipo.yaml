@@ -80,5 +80,6 @@
     command_topic: /arm_controller/joint_trajectory
     array_command_topic: /forward_position_controller/commands
     point_time_from_start_s: 0.0025 # JTC: stamp 0, the point is the trajectory at now + this
+                                    # (read-only at runtime)
     realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)
     realtime_priority: 50           # SCHED_FIFO priority of that thread; 0 = normal

@@ -172,7 +172,7 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
        'Float64MultiArray position commands out.', read_only=True),
     _S('point_time_from_start_s', DOUBLE, 0.0025,
        'time_from_start of the streamed point (stamp 0 = now); the point is the trajectory at '
-       'now + this, so the lead adds no lag, s.', 0.0, 1.0),
+       'now + this, so the lead adds no lag, s.', 0.0, 1.0, read_only=True),
     _S('realtime_thread', BOOL, True,
        'Run the loop in a dedicated thread with absolute-time scheduling (off with sim time).',
        read_only=True),

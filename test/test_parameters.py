@@ -3,14 +3,18 @@
 import glob
 import os
 
+from diagnostic_msgs.msg import DiagnosticArray
 from lipo_ros.nodes.bringup import make_chain
 from lipo_ros.parameters import (config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  INTERPOLATOR_PARAMETERS, LIPO_PARAMETERS, load_parameters_yaml,
                                  RECEIVER_PARAMETERS, SMOOTHER_PARAMETERS)
+from node_harness import chain, run_for, TICK
+import numpy as np
+from numpy.testing import assert_allclose
 import pytest
 from rcl_interfaces.msg import ParameterType
 from rcl_interfaces.srv import GetParameters, ListParameters
-from rclpy.parameter import parameter_value_to_python
+from rclpy.parameter import Parameter, parameter_value_to_python
 from ros_helpers import spin_future
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -119,3 +123,60 @@ def test_parameter_services_return_every_value(ros_env, yaml_name):
         for name in own - set(expected):
             spec = next(spec for spec in ALL_SPECS if spec.name == name)
             assert by_name[name] == spec.default, (node.get_name(), name)
+
+
+def _set(node, name, value):
+    return node.set_parameters([Parameter(name, value=value)])[0]
+
+
+def test_a_shared_parameter_set_on_one_chain_node_applies_to_every_node(ros_env):
+    receiver, smoother, interpolator = [ros_env.add_node(node) for node in make_chain(
+        context=ros_env.context, parameter_overrides=[Parameter('joint_names', value=['a', 'b'])])]
+    assert _set(smoother, 'eps_path_rad', [0.005, 0.004]).successful
+    assert interpolator.set_parameters_atomically([
+        Parameter('position_lower_rad', value=[-1.0, -2.0]),
+        Parameter('position_upper_rad', value=[1.0, 2.0])]).successful
+    assert _set(receiver, 'max_future_stamp_s', 0.02).successful
+    for node in (receiver, smoother, interpolator):
+        assert list(node.get_parameter('eps_path_rad').value) == [0.005, 0.004], node.get_name()
+        config = node.parameters.config
+        assert config.eps_path_rad == (0.005, 0.004), node.get_name()
+        assert config.position_lower_rad == (-1.0, -2.0), node.get_name()
+        assert config.position_upper_rad == (1.0, 2.0), node.get_name()
+        assert config.max_future_stamp_s == 0.02, node.get_name()
+    assert smoother.timeline.config.position_upper_rad == (1.0, 2.0)
+    # What the limits are for on each node: the receiver clamps chunks, the interpolator its
+    # output, so a command outside them never reaches the controller.
+    interpolator.follower.set_plan(0.0, 0.0, 0.1, np.full((20, 2), 5.0))
+    assert interpolator.follower.sample(0.5)[0].tolist() == [1.0, 2.0]
+    # A change that breaks a rule is refused as a whole: no node takes it.
+    result = _set(receiver, 'delay_steps', 12)
+    assert not result.successful and 'blend_end_steps' in result.reason
+    for node in (receiver, smoother, interpolator):
+        assert node.get_parameter('delay_steps').value == 5, node.get_name()
+        assert node.parameters.config.delay_steps == 5, node.get_name()
+
+
+def test_parameters_that_cannot_change_at_runtime_are_read_only(ros_env):
+    # The interpolator builds its command encoder with the point lead once: a change that is
+    # accepted but ignored would mislead (the lead stays what it was at start-up).
+    interpolator = ros_env.add_node(make_chain(context=ros_env.context)[2])
+    result = _set(interpolator, 'point_time_from_start_s', 0.01)
+    assert not result.successful and 'read-only' in result.reason
+    assert interpolator.get_parameter('point_time_from_start_s').value == 0.0025
+
+
+def test_a_new_diagnostics_period_takes_effect(ros_env):
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    statuses = []
+    listener = ros_env.create_node('diagnostics_listener')
+    listener.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda msg: statuses.extend((clock.now_s, s.name) for s in msg.status), 50)
+    assert _set(smoother, 'diagnostics_period_s', 0.2).successful
+    changed_s = clock.now_s
+    run_for(ros_env, clock, 1.5)
+    times = np.array([t for t, name in statuses if name.endswith('smoother')])
+    times = times[times > changed_s + 0.25]      # after the first period at the new rate
+    assert len(times) >= 5, times
+    assert_allclose(np.diff(times), 0.2, atol=2 * TICK)

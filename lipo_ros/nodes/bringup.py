@@ -6,12 +6,19 @@ The ``smoother`` executable: the whole chain (receiver, smoother, interpolator) 
 and ``interpolator`` run on other hosts.
 """
 
+from functools import partial
+from typing import List
+
 from lipo_ros.conversions import seconds_to_duration, seconds_to_time, time_to_seconds
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
 from lipo_ros.nodes.common import spin_node_main
 from lipo_ros.nodes.interpolator import Interpolator
 from lipo_ros.nodes.smoother import make_prioritised_smoother, Smoother
+from lipo_ros.parameters import LIPO_PARAMETERS
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.utilities import remove_ros_args
 
 
@@ -33,7 +40,65 @@ def make_chain(with_interpolator: bool = True, **kwargs):
         interpolator = Interpolator(subscribe_plans=False, **kwargs)
         smoother.plan_listeners.append(lambda plan: interpolator.submit_plan(*plan_as_sent(plan)))
         nodes.append(interpolator)
+    SharedParameters(nodes)
     return nodes
+
+
+class SharedParameters:
+    """
+    Keeps the writable LiPo parameters equal on the nodes of the one-process chain.
+
+    Each node declares them (each uses some: the receiver validates chunks against the limits
+    and the timing rules, the interpolator clamps to the limits, the smoother uses them all),
+    so a change on one node alone left the others on the old values: ``ros2 param set
+    /lipo_smoother position_upper_rad ...`` moved the smoother's limits but not the
+    receiver's clamp or the interpolator's. Now a change on any of them is validated on every
+    node first (rejected as a whole, with the node and the reason, if one refuses it) and
+    then applied to all. In split deployments each process has its own copy: set it on each.
+    """
+
+    NAMES = frozenset(spec.name for spec in LIPO_PARAMETERS if not spec.read_only)
+
+    def __init__(self, nodes: List[Node]):
+        self._nodes = list(nodes)
+        self._forwarding = False
+        for node in self._nodes:
+            node.add_on_set_parameters_callback(partial(self._check, node))
+            node.add_post_set_parameters_callback(partial(self._forward, node))
+
+    def _shared(self, parameters: List[Parameter]) -> List[Parameter]:
+        return [p for p in parameters if p.name in self.NAMES]
+
+    def _check(self, origin: Node, parameters: List[Parameter]) -> SetParametersResult:
+        shared = self._shared(parameters)
+        if self._forwarding or not shared:
+            return SetParametersResult(successful=True)
+        for node in self._nodes:
+            if node is origin:
+                continue
+            result = node.parameters.check(shared)
+            if not result.successful:
+                return SetParametersResult(
+                    successful=False, reason=f'{node.get_name()} (same process): '
+                                             f'{result.reason}')
+        return SetParametersResult(successful=True)
+
+    def _forward(self, origin: Node, parameters: List[Parameter]) -> None:
+        shared = self._shared(parameters)
+        if self._forwarding or not shared:
+            return
+        self._forwarding = True
+        try:
+            for node in self._nodes:
+                if node is origin:
+                    continue
+                result = node.set_parameters_atomically(shared)
+                if not result.successful:  # checked above, so only if a node changed since
+                    node.get_logger().error(f'shared parameter change from '
+                                            f'{origin.get_name()} not applied here: '
+                                            f'{result.reason}')
+        finally:
+            self._forwarding = False
 
 
 def plan_as_sent(plan):
@@ -73,4 +138,4 @@ def make_prioritised_chain():
     return nodes
 
 
-__all__ = ['make_chain', 'make_prioritised_chain', 'smoother_main']
+__all__ = ['make_chain', 'make_prioritised_chain', 'SharedParameters', 'smoother_main']

@@ -163,6 +163,10 @@ class LipoParameters:
         """Return the value of one parameter (arrays as lists, unset arrays as [])."""
         return parameter_values(self._node, [self._specs[name]])[name]
 
+    def check(self, parameters: List[Parameter]) -> SetParametersResult:
+        """Validate a proposed change as this node would, without applying it."""
+        return self._validate(parameters)
+
     def _validate(self, parameters: List[Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in parameters if p.name in self._specs}
         if not changes:

@@ -104,7 +104,9 @@ class Smoother(Node):
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
-        self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
+        self._diagnostics_timer = self.create_timer(value('diagnostics_period_s'),
+                                                    self._publish_diagnostics)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
 
     # ------------------------------------------------------------------------ parameters
@@ -114,6 +116,13 @@ class Smoother(Node):
             return (f'initial_positions: needs {len(values["joint_names"])} values (one per '
                     f'joint) or none, got {len(initial)}')
         return ''
+
+    def _on_parameters_set(self, parameters) -> None:
+        for parameter in parameters:
+            if parameter.name == 'diagnostics_period_s':
+                # reset(): the new period counts from now, not after the old deadline.
+                self._diagnostics_timer.timer_period_ns = int(round(parameter.value * 1e9))
+                self._diagnostics_timer.reset()
 
     def _on_config(self, config) -> None:
         # Called between callbacks of this single-threaded node: the swap is atomic with
