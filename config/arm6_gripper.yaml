@@ -12,8 +12,8 @@
     position_lower_rad: [-3.14, -3.14, -3.14, -3.14, -3.14, -6.28, 0.0]
     position_upper_rad: [3.14, 3.14, 3.14, 3.14, 3.14, 6.28, 0.085]
     output_mode: both
-    command_topic: /arm_controller/joint_trajectory
-    array_command_topic: /forward_position_controller/commands
+    command_topic: arm_controller/joint_trajectory
+    array_command_topic: forward_position_controller/commands
     # Task-space bound of the tool flange (diagnostics and /lipo/metrics, in mm). The URDF
     # comes from robot_description (robot_state_publisher); for the example robot set
     # urdf_path to the installed share/lipo_ros/config/arm6_gripper.urdf.

@@ -56,29 +56,32 @@
     # initial_positions: [0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0]
 
     # --- topics (read-only; remap or set here) ------------------------------------------
-    chunk_topic: /policy/action_chunk               # JointTrajectory chunks in
-    chunk_array_topic: /policy/action_chunk_array   # Float64MultiArray chunks in
+    # Relative names resolve in the node's namespace (__ns:=/robot1 -> /robot1/joint_states);
+    # a leading slash pins a topic to the root. /diagnostics is always absolute.
+    chunk_topic: policy/action_chunk               # JointTrajectory chunks in
+    chunk_array_topic: policy/action_chunk_array   # Float64MultiArray chunks in
     array_latency_s: 0.1            # unstamped array chunks: observation = arrival - this
-    validated_chunk_topic: /lipo/chunk              # receiver -> smoother
-    request_topic: /policy/chunk_request            # std_msgs/Header: infer the next chunk
-    joint_states_topic: /joint_states
-    plan_topic: /lipo/plan                          # smoother -> interpolator
+    validated_chunk_topic: lipo/chunk              # receiver -> smoother
+    request_topic: policy/chunk_request            # std_msgs/Header: infer the next chunk
+    joint_states_topic: joint_states
+    plan_topic: lipo/plan                          # smoother -> interpolator
     diagnostics_period_s: 1.0
+    hardware_id: ''                 # of the /diagnostics statuses; '' = the namespace
     # Task-space deviation bound (paper Sec. III-D): the chain base -> tip of the robot's URDF.
     # Empty tip link = off. The URDF comes from urdf_path, or else from robot_description_topic
     # (std_msgs/String, transient local, as robot_state_publisher publishes it).
     kinematics_base_link: ''
     kinematics_tip_link: ''
     urdf_path: ''
-    robot_description_topic: /robot_description
+    robot_description_topic: robot_description
     executor_priority: 20           # SCHED_FIFO of the smoother executable's executor thread
                                     # (chunk -> plan); below realtime_priority; 0 = normal
 
     # --- interpolator -------------------------------------------------------------------
     rate_hz: 400.0                  # command rate to the controller
     output_mode: joint_trajectory   # joint_trajectory | float64_array | both
-    command_topic: /arm_controller/joint_trajectory
-    array_command_topic: /forward_position_controller/commands
+    command_topic: arm_controller/joint_trajectory
+    array_command_topic: forward_position_controller/commands
     point_time_from_start_s: 0.0025 # JTC: stamp 0, the point is the trajectory at now + this
                                     # (read-only at runtime)
     realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)

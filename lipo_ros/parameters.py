@@ -115,24 +115,24 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
 )
 
 RECEIVER_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('chunk_topic', STRING, '/policy/action_chunk',
+    _S('chunk_topic', STRING, 'policy/action_chunk',
        'JointTrajectory chunks in (header.stamp = observation time).', read_only=True),
-    _S('chunk_array_topic', STRING, '/policy/action_chunk_array',
+    _S('chunk_array_topic', STRING, 'policy/action_chunk_array',
        'Float64MultiArray chunks in (layout [H, J] or flat H*J).', read_only=True),
     _S('array_latency_s', DOUBLE, 0.1,
        'Float64MultiArray chunks carry no stamp: observation = arrival - this latency, s.',
        0.0, 10.0),
-    _S('validated_chunk_topic', STRING, '/lipo/chunk',
+    _S('validated_chunk_topic', STRING, 'lipo/chunk',
        'Validated chunks out, in joint_names order.', read_only=True),
 )
 
 SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('validated_chunk_topic', STRING, '/lipo/chunk', 'Validated chunks in.', read_only=True),
-    _S('plan_topic', STRING, '/lipo/plan', 'Smoothed plan out (for the interpolator).',
+    _S('validated_chunk_topic', STRING, 'lipo/chunk', 'Validated chunks in.', read_only=True),
+    _S('plan_topic', STRING, 'lipo/plan', 'Smoothed plan out (for the interpolator).',
        read_only=True),
-    _S('request_topic', STRING, '/policy/chunk_request',
+    _S('request_topic', STRING, 'policy/chunk_request',
        'std_msgs/Header published when the next chunk should be inferred.', read_only=True),
-    _S('joint_states_topic', STRING, '/joint_states', 'Measured joint states in.',
+    _S('joint_states_topic', STRING, 'joint_states', 'Measured joint states in.',
        read_only=True),
     _S('joint_state_timeout_s', DOUBLE, 5.0,
        'Warn (ERROR diagnostic) when no joint state came within this time, s.', 0.1, 3600.0),
@@ -149,7 +149,7 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
        read_only=True),
     _S('urdf_path', STRING, '',
        'URDF file of the robot; empty = read robot_description_topic.', read_only=True),
-    _S('robot_description_topic', STRING, '/robot_description',
+    _S('robot_description_topic', STRING, 'robot_description',
        'URDF as std_msgs/String (transient local, as robot_state_publisher publishes it).',
        read_only=True),
     _S('executor_priority', INT, 20,
@@ -159,16 +159,16 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('plan_topic', STRING, '/lipo/plan', 'Smoothed plan in.', read_only=True),
+    _S('plan_topic', STRING, 'lipo/plan', 'Smoothed plan in.', read_only=True),
     _S('rate_hz', DOUBLE, 400.0, 'Command rate to the controller, Hz.', 1.0, 2000.0,
        read_only=True),
     _S('output_mode', STRING, 'joint_trajectory',
        "'joint_trajectory' (JTC), 'float64_array' (forward_position_controller) or 'both'.",
        read_only=True),
-    _S('command_topic', STRING, '/arm_controller/joint_trajectory',
+    _S('command_topic', STRING, 'arm_controller/joint_trajectory',
        'JointTrajectory commands out (single point, positions + velocities + accelerations).',
        read_only=True),
-    _S('array_command_topic', STRING, '/forward_position_controller/commands',
+    _S('array_command_topic', STRING, 'forward_position_controller/commands',
        'Float64MultiArray position commands out.', read_only=True),
     _S('point_time_from_start_s', DOUBLE, 0.0025,
        'time_from_start of the streamed point (stamp 0 = now); the point is the trajectory at '
@@ -179,6 +179,14 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('realtime_priority', INT, 50,
        'SCHED_FIFO priority of the loop thread (0 = normal scheduling); falls back with a '
        'warning when not permitted.', 0, 99, read_only=True),
+)
+
+# Declared by every node: how it presents itself next to other robots.
+NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
+    _S('hardware_id', STRING, '',
+       "hardware_id of this node's /diagnostics statuses, which tells robots apart; empty = "
+       "the node's namespace without the leading slash ('lipo_ros' in the root namespace).",
+       read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')

@@ -4,14 +4,24 @@ The three nodes over real topics, in sim time, with a fake policy answering requ
 Time is driven by the test (see node_harness.py), so the runs are deterministic.
 """
 
-from lipo_ros.conversions import seconds_to_time
+from diagnostic_msgs.msg import DiagnosticArray
+from domain_coordinator import domain_id as reserved_domain
+from lipo_ros.conversions import plan_from_joint_trajectory, seconds_to_time
 from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.nodes.bringup import make_chain
+from lipo_ros.nodes.simulation import PolicyStandIn
 from node_harness import (Biased, chain, DT, JOINTS, kw, record_outcomes, run_for, START_S,
                           TICK, truth)
 import numpy as np
+from numpy.testing import assert_allclose
 import pytest
+import rclpy
+from rclpy.context import Context
 from rclpy.parameter import Parameter
-from ros_helpers import spin_pending
+from ros_helpers import SimClock, spin_pending, wait_for_matched
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header
+from trajectory_msgs.msg import JointTrajectory
 
 
 def test_chain_streams_at_400hz_without_stalls_within_bounds(ros_env):
@@ -226,3 +236,98 @@ def test_frozen_window_covers_the_qp_budget_until_chunk_times_are_measured(ros_e
     assert smoother._handoff_estimate_s() == pytest.approx(
         float(np.percentile([0.001, 0.002, 0.001, 0.003, 0.002], 95)) + HANDOFF_MARGIN_S,
         abs=1e-12)
+
+
+# Robot 2 stands elsewhere: a jump to robot 1's joint states would be far outside any bound.
+ROBOT2_OFFSET = np.array([0.3, -0.2, 0.15])
+
+
+def test_two_namespaced_chains_on_one_domain_stay_apart(ros_env):
+    # Two robots, as two launches with __ns:=/robot1 and __ns:=/robot2 would start them, on
+    # the default (relative) topic names: each chain must start from its own joint states,
+    # answer its own policy and command its own controller, and nothing may reach the root.
+    robots = {'/robot1': np.zeros(3), '/robot2': ROBOT2_OFFSET}
+    overrides = [Parameter('use_sim_time', value=True), Parameter('joint_names', value=JOINTS),
+                 Parameter('joint_state_timeout_s', value=1.0)]
+    listener = ros_env.create_node('listener')
+    chains, commands, plans, statuses, sim = {}, {}, {}, [], {}
+    followers = []
+    for seed, (namespace, offset) in enumerate(robots.items()):
+        nodes = make_chain(context=ros_env.context, namespace=namespace,
+                           parameter_overrides=overrides)
+        biased = Biased(seed=seed)
+        policy = PolicyStandIn(lambda t, biased=biased, offset=offset: biased(t) + offset, 0.1,
+                               JOINTS, DT, context=ros_env.context, namespace=namespace,
+                               parameter_overrides=[Parameter('use_sim_time', value=True)])
+        for node in nodes + [policy]:
+            ros_env.add_node(node)
+        chains[namespace] = nodes + [policy]
+        followers += nodes + [policy]
+        commands[namespace], plans[namespace] = [], []
+        listener.create_subscription(
+            JointTrajectory, f'{namespace}/arm_controller/joint_trajectory',
+            lambda msg, out=commands[namespace]: out.append(
+                (sim['clock'].now_s, np.array(msg.points[0].positions))), 10)
+        listener.create_subscription(
+            JointTrajectory, f'{namespace}/lipo/plan',
+            lambda msg, out=plans[namespace]: out.append(plan_from_joint_trajectory(msg, JOINTS)),
+            10)
+    at_root = []
+    for topic in ('/arm_controller/joint_trajectory', '/lipo/plan', '/policy/chunk_request'):
+        message_type = Header if topic.endswith('request') else JointTrajectory
+        listener.create_subscription(message_type, topic, at_root.append, 10)
+    listener.create_subscription(DiagnosticArray, '/diagnostics',
+                                 lambda msg: statuses.extend(msg.status), 50)
+    clock = sim['clock'] = SimClock(ros_env, start_s=START_S, followers=followers)
+    state_node = ros_env.create_node('state_publishers')
+    for namespace, offset in robots.items():
+        publisher = state_node.create_publisher(JointState, f'{namespace}/joint_states', 10)
+        assert wait_for_matched(ros_env.executor, publisher, 10.0)
+        publisher.publish(JointState(name=JOINTS, position=(truth(START_S) + offset).tolist()))
+    for namespace in robots:
+        smoother = chains[namespace][1]
+        assert ros_env.spin_until(lambda: smoother.timeline.started, 5.0), namespace
+    run_for(ros_env, clock, 2.0)
+
+    for namespace, offset in robots.items():
+        receiver, smoother, interpolator, policy = chains[namespace]
+        assert smoother.get_fully_qualified_name() == f'{namespace}/lipo_smoother'
+        # The hold plan at start-up is this robot's own joint state.
+        _, _, first_plan = plans[namespace][0]
+        assert_allclose(first_plan[0], truth(START_S) + offset, atol=1e-9)
+        # Its own policy's chunks only: one accepted chunk per chunk its policy sent, none
+        # rejected (a chunk of the other robot would be 0.2-0.3 rad off: a jump reject).
+        assert smoother.accepted >= 3 and smoother.rejects.total == 0, namespace
+        assert receiver.accepted == len(policy.sent), namespace
+        # Its own controller: the whole stream near this robot's motion, never the other's.
+        times = np.array([t for t, _ in commands[namespace]])
+        stream = np.array([q for _, q in commands[namespace]])
+        assert len(stream) >= 0.9 * 2.0 * 400, namespace
+        # Within chunk bias (0.02) plus the lag of the first chunk; the robots are 0.3 apart.
+        assert np.max(np.abs(stream - (truth(times) + offset))) < 0.05, namespace
+    assert at_root == []
+    names = {(status.name, status.hardware_id) for status in statuses}
+    for namespace in robots:
+        robot = namespace.strip('/')
+        for node, component in (('lipo_chunk_receiver', 'chunks'),
+                                ('lipo_smoother', 'smoother'),
+                                ('lipo_interpolator', 'interpolator')):
+            assert (f'{namespace}/{node}: {component}', robot) in names, names
+
+
+def test_one_process_chain_renamed_with_node_remap_keeps_three_names():
+    # smoother --ros-args -r __node:=left_arm: rcl applies the remap to every node of the
+    # process, so all three were /left_arm (services and parameters of one name, twice).
+    with reserved_domain() as domain:
+        context = Context()
+        rclpy.init(args=['smoother', '--ros-args', '-r', '__node:=left_arm', '-r',
+                         '__ns:=/robot1'], context=context, domain_id=domain)
+        try:
+            nodes = make_chain(context=context)
+            names = [node.get_fully_qualified_name() for node in nodes]
+            assert names == ['/robot1/left_arm_chunk_receiver', '/robot1/left_arm_smoother',
+                             '/robot1/left_arm_interpolator']
+            for node in nodes:
+                node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)

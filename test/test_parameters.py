@@ -7,7 +7,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from lipo_ros.nodes.bringup import make_chain
 from lipo_ros.parameters import (config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  INTERPOLATOR_PARAMETERS, LIPO_PARAMETERS, load_parameters_yaml,
-                                 RECEIVER_PARAMETERS, SMOOTHER_PARAMETERS)
+                                 NODE_PARAMETERS, RECEIVER_PARAMETERS, SMOOTHER_PARAMETERS)
 from node_harness import chain, run_for, TICK
 import numpy as np
 from numpy.testing import assert_allclose
@@ -18,7 +18,8 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from ros_helpers import spin_future
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ALL_SPECS = LIPO_PARAMETERS + RECEIVER_PARAMETERS + SMOOTHER_PARAMETERS + INTERPOLATOR_PARAMETERS
+ALL_SPECS = (LIPO_PARAMETERS + RECEIVER_PARAMETERS + SMOOTHER_PARAMETERS + INTERPOLATOR_PARAMETERS
+             + NODE_PARAMETERS)
 
 
 def test_every_spec_has_a_description_and_numeric_ones_a_range():

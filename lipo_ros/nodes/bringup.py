@@ -32,16 +32,59 @@ def make_chain(with_interpolator: bool = True, **kwargs):
     ``with_interpolator=False`` leaves the interpolator out (it runs in its own process, e.g.
     on the robot PC: its 400 Hz loop then shares no GIL with the QP).
     """
-    receiver = ChunkReceiver(**kwargs)
-    smoother = Smoother(subscribe_validated_chunks=False, **kwargs)
+    prefix = remapped_node_name(**kwargs)
+    receiver = ChunkReceiver(**_named(kwargs, prefix, ChunkReceiver))
+    smoother = Smoother(subscribe_validated_chunks=False, **_named(kwargs, prefix, Smoother))
     receiver.chunk_listeners.append(smoother.submit_chunk)
     nodes = [receiver, smoother]
     if with_interpolator:
-        interpolator = Interpolator(subscribe_plans=False, **kwargs)
+        interpolator = Interpolator(subscribe_plans=False,
+                                    **_named(kwargs, prefix, Interpolator))
         smoother.plan_listeners.append(lambda plan: interpolator.submit_plan(*plan_as_sent(plan)))
         nodes.append(interpolator)
     SharedParameters(nodes)
+    if prefix:
+        smoother.get_logger().info(
+            f'__node:={prefix} names the chain: '
+            + ', '.join(node.get_fully_qualified_name() for node in nodes))
     return nodes
+
+
+# The default node names are this prefix and one suffix per node (lipo_smoother, ...).
+DEFAULT_PREFIX = 'lipo'
+_SUFFIXES = {ChunkReceiver: '_chunk_receiver', Smoother: '_smoother',
+             Interpolator: '_interpolator'}
+_PROBE_NAME = 'lipo_chain_name_probe'
+
+
+def remapped_node_name(context=None, cli_args=None, use_global_arguments=True,
+                       **_) -> str:
+    """
+    Return the name a ``__node:=`` remap gives every node of this context, or '' if none.
+
+    rcl applies such a remap to every node in the process: ``smoother --ros-args -r
+    __node:=arm`` made all three nodes ``/arm`` (their services and parameters collided). A
+    probe node that is never spun shows whether the remap is there; the chain then takes the
+    remapped name as the prefix of its three names (arm_chunk_receiver, arm_smoother,
+    arm_interpolator) and gives each node its own remap, which rcl applies before the
+    global one. ``__node:=lipo`` thus gives the default names.
+    """
+    probe = Node(_PROBE_NAME, context=context, cli_args=cli_args,
+                 use_global_arguments=use_global_arguments, enable_rosout=False,
+                 start_parameter_services=False)
+    name = probe.get_name()
+    probe.destroy_node()
+    return '' if name == _PROBE_NAME else name
+
+
+def _named(kwargs: dict, prefix: str, node_class) -> dict:
+    """Return the node's kwargs, with a node-local name remap when the chain is renamed."""
+    if not prefix:
+        return kwargs
+    named = dict(kwargs)
+    named['cli_args'] = list(kwargs.get('cli_args') or []) + [
+        '--ros-args', '-r', f'__node:={prefix}{_SUFFIXES[node_class]}']
+    return named
 
 
 class SharedParameters:
@@ -73,6 +116,11 @@ class SharedParameters:
         shared = self._shared(parameters)
         if self._forwarding or not shared:
             return SetParametersResult(successful=True)
+        # The node that was asked first (rclpy runs this callback before the node's own): a
+        # change it refuses is refused, and logged, there, as without the other nodes.
+        result = origin.parameters.check(parameters)
+        if not result.successful:
+            return result
         for node in self._nodes:
             if node is origin:
                 continue
@@ -138,4 +186,5 @@ def make_prioritised_chain():
     return nodes
 
 
-__all__ = ['make_chain', 'make_prioritised_chain', 'SharedParameters', 'smoother_main']
+__all__ = ['make_chain', 'make_prioritised_chain', 'remapped_node_name', 'SharedParameters',
+           'smoother_main']

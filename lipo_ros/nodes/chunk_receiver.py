@@ -12,8 +12,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import (chunk_from_float64_array, chunk_from_joint_trajectory,
                                   chunk_to_serialized_trajectory)
 from lipo_ros.core.chunk import ChunkError
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, LipoParameters, publish_diagnostics,
-                                   RejectCounter, spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, LipoParameters,
+                                   publish_diagnostics, RejectCounter, spin_node_main)
 from lipo_ros.parameters import RECEIVER_PARAMETERS
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
@@ -39,10 +39,11 @@ class ChunkReceiver(Node):
                                                 CHUNK_QOS)
         # raw: serialized chunks are decoded with numpy, not converted by rclpy (see
         # conversions); on the chunk -> plan path that is most of the decode time.
-        self.create_subscription(JointTrajectory, value('chunk_topic'), self._on_trajectory,
-                                 CHUNK_QOS, raw=True)
-        self.create_subscription(Float64MultiArray, value('chunk_array_topic'), self._on_array,
-                                 CHUNK_QOS)
+        self.foreign_inputs = ForeignInputs(self)
+        self.foreign_inputs.subscribe(JointTrajectory, value('chunk_topic'), self._on_trajectory,
+                                      CHUNK_QOS, raw=True)
+        self.foreign_inputs.subscribe(Float64MultiArray, value('chunk_array_topic'),
+                                      self._on_array, CHUNK_QOS)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_diagnostics)

@@ -1,6 +1,7 @@
 """What the three nodes share: parameter declaration and validation, QoS, diagnostics, main()."""
 
 from collections import Counter
+import copy
 import faulthandler
 import gc
 import os
@@ -10,17 +11,20 @@ from typing import Callable, Dict, Iterable, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
-                                 LIPO_PARAMETERS, ParameterSpec, STRING, STRING_ARRAY)
+                                 LIPO_PARAMETERS, NODE_PARAMETERS, ParameterSpec, STRING,
+                                 STRING_ARRAY)
 from lipo_ros.realtime import set_fifo_priority
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
-                       ReliabilityPolicy)
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSPolicyKind,
+                       QoSProfile, ReliabilityPolicy)
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 # Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
 # are worth queueing (a backlog of old chunks would only be rejected as stale).
@@ -46,6 +50,56 @@ DIAGNOSTICS_QOS = 10
 ROBOT_DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                    reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+# The subscriptions that users feed from their own publishers (chunks, joint states, the
+# URDF) take start-up overrides of the two policies that decide whether endpoints match at
+# all: qos_overrides.<resolved topic>.subscription.reliability / .durability (read-only
+# parameters, rclpy's QoSOverridingOptions). History and depth stay as designed above.
+FOREIGN_INPUT_OVERRIDES = QoSOverridingOptions(
+    policy_kinds=(QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
+
+
+class ForeignInputs:
+    """
+    Creates the subscriptions fed by the user's publishers, and says why one hears nothing.
+
+    A best-effort policy publisher (sensor-data QoS) never matches the reliable chunk
+    subscription, nor a volatile robot_description publisher the transient-local URDF
+    subscription: DDS then delivers nothing. On such a publisher a WARN names the topic, the
+    policy and the two fixes, and ``incompatible[topic]`` counts the events.
+    """
+
+    def __init__(self, node: Node):
+        self._node = node
+        self.incompatible: Counter = Counter()
+
+    def subscribe(self, msg_type, topic: str, callback, qos, **kwargs):
+        """Create the subscription with QoS overrides and the incompatible-QoS warning."""
+        resolved = self._node.resolve_topic_name(topic)
+        # A copy: rclpy writes the overrides into the profile it is given, and the profiles
+        # here are module constants shared by every node of the process.
+        qos = copy.copy(qos) if isinstance(qos, QoSProfile) else QoSProfile(depth=qos)
+        holder = []
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._on_incompatible(resolved, holder[0], info))
+        subscription = self._node.create_subscription(
+            msg_type, topic, callback, qos, event_callbacks=events,
+            qos_overriding_options=FOREIGN_INPUT_OVERRIDES, **kwargs)
+        holder.append(subscription)
+        return subscription
+
+    def _on_incompatible(self, topic: str, subscription, info) -> None:
+        self.incompatible[topic] += 1
+        policy = QoSPolicyKind(info.last_policy_kind).name.lower()
+        wanted = {'reliability': subscription.qos_profile.reliability.name.lower(),
+                  'durability': subscription.qos_profile.durability.name.lower()}
+        self._node.get_logger().warning(
+            f'a publisher on {topic} has QoS incompatible with this subscription ({policy}: '
+            f'it needs {wanted.get(policy, "a compatible setting")}): nothing it sends '
+            f'arrives. Publish with {policy} {wanted.get(policy, "matching")}, or start this '
+            f'node with -p qos_overrides.{topic}.subscription.{policy}:=<the value of the '
+            f'publisher> ({self.incompatible[topic]} such publishers so far)')
+
 
 _TYPES = {
     BOOL: Parameter.Type.BOOL, INT: Parameter.Type.INTEGER, DOUBLE: Parameter.Type.DOUBLE,
@@ -146,7 +200,8 @@ class LipoParameters:
                  on_config: Callable[[object], None],
                  extra_check: Optional[Callable[[Dict[str, object]], str]] = None):
         self._node = node
-        self._specs = {s.name: s for s in list(LIPO_PARAMETERS) + list(extra_specs)}
+        self._specs = {s.name: s for s in
+                       list(LIPO_PARAMETERS) + list(extra_specs) + list(NODE_PARAMETERS)}
         self._on_config = on_config
         self._extra_check = extra_check
         declare_specs(node, self._specs.values())
@@ -217,12 +272,25 @@ class RejectCounter:
 
 def publish_diagnostics(node: Node, publisher, component: str, level: bytes, message: str,
                         values: Dict[str, object]) -> None:
-    """Publish one DiagnosticArray with a single status named '<node>: <component>'."""
+    """
+    Publish one DiagnosticArray with a status named '<fully qualified node name>: <component>'.
+
+    The namespace in the name and the hardware_id tell robots apart on the one /diagnostics
+    topic they share (two robots' '/robot1/lipo_smoother: smoother' and
+    '/robot2/lipo_smoother: smoother'; before, both were 'lipo_smoother: smoother').
+    """
     array = DiagnosticArray()
     array.header.stamp = node.get_clock().now().to_msg()
-    array.status = [diagnostic_status(f'{node.get_name()}: {component}', 'lipo_ros', level,
-                                      message, values)]
+    array.status = [diagnostic_status(f'{node.get_fully_qualified_name()}: {component}',
+                                      hardware_id(node), level, message, values)]
     publisher.publish(array)
+
+
+def hardware_id(node: Node) -> str:
+    """Return the hardware_id parameter, or the namespace without '/' when it is empty."""
+    configured = node.get_parameter('hardware_id').value if node.has_parameter(
+        'hardware_id') else ''
+    return configured or node.get_namespace().strip('/') or 'lipo_ros'
 
 
 def diagnostic_status(name: str, hardware_id: str, level: bytes, message: str,

@@ -21,7 +21,7 @@ Inference = Callable[[float], np.ndarray]
 
 class PolicyStandIn(Node):
     """
-    Answers each /policy/chunk_request after a latency with a chunk from ``infer(t_obs)``.
+    Answers each policy/chunk_request after a latency with a chunk from ``infer(t_obs)``.
 
     The chunk is stamped with the request time (the observation it was "inferred" from).
     ``latency`` is the inference latency in seconds, or a callable returning the next one.
@@ -33,9 +33,9 @@ class PolicyStandIn(Node):
     def __init__(self, infer: Inference, latency,
                  joint_names: Sequence[str], dt: float, *, as_array: bool = False,
                  check_period_s: float = 0.0025, node_name: str = 'policy_stand_in',
-                 request_topic: str = '/policy/chunk_request',
-                 chunk_topic: str = '/policy/action_chunk',
-                 array_topic: str = '/policy/action_chunk_array', **kwargs):
+                 request_topic: str = 'policy/chunk_request',
+                 chunk_topic: str = 'policy/action_chunk',
+                 array_topic: str = 'policy/action_chunk_array', **kwargs):
         super().__init__(node_name, **kwargs)
         self._infer = infer
         self.latency = latency
@@ -97,13 +97,13 @@ class SimulatedArm(Node):
     """
     A position-controlled arm: follows streamed commands with a first-order lag.
 
-    Publishes /joint_states at ``rate_hz``; reads single-point JointTrajectory commands.
+    Publishes joint_states at ``rate_hz``; reads single-point JointTrajectory commands.
     """
 
     def __init__(self, joint_names: Sequence[str], initial_positions, *, rate_hz: float = 100.0,
                  time_constant_s: float = 0.02, node_name: str = 'simulated_arm',
-                 command_topic: str = '/arm_controller/joint_trajectory',
-                 joint_states_topic: str = '/joint_states', **kwargs):
+                 command_topic: str = 'arm_controller/joint_trajectory',
+                 joint_states_topic: str = 'joint_states', **kwargs):
         super().__init__(node_name, **kwargs)
         self.joint_names = list(joint_names)
         self.position = np.asarray(initial_positions, dtype=float).copy()

@@ -18,10 +18,10 @@ from lipo_ros.core.kinematics import KinematicsError, SerialChain
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
-                                   PLAN_QOS, prioritise_calling_thread, publish_diagnostics,
-                                   RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
-                                   spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
+                                   LipoParameters, PLAN_QOS, prioritise_calling_thread,
+                                   publish_diagnostics, RejectCounter, REQUEST_QOS,
+                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
@@ -92,14 +92,16 @@ class Smoother(Node):
                                                      PLAN_QOS)
         self._request_publisher = self.create_publisher(Header, value('request_topic'),
                                                         REQUEST_QOS)
-        self._metrics_publisher = self.create_publisher(Float64MultiArray, '/lipo/metrics', 10)
+        # Relative like every other topic, so it moves with the namespace (remap to rename).
+        self._metrics_publisher = self.create_publisher(Float64MultiArray, 'lipo/metrics', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
+        self.foreign_inputs = ForeignInputs(self)
         if subscribe_validated_chunks:
-            self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
-                                     self._on_chunk_message, CHUNK_QOS, raw=True)
-        self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
-                                 JOINT_STATE_QOS)
+            self.foreign_inputs.subscribe(JointTrajectory, value('validated_chunk_topic'),
+                                          self._on_chunk_message, CHUNK_QOS, raw=True)
+        self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
+                                      self._on_joint_state, JOINT_STATE_QOS)
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
@@ -158,7 +160,7 @@ class Smoother(Node):
             return
         topic = value('robot_description_topic')
         self.kinematics_status = f'waiting for the URDF on {topic}'
-        self.create_subscription(String, topic, lambda msg: self.load_kinematics(
+        self.foreign_inputs.subscribe(String, topic, lambda msg: self.load_kinematics(
             msg.data, topic), ROBOT_DESCRIPTION_QOS)
 
     def load_kinematics(self, urdf: str, source: str) -> bool:
@@ -361,8 +363,9 @@ class Smoother(Node):
             self._start(now_s, np.asarray(initial, dtype=float), 'configured initial position')
         elif not self._joint_state_warned:
             self._joint_state_warned = True
+            topic = self.resolve_topic_name(self.parameters.value('joint_states_topic'))
             self.get_logger().error(
-                f'no joint state on {self.parameters.value("joint_states_topic")} within '
+                f'no joint state on {topic} within '
                 f'{timeout:.1f} s: not moving until one arrives (set initial_positions to '
                 'start without one)')
 
