@@ -2,12 +2,14 @@
 
 from lipo_ros.conversions import seconds_to_duration
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
+from lipo_ros.nodes.smoother import Smoother
 import numpy as np
 import pytest
 from rcl_interfaces.msg import Log
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data, QoSProfile, ReliabilityPolicy
 from ros_helpers import wait_for_matched
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 JOINTS = ['j1', 'j2']
@@ -72,3 +74,16 @@ def test_the_reliability_override_lets_best_effort_chunks_in(ros_env, override):
         ros_env.spin_until(lambda: False, 0.05)
     assert ros_env.spin_until(lambda: receiver.accepted >= 1, 5.0), receiver.rejects.counts
     assert receiver.rejects.total == 0 and receiver.foreign_inputs.incompatible[topic] == 0
+
+
+def test_a_volatile_robot_description_publisher_is_reported(ros_env):
+    # robot_state_publisher latches the URDF (transient local); a volatile publisher does not
+    # match the smoother's transient-local subscription, so the task-space bound never loads.
+    smoother = ros_env.add_node(Smoother(context=ros_env.context, parameter_overrides=[
+        Parameter('joint_names', value=JOINTS), Parameter('kinematics_base_link', value='base'),
+        Parameter('kinematics_tip_link', value='tool0')]))
+    publisher_node = ros_env.create_node('volatile_description')
+    publisher_node.create_publisher(String, 'robot_description', 1)
+    topic = '/robot_description'
+    assert ros_env.spin_until(lambda: smoother.foreign_inputs.incompatible[topic] >= 1, 10.0)
+    assert smoother.kinematics_status == 'waiting for the URDF on /robot_description'

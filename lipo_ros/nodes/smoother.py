@@ -158,7 +158,7 @@ class Smoother(Node):
                 return
             self.load_kinematics(urdf, f'urdf_path {path}')
             return
-        topic = value('robot_description_topic')
+        topic = self.resolve_topic_name(value('robot_description_topic'))
         self.kinematics_status = f'waiting for the URDF on {topic}'
         self.foreign_inputs.subscribe(String, topic, lambda msg: self.load_kinematics(
             msg.data, topic), ROBOT_DESCRIPTION_QOS)
