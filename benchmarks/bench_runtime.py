@@ -21,8 +21,14 @@ Scenarios, each ``--seconds`` long:
   idle      the interpolator streams a hold plan, no chunks
   stream    a policy answers requests (0.1 s latency; a new chunk every 25 steps)
   heavy     a policy answers a request every action step (30 chunks/s, 30x the normal load)
+  inputs1k  stream in sim time, with /clock and /joint_states at 1 kHz (a simulator's clock,
+            joint_state_broadcaster at a 1 kHz controller rate); the chain runs on
+            use_sim_time, so the 400 Hz ticks are a timer in the executor. Opt-in
+            (--scenarios stream,inputs1k --layouts one); targets against the stream row:
+            executor CPU <= 25 %, chunk -> plan p99 within 1.2x
 
-Reported per scenario and layout: interpolator achieved rate, period p50/p99/max, ticks with
+Reported per scenario and layout: executor thread CPU, interpolator achieved rate, period
+p50/p99/max (on the ROS clock in sim time), ticks with
 a gap > 5 ms (and > 3 ms), CPU per tick (thread time); chunk -> plan published (receiver
 callback entry to the return of the smoother's plan publish(), in the smoother's process),
 its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
@@ -73,10 +79,16 @@ def motion(t):
     return 0.4 * np.sin(1.2 * t + phase)
 
 
-def run_policy(latency_s, duration_s):
-    """Child process: publish the arm's joint state and answer chunk requests."""
+def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False):
+    """
+    Child process: publish the arm's joint state and answer chunk requests.
+
+    ``publish_clock``: also publish /clock (the wall time, as a simulator running in real
+    time) at ``input_rate_hz``, the rate of the joint states too.
+    """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
     from lipo_ros.nodes.simulation import PolicyStandIn
@@ -90,19 +102,33 @@ def run_policy(latency_s, duration_s):
     policy = PolicyStandIn(infer, latency_s, JOINTS, DT) if latency_s >= 0 else None
     state_node = rclpy.create_node('bench_joint_state')
     publisher = state_node.create_publisher(JointState, '/joint_states', 10)
+    clock_publisher = state_node.create_publisher(Clock, '/clock', 10) if publish_clock else None
+    state = JointState(name=JOINTS)
+    clock = Clock()
+    published = [0]
 
     def publish_state():
-        now = time.time()
-        publisher.publish(JointState(name=JOINTS, position=motion(now).tolist()))
+        published[0] += 1
+        now_ns = time.time_ns()
+        if clock_publisher is not None:
+            clock.clock.sec, clock.clock.nanosec = divmod(now_ns, 10**9)
+            clock_publisher.publish(clock)
+        state.header.stamp.sec, state.header.stamp.nanosec = divmod(now_ns, 10**9)
+        state.position = motion(now_ns * 1e-9).tolist()
+        publisher.publish(state)
 
-    state_node.create_timer(0.05, publish_state)
+    state_node.create_timer(1.0 / input_rate_hz, publish_state)
     executor = SingleThreadedExecutor()
     executor.add_node(state_node)
     if policy is not None:
         executor.add_node(policy)
-    deadline = time.monotonic() + duration_s
+    started = time.monotonic()
+    deadline = started + duration_s
     while time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.01)
+    if publish_clock or input_rate_hz > 100:   # can this process keep the rate it was given?
+        print(f'input publisher: {published[0] / (time.monotonic() - started):.0f} Hz '
+              f'of {input_rate_hz:.0f} Hz', flush=True)
     for node in [state_node] + ([policy] if policy else []):
         node.destroy_node()
     rclpy.try_shutdown()
@@ -284,7 +310,8 @@ class ChunkPathProbe:
         receiver_module.chunk_from_joint_trajectory = decode
         self._restore = (receiver_module, original_decode)
         for subscription in receiver.subscriptions:
-            if subscription.topic_name == receiver.parameters.value('chunk_topic'):
+            if subscription.topic_name == receiver.resolve_topic_name(
+                    receiver.parameters.value('chunk_topic')):
                 original_receive = subscription.callback
 
                 def on_trajectory(msg, original=original_receive):
@@ -379,7 +406,8 @@ class ChunkPathProbe:
         return result
 
 
-def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None):
+def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
+                 input_rate_hz=20.0, sim_time=False, events_executor=False):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -400,11 +428,17 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
                  Parameter('execution_horizon_steps', value=horizon_steps)]
     if qp_max_rounds is not None:
         overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
+    if sim_time:
+        overrides.append(Parameter('use_sim_time', value=True))
     nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
     interpolator = nodes[2] if layout == 'one' else None
-    executor = SingleThreadedExecutor(context=context)
+    if events_executor:
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor(context=context)
+    else:
+        executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
     probe = ChunkPathProbe(receiver, smoother)
@@ -415,7 +449,9 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     measure_until = measure_from + seconds
     children = [subprocess.Popen([sys.executable, __file__, '--role', 'policy',
                                   '--latency', str(latency_s),
-                                  '--seconds', str(measure_until + 1.0 - time.monotonic())])]
+                                  '--input-rate', str(input_rate_hz)]
+                                 + (['--publish-clock'] if sim_time else [])
+                                 + ['--seconds', str(measure_until + 1.0 - time.monotonic())])]
     reference_path = tempfile.mktemp(prefix='lipo_bench_reference_', suffix='.json')
     children.append(subprocess.Popen([sys.executable, __file__, '--role', 'reference',
                                       '--measure-from', repr(measure_from),
@@ -443,9 +479,11 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         receipts.clear()
         accepted_before = smoother.accepted
         cpu_start = time.process_time()
+        executor_cpu_start = time.thread_time()   # this thread spins the executor
         steal_start = steal_seconds()
         wait_until(executor, measure_until)
         cpu_percent = (time.process_time() - cpu_start) / seconds * 100.0
+        executor_cpu_percent = (time.thread_time() - executor_cpu_start) / seconds * 100.0
         steal_ms_per_s = (steal_seconds() - steal_start) / seconds * 1e3
         accepted = smoother.accepted - accepted_before
         if interpolator is not None:
@@ -470,8 +508,12 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         stats.update({
             'scenario': name,
             'layout': ('split-plain' if plain_executor else layout) + (
-                f' r{qp_max_rounds}' if qp_max_rounds is not None else ''),
+                f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
+                ' events' if events_executor else ''),
             'seconds': seconds,
+            'executor_cpu_percent': executor_cpu_percent,
+            'input_rate_hz': input_rate_hz,
+            'sim_time': sim_time,
             'chunks_accepted': accepted,
             'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
             'qp_solve_p99_ms': diagnostics['solve_time_p99_ms'],
@@ -583,7 +625,7 @@ def print_table(results):
     """Print both layouts of every scenario side by side."""
     print('\nscenario layout      rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
           'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks  '
-          'reference loop max ms >5ms >3ms  steal ms/s  load')
+          'reference loop max ms >5ms >3ms  steal ms/s  load  executor CPU %')
     for r in results:
         reference = r['reference_loop']
         print(f"{r['scenario']:<8} {r['layout']:<11} {number(r.get('rate_hz'))} "
@@ -598,7 +640,8 @@ def print_table(results):
               f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']:>6}  "
               f"{number(reference['period_max_ms'])} "
               f"{reference['gaps_over_5ms']:>4} {reference['gaps_over_3ms']:>4}"
-              f"  {number(r['steal_ms_per_s'], 1)}  {number(r['load_average'][0])}")
+              f"  {number(r['steal_ms_per_s'], 1)}  {number(r['load_average'][0])}"
+              f"  {number(r['executor_cpu_percent'], 1)}")
     print('\nchunk -> plan stages p50 / p99 ms (decode = receiver decode + validation, '
           'handover = receiver -> smoother, timeline incl. qp, encode = plan message, '
           'publish = publish() of the plan, other = the rest of the callbacks)')
@@ -609,6 +652,26 @@ def print_table(results):
             f"{stage} {number(r[f'stage_{stage}_p50_ms'])}/{number(r[f'stage_{stage}_p99_ms'])}"
             for stage in STAGES)
         print(f"{r['scenario']:<8} {r['layout']:<11} {stages}")
+
+
+def print_input_rate_checks(results):
+    """Compare each inputs1k row with the stream row of its layout (issue 15's targets)."""
+    quiet = {r['layout']: r for r in results if r['scenario'] == 'stream'}
+    for r in results:
+        if r['scenario'] != 'inputs1k':
+            continue
+        print(f"\ninputs1k / {r['layout']}: /clock and /joint_states at "
+              f"{r['input_rate_hz']:.0f} Hz, executor CPU {r['executor_cpu_percent']:.1f} %")
+        met = r['executor_cpu_percent'] <= 25.0
+        print(f"  {'met   ' if met else 'MISSED'} executor CPU "
+              f"{r['executor_cpu_percent']:.1f} % <= 25 %")
+        reference = quiet.get(r['layout'])
+        if reference is None or not reference['chunk_to_plan_p99_ms']:
+            continue
+        ratio = r['chunk_to_plan_p99_ms'] / reference['chunk_to_plan_p99_ms']
+        print(f"  {'met   ' if ratio <= 1.2 else 'MISSED'} chunk -> plan p99 "
+              f"{r['chunk_to_plan_p99_ms']:.3f} ms = {ratio:.2f}x the stream row "
+              f"({reference['chunk_to_plan_p99_ms']:.3f} ms) <= 1.2x")
 
 
 def main(argv=None):
@@ -624,6 +687,9 @@ def main(argv=None):
     parser.add_argument('--qp-max-rounds', default=None,
                         help='comma-separated qp_max_rounds values, each run for every layout '
                         '(rows "<layout> r<N>"); default: the configured value only')
+    parser.add_argument('--events-executor', action='store_true',
+                        help="spin the chain's process with rclpy.experimental.EventsExecutor "
+                        '(rows "<layout> events")')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
@@ -631,10 +697,12 @@ def main(argv=None):
     parser.add_argument('--measure-until', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--interpolator-out', help=argparse.SUPPRESS)
     parser.add_argument('--plain-executor', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--input-rate', type=float, default=20.0, help=argparse.SUPPRESS)
+    parser.add_argument('--publish-clock', action='store_true', help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
-        run_policy(args.latency, args.seconds)
+        run_policy(args.latency, args.seconds, args.input_rate, args.publish_clock)
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
@@ -657,19 +725,23 @@ def main(argv=None):
         parser.error(f'--qp-max-rounds: comma-separated integers, got {args.qp_max_rounds!r}')
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
-    scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}
+    # latency, horizon, input rate (/joint_states and, in sim time, /clock), sim time
+    scenarios = {'idle': (-1.0, 25, 20.0, False), 'stream': (0.1, 25, 20.0, False),
+                 'heavy': (0.1, 1, 20.0, False), 'inputs1k': (0.1, 25, 1000.0, True)}
     results = []
     for name in args.scenarios.split(','):
-        latency, horizon = scenarios[name]
+        latency, horizon, input_rate, sim_time = scenarios[name]
         for layout in layouts:
             for rounds in qp_rounds:
-                result = run_scenario(name, layout, seconds, latency, horizon, rounds)
+                result = run_scenario(name, layout, seconds, latency, horizon, rounds,
+                                      input_rate, sim_time, args.events_executor)
                 results.append(result)
                 print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
                       f"{result['load_average'][0]:.2f}")
                 for text, met in verdicts(result):
                     print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
+    print_input_rate_checks(results)
     floors = {}
     for rounds, idle_s in [(r, i) for r in qp_rounds for i in (0.0, IDLE_BEFORE_CHUNK_S)]:
         floor = floors[rounds, idle_s] = path_floor(60 if args.quick else 300,

@@ -212,9 +212,12 @@ class SimClock:
     def follow(self, node, timeout_s=10.0):
         """Make ``node`` (with use_sim_time) follow this clock, starting at the current time."""
         self._followers.append(node)
-        assert wait_for_matched(
-            self._env.executor, self._publisher, timeout_s, count=len(self._followers)), \
-            f'{node.get_name()} never subscribed to /clock: is use_sim_time true?'
+        # Not one /clock subscription per follower: nodes may share a time source (the
+        # one-process chain subscribes once); set_time checks that every follower's clock moved.
+        assert node.get_parameter('use_sim_time').value, \
+            f'{node.get_name()} cannot follow /clock: use_sim_time is false'
+        assert wait_for_matched(self._env.executor, self._publisher, timeout_s), \
+            'nothing subscribed to /clock'
         self.set_time(self.now_s, timeout_s=timeout_s)
 
     def advance(self, dt_s, timeout_s=10.0):

@@ -331,3 +331,34 @@ def test_one_process_chain_renamed_with_node_remap_keeps_three_names():
                 node.destroy_node()
         finally:
             rclpy.try_shutdown(context=context)
+
+
+def test_the_one_process_chain_takes_clock_with_one_subscription(ros_env):
+    # Each rclpy node with use_sim_time subscribes to /clock itself: three takes and
+    # conversions of every /clock message in one process (1 kHz from Gazebo).
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    chain_names = {node.get_name() for node in (receiver, smoother, interpolator)}
+    clock_subscribers = [info.node_name for info in
+                         smoother.get_subscriptions_info_by_topic('/clock')]
+    assert [name for name in clock_subscribers if name in chain_names] == ['lipo_smoother']
+    # Every node's clock still follows it: the timers of all three run on sim time.
+    run_for(ros_env, clock, 0.5)
+    for node in (receiver, smoother, interpolator):
+        assert node.get_clock().now().nanoseconds == clock.now.nanoseconds, node.get_name()
+    assert len(recorder.commands) >= 0.9 * 0.5 * 400
+
+
+def test_joint_states_are_kept_raw_and_decoded_only_on_demand(ros_env):
+    # At 1 kHz (joint_state_broadcaster at the controller rate) converting every message cost
+    # most of a core; the smoother needs a state only at start-up (or when asked).
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    subscription, = [s for s in smoother.subscriptions if s.topic_name == '/joint_states']
+    assert subscription.raw
+    state_node = ros_env.create_node('later_state_pub')
+    publisher = state_node.create_publisher(JointState, '/joint_states', 10)
+    assert wait_for_matched(ros_env.executor, publisher, 10.0)
+    later = (truth(START_S) + np.array([0.05, 0.0, -0.02])).tolist()
+    publisher.publish(JointState(name=JOINTS, position=later))
+    assert ros_env.spin_until(
+        lambda: list(smoother.latest_joint_state().position) == later, 5.0)
+    assert list(smoother.latest_joint_state().name) == JOINTS

@@ -43,11 +43,33 @@ def make_chain(with_interpolator: bool = True, **kwargs):
         smoother.plan_listeners.append(lambda plan: interpolator.submit_plan(*plan_as_sent(plan)))
         nodes.append(interpolator)
     SharedParameters(nodes)
+    share_time_source(nodes, owner=smoother)
     if prefix:
         smoother.get_logger().info(
             f'__node:={prefix} names the chain: '
             + ', '.join(node.get_fully_qualified_name() for node in nodes))
     return nodes
+
+
+def share_time_source(nodes: List[Node], owner: Node) -> None:
+    """
+    Drive the clocks of all nodes from ``owner``'s time source: one /clock subscription.
+
+    With use_sim_time every rclpy node subscribes to /clock itself; in the one-process chain
+    that was three subscriptions taking and converting every /clock message (executor CPU
+    93 % at Gazebo's 1 kHz, issue 15). The other nodes' time sources are detached (their
+    /clock subscriptions destroyed) and their clocks attached to the owner's, which then sets
+    every clock on each message; timers and clock jump callbacks of every node still run on
+    their own clock. Only for nodes whose use_sim_time equals the owner's (the same params
+    file): a node configured otherwise keeps its own time source. rclpy has no public
+    accessor for a node's TimeSource, hence Node._time_source.
+    """
+    sim_time = owner.get_parameter('use_sim_time').value
+    for node in nodes:
+        if node is owner or node.get_parameter('use_sim_time').value != sim_time:
+            continue
+        node._time_source.detach_node()
+        owner._time_source.attach_clock(node.get_clock())
 
 
 # The default node names are this prefix and one suffix per node (lipo_smoother, ...).
@@ -186,5 +208,5 @@ def make_prioritised_chain():
     return nodes
 
 
-__all__ = ['make_chain', 'make_prioritised_chain', 'remapped_node_name', 'SharedParameters',
-           'smoother_main']
+__all__ = ['make_chain', 'make_prioritised_chain', 'remapped_node_name', 'share_time_source',
+           'SharedParameters', 'smoother_main']

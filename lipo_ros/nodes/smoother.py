@@ -25,6 +25,7 @@ from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JO
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension, String
@@ -100,8 +101,12 @@ class Smoother(Node):
         if subscribe_validated_chunks:
             self.foreign_inputs.subscribe(JointTrajectory, value('validated_chunk_topic'),
                                           self._on_chunk_message, CHUNK_QOS, raw=True)
+        # raw: joint_state_broadcaster publishes at the controller rate (1 kHz is common),
+        # and converting every message to Python objects cost most of a core; the bytes are
+        # kept and decoded only when a state is needed (latest_joint_state()).
+        self._joint_state_bytes: Optional[bytes] = None
         self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
-                                      self._on_joint_state, JOINT_STATE_QOS)
+                                      self._on_joint_state, JOINT_STATE_QOS, raw=True)
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
@@ -188,9 +193,17 @@ class Smoother(Node):
         return True
 
     # ---------------------------------------------------------------------------- inputs
-    def _on_joint_state(self, msg: JointState) -> None:
+    def latest_joint_state(self) -> Optional[JointState]:
+        """Return the newest joint state received (decoded now), or None before the first."""
+        if self._joint_state_bytes is None:
+            return None
+        return deserialize_message(self._joint_state_bytes, JointState)
+
+    def _on_joint_state(self, data: bytes) -> None:
+        self._joint_state_bytes = data
         if self.timeline.started:
             return
+        msg = self.latest_joint_state()
         config = self.timeline.config
         try:
             columns = map_joint_names(list(msg.name), config.joint_names)
