@@ -19,13 +19,14 @@ from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
-                                   PLAN_QOS, prioritise_calling_thread, publish_diagnostics,
-                                   RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
-                                   spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
+                                   LipoParameters, PLAN_QOS, prioritise_calling_thread,
+                                   publish_diagnostics, RejectCounter, REQUEST_QOS,
+                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension, String
@@ -123,19 +124,27 @@ class Smoother(Node):
                                                      PLAN_QOS)
         self._request_publisher = self.create_publisher(Header, value('request_topic'),
                                                         REQUEST_QOS)
-        self._metrics_publisher = self.create_publisher(Float64MultiArray, '/lipo/metrics', 10)
+        # Relative like every other topic, so it moves with the namespace (remap to rename).
+        self._metrics_publisher = self.create_publisher(Float64MultiArray, 'lipo/metrics', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
+        self.foreign_inputs = ForeignInputs(self)
         if subscribe_validated_chunks:
-            self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
-                                     self._on_chunk_message, CHUNK_QOS, raw=True)
-        self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
-                                 JOINT_STATE_QOS)
+            self.foreign_inputs.subscribe(JointTrajectory, value('validated_chunk_topic'),
+                                          self._on_chunk_message, CHUNK_QOS, raw=True)
+        # raw: joint_state_broadcaster publishes at the controller rate (1 kHz is common),
+        # and converting every message to Python objects cost most of a core; the bytes are
+        # kept and decoded only when a state is needed (latest_joint_state()).
+        self._joint_state_bytes: Optional[bytes] = None
+        self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
+                                      self._on_joint_state, JOINT_STATE_QOS, raw=True)
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
-        self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
+        self._diagnostics_timer = self.create_timer(value('diagnostics_period_s'),
+                                                    self._publish_diagnostics)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
         if self.parameters.value('limits_from_urdf'):
             self._set_up_urdf_limits()
@@ -147,6 +156,13 @@ class Smoother(Node):
             return (f'initial_positions: needs {len(values["joint_names"])} values (one per '
                     f'joint) or none, got {len(initial)}')
         return ''
+
+    def _on_parameters_set(self, parameters) -> None:
+        for parameter in parameters:
+            if parameter.name == 'diagnostics_period_s':
+                # reset(): the new period counts from now, not after the old deadline.
+                self._diagnostics_timer.timer_period_ns = int(round(parameter.value * 1e9))
+                self._diagnostics_timer.reset()
 
     def _on_config(self, config) -> None:
         # Called between callbacks of this single-threaded node: the swap is atomic with
@@ -236,9 +252,9 @@ class Smoother(Node):
                 return
             self.load_kinematics(urdf, f'urdf_path {path}')
             return
-        topic = value('robot_description_topic')
+        topic = self.resolve_topic_name(value('robot_description_topic'))
         self.kinematics_status = f'waiting for the URDF on {topic}'
-        self.create_subscription(String, topic, lambda msg: self.load_kinematics(
+        self.foreign_inputs.subscribe(String, topic, lambda msg: self.load_kinematics(
             msg.data, topic), ROBOT_DESCRIPTION_QOS)
 
     def load_kinematics(self, urdf: str, source: str) -> bool:
@@ -266,13 +282,21 @@ class Smoother(Node):
         return True
 
     # ---------------------------------------------------------------------------- inputs
-    def _on_joint_state(self, msg: JointState) -> None:
+    def latest_joint_state(self) -> Optional[JointState]:
+        """Return the newest joint state received (decoded now), or None before the first."""
+        if self._joint_state_bytes is None:
+            return None
+        return deserialize_message(self._joint_state_bytes, JointState)
+
+    def _on_joint_state(self, data: bytes) -> None:
+        self._joint_state_bytes = data
         if self.timeline.started:
             return
         if self.waiting_for_urdf_limits:
             self.get_logger().warning('limits_from_urdf: waiting for the URDF before starting '
                                       f'({self.urdf_limits_status})', throttle_duration_sec=5.0)
             return
+        msg = self.latest_joint_state()
         config = self.timeline.config
         try:
             columns = map_joint_names(list(msg.name), config.joint_names)
@@ -458,8 +482,9 @@ class Smoother(Node):
             self._start(now_s, np.asarray(initial, dtype=float), 'configured initial position')
         elif not self._joint_state_warned:
             self._joint_state_warned = True
+            topic = self.resolve_topic_name(self.parameters.value('joint_states_topic'))
             self.get_logger().error(
-                f'no joint state on {self.parameters.value("joint_states_topic")} within '
+                f'no joint state on {topic} within '
                 f'{timeout:.1f} s: not moving until one arrives (set initial_positions to '
                 'start without one)')
 
