@@ -162,6 +162,88 @@ def tick_summary(statistics):
     return stats
 
 
+OUTPUT_MODES = ('jtc_point', 'jtc_window')
+
+
+def output_overrides(mode):
+    """Return the parameters of one output group with every joint in ``mode`` (jtc_point...)."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter('output_groups', value=['arm']), Parameter('arm.joints', value=JOINTS),
+            Parameter('arm.topic', value='/arm_controller/joint_trajectory'),
+            Parameter('arm.mode', value=mode)]
+
+
+def _sample_window_point_by_point(follower):
+    """Return a sample_many that calls follower.sample per time (the earlier window path)."""
+    def sample_many(times):
+        rows = [follower.sample(float(t)) for t in times]
+        return tuple(np.array(field) for field in zip(*rows))
+    return sample_many
+
+
+def tick_cost_alone(ticks=4000, block=200):
+    """
+    Measure the interpolator's tick alone (this process, no loop thread, no executor).
+
+    Variants: jtc_point, jtc_window (one sample_many per tick) and jtc_window sampled point by
+    point (12 follower.sample calls per tick, the previous code), each an Interpolator node
+    on sim time whose ``_tick`` is called at 400 Hz times over a moving plan; the variants
+    take turns in blocks of ``block`` ticks, so machine drift hits them alike. Reported: thread
+    CPU per tick (mean, p50, p99; the node's own TickStatistics) and the bytes per message
+    and per second at 400 Hz that each publishes (the real publisher, no subscriber).
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.time import Time
+
+    from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    variants = {'jtc_point': 'jtc_point', 'jtc_window': 'jtc_window',
+                'jtc_window point by point': 'jtc_window'}
+    nodes, sizes = {}, {}
+    plan_t = np.arange(0.0, ticks / 400.0 + 2.0, DT)
+    try:
+        for label, mode in variants.items():
+            node = Interpolator(subscribe_plans=False, context=context,
+                                node_name=f'bench_tick_{len(nodes)}', parameter_overrides=[
+                                    Parameter('use_sim_time', value=True),
+                                    Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(mode))
+            if label.endswith('point by point'):
+                node.follower.sample_many = _sample_window_point_by_point(node.follower)
+            node.submit_plan(0.0, DT, motion(plan_t))
+            node.statistics = TickStatistics(window=ticks + 10)
+            output = node.outputs[0]
+            original = output.publisher.publish
+
+            def publish(message, original=original, label=label):
+                sizes[label] = len(message)
+                original(message)
+
+            output.publisher.publish = publish
+            nodes[label] = node
+        for start in range(0, ticks, block):
+            for node in nodes.values():
+                for tick in range(start, min(start + block, ticks)):
+                    node._tick(Time(nanoseconds=int(0.5e9 + tick * 2.5e6)))
+        results = {}
+        for label, node in nodes.items():
+            cpu = np.array(node.statistics.cpu)
+            results[label] = {'cpu_per_tick_mean_us': float(np.mean(cpu) * 1e6),
+                              'cpu_per_tick_p50_us': float(np.percentile(cpu, 50) * 1e6),
+                              'cpu_per_tick_p99_us': float(np.percentile(cpu, 99) * 1e6),
+                              'bytes_per_message': sizes[label],
+                              'bytes_per_s_at_400hz': sizes[label] * 400}
+        return results
+    finally:
+        for node in nodes.values():
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def wait_until(executor, monotonic_s):
     """Spin ``executor`` until the monotonic clock reaches ``monotonic_s``."""
     while time.monotonic() < monotonic_s:
@@ -186,7 +268,8 @@ def plan_receipt_recorder(interpolator):
     return receipts
 
 
-def run_interpolator(measure_from, measure_until, out_path, plain_executor=False):
+def run_interpolator(measure_from, measure_until, out_path, plain_executor=False,
+                     output_mode='jtc_point'):
     """Child process (split layout): the ``interpolator`` executable's node, measured."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -196,7 +279,8 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
 
     rclpy.init()
-    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)])
+    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(output_mode))
     if not plain_executor:
         interpolator.prioritise_executor_thread()   # as the interpolator executable does
     receipts = plan_receipt_recorder(interpolator)
@@ -379,7 +463,8 @@ class ChunkPathProbe:
         return result
 
 
-def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None):
+def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
+                 output_mode='jtc_point'):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -398,6 +483,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     rclpy.init(context=context)
     overrides = [Parameter('joint_names', value=JOINTS),
                  Parameter('execution_horizon_steps', value=horizon_steps)]
+    if layout == 'one':
+        overrides += output_overrides(output_mode)
     if qp_max_rounds is not None:
         overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
     nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
@@ -427,7 +514,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         children.append(subprocess.Popen([sys.executable, __file__, '--role', 'interpolator',
                                           '--measure-from', repr(measure_from),
                                           '--measure-until', repr(measure_until),
-                                          '--interpolator-out', out_path]
+                                          '--interpolator-out', out_path,
+                                          '--output-mode', output_mode]
                                          + (['--plain-executor'] if plain_executor else [])))
     if not plain_executor:
         # As the smoother executable does; only now: children inherit a parent's scheduling.
@@ -470,7 +558,9 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         stats.update({
             'scenario': name,
             'layout': ('split-plain' if plain_executor else layout) + (
-                f' r{qp_max_rounds}' if qp_max_rounds is not None else ''),
+                f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
+                ' window' if output_mode == 'jtc_window' else ''),
+            'output_mode': output_mode,
             'seconds': seconds,
             'chunks_accepted': accepted,
             'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
@@ -611,6 +701,27 @@ def print_table(results):
         print(f"{r['scenario']:<8} {r['layout']:<11} {stages}")
 
 
+def print_window_cost(results):
+    """Print each window-mode row against the point-mode row of its scenario and layout."""
+    pairs = []
+    for window in (r for r in results if r.get('output_mode') == 'jtc_window'):
+        layout = window['layout'][:-len(' window')]
+        point = [r for r in results if r['scenario'] == window['scenario']
+                 and r['layout'] == layout]
+        if point:
+            pairs.append((point[0], window))
+    if not pairs:
+        return
+    print('\nwindow vs point mode, same run (window / point): CPU per tick mean, period p99, '
+          'chunk -> plan p99')
+    for point, window in pairs:
+        cells = []
+        for key in ('cpu_per_tick_mean_us', 'period_p99_ms', 'chunk_to_plan_p99_ms'):
+            a, b = window.get(key), point.get(key)
+            cells.append(f'{number(a)} / {number(b)} = {number(a / b if a and b else None)}')
+        print(f"  {point['scenario']:<8} {point['layout']:<11} " + '   '.join(cells))
+
+
 def main(argv=None):
     """Run the scenarios and print (and optionally write) the results."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
@@ -631,6 +742,11 @@ def main(argv=None):
     parser.add_argument('--measure-until', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--interpolator-out', help=argparse.SUPPRESS)
     parser.add_argument('--plain-executor', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--output-mode', default='jtc_point', help=argparse.SUPPRESS)
+    parser.add_argument('--window-scenarios', default=None,
+                        help='comma-separated scenarios also run with the output in '
+                        "jtc_window mode (rows '<layout> window'); default stream, "
+                        "'none' for none")
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
@@ -638,7 +754,7 @@ def main(argv=None):
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
-                         args.plain_executor)
+                         args.plain_executor, args.output_mode)
         return 0
     if args.role == 'reference':
         run_reference_loop(args.measure_from, args.measure_until, args.interpolator_out)
@@ -658,18 +774,33 @@ def main(argv=None):
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
     scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}
+    window_scenarios = ('stream' if args.window_scenarios is None
+                        else args.window_scenarios).split(',')
     results = []
     for name in args.scenarios.split(','):
         latency, horizon = scenarios[name]
-        for layout in layouts:
-            for rounds in qp_rounds:
-                result = run_scenario(name, layout, seconds, latency, horizon, rounds)
-                results.append(result)
-                print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
-                      f"{result['load_average'][0]:.2f}")
-                for text, met in verdicts(result):
-                    print(f"  {'met   ' if met else 'MISSED'} {text}")
+        modes = OUTPUT_MODES if name in window_scenarios else OUTPUT_MODES[:1]
+        for layout, rounds, mode in [(la, r, m) for la in layouts for r in qp_rounds
+                                     for m in modes]:
+            result = run_scenario(name, layout, seconds, latency, horizon, rounds, mode)
+            results.append(result)
+            print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
+                  f"{result['load_average'][0]:.2f}")
+            for text, met in verdicts(result):
+                print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
+    print_window_cost(results)
+    tick_cost = tick_cost_alone(2000 if args.quick else 8000)
+    print('\ntick alone (this process, sim time, the variants take turns in blocks of 200 '
+          'ticks): CPU per tick mean / p50 / p99 us, bytes per message, bytes/s at 400 Hz')
+    for label, cost in tick_cost.items():
+        print(f"  {label:<26} {cost['cpu_per_tick_mean_us']:6.1f} / "
+              f"{cost['cpu_per_tick_p50_us']:6.1f} / {cost['cpu_per_tick_p99_us']:6.1f}"
+              f"  {cost['bytes_per_message']:6d}  {cost['bytes_per_s_at_400hz']:8d}")
+    ratio = (tick_cost['jtc_window']['cpu_per_tick_mean_us']
+             / tick_cost['jtc_point']['cpu_per_tick_mean_us'])
+    print(f"  {'met   ' if ratio <= 1.5 else 'MISSED'} window / point CPU per tick "
+          f'{ratio:.2f} <= 1.5')
     floors = {}
     for rounds, idle_s in [(r, i) for r in qp_rounds for i in (0.0, IDLE_BEFORE_CHUNK_S)]:
         floor = floors[rounds, idle_s] = path_floor(60 if args.quick else 300,
@@ -692,6 +823,7 @@ def main(argv=None):
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
             json.dump({'machine': machine_description(), 'results': results,
+                       'tick_cost': tick_cost,
                        'path_floor': floor,
                        'path_floors': {f'r{r} idle {i}': v for (r, i), v in floors.items()}},
                       stream, indent=2)

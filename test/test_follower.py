@@ -287,3 +287,30 @@ def test_a_late_plan_that_disagrees_is_joined_over_a_full_step():
                                QuinticSpline.from_state(t_switch, *state, 0.0, DT, late,
                                                         min_first_gap_s=DT).evaluate(
                                    t_switch + 1.5 * DT)[0], atol=1e-9)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_sample_many_equals_sample_across_a_switch_and_at_the_guard(seed):
+    # A window tick's times (0.1 s of them + the point) straddling a pending switch knot, and
+    # a plan that leaves the limits (the guard's fade): the same as one sample() per time.
+    rng = np.random.default_rng(seed)
+    plan = random_plan(rng, 4)
+    lower, upper = plan.min(axis=0) + 0.05, plan.max(axis=0) + 1.0
+    looped = PlanFollower(4, lower_limits=lower, upper_limits=upper)
+    batched = PlanFollower(4, lower_limits=lower, upper_limits=upper)
+    for follower in (looped, batched):
+        follower.reset(0.0, plan[0])
+        follower.set_plan(0.0, 0.0, DT, plan)
+    offsets = np.append(0.01 * np.arange(11), TICK)
+    t = 0.2
+    while t < 1.2:
+        if abs(t - 0.5) < TICK / 2:     # a new plan, switching a knot or more ahead of t
+            other = plan + rng.uniform(-0.1, 0.1, plan.shape[1])
+            switch = [f.set_plan(t + TICK, 0.0, DT, other) for f in (looped, batched)]
+            assert switch[0] == switch[1] and t < switch[0] < t + 0.1
+        times = t + offsets
+        rows = [looped.sample(float(time)) for time in times]
+        expected = tuple(np.array(field) for field in zip(*rows))
+        assert_same_state(batched.sample_many(times), expected, atol=1e-12)
+        t += TICK
+    assert batched.num_clamped_samples == looped.num_clamped_samples > 0

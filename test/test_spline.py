@@ -169,14 +169,17 @@ def test_derivatives_match_finite_differences(seed):
 
 
 @pytest.mark.parametrize('seed', SEEDS)
-def test_evaluate_many_equals_evaluate(seed):
+@pytest.mark.parametrize('num_random_times', [3, 12, 100])
+def test_evaluate_many_equals_evaluate(seed, num_random_times):
+    # 3 and 12 random times (+ the start) take the few-times path, 100 (+ knots) the vectorised.
     rng = np.random.default_rng(seed)
     t0, positions = random_plan(rng)
     spline = QuinticSpline.from_state(t0 + 0.1, rng.normal(size=positions.shape[1]),
                                       rng.normal(size=positions.shape[1]),
                                       rng.normal(size=positions.shape[1]), t0, DT, positions)
-    times = np.concatenate([rng.uniform(t0 - 0.5, spline.end_time_s + 0.5, 100),
-                            knot_times(t0, len(positions)), [spline.start_time_s]])
+    knots = knot_times(t0, len(positions)) if num_random_times == 100 else []
+    times = np.concatenate([rng.uniform(t0 - 0.5, spline.end_time_s + 0.5, num_random_times),
+                            knots, [spline.start_time_s, spline.end_time_s]])
     many = spline.evaluate_many(times)
     single = [np.array([spline.evaluate(time)[k] for time in times]) for k in range(3)]
     for batch, looped in zip(many, single):

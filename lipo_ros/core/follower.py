@@ -248,6 +248,46 @@ class PlanFollower:
         self._guard_weights = None if weights.min() == 1.0 else weights
         return q_inside, qd * weights, qdd * weights
 
+    def sample_many(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return (q, qd, qdd) at each of the K ``times`` (any order), each a (K, J) array.
+
+        The same values as ``sample`` at each time (to float rounding: one vectorised
+        evaluation per spline in force, where ``sample`` costs one Python call per time;
+        measured for a 7-joint window of 11 points, benchmarks/bench_runtime.py). When the
+        position guard has anything to do (a sample outside the limits, or a factor fading
+        back), the times go through ``sample`` one by one, so its fade state is exact.
+        Raises RuntimeError before any reset or plan.
+        """
+        if self._spline is None:
+            raise RuntimeError('PlanFollower.sample_many called before reset() or set_plan(): '
+                               'there is no trajectory to sample yet')
+        times = np.asarray(times, dtype=float).reshape(-1)
+        if not np.all(np.isfinite(times)):
+            raise ValueError(f'sample times must be finite, got {times}')
+        splines = self._splines
+        if times.min() >= splines[-1][0]:
+            q, qd, qdd = splines[-1][1].evaluate_many(times)    # the usual case: one spline
+        else:
+            q = np.empty((times.size, self._num_joints))
+            qd = np.empty_like(q)
+            qdd = np.empty_like(q)
+            # Spline i is in force from its start time to the next one's (_active_spline).
+            starts = np.array([entry[0] for entry in splines[1:]])
+            owner = np.searchsorted(starts, times, side='right')
+            for index in np.unique(owner):
+                rows = owner == index
+                q[rows], qd[rows], qdd[rows] = splines[index][1].evaluate_many(times[rows])
+        if not self._clamps:
+            return q, qd, qdd
+        if self._guard_weights is None and not np.any((q < self._lower_limits)
+                                                      | (q > self._upper_limits)):
+            self._guard_time_s = float(times[-1])    # as K calls of sample would leave it
+            return q, qd, qdd
+        for row, t in enumerate(times):
+            q[row], qd[row], qdd[row] = self.sample(float(t))
+        return q, qd, qdd
+
     @property
     def num_joints(self) -> int:
         """Return the number of joints J."""

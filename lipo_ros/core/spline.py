@@ -38,6 +38,13 @@ _NUM_COEFFICIENTS = 6
 _LEADING_CHECK_POINTS = 65
 # Knots past a limit by at most this count as on it (a plan clipped to its limits in float).
 KNOT_LIMIT_ROUNDING = 1e-12
+# evaluate_many with at most this many times builds the basis rows in Python and makes one
+# matmul: for the interpolator's window ticks (12 times, 7 joints) that measured 26 us
+# against 72 us for the vectorised path (a dozen numpy calls of fixed overhead) and 44 us
+# for 12 evaluate calls (ratios held under load: 0.46x at 12 times, 0.70x at 32); the two
+# cost the same at about 48 times, above which the vectorised path wins.
+_FEW_TIMES = 40
+_ZERO_BASIS = (0.0,) * (3 * _NUM_COEFFICIENTS)
 
 
 def _validated_positions(positions) -> np.ndarray:
@@ -493,6 +500,8 @@ class QuinticSpline:
         """Return (q, qd, qdd) at each of the K times, each a (K, J) array."""
         times = np.asarray(times, dtype=float).reshape(-1)
         num_times = times.shape[0]
+        if num_times <= _FEW_TIMES:
+            return self._evaluate_few(times.tolist())
         q = np.empty((num_times, self._num_joints))
         qd = np.empty_like(q)
         qdd = np.empty_like(q)
@@ -522,3 +531,41 @@ class QuinticSpline:
                                     powers[:, :-2] * k2 * (inverse_h ** 2)[:, None],
                                     coefficients[:, 2:])
         return q, qd, qdd
+
+    def _evaluate_few(self, times: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return ``evaluate_many(times)`` for a few times: the basis rows in Python, one matmul.
+
+        The rows are those of ``evaluate`` (the same values to 1e-16); see _FEW_TIMES for why.
+        """
+        rows = []
+        indices = []
+        fixed = {}     # row -> (q, qd, qdd) before the start or from the end on
+        for row, t in enumerate(times):
+            if t < self._start_time_s or t >= self._end_time_s:
+                fixed[row] = self.evaluate(t)
+                rows.extend(_ZERO_BASIS)
+                indices.append(0)
+                continue
+            index = self._segment_index(t)
+            inverse_h = self._inverse_durations_list[index]
+            s = (t - self._segment_starts_list[index]) * inverse_h
+            s2 = s * s
+            s3 = s2 * s
+            s4 = s3 * s
+            inverse_h2 = inverse_h * inverse_h
+            rows.extend((
+                1.0, s, s2, s3, s4, s4 * s,
+                0.0, inverse_h, 2.0 * s * inverse_h, 3.0 * s2 * inverse_h,
+                4.0 * s3 * inverse_h, 5.0 * s4 * inverse_h,
+                0.0, 0.0, 2.0 * inverse_h2, 6.0 * s * inverse_h2, 12.0 * s2 * inverse_h2,
+                20.0 * s3 * inverse_h2))
+            indices.append(index)
+        if self._num_segments:
+            basis = np.array(rows).reshape(len(times), 3, _NUM_COEFFICIENTS)
+            state = np.matmul(basis, self._coefficients[indices])
+        else:
+            state = np.zeros((len(times), 3, self._num_joints))
+        for row, values in fixed.items():
+            state[row] = values
+        return state[:, 0], state[:, 1], state[:, 2]

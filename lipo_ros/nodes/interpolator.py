@@ -182,6 +182,8 @@ class Interpolator(Node):
         # Points at 0, spacing, ..., window_duration_s (rounded to whole spacings).
         window_points = int(round(value('window_duration_s') / spacing)) + 1
         self._window_offsets_s = spacing * np.arange(window_points)
+        # A window tick samples the window's times and, last, the point's (the point lead).
+        self._tick_offsets_s = np.append(self._window_offsets_s, self._point_lead_s)
         self._window_stamped = value('window_time_base') == 'absolute'
         self.outputs = [GroupOutput(self, group, self.joint_names, self._point_lead_s,
                                     window_points, spacing) for group in self.output_groups]
@@ -290,16 +292,21 @@ class Interpolator(Node):
         with self._follower_lock:
             if not self.follower.has_plan:
                 return
-            q, qd, qdd = self.follower.sample(sample_t)
             if self._window_outputs:
-                # Under the same lock: a plan switch cannot land between a tick's samples.
-                window = [self.follower.sample(t + offset) for offset in self._window_offsets_s]
+                # One vectorised call for the point and the window (1.9x cheaper per tick
+                # than 12 sample calls, module docstring), under the lock: a plan switch
+                # cannot land between a tick's samples.
+                window = self.follower.sample_many(t + self._tick_offsets_s)
+            else:
+                q, qd, qdd = self.follower.sample(sample_t)
             self._last_sample_s = max(self._last_sample_s, sample_t)
+        if window is not None:
+            q, qd, qdd = (field[-1] for field in window)
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
         if window is not None:
-            wq, wqd, wqdd = (np.array(field) for field in zip(*window))
+            wq, wqd, wqdd = (field[:-1] for field in window)
             stamp_s = t if self._window_stamped else 0.0
             for output in self._window_outputs:
                 output.publish_window(stamp_s, wq, wqd, wqdd)
