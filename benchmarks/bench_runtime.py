@@ -188,6 +188,88 @@ def tick_summary(statistics):
     return stats
 
 
+OUTPUT_MODES = ('jtc_point', 'jtc_window')
+
+
+def output_overrides(mode):
+    """Return the parameters of one output group with every joint in ``mode`` (jtc_point...)."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter('output_groups', value=['arm']), Parameter('arm.joints', value=JOINTS),
+            Parameter('arm.topic', value='/arm_controller/joint_trajectory'),
+            Parameter('arm.mode', value=mode)]
+
+
+def _sample_window_point_by_point(follower):
+    """Return a sample_many that calls follower.sample per time (the earlier window path)."""
+    def sample_many(times):
+        rows = [follower.sample(float(t)) for t in times]
+        return tuple(np.array(field) for field in zip(*rows))
+    return sample_many
+
+
+def tick_cost_alone(ticks=4000, block=200):
+    """
+    Measure the interpolator's tick alone (this process, no loop thread, no executor).
+
+    Variants: jtc_point, jtc_window (one sample_many per tick) and jtc_window sampled point by
+    point (12 follower.sample calls per tick, the previous code), each an Interpolator node
+    on sim time whose ``_tick`` is called at 400 Hz times over a moving plan; the variants
+    take turns in blocks of ``block`` ticks, so machine drift hits them alike. Reported: thread
+    CPU per tick (mean, p50, p99; the node's own TickStatistics) and the bytes per message
+    and per second at 400 Hz that each publishes (the real publisher, no subscriber).
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.time import Time
+
+    from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    variants = {'jtc_point': 'jtc_point', 'jtc_window': 'jtc_window',
+                'jtc_window point by point': 'jtc_window'}
+    nodes, sizes = {}, {}
+    plan_t = np.arange(0.0, ticks / 400.0 + 2.0, DT)
+    try:
+        for label, mode in variants.items():
+            node = Interpolator(subscribe_plans=False, context=context,
+                                node_name=f'bench_tick_{len(nodes)}', parameter_overrides=[
+                                    Parameter('use_sim_time', value=True),
+                                    Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(mode))
+            if label.endswith('point by point'):
+                node.follower.sample_many = _sample_window_point_by_point(node.follower)
+            node.submit_plan(0.0, DT, motion(plan_t))
+            node.statistics = TickStatistics(window=ticks + 10)
+            output = node.outputs[0]
+            original = output.publisher.publish
+
+            def publish(message, original=original, label=label):
+                sizes[label] = len(message)
+                original(message)
+
+            output.publisher.publish = publish
+            nodes[label] = node
+        for start in range(0, ticks, block):
+            for node in nodes.values():
+                for tick in range(start, min(start + block, ticks)):
+                    node._tick(Time(nanoseconds=int(0.5e9 + tick * 2.5e6)))
+        results = {}
+        for label, node in nodes.items():
+            cpu = np.array(node.statistics.cpu)
+            results[label] = {'cpu_per_tick_mean_us': float(np.mean(cpu) * 1e6),
+                              'cpu_per_tick_p50_us': float(np.percentile(cpu, 50) * 1e6),
+                              'cpu_per_tick_p99_us': float(np.percentile(cpu, 99) * 1e6),
+                              'bytes_per_message': sizes[label],
+                              'bytes_per_s_at_400hz': sizes[label] * 400}
+        return results
+    finally:
+        for node in nodes.values():
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def wait_until(executor, monotonic_s):
     """Spin ``executor`` until the monotonic clock reaches ``monotonic_s``."""
     while time.monotonic() < monotonic_s:
@@ -212,7 +294,8 @@ def plan_receipt_recorder(interpolator):
     return receipts
 
 
-def run_interpolator(measure_from, measure_until, out_path, plain_executor=False):
+def run_interpolator(measure_from, measure_until, out_path, plain_executor=False,
+                     output_mode='jtc_point'):
     """Child process (split layout): the ``interpolator`` executable's node, measured."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -222,7 +305,8 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
 
     rclpy.init()
-    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)])
+    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(output_mode))
     if not plain_executor:
         interpolator.prioritise_executor_thread()   # as the interpolator executable does
     receipts = plan_receipt_recorder(interpolator)
@@ -426,6 +510,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     rclpy.init(context=context)
     overrides = [Parameter('joint_names', value=JOINTS),
                  Parameter('execution_horizon_steps', value=horizon_steps)]
+    if layout == 'one':
+        overrides += output_overrides(output_mode)
     if qp_max_rounds is not None:
         overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
     if sim_time:
@@ -463,7 +549,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         children.append(subprocess.Popen([sys.executable, __file__, '--role', 'interpolator',
                                           '--measure-from', repr(measure_from),
                                           '--measure-until', repr(measure_until),
-                                          '--interpolator-out', out_path]
+                                          '--interpolator-out', out_path,
+                                          '--output-mode', output_mode]
                                          + (['--plain-executor'] if plain_executor else [])))
     if not plain_executor:
         # As the smoother executable does; only now: children inherit a parent's scheduling.
@@ -706,7 +793,7 @@ def main(argv=None):
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
-                         args.plain_executor)
+                         args.plain_executor, args.output_mode)
         return 0
     if args.role == 'reference':
         run_reference_loop(args.measure_from, args.measure_until, args.interpolator_out)
@@ -764,6 +851,7 @@ def main(argv=None):
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
             json.dump({'machine': machine_description(), 'results': results,
+                       'tick_cost': tick_cost,
                        'path_floor': floor,
                        'path_floors': {f'r{r} idle {i}': v for (r, i), v in floors.items()}},
                       stream, indent=2)
