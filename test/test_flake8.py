@@ -20,9 +20,9 @@ from ament_flake8.main import main_with_errors
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-# colcon's output folders hold copies of our sources; dot-folders (.venv) are skipped by
-# ament_flake8 itself.
-NOT_OURS = ['build', 'install', 'log']
+# colcon's output folders and mutmut's mutants/ hold copies of our sources; dot-folders (.venv)
+# are skipped by ament_flake8 itself.
+NOT_OURS = ['build', 'install', 'log', 'mutants']
 
 
 @pytest.mark.flake8

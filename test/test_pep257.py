@@ -20,7 +20,7 @@ from ament_pep257.main import main
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-NOT_OURS = ['build', 'install', 'log', '.venv']
+NOT_OURS = ['build', 'install', 'log', '.venv', 'mutants']
 # The ament convention ignores the missing-docstring codes D100-D107. The team rule is that
 # public modules, packages, classes, methods and functions of the package carry a docstring,
 # so lipo_ros/ is checked for exactly these in a second pass (tests and tools are exempt).
