@@ -46,3 +46,20 @@ def test_reference_is_the_paper_blend_bit_for_bit():
         expected[:blend_end + 1] = ((1.0 - alpha[:blend_end + 1]) * q_past
                                     + alpha[:blend_end + 1] * q_new[:blend_end + 1])
         assert np.array_equal(build_reference(q_past, q_new, delay, blend_end), expected)
+
+
+def test_reference_rejects_a_blend_that_ends_on_the_chunk_end():
+    # The blend must end inside the chunk; the boundary case is the one a >= vs > mix-up hits.
+    with pytest.raises(ValueError, match='blend_end_steps 10 must be < chunk steps 10'):
+        build_reference(np.zeros((11, 2)), np.zeros((10, 2)), 5, 10)
+
+
+def test_reference_of_an_integer_chunk_blends_in_floats():
+    # A gripper command given as integers (closed 0 -> open 1): the blend passes through
+    # fractions rather than truncating them to the integer grid.
+    q_past = np.zeros((11, 1))
+    q_new = [[1]] * 20
+    q_ref = build_reference(q_past, q_new, 5, 10)
+    np.testing.assert_allclose(q_ref[6:10, 0], [0.2, 0.4, 0.6, 0.8], atol=1e-15)
+    np.testing.assert_array_equal(q_ref[:6], 0.0)
+    np.testing.assert_array_equal(q_ref[10:], 1.0)
