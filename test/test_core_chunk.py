@@ -84,3 +84,88 @@ def test_joint_name_mapping():
         map_joint_names(['a'], ['a', 'b'])
     with pytest.raises(chunk_module.JointNameError, match='duplicate'):
         map_joint_names(['a', 'a', 'b'], ['a', 'b'])
+
+
+# The messages go to the log the user reads when a chunk is dropped: each names the fault and
+# the numbers behind it, exactly (a mangled or empty message is a defect too).
+NAN_IN_ROWS_3_AND_12 = np.where(np.isin(np.arange(100).reshape(50, 2), (7, 24)), np.nan, 0.0)
+NAN_IN_TWELVE_ROWS = np.where(np.arange(100).reshape(50, 2) % 8 == 1, np.nan, 0.0)
+REPEATED_STAMP = np.concatenate([[0.0], DT * np.arange(49)])
+
+
+@pytest.mark.parametrize('positions, obs_time_s, times, message', [
+    (np.zeros((0, 2)), 1.0, None, 'chunk has no actions'),
+    ([['x', 'y']] * 50, 1.0, None,
+     "positions are not numeric: could not convert string to float: 'x'"),
+    (np.zeros((50, 3)), 1.0, None, 'expected shape (H, 2), got (50, 3)'),
+    (np.zeros((11, 2)), 1.0, None, '11 actions, need at least 12 (blend_end_steps + 2)'),
+    (np.zeros((2001, 2)), 1.0, None, '2001 actions, more than 2000'),
+    (NAN_IN_ROWS_3_AND_12, 1.0, None, 'NaN or inf in actions [3, 12]'),
+    (NAN_IN_TWELVE_ROWS, 1.0, None,
+     'NaN or inf in actions [0, 4, 8, 12, 16, 20, 24, 28, 32, 36]'),
+    (good(), float('inf'), None, 'observation time is not finite: inf'),
+    (good(), 1.0, DT * np.arange(49), '49 time_from_start values for 50 actions'),
+    (good(), 1.0, np.full(50, np.nan), 'time_from_start is not finite'),
+    (good(), 1.0, REPEATED_STAMP, 'time_from_start is not strictly increasing'),
+    (good(), 1.0, DT * np.arange(50) + np.where(np.arange(50) == 49, 0.001, 0.0),
+     'time_from_start is not uniform (steps 0.033333..0.034333 s)'),
+    (good(), 1.0, 0.05 * np.arange(50), 'chunk dt 0.050000 s differs from '
+     'action_period_s 0.033333 s'),
+    (np.where(np.arange(100).reshape(50, 2) == 41, 1.5, 0.0), 1.0, None,
+     "targets beyond joint limits for ['b']"),
+])
+def test_each_rejection_says_what_is_wrong(positions, obs_time_s, times, message):
+    with pytest.raises(chunk_module.ChunkError) as raised:
+        validate_chunk(positions, obs_time_s, CONFIG, times)
+    assert str(raised.value) == message
+
+
+def test_duplicate_joint_names_are_named_once_each():
+    with pytest.raises(chunk_module.JointNameError) as raised:
+        map_joint_names(['a', 'b', 'a', 'c'], ['a', 'b'])
+    assert str(raised.value) == "duplicate joint names ['a']"
+
+
+def test_chunk_lengths_at_both_bounds_are_accepted():
+    shortest = CONFIG.blend_end_steps + 2
+    assert validate_chunk(good(shortest), 1.0, CONFIG).num_steps == shortest
+    longest = chunk_module.MAX_CHUNK_STEPS
+    assert validate_chunk(np.zeros((longest, 2)), 1.0, CONFIG).num_steps == longest
+
+
+@pytest.mark.filterwarnings('ignore:overflow encountered in reduce')
+def test_huge_finite_targets_are_not_called_non_finite():
+    # Their sum overflows to inf; the element check must clear them (no limits configured).
+    config = LipoConfig(joint_names=('a', 'b'))
+    chunk = validate_chunk(np.full((50, 2), 1e308), 1.0, config)
+    assert np.all(chunk.positions == 1e308)
+
+
+def test_time_from_start_within_the_tolerance_is_accepted():
+    # Publishers round stamps to nanoseconds, and some to microseconds: a few microseconds
+    # of unevenness (here +-2 us) or of dt error (5 us) is not a timing fault.
+    jitter = 2e-6 * (-1.0) ** np.arange(50)
+    chunk = validate_chunk(good(), 1.0, CONFIG, DT * np.arange(50) + jitter)
+    assert chunk.obs_time_s == pytest.approx(1.0 + 2e-6, abs=1e-12)
+    validate_chunk(good(), 1.0, CONFIG, (DT + 5e-6) * np.arange(50))
+
+
+def test_time_from_start_just_beyond_the_tolerance_is_rejected():
+    # 10.5 us of unevenness in one step, and 10.5 us of dt error: both beyond the 10 us allowed.
+    uneven = DT * np.arange(50)
+    uneven[-1] += 10.5e-6
+    with pytest.raises(chunk_module.ChunkTimingError, match='not uniform'):
+        validate_chunk(good(), 1.0, CONFIG, uneven)
+    with pytest.raises(chunk_module.ChunkTimingError, match='differs from'):
+        validate_chunk(good(), 1.0, CONFIG, (DT + 10.5e-6) * np.arange(50))
+
+
+def test_targets_within_the_tolerance_of_either_limit_are_clamped_to_it():
+    tolerance = CONFIG.limit_tolerance_rad
+    positions = good()
+    positions[5, 0] = -1.0 - tolerance
+    positions[6, 1] = 1.0 + tolerance
+    positions[7, 0] = -1.0 + tolerance / 2
+    chunk = validate_chunk(positions, 0.0, CONFIG)
+    assert chunk.positions[5, 0] == -1.0 and chunk.positions[6, 1] == 1.0
+    assert chunk.positions[7, 0] == -1.0 + tolerance / 2
