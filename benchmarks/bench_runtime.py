@@ -491,7 +491,8 @@ class ChunkPathProbe:
 
 
 def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
-                 input_rate_hz=20.0, sim_time=False, events_executor=False):
+                 input_rate_hz=20.0, sim_time=False, events_executor=False,
+                 output_mode='jtc_point'):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -596,7 +597,9 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
             'scenario': name,
             'layout': ('split-plain' if plain_executor else layout) + (
                 f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
-                ' events' if events_executor else ''),
+                ' events' if events_executor else '') + (
+                ' window' if output_mode == 'jtc_window' else ''),
+            'output_mode': output_mode,
             'seconds': seconds,
             'executor_cpu_percent': executor_cpu_percent,
             'input_rate_hz': input_rate_hz,
@@ -741,6 +744,27 @@ def print_table(results):
         print(f"{r['scenario']:<8} {r['layout']:<11} {stages}")
 
 
+def print_window_cost(results):
+    """Print each window-mode row against the point-mode row of its scenario and layout."""
+    pairs = []
+    for window in (r for r in results if r.get('output_mode') == 'jtc_window'):
+        layout = window['layout'][:-len(' window')]
+        point = [r for r in results if r['scenario'] == window['scenario']
+                 and r['layout'] == layout]
+        if point:
+            pairs.append((point[0], window))
+    if not pairs:
+        return
+    print('\nwindow vs point mode, same run (window / point): CPU per tick mean, period p99, '
+          'chunk -> plan p99')
+    for point, window in pairs:
+        cells = []
+        for key in ('cpu_per_tick_mean_us', 'period_p99_ms', 'chunk_to_plan_p99_ms'):
+            a, b = window.get(key), point.get(key)
+            cells.append(f'{number(a)} / {number(b)} = {number(a / b if a and b else None)}')
+        print(f"  {point['scenario']:<8} {point['layout']:<11} " + '   '.join(cells))
+
+
 def print_input_rate_checks(results):
     """Compare each inputs1k row with the stream row of its layout (issue 15's targets)."""
     quiet = {r['layout']: r for r in results if r['scenario'] == 'stream'}
@@ -786,6 +810,11 @@ def main(argv=None):
     parser.add_argument('--plain-executor', action='store_true', help=argparse.SUPPRESS)
     parser.add_argument('--input-rate', type=float, default=20.0, help=argparse.SUPPRESS)
     parser.add_argument('--publish-clock', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--output-mode', default='jtc_point', help=argparse.SUPPRESS)
+    parser.add_argument('--window-scenarios', default=None,
+                        help='comma-separated scenarios also run with the output in '
+                        "jtc_window mode (rows '<layout> window'); default stream, "
+                        "'none' for none")
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
@@ -815,20 +844,35 @@ def main(argv=None):
     # latency, horizon, input rate (/joint_states and, in sim time, /clock), sim time
     scenarios = {'idle': (-1.0, 25, 20.0, False), 'stream': (0.1, 25, 20.0, False),
                  'heavy': (0.1, 1, 20.0, False), 'inputs1k': (0.1, 25, 1000.0, True)}
+    window_scenarios = ('stream' if args.window_scenarios is None
+                        else args.window_scenarios).split(',')
     results = []
     for name in args.scenarios.split(','):
         latency, horizon, input_rate, sim_time = scenarios[name]
-        for layout in layouts:
-            for rounds in qp_rounds:
-                result = run_scenario(name, layout, seconds, latency, horizon, rounds,
-                                      input_rate, sim_time, args.events_executor)
-                results.append(result)
-                print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
-                      f"{result['load_average'][0]:.2f}")
-                for text, met in verdicts(result):
-                    print(f"  {'met   ' if met else 'MISSED'} {text}")
+        modes = OUTPUT_MODES if name in window_scenarios else OUTPUT_MODES[:1]
+        for layout, rounds, mode in [(la, r, m) for la in layouts for r in qp_rounds
+                                     for m in modes]:
+            result = run_scenario(name, layout, seconds, latency, horizon, rounds,
+                                  input_rate, sim_time, args.events_executor, mode)
+            results.append(result)
+            print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
+                  f"{result['load_average'][0]:.2f}")
+            for text, met in verdicts(result):
+                print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
+    print_window_cost(results)
     print_input_rate_checks(results)
+    tick_cost = tick_cost_alone(2000 if args.quick else 8000)
+    print('\ntick alone (this process, sim time, the variants take turns in blocks of 200 '
+          'ticks): CPU per tick mean / p50 / p99 us, bytes per message, bytes/s at 400 Hz')
+    for label, cost in tick_cost.items():
+        print(f"  {label:<26} {cost['cpu_per_tick_mean_us']:6.1f} / "
+              f"{cost['cpu_per_tick_p50_us']:6.1f} / {cost['cpu_per_tick_p99_us']:6.1f}"
+              f"  {cost['bytes_per_message']:6d}  {cost['bytes_per_s_at_400hz']:8d}")
+    ratio = (tick_cost['jtc_window']['cpu_per_tick_mean_us']
+             / tick_cost['jtc_point']['cpu_per_tick_mean_us'])
+    print(f"  {'met   ' if ratio <= 1.5 else 'MISSED'} window / point CPU per tick "
+          f'{ratio:.2f} <= 1.5')
     floors = {}
     for rounds, idle_s in [(r, i) for r in qp_rounds for i in (0.0, IDLE_BEFORE_CHUNK_S)]:
         floor = floors[rounds, idle_s] = path_floor(60 if args.quick else 300,

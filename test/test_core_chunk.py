@@ -135,10 +135,11 @@ def test_chunk_lengths_at_both_bounds_are_accepted():
 
 @pytest.mark.filterwarnings('ignore:overflow encountered in reduce')
 def test_huge_finite_targets_are_not_called_non_finite():
-    # Their sum overflows to inf; the element check must clear them (no limits configured).
+    # Their sum overflows to inf; the element check must clear them (no limits configured)
+    # and leave them to the plausibility bound, which names the real problem.
     config = LipoConfig(joint_names=('a', 'b'))
-    chunk = validate_chunk(np.full((50, 2), 1e308), 1.0, config)
-    assert np.all(chunk.positions == 1e308)
+    with pytest.raises(chunk_module.ImplausibleChunkError, match='max_abs_position_rad'):
+        validate_chunk(np.full((50, 2), 1e308), 1.0, config)
 
 
 def test_time_from_start_within_the_tolerance_is_accepted():

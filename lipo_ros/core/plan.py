@@ -111,6 +111,11 @@ def stop_tail(last_samples: np.ndarray, tail_steps: int, lower: Optional[np.ndar
     return tail
 
 
+# A tail lengthened by STOP_TAIL_GROWTH whose acceleration excess falls by less than this
+# factor has reached what the history itself holds.
+STOP_TAIL_NO_GAIN = 0.95
+
+
 def _tail(history: np.ndarray, tail_steps: int) -> np.ndarray:
     tail = _stop_tail_operator(tail_steps) @ history
     return np.vstack([tail, tail[-1:], tail[-1:]])
@@ -120,6 +125,7 @@ def _rate_bounded_tail(history: np.ndarray, tail: np.ndarray, tail_steps: int,
                        limits: RateLimits) -> np.ndarray:
     steps = tail_steps
     within_acceleration = None
+    previous = None
     while True:
         velocity, acceleration = limits.excess(np.vstack([history, tail]), HISTORY_STEPS)
         if acceleration <= 1.0:
@@ -127,8 +133,14 @@ def _rate_bounded_tail(history: np.ndarray, tail: np.ndarray, tail_steps: int,
                 return tail
             if within_acceleration is None:
                 within_acceleration = tail
+        elif previous is not None and acceleration >= STOP_TAIL_NO_GAIN * previous:
+            # A longer tail no longer lowers it: the excess is the executed samples' own (a
+            # step in the history, e.g. a gripper closing), which no stop can undo. Growing
+            # to MAX_STOP_TAIL_STEPS would only make every joint take seconds to stop.
+            return within_acceleration if within_acceleration is not None else tail
         if steps >= MAX_STOP_TAIL_STEPS:
             return within_acceleration if within_acceleration is not None else tail
+        previous = acceleration
         steps = min(int(math.ceil(steps * STOP_TAIL_GROWTH)), MAX_STOP_TAIL_STEPS)
         tail = _tail(history, steps)
 

@@ -26,7 +26,8 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
 * Rounds of 40 iterations, no OSQP termination check (a check costs about two iterations;
   8 % less time per round, the same iterates): ~0.25 ms of OSQP plus ~0.1 ms of Python per
-  round. What ends the rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
+  round. What ends the rounds is a certificate, not OSQP's residuals: for any point e the
+  convex objective F obeys
   ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
   Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
   best bound over the rounds, from both the projected and the raw iterate (the raw one is
@@ -536,6 +537,10 @@ class JerkSmoother:
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
             eps[free_from:] = 0.0
             objective = reference_objective
+        if stop_reason == 'fallback_time_limit' and not objective < reference_objective:
+            # The budget ran out before anything was gained: say so (counted as a fallback),
+            # rather than call the reference a solution.
+            return self._fallback(start, x_ref, stop_reason, iterations)
         return self._result(start, eps, 'solved', iterations, objective,
                             certificate.relative_gap_bound(objective))
 

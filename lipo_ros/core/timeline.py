@@ -253,6 +253,10 @@ class Timeline:
         acceleration = (np.full(config.num_joints, DEFAULT_STOP_ACCELERATION_RAD_S2)
                         if config.acceleration_limit_rad_s2 is None
                         else config.array('acceleration_limit_rad_s2'))
+        if config.acceleration_limit_rad_s2 is None:
+            # Pass-through joints (a gripper) follow their chunk's steps unsmoothed; without a
+            # configured limit their steps must not stretch the arm's stop to seconds.
+            acceleration = np.where(config.smoothed_joint_mask, acceleration, np.inf)
         return RateLimits(config.action_period_s, velocity, acceleration)
 
     def _stop_tail(self, positions: np.ndarray) -> np.ndarray:
