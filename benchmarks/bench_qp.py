@@ -581,7 +581,7 @@ def print_table(results, machine):
             print(line)
         print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
               f"violation 0 ('dropped': limits dropped as infeasible; 'p99 feas': over the "
-              f"instances piqp finds feasible)")
+              'instances piqp finds feasible)')
 
 
 def main(argv=None):

@@ -105,8 +105,8 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
     _S('qp_max_rounds', INT, 6,
-       'Most rounds of 40 OSQP iterations per QP; they stop once a duality-gap bound certifies '
-       'the answer within 1 % of the optimum. 1 = a fixed 40-iteration budget.', 1, 10,
+       'Most rounds of 34 OSQP iterations per QP; they stop once a duality-gap bound certifies '
+       'the answer within 1 % of the optimum. 1 = a fixed 34-iteration budget.', 1, 10,
        config_field='qp_max_rounds'),
     _S('task_space_tolerance_mm', DOUBLE, 0.0,
        'With a kinematic chain (kinematics_tip_link), shrink eps per step so the worst-case '

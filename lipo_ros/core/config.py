@@ -62,9 +62,9 @@ class LipoConfig:
     max_chunk_jump_rad: float = 0.5
     startup_max_velocity_rad_s: float = 0.5
     solver_time_limit_s: float = 0.02
-    # Most rounds of 40 OSQP iterations per QP; rounds stop as soon as a duality-gap bound
+    # Most rounds of 34 OSQP iterations per QP; rounds stop as soon as a duality-gap bound
     # certifies the answer within 1 % of the optimum (core/qp.py: qp.DEFAULT_MAX_ROUNDS).
-    # 1 = a fixed 40-iteration budget.
+    # 1 = a fixed 34-iteration budget.
     qp_max_rounds: int = 6
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).

@@ -24,27 +24,31 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   0.001 to 0.05 rad, chunk lengths 50 to 200 and blend zones of 0 to 10 steps. It is rounded
   to a sqrt(2) grid so that consecutive chunks rarely pay for a refactorisation (~15 us).
   OSQP's adaptive rho, at any interval, did worse (worst gaps of several %).
-* Rounds of 40 iterations, no OSQP termination check (a check costs about two iterations;
-  8 % less time per round, the same iterates): ~0.25 ms of OSQP plus ~0.1 ms of Python per
-  round. What ends the rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
-  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
-  Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
-  best bound over the rounds, from both the projected and the raw iterate (the raw one is
-  often the better dual point), and the best projected iterate are kept; rounds continue
-  until ``best - bound <= GAP_TARGET * bound`` (1 %) or ``max_rounds`` or the time budget is
-  used. The bound is 2-5x the true gap once ADMM is near the optimum (measured on 2000 QPs).
-  It replaced "continue while the answer keeps < 10 % of the reference's jerk", which never
-  fired on real transitions (their optimum keeps 15-25 %) and left gaps up to 9 % there.
-* rho per round. Round 1 uses the fit above on the RMS stiffness. On real transitions one
-  joint is often far stiffer than the rest (a gripper step fights a 3 mrad box): one round at
-  the RMS rho left up to 9.3 % on a gripper step, 2.9 % on a mixed transition (150 QPs per
-  family); at twice the rho fitted to the stiffest joint, 0.9 % / 1.4 %. Smooth closed-loop
-  chunks (the optimum keeps ~1 % of the reference's jerk) want the opposite: a smaller rho for
-  ADMM's slow smooth modes. So round 2, 4, ... use 2x the stiffest joint's rho and round 3,
-  5, ... half the RMS rho; each change is one refactorisation (~15 us). Rounds needed for a
-  certified 1 % (60 QPs per family, at most): offsets on 1-2 joints 2, gripper step 2, mixed
-  2, closed-loop 5; the same with a constant RMS rho: 2, 6, 4, 4; with alternating RMS and
-  stiffest rho without the halving: 2, 2, 2, 6.
+* Rounds of 34 iterations, no OSQP termination check (a check costs about two iterations;
+  8 % less time per round, the same iterates): ~0.2 ms of OSQP plus ~0.1 ms of Python per
+  round. 34 rather than 40: on real transitions the median solve then takes 0.87-0.91x the
+  exact solver's time instead of 0.97-1.04x (mean 41-43 iterations instead of 42-45, one
+  round usually certifies); 30 needed second rounds too often (0.92-1.28x). What ends the
+  rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
+  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the Lagrangian dual at the multipliers -grad F(e)). Per joint (the
+  joints are independent) the best bound over the rounds, from both the projected and the raw
+  iterate (the raw one is often the better dual point; with the projected one alone the bound
+  was 20-100x the true gap), and the best projected iterate are kept; rounds continue until
+  ``best - bound <= GAP_TARGET * bound`` (1 %) or ``max_rounds`` or the time budget is used.
+  The bound is 2-5x the true gap near the optimum (measured on 2000 QPs), and
+  ``SmoothResult.gap_bound`` reports it. It replaced "continue while the answer keeps < 10 % of
+  the reference's jerk", which never fired on real transitions (their optimum keeps 15-25 %)
+  and left gaps up to 9 % there.
+* rho per round. On real transitions one joint is often far stiffer than the rest (a gripper
+  step fights a 3 mrad box): one round at the RMS fit left up to 9.3 % on a gripper step and
+  2.9 % on a mixed transition (150 QPs per family), at twice the rho fitted to the stiffest
+  joint 0.6 % / 0.8 % (and less on the paper-like instances too). Smooth closed-loop chunks
+  (the optimum keeps ~1 % of the reference's jerk) want the opposite: a smaller rho for ADMM's
+  slow smooth modes. So round 1 uses 2x the stiffest joint's fit and round k + 1 the RMS fit
+  times 0.5^k; each change is one refactorisation (~15 us). Mean (max) rounds to a certified
+  1 %, 60 QPs per family: offsets on 1 / 2 joints 1.10 (2) / 1.08 (2), gripper step 1.03 (2),
+  mixed 1.15 (2), closed-loop 2.43 (4). Starting at the RMS fit and then alternating it halved
+  with the stiffest: 1.13, 1.12, 1.43, 1.50, 2.77 (5); a constant RMS rho: up to 6 rounds.
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
   jerk on one instance out of 40; starting from zero never did. Same input, same answer.
@@ -52,10 +56,10 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   polishes (primal-dual active set, projected Newton, primal and dual active-set steps with
   range-space solves) either rarely certified an exact answer or needed 20-40 steps, because the
   iterate's active set is wrong on a few samples per joint and a wrong set on this conditioning
-  moves the answer far away. So the answer is OSQP's iterate, projected onto the box (the
-  bounds then hold exactly) and checked: if it is not finite, or its jerk is larger than the
-  reference's own, the reference is used instead (as the solution when it is at most 1 %
-  larger, the reference then being about optimal; as a fallback beyond that).
+  moves the answer far away. So the answer is the best of OSQP's iterates, projected onto the
+  box (the bounds then hold exactly) and checked: if it is not finite, or its jerk is larger
+  than the reference's own, the reference is used instead (as the solution when it is at most
+  1 % larger, the reference then being about optimal; as a fallback beyond that).
 
 Velocity / acceleration limits (``solve_rate_limited``) are general linear constraints on the
 differences of x_ref + eps. Measured at 50 x 7 with 2 rad/s and 20 rad/s^2 at 30 Hz on
@@ -82,7 +86,7 @@ is not a failure, the best iterate is accepted after the checks above, and so is
 that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
 answer is never replaced by eps = 0 for the clock; the budget only stops further rounds (one
 starts only if a round like the last fits). ``JerkSmoother(max_rounds=1)`` is a fixed
-40-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
+34-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
 accuracy: ``max_iter=4000, check_termination=25, eps_abs=1e-7, eps_rel=1e-7`` gives a near-exact
 answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
 """
@@ -110,7 +114,7 @@ DEFAULT_OSQP_SETTINGS = {
     'verbose': False,
     'alpha': 1.8,
     'adaptive_rho': False,
-    'max_iter': 40,
+    'max_iter': 34,
     # OSQP's own termination check costs about two iterations and decides nothing: the gap
     # certificate does (8 % less time per round, the same iterates).
     'check_termination': 0,
@@ -576,7 +580,7 @@ class JerkSmoother:
         ``max_second_difference`` (J,) bounds |x[i+1] - 2 x[i] + x[i-1]| (acceleration limit *
         dt**2) on every difference that touches a free row, including the first ones, which
         reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
-        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, rounds of 40
+        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, rounds of 34
         iterations) goes through ``_repair_rate_limits`` and is checked (see the module
         docstring). ValueError for a limit that is negative or not finite. If no repair is found
         (the reference or the frozen samples break the limits by more than the box can fix),
