@@ -30,10 +30,11 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   exact solver's time instead of 0.97-1.04x (mean 41-43 iterations instead of 42-45, one
   round usually certifies); 30 needed second rounds too often (0.92-1.28x). What ends the
   rounds is a certificate, not OSQP's residuals: for any point e the convex objective F obeys
-  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the Lagrangian dual at the multipliers -grad F(e)). Per joint (the
-  joints are independent) the best bound over the rounds, from both the projected and the raw
-  iterate (the raw one is often the better dual point; with the projected one alone the bound
-  was 20-100x the true gap), and the best projected iterate are kept; rounds continue until
+  ``F* >= F(e) + min over the box of grad F(e) . (z - e)``, closed-form for a box (the
+  Lagrangian dual at the multipliers -grad F(e)). Per joint (the joints are independent) the
+  best bound over the rounds, from both the projected and the raw iterate (the raw one is
+  often the better dual point; with the projected one alone the bound was 20-100x the true
+  gap), and the best projected iterate are kept; rounds continue until
   ``best - bound <= GAP_TARGET * bound`` (1 %) or ``max_rounds`` or the time budget is used.
   The bound is 2-5x the true gap near the optimum (measured on 2000 QPs), and
   ``SmoothResult.gap_bound`` reports it. It replaced "continue while the answer keeps < 10 % of
