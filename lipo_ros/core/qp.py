@@ -39,7 +39,11 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   The bound is 2-5x the true gap near the optimum (measured on 2000 QPs), and
   ``SmoothResult.gap_bound`` reports it. It replaced "continue while the answer keeps < 10 % of
   the reference's jerk", which never fired on real transitions (their optimum keeps 15-25 %)
-  and left gaps up to 9 % there.
+  and left gaps up to 9 % there. bench_qp, 200 QPs per row, one run, worst gap before / now:
+  offsets on 1 joint 0.60 / 0.16 %, 2 joints 0.44 / 0.23 %, gripper step 7.9 / 0.25 %, mixed
+  5.5 / 0.22 %, closed-loop policy 3.8 / 0.24 %, paper-like 50 x 7 0.34 / 0.12 %; median time
+  over piqp's 0.74-0.79x before, 0.95-1.1x now on the transitions (loaded machine, ratios
+  move by +-0.1 between runs) and 2.3x on the closed-loop QPs (2-4 rounds).
 * rho per round. On real transitions one joint is often far stiffer than the rest (a gripper
   step fights a 3 mrad box): one round at the RMS fit left up to 9.3 % on a gripper step and
   2.9 % on a mixed transition (150 QPs per family), at twice the rho fitted to the stiffest
@@ -75,12 +79,16 @@ limit somewhere, by a little), at the default 20 ms budget:
   second-difference limit from the two before allow, with ``REPAIR_MARGIN_RAD`` to spare for
   rounding, and the result is checked. Another round follows only while the repair finds no way
   through or adds more than ``RATE_REPAIR_TOLERANCE`` (1 %) to the iterate's jerk, up to
-  ``RATE_LIMITED_MAX_ROUNDS``. On 96 feasible QPs: mean 42 iterations (at most 160), gap to
-  piqp median 2.5e-4, worst 4.4e-3, no limits dropped. With the plain rho fit: the same
-  iterations but one repair 3.4x the optimal jerk (greedy clamping from a poor iterate); with
-  half of it, gaps up to 2.4 %; limits tightened by 1-5 % inside the QP (so that less repair is
-  needed) only made the worst gaps larger. The limits become infeasible from this start for
-  about one QP in five of this family (piqp agrees); those are solved without the limits.
+  ``RATE_LIMITED_MAX_ROUNDS``. On 96 feasible QPs: mean 34 iterations (one round; at most
+  two), gap to piqp median 3.8e-4, worst 5.1e-3, no limits dropped. With the plain rho fit
+  (40-iteration rounds): one repair 3.4x the optimal jerk (greedy clamping from a poor
+  iterate); with half of it, gaps up to 2.4 %; limits tightened by 1-5 % inside the QP (so
+  that less repair is needed) only made the worst gaps larger. bench_qp, 200 QPs, one run:
+  fallbacks 0 (before: 133), limit excess 0, gap median 4.1e-4, worst 4.3e-3, median time
+  0.82x piqp's (before: 6.8x). The limits are infeasible from this start for about one QP in
+  four of this family (56 of 200; piqp finds exactly the same 56): those are solved without
+  the limits, status ``solved_without_rate_limits``. p99 is the machine's (piqp's p99 was as
+  high in the same run: 12 ms at a load average of 6 on 2 cores).
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -153,7 +161,7 @@ NO_GAIN_TOLERANCE = 0.01
 # by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
 RATE_LIMITED_OSQP_SETTINGS = {}
 RATE_LIMITED_ROUNDS = 1        # before the first repair
-RATE_LIMITED_MAX_ROUNDS = 4    # while the repair finds no way through or costs too much
+RATE_LIMITED_MAX_ROUNDS = 3    # while the repair finds no way through or costs too much
 RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
 # A repair that adds more than this (relative) to the iterate's jerk asks for another round.
 RATE_REPAIR_TOLERANCE = 0.01
