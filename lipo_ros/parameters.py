@@ -187,6 +187,11 @@ NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
        "hardware_id of this node's /diagnostics statuses, which tells robots apart; empty = "
        "the node's namespace without the leading slash ('lipo_ros' in the root namespace).",
        read_only=True),
+    _S('events_executor', BOOL, False,
+       "Spin the executable's process with rclpy.experimental.EventsExecutor instead of the "
+       'SingleThreadedExecutor (experimental in Jazzy): with /clock and /joint_states at '
+       '1 kHz the executor thread used 19 % of a core instead of 49 % (bench_runtime '
+       'inputs1k); any node of the process asking for it selects it.', read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')

@@ -4,6 +4,8 @@ The three nodes over real topics, in sim time, with a fake policy answering requ
 Time is driven by the test (see node_harness.py), so the runs are deterministic.
 """
 
+import time
+
 from diagnostic_msgs.msg import DiagnosticArray
 from domain_coordinator import domain_id as reserved_domain
 from lipo_ros.conversions import plan_from_joint_trajectory, seconds_to_time
@@ -362,3 +364,33 @@ def test_joint_states_are_kept_raw_and_decoded_only_on_demand(ros_env):
     assert ros_env.spin_until(
         lambda: list(smoother.latest_joint_state().position) == later, 5.0)
     assert list(smoother.latest_joint_state().name) == JOINTS
+
+
+@pytest.mark.parametrize('events', [False, True])
+def test_events_executor_is_chosen_by_parameter_and_runs_the_chain(ros_env, events):
+    from lipo_ros.nodes.common import make_executor
+    from rclpy.executors import SingleThreadedExecutor
+    nodes = make_chain(context=ros_env.context, parameter_overrides=[
+        Parameter('joint_names', value=JOINTS), Parameter('events_executor', value=events)])
+    executor = make_executor(nodes, context=ros_env.context)
+    try:
+        assert isinstance(executor, SingleThreadedExecutor) != events
+        for node in nodes:
+            executor.add_node(node)
+        listener = ros_env.create_node('command_listener')
+        commands = []
+        listener.create_subscription(JointTrajectory, '/arm_controller/joint_trajectory',
+                                     commands.append, 10)
+        publisher = listener.create_publisher(JointState, '/joint_states', 10)
+        deadline = time.monotonic() + 10.0
+        while len(commands) < 50 and time.monotonic() < deadline:
+            if publisher.get_subscription_count():
+                publisher.publish(JointState(name=JOINTS, position=truth(START_S).tolist()))
+            executor.spin_once(timeout_sec=0.01)
+            ros_env.executor.spin_once(timeout_sec=0.0)
+        assert nodes[1].timeline.started and len(commands) >= 50
+    finally:
+        for node in nodes:
+            executor.remove_node(node)
+            node.destroy_node()
+        executor.shutdown()

@@ -23,6 +23,7 @@ from rclpy.node import Node
 class SlowToStop(Node):
     def __init__(self):
         super().__init__('slow_to_stop')
+        self.declare_parameter('events_executor', sys.argv[2] == 'events')
 
     def shutdown(self):
         print('cleanup started', flush=True)
@@ -40,20 +41,21 @@ spin_node_main(make, args=[])
 """
 
 
-def _start(cleanup_s, ros_env):
+def _start(cleanup_s, ros_env, executor='single'):
     # ros_env reserved a domain and exported ROS_DOMAIN_ID: the child joins that one.
     environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     assert environment['ROS_DOMAIN_ID'] == str(ros_env.domain_id)
-    process = subprocess.Popen([sys.executable, '-c', CHILD, str(cleanup_s)],
+    process = subprocess.Popen([sys.executable, '-c', CHILD, str(cleanup_s), executor],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                stdin=subprocess.DEVNULL, env=environment)
     assert process.stdout.readline().strip() == 'spinning', process.stderr.read()
     return process
 
 
+@pytest.mark.parametrize('executor', ['single', 'events'])
 @pytest.mark.parametrize('first', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
-def test_one_signal_ends_cleanly_after_the_cleanup(first, ros_env):
-    process = _start(0.2, ros_env)
+def test_one_signal_ends_cleanly_after_the_cleanup(first, ros_env, executor):
+    process = _start(0.2, ros_env, executor)
     process.send_signal(first)
     out, err = process.communicate(timeout=10)
     assert process.returncode == 0, err

@@ -368,6 +368,22 @@ class StopRequest:
         return self.signal_number is not None
 
 
+def make_executor(nodes: Iterable[Node], context=None):
+    """
+    Return rclpy's EventsExecutor if a node sets ``events_executor``, else the single-threaded one.
+
+    The SingleThreadedExecutor rebuilds its wait set on every wake-up; at a simulator's 1 kHz
+    /clock plus joint_state_broadcaster at 1 kHz that alone took half a core (bench_runtime
+    inputs1k: 49 %, 19 % with the EventsExecutor, chunk -> plan p99 1.11x the quiet row).
+    The EventsExecutor is experimental in Jazzy, so it is opt-in.
+    """
+    if any(node.has_parameter('events_executor') and node.get_parameter('events_executor').value
+           for node in nodes):
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    return rclpy.executors.SingleThreadedExecutor(context=context)
+
+
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
     """Run nodes like demos' talker.py: clean exit on Ctrl-C, SIGTERM and external shutdown."""
     # `kill -USR1 <pid>` prints every thread's stack: what a stuck node is doing, on demand.
@@ -379,7 +395,7 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         nodes = node_factory()
         if not isinstance(nodes, (list, tuple)):
             nodes = [nodes]
-        executor = rclpy.executors.SingleThreadedExecutor()
+        executor = make_executor(nodes)
         for node in nodes:
             executor.add_node(node)
         freeze_startup_objects()
