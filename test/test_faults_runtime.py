@@ -468,9 +468,15 @@ def test_a_solver_time_budget_too_small_falls_back_to_q_ref_and_is_counted(ros_e
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
     run_for(ros_env, clock, 1.5)
+    # Every QP hits the budget: an answer that gained nothing falls back to q_ref, one that
+    # did is used (a finished answer is never thrown away for the clock); both are counted.
     fallbacks = check_fallback_plans(outcomes)
-    assert len(outcomes) >= 2 and len(fallbacks) == len(outcomes) == smoother.qp_fallbacks
-    assert {o.smooth.status for o in fallbacks} == {'fallback_time_limit'}
+    statuses = [o.smooth.status for o in outcomes]
+    assert len(outcomes) >= 2
+    assert set(statuses) <= {'fallback_time_limit', 'solved_time_limited'}, statuses
+    assert len(fallbacks) == smoother.qp_fallbacks == statuses.count('fallback_time_limit')
+    assert smoother.qp_time_limited == statuses.count('solved_time_limited')
+    assert smoother.diagnostics_values()['qp_time_limited'] == smoother.qp_time_limited
     assert_continuous(recorder, probe, qdd_step=10.0)
 
 

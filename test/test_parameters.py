@@ -137,22 +137,27 @@ def _set(node, name, value):
 
 def test_a_shared_parameter_set_on_one_chain_node_applies_to_every_node(ros_env):
     receiver, smoother, interpolator = [ros_env.add_node(node) for node in make_chain(
-        context=ros_env.context, parameter_overrides=[Parameter('joint_names', value=['a', 'b'])])]
+        context=ros_env.context, parameter_overrides=[
+            Parameter('joint_names', value=['a', 'b']),
+            Parameter('position_lower_rad', value=[-1.0, -2.0]),
+            Parameter('position_upper_rad', value=[1.0, 2.0])])]
     assert _set(smoother, 'eps_path_rad', [0.005, 0.004]).successful
-    assert interpolator.set_parameters_atomically([
-        Parameter('position_lower_rad', value=[-1.0, -2.0]),
-        Parameter('position_upper_rad', value=[1.0, 2.0])]).successful
+    assert _set(interpolator, 'eps_blend_rad', [0.01, 0.015]).successful
     assert _set(receiver, 'max_future_stamp_s', 0.02).successful
     for node in (receiver, smoother, interpolator):
         assert list(node.get_parameter('eps_path_rad').value) == [0.005, 0.004], node.get_name()
         config = node.parameters.config
         assert config.eps_path_rad == (0.005, 0.004), node.get_name()
+        assert config.eps_blend_rad == (0.01, 0.015), node.get_name()
         assert config.position_lower_rad == (-1.0, -2.0), node.get_name()
         assert config.position_upper_rad == (1.0, 2.0), node.get_name()
         assert config.max_future_stamp_s == 0.02, node.get_name()
+        # The limits are the safety envelope: read-only on every node.
+        assert not _set(node, 'position_upper_rad', [5.0, 5.0]).successful, node.get_name()
     assert smoother.timeline.config.position_upper_rad == (1.0, 2.0)
     # What the limits are for on each node: the receiver clamps chunks, the interpolator its
     # output, so a command outside them never reaches the controller.
+    interpolator.follower.reset(0.0, [0.0, 0.0])
     interpolator.follower.set_plan(0.0, 0.0, 0.1, np.full((20, 2), 5.0))
     assert interpolator.follower.sample(0.5)[0].tolist() == [1.0, 2.0]
     # A change that breaks a rule is refused as a whole: no node takes it.

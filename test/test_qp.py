@@ -349,7 +349,7 @@ def test_tiny_time_limit_gives_a_checked_answer_or_the_reference():
     x_ref, free_from, lower, upper = lipo_instance(np.random.default_rng(11))
     result = JerkSmoother(time_limit_s=1e-9).solve(x_ref, free_from, lower, upper)
     # OSQP stops at its first check; that iterate is used only if it passes the checks.
-    assert result.status in ('solved', 'fallback_time_limit')
+    assert result.status in ('solved_time_limited', 'fallback_time_limit')
     assert_box_and_frozen(result, free_from, lower, upper)
     assert result.objective <= jerk_objective(x_ref)
     if result.used_fallback:

@@ -117,8 +117,10 @@ class PlanFollower:
         self._spline = QuinticSpline.hold(t, q)
         self._splines = [(-math.inf, self._spline)]
         self._generation += 1
-        self._outside_q = None
-        self._guard_time_s = None
+        # The arm is at q: where it is outside the limits, it may come back in from there.
+        beyond = (q < self._lower_limits) | (q > self._upper_limits)
+        self._outside_q = np.where(beyond, q, np.nan) if beyond.any() else None
+        self._guard_time_s = float(t)
         self._has_plan = False
         self._last_switch_time_s = -math.inf
 

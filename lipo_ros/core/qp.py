@@ -178,6 +178,9 @@ _ACCEPTED_STATUSES = frozenset({
     osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
     osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
 })
+# The status of an answer that is used although the time budget cut the iteration short.
+TIME_LIMITED_STATUS = 'solved_time_limited'
+
 # OSQP statuses with a fallback reason of their own (any other unaccepted one: not converged).
 _NAMED_FALLBACKS = {
     osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: 'fallback_time_limit',
@@ -549,11 +552,15 @@ class JerkSmoother:
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
             eps[free_from:] = 0.0
             objective = reference_objective
-        if stop_reason == 'fallback_time_limit' and not objective < reference_objective:
-            # The budget ran out before anything was gained: say so (counted as a fallback),
-            # rather than call the reference a solution.
-            return self._fallback(start, x_ref, stop_reason, iterations)
-        return self._result(start, eps, 'solved', iterations, objective,
+        status = 'solved'
+        if stop_reason == 'fallback_time_limit':
+            if not objective < reference_objective:
+                # The budget ran out before anything was gained: say so (counted as a
+                # fallback), rather than call the reference a solution.
+                return self._fallback(start, x_ref, stop_reason, iterations)
+            # Used (never thrown away for the clock), and reported as cut short.
+            status = TIME_LIMITED_STATUS
+        return self._result(start, eps, status, iterations, objective,
                             certificate.relative_gap_bound(objective))
 
     def _round_rho_schedule(self, reference_jerk: np.ndarray,
@@ -726,7 +733,7 @@ class JerkSmoother:
 
     @staticmethod
     def _result(start, eps, status, iterations, objective, gap_bound=math.inf) -> SmoothResult:
-        return SmoothResult(eps=eps, status=status, used_fallback=status != 'solved',
+        return SmoothResult(eps=eps, status=status, used_fallback=status.startswith('fallback'),
                             solve_time_s=time.perf_counter() - start, iterations=iterations,
                             objective=objective, gap_bound=gap_bound)
 

@@ -337,7 +337,14 @@ class Timeline:
             for delay in range(config.delay_steps, config.delay_steps + STARTUP_PREPARED_DELAYS):
                 if delay + config.min_blend_steps <= steps - 2:
                     self._smoother.prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1,
-                                           joints)
+                                           joints, self._rate_limit_orders())
+
+    def _rate_limit_orders(self) -> tuple:
+        """Return the difference orders the QP limits (1 velocity, 2 acceleration), if any."""
+        config = self._config
+        return tuple(order for order, limit in ((1, config.velocity_limit_rad_s),
+                                                (2, config.acceleration_limit_rad_s2))
+                     if limit is not None)
 
     def _next_sequence(self) -> int:
         self._sequence += 1
@@ -465,7 +472,8 @@ class Timeline:
             # On the grid the chunk keeps its length; resampled onto it, it loses one step.
             for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
                 if delay + config.min_blend_steps <= steps - 2:
-                    prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints)
+                    prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints,
+                            self._rate_limit_orders())
 
     # ---------------------------------------------------------------------- operator hold
     def hold(self, t: float) -> Plan:

@@ -73,7 +73,7 @@ GAP_WARN_S = 0.005
 EXECUTOR_PRIORITY = 10
 # A plan switches in right after the last sampled time (strictly after it).
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
-MAX_SWITCH_ATTEMPTS = 3
+MAX_SWITCH_ATTEMPTS = 4
 
 
 class TickStatistics:
@@ -178,6 +178,8 @@ class Interpolator(Node):
         self._follower_lock = threading.Lock()
         self._last_sample_s = -math.inf    # latest spline time sampled (under the lock)
         self.switch_times: Deque[tuple] = deque(maxlen=1000)   # (plan received, switch) s
+        self._last_build_s = 0.0
+        self.late_switch_builds = 0
         self._point_lead_s = value('point_time_from_start_s')
         self.output_groups = self._declare_output_groups()
         spacing = value('window_point_spacing_s')
@@ -269,27 +271,36 @@ class Interpolator(Node):
 
         Runs on the executor thread: the new spline is built here, off the 400 Hz loop, and
         handed over under ``_follower_lock`` (the loop samples under the same lock). The switch
-        happens at the first plan knot after the latest time the loop has sampled (clock +
-        point lead), so the trajectory already sent never changes (core/follower.py). If the
-        loop sampled past that knot while the spline was being built, it is built again for
-        the next knot.
+        happens just after the latest time the loop will have sampled (clock + point lead +
+        a margin for the build), so the trajectory already sent never changes
+        (core/follower.py). If the loop sampled past it while the spline was being built, it
+        is built again further ahead (counted in late_switch_builds).
         """
         self.plans_received += 1
         now_s = self.get_clock().now().nanoseconds * 1e-9
-        for _ in range(MAX_SWITCH_ATTEMPTS):
+        # The loop goes on sampling while the spline is built: switch a little after what it
+        # will have sampled by then (the last build's time, twice, at least one tick).
+        margin = max(1.0 / self.rate_hz, 2.0 * self._last_build_s)
+        for attempt in range(MAX_SWITCH_ATTEMPTS):
+            build_start = time.perf_counter()
             with self._follower_lock:
                 sampled_until = self._last_sample_s
             t_first_unused = max(sampled_until + SWITCH_AFTER_LAST_SAMPLE_S,
-                                 now_s + self._point_lead_s)
+                                 now_s + self._point_lead_s) + margin
             switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
+            self._last_build_s = time.perf_counter() - build_start
             with self._follower_lock:
                 if self._last_sample_s < switch.time_s:
                     self.follower.apply(switch)
                     self.switch_times.append((now_s, switch.time_s))
                     return
+            # Sampled past it meanwhile (a slow build, a preempted thread): further ahead.
+            self.late_switch_builds += 1
+            now_s = self.get_clock().now().nanoseconds * 1e-9
+            margin *= 4.0
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
-                                'knot while the spline was built', throttle_duration_sec=2.0)
+                                'time while the spline was built', throttle_duration_sec=2.0)
 
     def _tick(self, now: Time) -> None:
         """Sample the current plan at ``now`` + the point lead and publish the command."""
@@ -384,6 +395,7 @@ class Interpolator(Node):
         values = self.statistics.summary()
         values.update({'plans_received': self.plans_received,
                        'plans_rejected': self.plans_rejected,
+                       'late_switch_builds': self.late_switch_builds,
                        'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
                        'clamped_samples': self.follower.num_clamped_samples,

@@ -16,7 +16,7 @@ from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
 from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
 from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
                                       urdf_joint_limits)
-from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
@@ -94,6 +94,7 @@ class Smoother(Node):
         self.chunks_received = 0
         self.chunks_superseded = 0
         self.qp_fallbacks = 0
+        self.qp_time_limited = 0
         self.rate_limit_fallbacks = 0
         self.ramps = 0
         self.requests_sent = 0
@@ -409,6 +410,9 @@ class Smoother(Node):
                 self.qp_fallbacks += 1
                 self.get_logger().warning(f'QP fallback to the blended reference: {smooth.status}',
                                           throttle_duration_sec=2.0)
+            elif smooth.status == TIME_LIMITED_STATUS:
+                # Used: a checked answer that the budget cut short (not a fallback).
+                self.qp_time_limited += 1
             elif smooth.status == RATE_LIMITS_DROPPED:
                 # The defined fallback when the velocity/acceleration limits make the QP
                 # infeasible: eps bounds and position limits hold, the rate limits do not.
@@ -544,6 +548,7 @@ class Smoother(Node):
             'eps_on_bound_fraction': (float(np.mean(self._on_bound)) if self._on_bound
                                       else 0.0),
             'qp_fallbacks': self.qp_fallbacks,
+            'qp_time_limited': self.qp_time_limited,
             'rate_limit_fallbacks': self.rate_limit_fallbacks,
             'startup_ramps': self.ramps,
             'starvation_events': self.timeline.starvation_events,
