@@ -325,3 +325,30 @@ def test_chunks_at_the_measured_latency_never_starve_and_the_stop_comes_to_rest(
     for _, q, qd, qdd in at_rest:
         np.testing.assert_allclose(q, final, rtol=0, atol=1e-12)
         assert np.max(np.abs(qd)) == 0.0 and np.max(np.abs(qdd)) == 0.0
+
+
+@pytest.mark.parametrize('rate_hz', [10, 30, 50])
+@pytest.mark.parametrize('latency_fraction', [0.4, 0.7, 1.0])
+def test_the_request_lead_alone_keeps_the_plan_going_at_the_measured_latency(
+        rate_hz, latency_fraction):
+    # No closed-loop rate (execution_horizon_steps = H): only the lead rule asks for chunks,
+    # when the plan's chunk part ends within latency + blend + margin. A chunk then arrives
+    # with the blend and the margin to spare, for every latency that leaves the next request
+    # after the arrival: 2 L <= (H - 1 - b) dt - margin (90 % of that here).
+    config = config_for(rate_hz, 0.0)
+    config = config.replace(execution_horizon_steps=config.chunk_length_steps)
+    dt = config.action_period_s
+    longest_s = 0.9 * ((config.chunk_length_steps - 1 - config.blend_end_steps) * dt
+                       - config.request_margin_s) / 2
+    latency_s = latency_fraction * longest_s
+    config = config.replace(initial_latency_s=latency_s)
+    policy = RealLookingPolicy(config, latency_s, 0.0, rate_hz)
+    answer_for_s = 6 * config.chunk_length_steps * dt
+    run = drive(config, policy, answer_for_s + 0.5, stop_answering_s=answer_for_s)
+    moving_until = max(s.arrival_s for s in run.switches)
+    assert len(run.switches) >= 4
+    assert run.timeline.starvation_events == 0 or (
+        run.timeline.plan.motion_end_time_s >= moving_until)
+    # Every chunk came while the previous plan was still on its chunk part.
+    for switch in run.switches[1:]:
+        assert switch.arrival_s <= switch.previous_plan.motion_end_time_s + 1e-9
