@@ -186,8 +186,10 @@ def tick_cost_alone(ticks=4000, block=200):
     """
     Measure the interpolator's tick alone (this process, no loop thread, no executor).
 
-    Variants: jtc_point, jtc_window (one sample_many per tick) and jtc_window sampled point by
-    point (12 follower.sample calls per tick, the previous code), each an Interpolator node
+    Variants: jtc_point; jtc_window (absolute time base: grid points cached, one new point
+    every 4th tick); jtc_window zero (the whole window sampled every tick with one
+    follower.sample_many) and the same point by point (11 follower.sample calls per tick,
+    the previous code), each an Interpolator node
     on sim time whose ``_tick`` is called at 400 Hz times over a moving plan; the variants
     take turns in blocks of ``block`` ticks, so machine drift hits them alike. Reported: thread
     CPU per tick (mean, p50, p99; the node's own TickStatistics) and the bytes per message
@@ -201,8 +203,8 @@ def tick_cost_alone(ticks=4000, block=200):
 
     context = rclpy.Context()
     rclpy.init(context=context)
-    variants = {'jtc_point': 'jtc_point', 'jtc_window': 'jtc_window',
-                'jtc_window point by point': 'jtc_window'}
+    variants = {'jtc_point': 'jtc_point', 'jtc_window': 'absolute',
+                'jtc_window zero': 'zero', 'jtc_window zero by point': 'zero'}
     nodes, sizes = {}, {}
     plan_t = np.arange(0.0, ticks / 400.0 + 2.0, DT)
     try:
@@ -211,8 +213,11 @@ def tick_cost_alone(ticks=4000, block=200):
                                 node_name=f'bench_tick_{len(nodes)}', parameter_overrides=[
                                     Parameter('use_sim_time', value=True),
                                     Parameter('joint_names', value=JOINTS)]
-                                + output_overrides(mode))
-            if label.endswith('point by point'):
+                                + output_overrides('jtc_point' if mode == 'jtc_point'
+                                                   else 'jtc_window')
+                                + ([Parameter('window_time_base', value=mode)]
+                                   if mode != 'jtc_point' else []))
+            if label.endswith('by point'):
                 node.follower.sample_many = _sample_window_point_by_point(node.follower)
             node.submit_plan(0.0, DT, motion(plan_t))
             node.statistics = TickStatistics(window=ticks + 10)

@@ -33,6 +33,14 @@ def plan_positions(joints: int, steps: int = 60) -> np.ndarray:
     return 0.1 * index + 0.3 * t + 0.05 * np.sin(3.0 * t + 0.5 * index)
 
 
+def replanned_positions(joints: int, when_s: float, offset: np.ndarray) -> np.ndarray:
+    """Return plan_positions blended to ``offset`` from 5 steps after ``when_s`` over 10 steps."""
+    t = PLAN_DT * np.arange(60)
+    ramp = np.clip((t - when_s - 5 * PLAN_DT) / (10 * PLAN_DT), 0.0, 1.0)
+    smooth = ramp * ramp * (3.0 - 2.0 * ramp)
+    return plan_positions(joints) + smooth[:, None] * np.asarray(offset)[None, :]
+
+
 class _Capture:
     def __init__(self, sink: List, name: str):
         self.sink, self.name = sink, name
@@ -71,12 +79,16 @@ def make_interpolator(env, joint_names: Sequence[str], overrides: Sequence[Param
 def run(interpolator: Interpolator, controllers: Dict[str, JtcSettings], duration_s: float,
         stalls: Sequence[Tuple[float, float]] = (), delay_s: float = 0.0003,
         jitter_s: float = 0.0004, seed: int = 0,
-        controller_phase_s: float = 0.0007) -> Dict[str, ControllerRun]:
+        controller_phase_s: float = 0.0007, tick_s: float = TICK_S,
+        replans: Sequence[Tuple[float, np.ndarray]] = ()) -> Dict[str, ControllerRun]:
     """
     Run ``duration_s`` of ticks and controller updates; return each JTC group's commands.
 
     ``controllers`` maps a jtc_point/jtc_window group name to its double's settings;
-    ``stalls`` are (start offset from the plan start, length) pairs. The arm follows every
+    ``stalls`` are (start offset from the plan start, length) pairs; ``replans`` are (time
+    from the plan start, per-joint offset) pairs, each submitted at the tick at or after that
+    time as a new plan that agrees with the running one for 5 plan steps and then blends to
+    the offset over 10 (as LiPo's frozen window and blend do). The arm follows every
     command exactly (measured = commanded), so what is measured is the controller itself.
     """
     rng = np.random.default_rng(seed)
@@ -93,7 +105,8 @@ def run(interpolator: Interpolator, controllers: Dict[str, JtcSettings], duratio
                 controllers[output.group.name], start)
     records = {name: [] for name in doubles}
     in_flight: List[Tuple[float, str, object]] = []
-    tick_times = START_S + TICK_S * np.arange(int(round(duration_s / TICK_S)))
+    tick_times = START_S + tick_s * np.arange(int(round(duration_s / tick_s)))
+    pending_plans = sorted(replans, key=lambda r: r[0])
     update_times = START_S + controller_phase_s + CONTROLLER_PERIOD_S * np.arange(
         int(round(duration_s / CONTROLLER_PERIOD_S)))
     tick_index = 0
@@ -103,6 +116,10 @@ def run(interpolator: Interpolator, controllers: Dict[str, JtcSettings], duratio
             for start, length in stalls:
                 if START_S + start <= t_tick < START_S + start + length:
                     interpolator.delay_ticks_until_s = START_S + start + length
+            while pending_plans and START_S + pending_plans[0][0] <= t_tick:
+                when, offset = pending_plans.pop(0)
+                interpolator.submit_plan(START_S, PLAN_DT,
+                                         replanned_positions(len(names), when, offset))
             sent.clear()
             interpolator._tick(Time(nanoseconds=int(round(t_tick * 1e9))))
             for name, message in sent:

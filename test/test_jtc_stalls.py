@@ -162,3 +162,50 @@ def test_every_message_of_the_shipped_configs_is_accepted(ros_env, config):
                 assert len(output._array_msg.data) == len(output.group.joints)
     finally:
         node.destroy_node()
+
+
+def test_absolute_windows_lie_on_the_spline_on_the_grid_also_across_plan_switches(ros_env):
+    # The 'absolute' window keeps its grid points from tick to tick: every point of every
+    # message must still be the trajectory at its own time, also after a plan switch (a
+    # stale cached state there would be a step JTC executes).
+    from jtc_stall_harness import _Capture, PLAN_DT, plan_positions, replanned_positions
+    from rclpy.serialization import deserialize_message
+    from rclpy.time import Time
+    from trajectory_msgs.msg import JointTrajectory
+
+    node = make_interpolator(ros_env, JOINTS, arm_group('jtc_window'), name='interp_grid')
+    reference = make_interpolator(ros_env, JOINTS, arm_group('jtc_point'), name='interp_ref')
+    try:
+        sent = []
+        node.outputs[0].publisher = _Capture(sent, 'arm')
+        reference.outputs[0].publisher = _Capture([], 'arm')
+        rng = np.random.default_rng(5)
+        for follower_node in (node, reference):
+            follower_node.submit_plan(START_S, PLAN_DT, plan_positions(len(JOINTS)))
+        checked = 0
+        for tick in range(400):
+            t = START_S + 0.1 + tick / 400.0
+            if tick % 90 == 45:   # a new plan (0.02-0.1 rad offsets) every 0.225 s
+                offset = rng.uniform(0.02, 0.1, len(JOINTS)) * rng.choice([-1, 1], len(JOINTS))
+                plan = replanned_positions(len(JOINTS), t - START_S, offset)
+                for follower_node in (node, reference):
+                    follower_node.submit_plan(START_S, PLAN_DT, plan)
+            sent.clear()
+            for follower_node in (node, reference):
+                follower_node._tick(Time(nanoseconds=int(round(t * 1e9))))
+            msg = deserialize_message(sent[0][1], JointTrajectory)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            assert stamp <= t + 1e-9 and t - stamp < 0.01 + 1e-9
+            assert abs(stamp / 0.01 - round(stamp / 0.01)) < 1e-4        # on the grid
+            times = stamp + np.array([p.time_from_start.nanosec * 1e-9 + p.time_from_start.sec
+                                      for p in msg.points])
+            assert times[-1] - t > 0.09 - 1e-9
+            expected = reference.follower.sample_many(times)
+            for field, values in zip(('positions', 'velocities', 'accelerations'), expected):
+                got = np.array([getattr(p, field) for p in msg.points])
+                np.testing.assert_allclose(got, values, rtol=0, atol=1e-9)
+            checked += 1
+        assert node.follower.num_switches == 5 and checked == 400
+    finally:
+        node.destroy_node()
+        reference.destroy_node()

@@ -7,9 +7,9 @@ every group of a tick from the same spline time:
 
 - ``jtc_point``: one JointTrajectory point with positions, velocities and accelerations,
   ``point_time_from_start_s`` ahead (stamp 0);
-- ``jtc_window``: the next ``window_duration_s`` of the spline, one point every
-  ``window_point_spacing_s`` from the tick's time, with positions, velocities and
-  accelerations, so a late tick finds the controller still moving along the previous window;
+- ``jtc_window``: ``window_duration_s`` of the spline, one point every
+  ``window_point_spacing_s``, with positions, velocities and accelerations, so a late tick
+  finds the controller still moving along the previous window;
 - ``float64_array``: positions only, for forward_position_controller and gripper controllers.
 
 A new plan is switched in at its first knot after everything already sampled, C2-continuously
@@ -20,11 +20,24 @@ there (unless that tick is late: then it runs on the window it has, which is the
 Committing whole windows would delay every plan switch by the window length.
 
 Window time base (``window_time_base``), chosen by test/test_jtc_stalls.py with the JTC
-double (lipo_ros/sim): 'absolute' stamps each window with the tick's time, so JTC executes
-point k at exactly tick + k * spacing whatever the transport delay and whichever of its
-updates first samples the message. With 'zero' JTC starts the window at its first sample
-after arrival, so each window is shifted by that delay (transport + up to one controller
-period) and every replacement moves the reference by velocity x the change of that delay.
+double (lipo_ros/sim): 'absolute' puts the points on the absolute grid k * spacing (point 0
+at the last grid time <= the tick, which is the stamp), so JTC executes every point at its
+own time whatever the transport delay and whichever of its updates first samples the
+message, and a replacement changes nothing JTC has not executed yet except past a plan
+switch. With 'zero' (points at the tick + k * spacing, stamp 0) JTC starts the window at its
+first sample after arrival, so each window is shifted by that delay (transport + up to one
+controller period) and every replacement moves the reference by velocity x the change of
+that delay.
+
+Window cost (benchmarks/bench_runtime.py, tick alone, 7 joints, 11 points, side by side on
+the loaded 2-core machine): sampling the whole window every tick cost 106-145 us per tick
+against 16-26 us for a single point (5-7x), with one follower.sample_many as with 11
+follower.sample calls (the spline's evaluate_many, vectorised, has a dozen numpy calls of
+fixed cost; its few-times path made it 0.46x at 12 times, still 5x a point tick). On the
+absolute grid a point's state does not depend on the tick, so the 'absolute' window keeps
+its points and samples one new one every 4th tick (and the whole grid after a plan
+switch): 27 us per tick mean, 18 us p50 (1.36x / 1.1x the single point). 'zero' cannot be
+cached (its points move with the tick) and keeps the 5x cost.
 
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
@@ -121,6 +134,7 @@ class GroupOutput:
                  window_points: int, window_spacing_s: float):
         self.group = group
         self.columns = np.array([list(joint_names).index(j) for j in group.joints], dtype=int)
+        self._all_joints = np.array_equal(self.columns, np.arange(len(joint_names)))
         self.messages = 0
         if group.mode == 'float64_array':
             self.publisher = node.create_publisher(Float64MultiArray, group.topic, COMMAND_QOS)
@@ -142,10 +156,19 @@ class GroupOutput:
             self.publisher.publish(self.encoder.encode(q[c], qd[c], qdd[c]))
         self.messages += 1
 
-    def publish_window(self, stamp_s: float, q, qd, qdd) -> None:
-        """Publish the tick's window, (points, joints) arrays of every joint."""
-        c = self.columns
-        self.publisher.publish(self.encoder.encode(stamp_s, q[:, c], qd[:, c], qdd[:, c]))
+    def publish_window(self, stamp_s: float, window) -> None:
+        """
+        Publish the tick's window: (q, qd, qdd) (points, joints) arrays of every joint.
+
+        ``window`` None: the same message as the previous tick's (the grid did not advance).
+        """
+        if window is not None:
+            q, qd, qdd = window
+            if not self._all_joints:
+                c = self.columns
+                q, qd, qdd = q[:, c], qd[:, c], qdd[:, c]
+            self._window_bytes = self.encoder.encode(stamp_s, q, qd, qdd)
+        self.publisher.publish(self._window_bytes)
         self.messages += 1
 
 
@@ -181,9 +204,14 @@ class Interpolator(Node):
         spacing = value('window_point_spacing_s')
         # Points at 0, spacing, ..., window_duration_s (rounded to whole spacings).
         window_points = int(round(value('window_duration_s') / spacing)) + 1
+        self._window_spacing_s = spacing
         self._window_offsets_s = spacing * np.arange(window_points)
-        # A window tick samples the window's times and, last, the point's (the point lead).
-        self._tick_offsets_s = np.append(self._window_offsets_s, self._point_lead_s)
+        # 'absolute': the window's points on the grid k * spacing, cached from tick to tick
+        # (_sample_grid_window): their (points, 3, joints) states, the grid index of the first
+        # and the follower.num_switches they were sampled under.
+        self._grid_states = np.zeros((window_points, 3, len(self.joint_names)))
+        self._grid_first = None
+        self._grid_switches = -1
         self._window_stamped = value('window_time_base') == 'absolute'
         self.outputs = [GroupOutput(self, group, self.joint_names, self._point_lead_s,
                                     window_points, spacing) for group in self.output_groups]
@@ -288,30 +316,62 @@ class Interpolator(Node):
         # at that time: the lead smooths JTC's hand-over without adding a lag.
         # Every group of this tick is sampled from the same spline time t (+ its offsets).
         sample_t = t + self._point_lead_s
-        window = None
         with self._follower_lock:
             if not self.follower.has_plan:
                 return
-            if self._window_outputs:
-                # One vectorised call for the point and the window (1.9x cheaper per tick
-                # than 12 sample calls, module docstring), under the lock: a plan switch
-                # cannot land between a tick's samples.
-                window = self.follower.sample_many(t + self._tick_offsets_s)
-            else:
-                q, qd, qdd = self.follower.sample(sample_t)
+            # Under the lock: a plan switch cannot land between a tick's samples.
+            q, qd, qdd = self.follower.sample(sample_t)
+            if self._window_outputs and self._window_stamped:
+                stamp_s, window = self._sample_grid_window(t)
+            elif self._window_outputs:
+                stamp_s = 0.0
+                window = self.follower.sample_many(t + self._window_offsets_s)
             self._last_sample_s = max(self._last_sample_s, sample_t)
-        if window is not None:
-            q, qd, qdd = (field[-1] for field in window)
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
-        if window is not None:
-            wq, wqd, wqdd = (field[:-1] for field in window)
-            stamp_s = t if self._window_stamped else 0.0
-            for output in self._window_outputs:
-                output.publish_window(stamp_s, wq, wqd, wqdd)
+        for output in self._window_outputs:
+            output.publish_window(stamp_s, window)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
                                time.thread_time() - cpu)
+
+    def _sample_grid_window(self, t: float):
+        """
+        Return the 'absolute' window's stamp and (q, qd, qdd), or None if unchanged.
+
+        The points lie on the absolute grid k * window_point_spacing_s, point 0 at the last
+        grid time <= t, which is the stamp (points at time_from_start k * spacing): JTC
+        samples inside the window (the last point is 90-100 ms ahead at the defaults), never
+        before point 0. A grid point's state does not depend on the tick, so it is sampled
+        once and kept while no plan switch is applied: a tick samples only the grid points
+        new since the previous one (one every 4 ticks at the defaults) and, when there are
+        none, sends the previous message again. Sampling the whole window every tick cost
+        5-7x a single-point tick (module docstring). Any switch (one per chunk) samples the
+        whole grid again, so no cached state outlives the spline it came from. Call under
+        the follower lock.
+        """
+        follower = self.follower
+        spacing = self._window_spacing_s
+        states = self._grid_states
+        count = states.shape[0]
+        first = math.floor(t / spacing + 1e-9)
+        reuse = 0
+        if self._grid_first is not None and follower.num_switches == self._grid_switches:
+            if first == self._grid_first:
+                return first * spacing, None
+            if self._grid_first < first < self._grid_first + count:
+                reuse = self._grid_first + count - first
+                states[:reuse] = states[first - self._grid_first:]
+        if reuse:
+            # Usually one new point: sample() has less fixed cost than sample_many.
+            for row in range(reuse, count):
+                states[row] = follower.sample((first + row) * spacing)
+        else:
+            states[:] = np.stack(follower.sample_many(
+                spacing * np.arange(first, first + count)), axis=1)
+        self._grid_first = first
+        self._grid_switches = follower.num_switches
+        return first * spacing, (states[:, 0], states[:, 1], states[:, 2])
 
     def _enable_realtime_priority(self) -> None:
         prioritise_calling_thread(self, self.parameters.value('realtime_priority'),
