@@ -48,6 +48,10 @@ import time
 
 import numpy as np
 
+# This checkout's lipo_ros, not an installed one (as bench_qp.py does): run as a script,
+# sys.path[0] is benchmarks/, and the venv's lipo_ros may be another worktree's.
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
 JOINTS = ['joint1', 'joint2', 'joint3', 'joint4', 'joint5', 'joint6', 'joint7']
 DT = 1.0 / 30.0
 

@@ -26,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+import types
 from typing import Dict, List, Optional, Sequence, Tuple
 
 from lipo_ros import metrics, synthetic
@@ -53,6 +54,15 @@ PLAN_MATCH_TOLERANCE_S = 1e-5
 PLOT_NAME = 'lipo_demo.png'
 STREAM_PLOT_NAME = 'lipo_demo_400hz.png'
 RECORDING_NAME = 'lipo_demo_recording.npz'
+# The JTC doubles (lipo_ros/sim/jtc.py) with README -> Connecting the controller's settings.
+DEMO_CONTROLLER = 'arm_controller'
+DEMO_POINT_CONTROLLER = 'arm_controller_point_mode'
+DEMO_JTC_SETTINGS = {'allow_nonzero_velocity_at_trajectory_end': True,
+                     'interpolate_from_desired_state': True, 'cmd_timeout_s': 0.05}
+# A controller update counts as a stop when its command did not move (at most this, rad) while
+# the interpolator's own trajectory moved by more than STOP_MOVING_RAD between the updates.
+STOP_STILL_RAD = 1e-9
+STOP_MOVING_RAD = 1e-5
 EXIT_FAILED = 1
 EXIT_INTERRUPTED = 130
 
@@ -91,6 +101,8 @@ class Recording:
     smoother_rejects: Dict[str, int] = dataclasses.field(default_factory=dict)
     requests_answered: int = 0
     clamped_samples: int = 0
+    # output mode -> what its JTC double commanded (controller_numbers)
+    controllers: Dict[str, Dict[str, float]] = dataclasses.field(default_factory=dict)
 
 
 class PolicyServer:
@@ -154,10 +166,17 @@ def _tap_timeline(timeline, recording: Recording) -> None:
     timeline.on_chunk = on_chunk
 
 
-def _tap_follower(follower, recording: Recording) -> None:
-    """Record every sample and plan switch of the interpolator (called from its thread)."""
-    _tap(follower, 'sample',
-         lambda args, state: recording.commands.append((args[0],) + tuple(state)))
+def _tap_interpolator(interpolator, recording: Recording) -> None:
+    """Record every tick's command and plan switch of the interpolator (from its thread)."""
+    def record_command(args, _):
+        command = interpolator.last_command
+        if command is not None and (not recording.commands
+                                    or recording.commands[-1][0] < command[0]):
+            recording.commands.append(command)
+
+    # The tick, not follower.sample: a window tick also samples grid points ahead of it.
+    _tap(interpolator, '_tick', record_command)
+    follower = interpolator.follower
     _tap(follower, 'apply', lambda args, _: recording.plans.append(
         (args[0].time_s, args[0].plan_start_s, args[0].plan_dt_s,
          np.array(args[0].plan_positions, dtype=float))))
@@ -219,7 +238,8 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
     from rclpy.parameter import Parameter
 
     from lipo_ros.nodes.bringup import make_chain
-    from lipo_ros.nodes.simulation import PolicyStandIn, SimulatedArm
+    from lipo_ros.nodes.simulation import PolicyStandIn
+    from lipo_ros.parameters import OutputGroup
 
     joint_names = synthetic.joint_names(synthetic.DEFAULT_NUM_JOINTS)
     with reserved_domain() as domain_id:
@@ -229,14 +249,19 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
         chain_executor = SingleThreadedExecutor(context=context)
         world_executor = SingleThreadedExecutor(context=context)
         chain, world, world_thread, interpolator = [], [], None, None
+        controllers = None
         try:
             chain = make_chain(context=context, parameter_overrides=[
-                Parameter('joint_names', value=joint_names)])
+                Parameter('joint_names', value=joint_names),
+                Parameter('output_groups', value=['arm']),
+                Parameter('arm.joints', value=joint_names),
+                Parameter('arm.topic', value=f'/{DEMO_CONTROLLER}/joint_trajectory'),
+                Parameter('arm.mode', value='jtc_window')])
             receiver, smoother, interpolator = chain
             config = recording.config = smoother.timeline.config
             recording.rate_hz = float(interpolator.rate_hz)
             _tap_timeline(smoother.timeline, recording)
-            _tap_follower(interpolator.follower, recording)
+            _tap_interpolator(interpolator, recording)
             policy = synthetic.make_policy(
                 seed, duration_s=duration_s + TASK_MARGIN_S, num_joints=len(joint_names),
                 horizon_steps=config.chunk_length_steps, action_period_s=config.action_period_s)
@@ -245,9 +270,18 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
                                      config.action_period_s, context=context,
                                      check_period_s=POLICY_CHECK_PERIOD_S)
             recorder = _make_recorder(context, joint_names, recording)
-            arm = SimulatedArm(joint_names, synthetic.home_position(len(joint_names)),
-                               context=context)
-            world = [stand_in, recorder, arm]
+            # The arm and its controllers run in a process of their own, as ros2_control
+            # does on a robot (in this one their 500 Hz updates and message decoding took
+            # the GIL from the chain: 339 ticks > 5 ms late in 15 s). The arm is driven by
+            # the JTC double behind the window output; a second double, on an arm of its
+            # own, gets single points from the same ticks, so both modes meet the same
+            # late ticks.
+            interpolator.add_comparison_output(OutputGroup(
+                'point_mode', tuple(joint_names), f'/{DEMO_POINT_CONTROLLER}/joint_trajectory',
+                'jtc_point'))
+            controllers = ControllerProcess(domain_id, joint_names,
+                                            synthetic.home_position(len(joint_names)))
+            world = [stand_in, recorder]
             for node in chain + world:
                 # Warnings (starvation, rejects, fallbacks) stay visible; state changes do not
                 # drown the summary.
@@ -256,7 +290,7 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
             # Discovery runs in the middleware; nothing needs to spin meanwhile. The arm's
             # first joint state starts the smoother, so nothing moves before everyone listens.
             deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
-            while not _all_matched(stand_in, recorder, arm):
+            while not _all_matched(stand_in, recorder, interpolator.outputs):
                 if time.monotonic() > deadline:
                     raise RuntimeError(f'the demo nodes did not discover each other within '
                                        f'{DISCOVERY_TIMEOUT_S:.0f} s (ROS domain {domain_id})')
@@ -279,8 +313,13 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
             recording.receiver_rejects = dict(receiver.rejects.counts)
             recording.smoother_rejects = dict(smoother.rejects.counts)
             recording.requests_answered = len(stand_in.requests)
+            recording.controllers = {
+                mode: controller_numbers(commands, counters, recording.commands)
+                for mode, (commands, counters) in controllers.finish().items()}
             recording.policy_answers = list(server.source.delivered)
         finally:
+            if controllers is not None:
+                controllers.finish()
             if interpolator is not None:
                 interpolator.shutdown()
             if world_thread is not None:
@@ -298,11 +337,12 @@ def run_nodes(duration_s: float, seed: int, recording: Recording) -> Recording:
     return recording
 
 
-def _all_matched(stand_in, recorder, arm) -> bool:
+def _all_matched(stand_in, recorder, outputs) -> bool:
     return (stand_in.chunk_publisher.get_subscription_count() >= 2      # receiver, recorder
             and stand_in.request_subscription.get_publisher_count() >= 1  # smoother
-            and arm.command_subscription.get_publisher_count() >= 1      # interpolator
-            and recorder.joint_state_subscription.get_publisher_count() >= 1)
+            and all(o.publisher.get_subscription_count() >= 1              # the controllers
+                    for o in outputs)
+            and recorder.joint_state_subscription.get_publisher_count() >= 1)   # the arm
 
 
 def _make_recorder(context, joint_names: Sequence[str], recording: Recording):
@@ -543,6 +583,147 @@ def late_switches(result: OfflineResult) -> List[AcceptedChunk]:
     return late
 
 
+class ControllerProcess:
+    """
+    The simulated arm and its two JTC doubles in a child process (``--controllers-process``).
+
+    ``finish()`` closes the child's stdin (its signal to stop), waits for it and returns
+    {mode: (commands, counters)}, the (t, q, qd, qdd) updates of each double.
+    """
+
+    def __init__(self, domain_id: int, joint_names: Sequence[str], home: np.ndarray):
+        """Start the child on ``domain_id``; it publishes /joint_states like the arm did."""
+        import subprocess
+        import tempfile
+
+        self._out = tempfile.mktemp(prefix='lipo_demo_controllers_', suffix='.npz')
+        self._result = None
+        self._child = subprocess.Popen(
+            [sys.executable, '-m', 'lipo_ros.demo', '--controllers-process', self._out,
+             '--domain', str(domain_id), '--joints', ','.join(joint_names),
+             '--home', ','.join(repr(float(x)) for x in home)],
+            stdin=subprocess.PIPE, env=dict(os.environ), start_new_session=True)
+
+    def finish(self) -> Dict[str, tuple]:
+        """Stop the child (once) and return what each double commanded."""
+        if self._result is not None:
+            return self._result
+        self._result = {}
+        with contextlib.suppress(OSError):
+            self._child.stdin.close()
+        try:
+            self._child.wait(timeout=10.0)
+        except Exception:   # noqa: B902 - a hung child must not hang the demo
+            self._child.kill()
+            self._child.wait()
+        if not os.path.exists(self._out):
+            return self._result
+        with np.load(self._out) as data:
+            for mode in ('jtc_window', 'jtc_point'):
+                counters = types.SimpleNamespace(**{
+                    key: int(data[f'{mode}_{key}']) for key in ('accepted', 'rejected',
+                                                                'timeouts')})
+                commands = list(zip(data[f'{mode}_t'], data[f'{mode}_q']))
+                self._result[mode] = (commands, counters)
+        os.unlink(self._out)
+        return self._result
+
+
+def run_controllers_process(out_path: str, domain_id: int, joint_names: Sequence[str],
+                            home: Sequence[float]) -> int:
+    """Child process: the arm, a JTC double per output mode; writes their commands at EOF."""
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    signal.signal(signal.SIGINT, signal.SIG_IGN)      # the parent stops us (stdin EOF)
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from lipo_ros.nodes.simulation import SimulatedArm
+    from lipo_ros.sim.jtc import JtcSettings
+    from lipo_ros.sim.jtc_node import JtcDoubleNode
+
+    context = Context()
+    rclpy.init(args=[], context=context, domain_id=domain_id)
+    executor = SingleThreadedExecutor(context=context)
+    arm = SimulatedArm(joint_names, home, context=context, command_topic=None)
+    shadow_arm = SimulatedArm(joint_names, home, context=context, command_topic=None,
+                              node_name='simulated_arm_point_mode',
+                              joint_states_topic='/lipo_demo/point_mode/joint_states')
+    settings = JtcSettings(tuple(joint_names), **DEMO_JTC_SETTINGS)
+    doubles = {'jtc_window': JtcDoubleNode(settings, arm, context=context,
+                                           controller_name=DEMO_CONTROLLER),
+               'jtc_point': JtcDoubleNode(settings, shadow_arm, context=context,
+                                          controller_name=DEMO_POINT_CONTROLLER)}
+    nodes = [arm, shadow_arm] + list(doubles.values())
+    for node in nodes:
+        executor.add_node(node)
+    stop = threading.Event()
+    threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+    while not stop.is_set():
+        executor.spin_once(timeout_sec=SPIN_SLICE_S)
+    arrays = {}
+    for mode, node in doubles.items():
+        records = list(node.commands)
+        arrays[f'{mode}_t'] = np.array([r[0] for r in records])
+        arrays[f'{mode}_q'] = np.array([r[1] for r in records]).reshape(len(records), -1)
+        for key in ('accepted', 'rejected', 'timeouts'):
+            arrays[f'{mode}_{key}'] = np.array(getattr(node.counters, key))
+    np.savez(out_path, **arrays)
+    for node in nodes:
+        node.destroy_node()
+    rclpy.try_shutdown(context=context)
+    return 0
+
+
+def controller_numbers(commands, counters, stream) -> Dict[str, float]:
+    """
+    Return what a JTC double commanded: stops, max per-update change of velocity, counters.
+
+    ``commands`` are its (t, q, ...) updates, ``stream`` the interpolator's (t, q, ...)
+    ticks. The velocity is the commanded positions' differences (what a position-interface
+    arm is driven with); a stop is an update whose command did not move while the
+    interpolator's trajectory did (STOP_STILL_RAD, STOP_MOVING_RAD).
+    """
+    numbers = {'updates': len(commands), 'accepted': counters.accepted,
+               'rejected': counters.rejected, 'timeouts': counters.timeouts}
+    if len(commands) < 3 or len(stream) < 2:
+        return numbers
+    t = np.array([c[0] for c in commands])
+    q = np.array([c[1] for c in commands])
+    stream_t = np.array([c[0] for c in stream])
+    stream_q = np.array([c[1] for c in stream])
+    # From the first update inside the stream on (before it the controller holds the start).
+    inside = (t >= stream_t[0]) & (t <= stream_t[-1])
+    t, q = t[inside], q[inside]
+    if t.size < 3:
+        return numbers
+    reference = np.column_stack([np.interp(t, stream_t, column) for column in stream_q.T])
+    still = np.max(np.abs(np.diff(q, axis=0)), axis=1) <= STOP_STILL_RAD
+    moving = np.max(np.abs(np.diff(reference, axis=0)), axis=1) > STOP_MOVING_RAD
+    velocity = np.diff(q, axis=0) / np.diff(t)[:, None]
+    numbers.update({'stops': int(np.sum(still & moving)),
+                    'max_velocity_step': float(np.max(np.abs(np.diff(velocity, axis=0))))})
+    return numbers
+
+
+def _controller_lines(controllers: Dict[str, Dict[str, float]], gaps: int) -> List[str]:
+    if not controllers:
+        return []
+    lines = [f'controller side (JTC doubles at 500 Hz, the same ticks, {gaps} of them late '
+             'by > 5 ms):',
+             f'{"":34}{"jtc_window":>12}{"jtc_point":>12}']
+    rows = (('stops (command held while moving)', 'stops', 'd'),
+            ('max per-update delta qd (rad/s)', 'max_velocity_step', '.3f'),
+            ('messages accepted', 'accepted', 'd'), ('messages rejected', 'rejected', 'd'),
+            ('cmd_timeout holds', 'timeouts', 'd'))
+    for label, key, form in rows:
+        cells = ''.join(format(controllers.get(m, {}).get(key, math.nan), f'>12{form}')
+                        if key in controllers.get(m, {}) else f'{"-":>12}'
+                        for m in ('jtc_window', 'jtc_point'))
+        lines.append(f'{label:34}{cells}')
+    return lines
+
+
 def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
     """Return the replay summary plus the 400 Hz comparison and the nodes' own numbers."""
     result = analysis.result
@@ -585,6 +766,7 @@ def format_demo_summary(analysis: DemoAnalysis, recording: Recording) -> str:
         + f'; starvation events {diagnostics.get("starvation_events", 0)}; QP fallbacks '
           f'{diagnostics.get("qp_fallbacks", 0)}',
     ]
+    lines += _controller_lines(recording.controllers, int(timing.get('gaps_over_5ms', 0)))
     if late:
         lines.append(
             f'note: {len(late)} plan(s) reached the interpolator after their frozen window '
@@ -769,6 +951,11 @@ def build_parser() -> argparse.ArgumentParser:
                              f'./{DEFAULT_OUT_DIR})')
     parser.add_argument('--seed', type=int, default=DEFAULT_SEED,
                         help=f'seed of the synthetic task and policy (default {DEFAULT_SEED})')
+    # The controllers' child process (ControllerProcess).
+    parser.add_argument('--controllers-process', metavar='OUT', help=argparse.SUPPRESS)
+    parser.add_argument('--domain', type=int, help=argparse.SUPPRESS)
+    parser.add_argument('--joints', help=argparse.SUPPRESS)
+    parser.add_argument('--home', help=argparse.SUPPRESS)
     return parser
 
 
@@ -779,6 +966,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         # ros2 run may append --ros-args ...; the demo sets up its own ROS context.
         argv = remove_ros_args(args=sys.argv)[1:]
     args = build_parser().parse_args(argv)
+    if args.controllers_process:
+        return run_controllers_process(args.controllers_process, args.domain,
+                                       args.joints.split(','),
+                                       [float(x) for x in args.home.split(',')])
     # A SIGTERM (a launch file stopping us, a CI timeout) cleans up like Ctrl-C does.
     previous_sigterm = None
     if threading.current_thread() is threading.main_thread():

@@ -94,6 +94,26 @@ def test_summary_reports_the_nodes(demo):
     assert re.search(r'starvation events [0-9]+', completed.stdout)
 
 
+def test_summary_shows_both_jtc_modes_side_by_side_without_rejections(demo):
+    completed, _ = demo
+    assert re.search(r'controller side \(JTC doubles at 500 Hz, the same ticks, [0-9]+ of '
+                     r'them late', completed.stdout), completed.stdout
+    assert re.search(r'jtc_window\s+jtc_point', completed.stdout)
+    counts = {}
+    for label in ('stops', 'messages accepted', 'messages rejected'):
+        row = re.search(rf'{label}[^\n]*?\s([0-9]+)\s+([0-9]+)\n', completed.stdout)
+        assert row, (label, completed.stdout)
+        counts[label] = tuple(int(x) for x in row.groups())
+    step = re.search(rf'max per-update delta qd \(rad/s\)\s+{NUMBER}\s+{NUMBER}',
+                     completed.stdout)
+    assert step, completed.stdout
+    # Both doubles got the stream (4 s at 400 Hz) and rejected nothing; whatever the ticks
+    # did, single points make JTC change its velocity far more per update than windows.
+    assert min(counts['messages accepted']) > 200
+    assert counts['messages rejected'] == (0, 0)
+    assert float(step.group(2)) > 5 * float(step.group(1))
+
+
 def test_recording_is_a_replay_input(demo):
     _, out = demo
     with np.load(out / RECORDING, allow_pickle=False) as recording:

@@ -300,3 +300,56 @@ def test_node_runs_the_double_on_the_topic_at_its_rate_and_drives_the_arm(ros_en
     assert_allclose(jtc.commands[-1][1], [0.5, -0.5], **TOL)   # held after the last point
     assert_allclose(arm.target, [0.5, -0.5, 0.0], **TOL)       # the gripper is not its joint
     assert abs(arm.position[0] - 0.5) < 0.05
+
+
+def test_forward_command_double_writes_the_latest_command_at_its_rate(ros_env):
+    # forward_position_controller: no interpolation, the latest command is written at every
+    # update; a command of the wrong size fails the update (nothing written, counted, logged)
+    # and the next good one is taken again.
+    from lipo_ros.nodes.simulation import SimulatedArm
+    from lipo_ros.sim.jtc_node import ForwardCommandDoubleNode
+    from rclpy.parameter import Parameter
+    from ros_helpers import SimClock, spin_pending, wait_for_matched
+    from std_msgs.msg import Float64MultiArray
+
+    sim = [Parameter('use_sim_time', value=True)]
+    arm = ros_env.add_node(SimulatedArm(['j1', 'j2', 'gripper'], [0.1, 0.2, 0.0],
+                                        rate_hz=500.0, command_topic=None,
+                                        context=ros_env.context, parameter_overrides=sim))
+    gripper = ros_env.add_node(ForwardCommandDoubleNode(['gripper'], arm,
+                                                        context=ros_env.context,
+                                                        parameter_overrides=sim))
+    clock = SimClock(ros_env, start_s=20.0, followers=[arm, gripper])
+    sender = ros_env.create_node('gripper_sender')
+    publisher = sender.create_publisher(Float64MultiArray, '/gripper_controller/commands', 1)
+    assert wait_for_matched(ros_env.executor, publisher, 5.0)
+
+    def send(values):
+        before = gripper.messages
+        publisher.publish(Float64MultiArray(data=values))
+        assert ros_env.spin_until(lambda: gripper.messages > before, 5.0)
+
+    def run_updates(count):
+        for _ in range(count):
+            clock.advance(PERIOD)
+            spin_pending(ros_env.executor)
+
+    run_updates(5)
+    assert not gripper.commands                 # nothing received: nothing written
+    assert_allclose(arm.target, [0.1, 0.2, 0.0], **TOL)
+    send([0.04])
+    run_updates(20)
+    times = np.array([record[0] for record in gripper.commands])
+    assert len(times) >= 19
+    assert_allclose(np.diff(times), PERIOD, rtol=0, atol=1e-9)
+    assert all(record[1][0] == 0.04 for record in gripper.commands)   # the value as sent
+    assert_allclose(arm.target, [0.1, 0.2, 0.04], **TOL)   # its joint only
+    written = len(gripper.commands)
+    send([0.5, 0.5])                            # two values for one interface
+    run_updates(10)
+    assert gripper.failed_updates >= 9 and len(gripper.commands) == written
+    assert_allclose(arm.target, [0.1, 0.2, 0.04], **TOL)   # kept: the arm never jumps
+    send([0.02])
+    run_updates(5)
+    assert_allclose(arm.target, [0.1, 0.2, 0.02], **TOL)
+    assert gripper.commands[-1][1][0] == 0.02

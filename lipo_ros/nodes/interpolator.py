@@ -213,6 +213,7 @@ class Interpolator(Node):
         self._grid_first = None
         self._grid_switches = -1
         self._window_stamped = value('window_time_base') == 'absolute'
+        self._window_points = window_points
         self.outputs = [GroupOutput(self, group, self.joint_names, self._point_lead_s,
                                     window_points, spacing) for group in self.output_groups]
         self._point_outputs = [o for o in self.outputs if o.group.mode != 'jtc_window']
@@ -241,6 +242,23 @@ class Interpolator(Node):
             self._thread.start()
         else:
             self.create_timer(1.0 / self.rate_hz, lambda: self._tick(self.get_clock().now()))
+
+    def add_comparison_output(self, group: OutputGroup) -> GroupOutput:
+        """
+        Publish also to ``group``, beyond the partition of the output groups.
+
+        For side-by-side comparisons of output modes on the same ticks (the demo feeds a
+        second controller double this way); a robot's joints belong in output_groups.
+        """
+        output = GroupOutput(self, group, self.joint_names, self._point_lead_s,
+                             self._window_points, self._window_spacing_s)
+        self.outputs.append(output)
+        with self._follower_lock:
+            self._grid_first = None      # the next tick encodes the whole window for it too
+            # Appended, not rebuilt: the loop thread may be iterating over these lists.
+            (self._window_outputs if group.mode == 'jtc_window'
+             else self._point_outputs).append(output)
+        return output
 
     def _check_output_mode(self, values) -> str:
         if values.get('output_mode', OUTPUT_MODES[0]) not in OUTPUT_MODES:
@@ -316,21 +334,22 @@ class Interpolator(Node):
         # at that time: the lead smooths JTC's hand-over without adding a lag.
         # Every group of this tick is sampled from the same spline time t (+ its offsets).
         sample_t = t + self._point_lead_s
+        window_outputs = tuple(self._window_outputs)   # add_comparison_output may append
         with self._follower_lock:
             if not self.follower.has_plan:
                 return
             # Under the lock: a plan switch cannot land between a tick's samples.
             q, qd, qdd = self.follower.sample(sample_t)
-            if self._window_outputs and self._window_stamped:
+            if window_outputs and self._window_stamped:
                 stamp_s, window = self._sample_grid_window(t)
-            elif self._window_outputs:
+            elif window_outputs:
                 stamp_s = 0.0
                 window = self.follower.sample_many(t + self._window_offsets_s)
             self._last_sample_s = max(self._last_sample_s, sample_t)
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
-        for output in self._window_outputs:
+        for output in window_outputs:
             output.publish_window(stamp_s, window)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
                                time.thread_time() - cpu)

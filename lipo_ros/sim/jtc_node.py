@@ -51,7 +51,8 @@ class JtcDoubleNode(Node):
         self.controller = JointTrajectoryControllerDouble(settings, arm.position[self.columns])
         self.commands: Deque[CommandRecord] = deque(maxlen=history)
         self.topic = f'/{controller_name}/joint_trajectory'
-        self.create_subscription(JointTrajectory, self.topic, self._on_trajectory, COMMAND_QOS)
+        self.subscription = self.create_subscription(JointTrajectory, self.topic,
+                                                     self._on_trajectory, COMMAND_QOS)
         self.create_timer(settings.update_period_s, self._update)
 
     @property
@@ -94,7 +95,8 @@ class ForwardCommandDoubleNode(Node):
         self.failed_updates = 0
         self.commands: Deque[Tuple[float, np.ndarray]] = deque(maxlen=history)
         self.topic = f'/{controller_name}/commands'
-        self.create_subscription(Float64MultiArray, self.topic, self._on_command, COMMAND_QOS)
+        self.subscription = self.create_subscription(Float64MultiArray, self.topic,
+                                                     self._on_command, COMMAND_QOS)
         self.create_timer(1.0 / update_rate_hz, self._update)
 
     def _on_command(self, msg: Float64MultiArray) -> None:
