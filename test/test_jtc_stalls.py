@@ -209,3 +209,30 @@ def test_absolute_windows_lie_on_the_spline_on_the_grid_also_across_plan_switche
     finally:
         node.destroy_node()
         reference.destroy_node()
+
+
+@pytest.mark.parametrize('mode', ['jtc_point', 'jtc_window'])
+def test_a_plan_arriving_when_the_last_sample_is_on_a_knot_is_not_dropped(ros_env, mode):
+    # The switch goes to the first knot after the last sampled time. When that time was a
+    # knot itself (the tick + point lead landing on one: here 0.3 s = 9 plan steps), the
+    # 1e-9 s added to it was inside the knot tolerance of switch_time_for, the switch landed
+    # on the sampled time, and the plan was refused three times and dropped.
+    from jtc_stall_harness import PLAN_DT, plan_positions, replanned_positions
+    from rclpy.time import Time
+
+    node = make_interpolator(ros_env, JOINTS, arm_group(mode), name=f'interp_knot_{mode}')
+    try:
+        for output in node.outputs:
+            output.publisher = type('Sink', (), {'publish': lambda self, message: None})()
+        node.submit_plan(START_S, PLAN_DT, plan_positions(len(JOINTS)))
+        last_tick_s = START_S + 9 * PLAN_DT - node._point_lead_s
+        for tick in range(120):
+            t = START_S + tick / 400.0
+            node._tick(Time(nanoseconds=int(round(t * 1e9))))
+        assert abs(t - last_tick_s) < 1e-9
+        node.submit_plan(START_S, PLAN_DT, replanned_positions(len(JOINTS), 0.3,
+                                                               np.full(len(JOINTS), 0.05)))
+        assert node.plans_rejected == 0 and node.follower.num_switches == 2
+        assert node.follower.last_switch_time_s > node._last_sample_s
+    finally:
+        node.destroy_node()

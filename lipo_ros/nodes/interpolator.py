@@ -83,8 +83,13 @@ GAP_WARN_S = 0.005
 # plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
 # waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
 EXECUTOR_PRIORITY = 10
-# A plan switches in at the first knot after the last sampled time (strictly after it).
-SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
+# A plan switches in at the first knot after the last sampled time (strictly after it): the
+# first knot from this much after it. It was 1e-9 s, inside switch_time_for's 1e-9 s knot
+# tolerance (and below a float's resolution at epoch times, 2.4e-7 s), so a last sample on a
+# knot put the switch on the sampled time and the plan was dropped (test_jtc_stalls.py; seen
+# as "plan dropped" several times in 15 s of bench_runtime's stream scenario). 1 us is above
+# both and far below a tick: a knot within 1 us after the last sample is skipped for the next.
+SWITCH_AFTER_LAST_SAMPLE_S = 1e-6
 MAX_SWITCH_ATTEMPTS = 3
 
 
