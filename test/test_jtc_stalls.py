@@ -236,3 +236,34 @@ def test_a_plan_arriving_when_the_last_sample_is_on_a_knot_is_not_dropped(ros_en
         assert node.follower.last_switch_time_s > node._last_sample_s
     finally:
         node.destroy_node()
+
+
+@pytest.mark.parametrize('rate_hz', [100.0, 200.0])
+def test_windows_at_a_lower_message_rate_give_the_controller_the_same_trajectory(ros_env,
+                                                                                 rate_hz):
+    # README -> Connecting the controller: with every group jtc_window, a lower rate_hz with
+    # point_time_from_start_s = one period + 5 ms (so that what JTC runs of a window before
+    # the next one arrives is committed) gives JTC the same trajectory as 400 Hz, under plan
+    # switches every 0.1 s (0.02-0.1 rad offsets, frozen 5 steps, blended over 10) and a
+    # 30 ms stall. Measured: 0.0022 rad/s per update at 400 Hz and at 100 / 200 Hz so; 0.0080
+    # at 100 / 200 Hz with the default 2.5 ms lead (JTC ran past a switch knot on the old
+    # window).
+    replans = [(0.3 + 0.1 * k, np.array([0.02, -0.05, 0.1]) * (-1) ** k) for k in range(5)]
+    results = {}
+    for rate in (400.0, rate_hz):
+        lead = ([Parameter('point_time_from_start_s', value=1.0 / rate + 0.005)]
+                if rate < 400 else [])
+        node = make_interpolator(ros_env, JOINTS, arm_group('jtc_window') + lead,
+                                 name=f'interp_rate_{int(rate)}')
+        try:
+            jtc = JtcSettings(tuple(JOINTS), **STREAMING)
+            results[rate] = run(node, {'arm': jtc}, 0.8, stalls=[(STALL_AT_S, 0.03)],
+                                tick_s=1.0 / rate, replans=replans)['arm']
+            assert node.plans_rejected == 0 and node.follower.num_switches == 6
+        finally:
+            node.destroy_node()
+    (full, full_lowest), (low, low_lowest) = (measures(results[r], 0.03)
+                                              for r in (400.0, rate_hz))
+    assert results[rate_hz].rejected == 0
+    assert low <= 1.05 * full and low_lowest > 0.14
+    assert full < 0.005
