@@ -701,7 +701,8 @@ def controller_numbers(commands, counters, stream) -> Dict[str, float]:
     still = np.max(np.abs(np.diff(q, axis=0)), axis=1) <= STOP_STILL_RAD
     moving = np.max(np.abs(np.diff(reference, axis=0)), axis=1) > STOP_MOVING_RAD
     velocity = np.diff(q, axis=0) / np.diff(t)[:, None]
-    numbers.update({'stops': int(np.sum(still & moving)),
+    numbers.update({'update_rate_hz': float((t.size - 1) / (t[-1] - t[0])),
+                    'stops': int(np.sum(still & moving)),
                     'max_velocity_step': float(np.max(np.abs(np.diff(velocity, axis=0))))})
     return numbers
 
@@ -709,10 +710,11 @@ def controller_numbers(commands, counters, stream) -> Dict[str, float]:
 def _controller_lines(controllers: Dict[str, Dict[str, float]], gaps: int) -> List[str]:
     if not controllers:
         return []
-    lines = [f'controller side (JTC doubles at 500 Hz, the same ticks, {gaps} of them late '
-             'by > 5 ms):',
+    lines = [f'controller side (JTC doubles on 500 Hz timers in their own process, the same '
+             f'ticks, {gaps} of them late by > 5 ms):',
              f'{"":34}{"jtc_window":>12}{"jtc_point":>12}']
-    rows = (('stops (command held while moving)', 'stops', 'd'),
+    rows = (('updates per second achieved', 'update_rate_hz', '.0f'),
+            ('stops (command held while moving)', 'stops', 'd'),
             ('max per-update delta qd (rad/s)', 'max_velocity_step', '.3f'),
             ('messages accepted', 'accepted', 'd'), ('messages rejected', 'rejected', 'd'),
             ('cmd_timeout holds', 'timeouts', 'd'))

@@ -96,8 +96,8 @@ def test_summary_reports_the_nodes(demo):
 
 def test_summary_shows_both_jtc_modes_side_by_side_without_rejections(demo):
     completed, _ = demo
-    assert re.search(r'controller side \(JTC doubles at 500 Hz, the same ticks, [0-9]+ of '
-                     r'them late', completed.stdout), completed.stdout
+    assert re.search(r'controller side \(JTC doubles on 500 Hz timers in their own process, '
+                     r'the same ticks, [0-9]+ of them late', completed.stdout), completed.stdout
     assert re.search(r'jtc_window\s+jtc_point', completed.stdout)
     counts = {}
     for label in ('stops', 'messages accepted', 'messages rejected'):
