@@ -162,3 +162,108 @@ def test_every_message_of_the_shipped_configs_is_accepted(ros_env, config):
                 assert len(output._array_msg.data) == len(output.group.joints)
     finally:
         node.destroy_node()
+
+
+def test_absolute_windows_lie_on_the_spline_on_the_grid_also_across_plan_switches(ros_env):
+    # The 'absolute' window keeps its grid points from tick to tick: every point of every
+    # message must still be the trajectory at its own time, also after a plan switch (a
+    # stale cached state there would be a step JTC executes).
+    from jtc_stall_harness import _Capture, PLAN_DT, plan_positions, replanned_positions
+    from rclpy.serialization import deserialize_message
+    from rclpy.time import Time
+    from trajectory_msgs.msg import JointTrajectory
+
+    node = make_interpolator(ros_env, JOINTS, arm_group('jtc_window'), name='interp_grid')
+    reference = make_interpolator(ros_env, JOINTS, arm_group('jtc_point'), name='interp_ref')
+    try:
+        sent = []
+        node.outputs[0].publisher = _Capture(sent, 'arm')
+        reference.outputs[0].publisher = _Capture([], 'arm')
+        rng = np.random.default_rng(5)
+        for follower_node in (node, reference):
+            follower_node.submit_plan(START_S, PLAN_DT, plan_positions(len(JOINTS)))
+        checked = 0
+        for tick in range(400):
+            t = START_S + 0.1 + tick / 400.0
+            if tick % 90 == 45:   # a new plan (0.02-0.1 rad offsets) every 0.225 s
+                offset = rng.uniform(0.02, 0.1, len(JOINTS)) * rng.choice([-1, 1], len(JOINTS))
+                plan = replanned_positions(len(JOINTS), t - START_S, offset)
+                for follower_node in (node, reference):
+                    follower_node.submit_plan(START_S, PLAN_DT, plan)
+            sent.clear()
+            for follower_node in (node, reference):
+                follower_node._tick(Time(nanoseconds=int(round(t * 1e9))))
+            msg = deserialize_message(sent[0][1], JointTrajectory)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            assert stamp <= t + 1e-9 and t - stamp < 0.01 + 1e-9
+            assert abs(stamp / 0.01 - round(stamp / 0.01)) < 1e-4        # on the grid
+            times = stamp + np.array([p.time_from_start.nanosec * 1e-9 + p.time_from_start.sec
+                                      for p in msg.points])
+            assert times[-1] - t > 0.09 - 1e-9
+            expected = reference.follower.sample_many(times)
+            for field, values in zip(('positions', 'velocities', 'accelerations'), expected):
+                got = np.array([getattr(p, field) for p in msg.points])
+                np.testing.assert_allclose(got, values, rtol=0, atol=1e-9)
+            checked += 1
+        assert node.follower.num_switches == 5 and checked == 400
+    finally:
+        node.destroy_node()
+        reference.destroy_node()
+
+
+@pytest.mark.parametrize('mode', ['jtc_point', 'jtc_window'])
+def test_a_plan_arriving_when_the_last_sample_is_on_a_knot_is_not_dropped(ros_env, mode):
+    # The switch goes to the first knot after the last sampled time. When that time was a
+    # knot itself (the tick + point lead landing on one: here 0.3 s = 9 plan steps), the
+    # 1e-9 s added to it was inside the knot tolerance of switch_time_for, the switch landed
+    # on the sampled time, and the plan was refused three times and dropped.
+    from jtc_stall_harness import PLAN_DT, plan_positions, replanned_positions
+    from rclpy.time import Time
+
+    node = make_interpolator(ros_env, JOINTS, arm_group(mode), name=f'interp_knot_{mode}')
+    try:
+        for output in node.outputs:
+            output.publisher = type('Sink', (), {'publish': lambda self, message: None})()
+        node.submit_plan(START_S, PLAN_DT, plan_positions(len(JOINTS)))
+        last_tick_s = START_S + 9 * PLAN_DT - node._point_lead_s
+        for tick in range(120):
+            t = START_S + tick / 400.0
+            node._tick(Time(nanoseconds=int(round(t * 1e9))))
+        assert abs(t - last_tick_s) < 1e-9
+        node.submit_plan(START_S, PLAN_DT, replanned_positions(len(JOINTS), 0.3,
+                                                               np.full(len(JOINTS), 0.05)))
+        assert node.plans_rejected == 0 and node.follower.num_switches == 2
+        assert node.follower.last_switch_time_s > node._last_sample_s
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.parametrize('rate_hz', [100.0, 200.0])
+def test_windows_at_a_lower_message_rate_give_the_controller_the_same_trajectory(ros_env,
+                                                                                 rate_hz):
+    # README -> Connecting the controller: with every group jtc_window, a lower rate_hz with
+    # point_time_from_start_s = one period + 5 ms (so that what JTC runs of a window before
+    # the next one arrives is committed) gives JTC the same trajectory as 400 Hz, under plan
+    # switches every 0.1 s (0.02-0.1 rad offsets, frozen 5 steps, blended over 10) and a
+    # 30 ms stall. Measured: 0.0022 rad/s per update at 400 Hz and at 100 / 200 Hz so; 0.0080
+    # at 100 / 200 Hz with the default 2.5 ms lead (JTC ran past a switch knot on the old
+    # window).
+    replans = [(0.3 + 0.1 * k, np.array([0.02, -0.05, 0.1]) * (-1) ** k) for k in range(5)]
+    results = {}
+    for rate in (400.0, rate_hz):
+        lead = ([Parameter('point_time_from_start_s', value=1.0 / rate + 0.005)]
+                if rate < 400 else [])
+        node = make_interpolator(ros_env, JOINTS, arm_group('jtc_window') + lead,
+                                 name=f'interp_rate_{int(rate)}')
+        try:
+            jtc = JtcSettings(tuple(JOINTS), **STREAMING)
+            results[rate] = run(node, {'arm': jtc}, 0.8, stalls=[(STALL_AT_S, 0.03)],
+                                tick_s=1.0 / rate, replans=replans)['arm']
+            assert node.plans_rejected == 0 and node.follower.num_switches == 6
+        finally:
+            node.destroy_node()
+    (full, full_lowest), (low, low_lowest) = (measures(results[r], 0.03)
+                                              for r in (400.0, rate_hz))
+    assert results[rate_hz].rejected == 0
+    assert low <= 1.05 * full and low_lowest > 0.14
+    assert full < 0.005
