@@ -119,7 +119,8 @@ def run(interpolator: Interpolator, controllers: Dict[str, JtcSettings], duratio
             while pending_plans and START_S + pending_plans[0][0] <= t_tick:
                 when, offset = pending_plans.pop(0)
                 interpolator.submit_plan(START_S, PLAN_DT,
-                                         replanned_positions(len(names), when, offset))
+                                         replanned_positions(len(names), when, offset),
+                                         now_s=t_tick)
             sent.clear()
             interpolator._tick(Time(nanoseconds=int(round(t_tick * 1e9))))
             for name, message in sent:

@@ -200,7 +200,9 @@ def test_absolute_windows_lie_on_the_spline_on_the_grid_also_across_plan_switche
             times = stamp + np.array([p.time_from_start.nanosec * 1e-9 + p.time_from_start.sec
                                       for p in msg.points])
             assert times[-1] - t > 0.09 - 1e-9
-            expected = reference.follower.sample_many(times)
+            # The node's own trajectory at the points' times (it switches plans after the
+            # window segment JTC may be in, the point-mode reference right after its lead).
+            expected = node.follower.sample_many(times)
             for field, values in zip(('positions', 'velocities', 'accelerations'), expected):
                 got = np.array([getattr(p, field) for p in msg.points])
                 np.testing.assert_allclose(got, values, rtol=0, atol=1e-9)
@@ -245,9 +247,8 @@ def test_windows_at_a_lower_message_rate_give_the_controller_the_same_trajectory
     # point_time_from_start_s = one period + 5 ms (so that what JTC runs of a window before
     # the next one arrives is committed) gives JTC the same trajectory as 400 Hz, under plan
     # switches every 0.1 s (0.02-0.1 rad offsets, frozen 5 steps, blended over 10) and a
-    # 30 ms stall. Measured: 0.0022 rad/s per update at 400 Hz and at 100 / 200 Hz so; 0.0080
-    # at 100 / 200 Hz with the default 2.5 ms lead (JTC ran past a switch knot on the old
-    # window).
+    # 30 ms stall. Measured: 0.0080-0.0081 rad/s per update at 400 Hz and at 100 / 200 Hz so
+    # (the switches' connecting segments; 0.0022 with the earlier switch-at-a-knot design).
     replans = [(0.3 + 0.1 * k, np.array([0.02, -0.05, 0.1]) * (-1) ** k) for k in range(5)]
     results = {}
     for rate in (400.0, rate_hz):
@@ -266,4 +267,6 @@ def test_windows_at_a_lower_message_rate_give_the_controller_the_same_trajectory
                                               for r in (400.0, rate_hz))
     assert results[rate_hz].rejected == 0
     assert low <= 1.05 * full and low_lowest > 0.14
-    assert full < 0.005
+    # 0.008 rad/s per 2 ms update = 4 rad/s^2: the connecting segments of the plan switches
+    # (no stop: a stop of this motion is 0.3 rad/s in one update).
+    assert full < 0.01

@@ -89,6 +89,7 @@ EXECUTOR_PRIORITY = 10
 # refused and, in an earlier knot-based design, the plan dropped; 1 us is far below a tick).
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-6
 MAX_SWITCH_ATTEMPTS = 4
+MIN_SWITCH_MARGIN_S = 0.0005
 
 
 class TickStatistics:
@@ -313,7 +314,8 @@ class Interpolator(Node):
             return
         self.submit_plan(*plan)
 
-    def submit_plan(self, start_s: float, dt: float, positions: np.ndarray) -> None:
+    def submit_plan(self, start_s: float, dt: float, positions: np.ndarray,
+                    now_s: Optional[float] = None) -> None:
         """
         Take a plan (from /lipo/plan, or in-process in the one-process chain).
 
@@ -322,19 +324,29 @@ class Interpolator(Node):
         happens just after the latest time the loop will have sampled (clock + point lead +
         a margin for the build), so the trajectory already sent never changes
         (core/follower.py). If the loop sampled past it while the spline was being built, it
-        is built again further ahead (counted in late_switch_builds).
+        is built again further ahead (counted in late_switch_builds). ``now_s`` (default: the
+        node's clock) is for tests that drive the node in explicit time.
         """
         self.plans_received += 1
-        now_s = self.get_clock().now().nanoseconds * 1e-9
+        explicit_time = now_s is not None      # tests drive the node in explicit time
+        if not explicit_time:
+            now_s = self.get_clock().now().nanoseconds * 1e-9
         # The loop goes on sampling while the spline is built: switch a little after what it
-        # will have sampled by then (the last build's time, twice, at least one tick).
-        margin = max(1.0 / self.rate_hz, 2.0 * self._last_build_s)
+        # will have sampled by then (twice the last build's time, at least MIN_SWITCH_MARGIN_S;
+        # not a tick: at a low message rate a tick is 10 ms of reaction).
+        margin = max(MIN_SWITCH_MARGIN_S, 2.0 * self._last_build_s)
         for attempt in range(MAX_SWITCH_ATTEMPTS):
             build_start = time.perf_counter()
             with self._follower_lock:
                 sampled_until = self._last_sample_s
             t_first_unused = max(sampled_until + SWITCH_AFTER_LAST_SAMPLE_S,
                                  now_s + self._point_lead_s) + margin
+            if self._window_outputs and self._window_stamped:
+                # JTC interpolates between window points: the segment it is in (up to the grid
+                # point after what was sampled and the clock's now + lead) stays as it was sent.
+                spacing = self._window_spacing_s
+                t_first_unused = spacing * (math.floor(t_first_unused / spacing) + 1) + (
+                    SWITCH_AFTER_LAST_SAMPLE_S)
             switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
             self._last_build_s = time.perf_counter() - build_start
             with self._follower_lock:
@@ -344,7 +356,8 @@ class Interpolator(Node):
                     return
             # Sampled past it meanwhile (a slow build, a preempted thread): further ahead.
             self.late_switch_builds += 1
-            now_s = self.get_clock().now().nanoseconds * 1e-9
+            if not explicit_time:
+                now_s = self.get_clock().now().nanoseconds * 1e-9
             margin *= 4.0
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
