@@ -217,8 +217,11 @@ def test_rest_time_is_where_the_held_tail_begins():
     rng = np.random.default_rng(4)
     t0, positions = random_plan(rng, num_moving=20, num_tail=5, num_joints=3)
     spline = QuinticSpline.through_samples(t0, DT, positions)
-    # The first knot whose two neighbours on each side equal the final position.
-    assert spline.rest_time_s == pytest.approx(t0 + 21 * DT, abs=1e-12)
+    # The motion stops abruptly at sample 19, which is held from there on. The five-point
+    # rule rang into the held tail up to the knot whose two neighbours on each side are held
+    # (21); the shape rule stops at 19 (v = 0, curving back toward the motion only) and holds
+    # from the next knot on, the first inside the plateau.
+    assert spline.rest_time_s == pytest.approx(t0 + 20 * DT, abs=1e-12)
     q, qd, qdd = spline.evaluate_many(np.linspace(spline.rest_time_s, spline.end_time_s, 20))
     assert_allclose(q, np.tile(positions[-1], (20, 1)), rtol=0, atol=1e-15)
     # At the rest time itself the previous segment may be picked (s = 1): round-off only.
@@ -520,3 +523,107 @@ def test_invalid_limits_raise(limits):
     with pytest.raises(ValueError):
         QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0, 0], 0.0, DT, np.zeros((4, 2)),
                                  **limits)
+
+
+# ------------------------------------------------------------------- shape preservation
+STEP_COLUMNS = {
+    # The issue's case: a gripper closing in one sample (before: -0.0041 ... 0.0441 rad).
+    'gripper step': [0.0] * 10 + [0.04] * 10,
+    'step in two samples': [0.0] * 10 + [0.02] + [0.04] * 10,
+    'pulse': [0.0] * 10 + [0.04] + [0.0] * 10,
+    'two-sample pulse': [0.0] * 10 + [0.04] * 2 + [0.0] * 10,
+    'step at the last sample': [0.0] * 10 + [0.04],
+    'step at the first sample': [0.0] + [0.04] * 10,
+    'stairs': [0.0] * 4 + [0.02] * 3 + [0.04] * 4 + [-0.01] * 3,
+}
+
+
+def shape_violation(spline, positions):
+    """Return how far the spline passes [min, max] of the samples around each segment."""
+    times = dense_times(spline)
+    q = spline.evaluate_many(times)[0]
+    index = np.clip(np.floor((times - spline.start_time_s) / DT).astype(int), 0,
+                    positions.shape[0] - 2)
+    padded = np.vstack((positions[:1], positions, positions[-1:]))
+    around = np.stack([padded[index + k] for k in range(4)])   # samples i-1 .. i+2
+    return np.maximum(q - around.max(axis=0), around.min(axis=0) - q).max(axis=0)
+
+
+@pytest.mark.parametrize('name', sorted(STEP_COLUMNS))
+def test_steps_pulses_and_plateaus_do_not_overshoot(name):
+    # Fails on the five-point rule alone (0.0041 rad past a 0.04 rad gripper step).
+    column = np.array(STEP_COLUMNS[name])
+    positions = np.column_stack((column, 0.3 + 0.2 * np.sin(np.arange(column.size) * 0.3)))
+    spline = QuinticSpline.through_samples(0.0, DT, positions)
+    q = spline.evaluate_many(np.arange(0.0, spline.end_time_s, 1.0 / 400.0))[0]
+    assert q[:, 0].min() >= column.min() - 1e-12 and q[:, 0].max() <= column.max() + 1e-12
+    assert shape_violation(spline, positions)[0] <= 1e-12
+    assert_c2_at_knots(spline)
+
+
+def test_smooth_motion_keeps_its_five_point_knot_derivatives_bit_for_bit():
+    # Sinusoids at 30 Hz up to 3 Hz (peaks on, between and midway between samples) and the
+    # synthetic task motions (holds, reaches, throws, gripper moves): nothing is shaped.
+    from lipo_ros import synthetic
+    from lipo_ros.core.spline import five_point_knot_derivatives
+    plans = []
+    for frequency in (0.1, 0.5, 1.0, 2.0, 3.0):
+        for phase in np.linspace(0.0, np.pi, 5):
+            times = np.arange(120) * DT
+            plans.append(np.column_stack((np.sin(2 * np.pi * frequency * times + phase),
+                                          0.3 * np.cos(2.6 * np.pi * frequency * times))))
+    for seed in range(4):
+        motion = synthetic.task_stream(seed, gripper=True)
+        plans.append(motion.positions(motion.start_time_s
+                                      + np.arange(int(motion.duration_s / DT)) * DT))
+    for positions in plans:
+        for got, expected in zip(knot_derivatives(positions, DT),
+                                 five_point_knot_derivatives(positions, DT)):
+            np.testing.assert_array_equal(got, expected)
+
+
+@st.composite
+def steps_beside_smooth(draw):
+    """Return (positions, step_columns): piecewise-constant columns and smooth ones."""
+    num_samples = draw(st.integers(6, 40))
+    num_joints = draw(st.integers(2, 5))
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 31)))
+    step_columns = rng.random(num_joints) < 0.5
+    step_columns[0] = True
+    step_columns[-1] = False
+    times = np.arange(num_samples) * DT
+    positions = (rng.uniform(-1, 1, num_joints)
+                 + rng.uniform(0.05, 0.5, num_joints)
+                 * np.sin(rng.uniform(0.2, 2.0, num_joints) * 2 * np.pi * times[:, None]
+                          + rng.uniform(0, 2 * np.pi, num_joints)))
+    for column in np.flatnonzero(step_columns):
+        # Levels held at least two samples, jumping in one (a gripper, a pass-through joint).
+        # The last one too: past the end the samples continue in a straight line, so a jump
+        # into the very last sample after a short hold can look like a smooth peak.
+        levels = []
+        while len(levels) < num_samples - 1:
+            levels += [rng.choice([0.0, 0.04, rng.uniform(-0.2, 0.2)])] * int(rng.integers(2, 7))
+        levels = levels[:num_samples - 1]
+        positions[:, column] = levels + levels[-1:]
+    return positions, step_columns
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=steps_beside_smooth(), limited=st.booleans())
+def test_step_columns_stay_between_their_samples_and_smooth_columns_are_unchanged(plan,
+                                                                                  limited):
+    from lipo_ros.core.spline import five_point_knot_derivatives
+    positions, step_columns = plan
+    limits = ({'lower': positions.min(axis=0), 'upper': positions.max(axis=0)} if limited
+              else {})
+    spline = QuinticSpline.through_samples(0.0, DT, positions, **limits)
+    assert np.all(shape_violation(spline, positions)[step_columns] <= 1e-12)
+    assert_c2_at_knots(spline)
+    velocities, accelerations = knot_derivatives(positions, DT)
+    five_v, five_a = five_point_knot_derivatives(positions, DT)
+    smooth = ~step_columns
+    np.testing.assert_array_equal(velocities[:, smooth], five_v[:, smooth])
+    np.testing.assert_array_equal(accelerations[:, smooth], five_a[:, smooth])
+    if limited:
+        assert_inside(spline.evaluate_many(dense_times(spline))[0], limits['lower'],
+                      limits['upper'])

@@ -45,6 +45,13 @@ KNOT_LIMIT_ROUNDING = 1e-12
 # cost the same at about 48 times, above which the vectorised path wins.
 _FEW_TIMES = 40
 _ZERO_BASIS = (0.0,) * (3 * _NUM_COEFFICIENTS)
+# Shape preservation (shape_preserving_knot_derivatives): samples are rough where the fourth
+# difference exceeds this times the second (see _shape_candidates for the measurement);
+# segments are checked at this many interior points; the projected knots' caps.
+_SHAPE_ROUGHNESS = 1.8
+_SHAPE_CHECK_POINTS = 15
+_SHAPE_SPEED_CAP = 2.0
+_SHAPE_ACCELERATION_CAP = 3.0
 
 
 def _validated_positions(positions) -> np.ndarray:
@@ -87,6 +94,23 @@ def _validated_joint_vector(value, num_joints: int, name: str) -> np.ndarray:
 def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """
     Return (velocities, accelerations), each (N, J), at the knots of a uniform sampling.
+
+    The five-point rule below (``five_point_knot_derivatives``), made shape-preserving where
+    the samples are not smooth (``shape_preserving_knot_derivatives``): smooth data keeps the
+    five-point values bit for bit, steps, pulses and plateaus do not overshoot.
+    """
+    p = _validated_positions(positions)
+    dt = _validated_period(dt)
+    velocities, accelerations = five_point_knot_derivatives(p, dt)
+    velocities, accelerations, _ = shape_preserving_knot_derivatives(p, velocities,
+                                                                     accelerations, dt)
+    return velocities, accelerations
+
+
+def five_point_knot_derivatives(positions: np.ndarray,
+                                dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return (velocities, accelerations), each (N, J), from finite differences of the samples.
 
     Interior knots use five-point central differences (velocity exact for quartics,
     acceleration exact for quintics); the knots next to the ends use three-point central
@@ -135,6 +159,182 @@ def knot_derivatives(positions: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
     at_rest = p[-1] == p[-2]
     velocities[-1] = np.where(at_rest, 0.0, -velocity_end)
     accelerations[-1] = np.where(at_rest, 0.0, acceleration_end)
+    return velocities, accelerations
+
+
+def _segment_excess(positions: np.ndarray, velocities: np.ndarray, accelerations: np.ndarray,
+                    dt: float) -> np.ndarray:
+    """
+    Return (N-1, J): how far each segment passes the range of its two end samples (<= 0: not).
+
+    Checked at ``_SHAPE_CHECK_POINTS`` interior points; a segment that starts or ends heading
+    out of its range counts as leaving it by at least 0 (the sampled excess may be below).
+    """
+    coefficients = quintic_hermite_coefficients(dt, positions[:-1], velocities[:-1],
+                                                accelerations[:-1], positions[1:],
+                                                velocities[1:], accelerations[1:])
+    s = np.linspace(0.0, 1.0, _SHAPE_CHECK_POINTS + 2)[1:-1]
+    values = np.einsum('kc,ncj->nkj', np.vander(s, _NUM_COEFFICIENTS, increasing=True),
+                       coefficients)
+    low = np.minimum(positions[:-1], positions[1:])
+    high = np.maximum(positions[:-1], positions[1:])
+    return np.maximum(values.max(axis=1) - high, low - values.min(axis=1))
+
+
+def _shape_candidates(positions: np.ndarray) -> np.ndarray:
+    """
+    Return (N-1, J) booleans: segments where the samples are not those of a smooth extremum.
+
+    A segment [i, i+1] qualifies if the samples i-1..i+2 are monotone (equal ones allowed)
+    or two of them are exactly equal (a plateau, a pulse), and the samples are rough at one
+    of the knots i-1..i+2: the fourth difference more than ``_SHAPE_ROUGHNESS`` times the largest
+    second difference at the knot and its neighbours. Measured ratios: a sampled sinusoid
+    (omega dt)^2, 0.18 at 2 Hz and 30 Hz; a kink in the velocity or a start from rest with
+    constant acceleration (rate-limited plans) 1; steps in one or two samples and pulses 2-3;
+    the synthetic task motions near segments that pass their samples at most 1.62 at 30 Hz,
+    1.25 at 50 Hz, but 2.43 at 10 Hz (a 0.3 s gripper move in 3 samples, step-like there).
+    The samples are continued past each end by point reflection (a straight line); plans of
+    fewer than three samples count as rough. A smooth extremum, whose segment rightly passes
+    its end samples, never qualifies, even when its two samples come out equal in float (a
+    peak midway between them) or it is the plan's last segment.
+    """
+    differences = np.diff(positions, axis=0)
+    padded = np.vstack((differences[:1], differences, differences[-1:]))
+    window = np.stack((padded[:-2], padded[1:-1], padded[2:]))
+    monotone = np.all(window >= 0.0, axis=0) | np.all(window <= 0.0, axis=0)
+    plateau = np.any(window == 0.0, axis=0)
+    if positions.shape[0] >= 3:
+        # Extended by point reflection at each end (a straight continuation, no kink).
+        p = np.vstack((2.0 * positions[0] - positions[2:0:-1], positions,
+                       2.0 * positions[-1] - positions[-2:-4:-1]))
+        second = np.abs(p[:-2] - 2.0 * p[1:-1] + p[2:])
+        curvature = np.maximum(np.maximum(second[:-2], second[1:-1]), second[2:])
+        fourth = p[:-4] - 4.0 * (p[1:-3] + p[3:-1]) + 6.0 * p[2:-2] + p[4:]
+        # Rounding-level differences in a hold (1e-17 rad) are not rough.
+        rough = np.abs(fourth) > _SHAPE_ROUGHNESS * curvature + KNOT_LIMIT_ROUNDING
+    else:
+        rough = np.ones(positions.shape, dtype=bool)
+    # A step's foot is rough, the knot before it is not (its fourth difference only equals
+    # the curvature beside it), yet its segment rings too: knots i-1..i+2 count.
+    padded_rough = np.vstack((rough[:1], rough, rough[-1:]))
+    near_rough = padded_rough[:-3] | padded_rough[1:-2] | padded_rough[2:-1] | padded_rough[3:]
+    return (monotone | plateau) & near_rough
+
+
+def _projected_knots(positions: np.ndarray, velocities: np.ndarray, accelerations: np.ndarray,
+                     dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return every knot's (v, a) projected onto the shape-preserving region (see below).
+
+    With the changes ``left`` (into the knot) and ``right`` (out of it; an end knot uses its
+    one segment for both), and ``V = sign * h v``, ``A = sign * h^2 a`` in their direction
+    when they share a sign: ``0 <= V <= 2 min(|left|, |right|)`` and
+    ``max(-8 V, -3 |left|) <= A <= min(8 V, 3 |right|)``. Otherwise (a local extremum of the
+    samples, or a plateau on one side) v = 0 and the knot may only curve toward its non-equal
+    neighbours, by at most 3 times the smaller of their changes over h^2: a peak bends down,
+    the foot of a step bends up into it, its top down into it; inside a plateau a = 0.
+    """
+    h = float(dt)
+    h2 = h * h
+    differences = np.diff(positions, axis=0)
+    left = np.vstack((differences[:1], differences))
+    right = np.vstack((differences, differences[-1:]))
+    sign = np.sign(left)
+    monotone = (sign * np.sign(right)) > 0.0
+    smaller = np.minimum(np.abs(left), np.abs(right))
+    speed = np.clip(sign * velocities * h, 0.0, _SHAPE_SPEED_CAP * smaller)
+    along = np.clip(sign * accelerations * h2,
+                    np.maximum(-8.0 * speed, -_SHAPE_ACCELERATION_CAP * np.abs(left)),
+                    np.minimum(8.0 * speed, _SHAPE_ACCELERATION_CAP * np.abs(right)))
+    toward = np.where(right != 0.0, np.sign(right), -sign)
+    room = np.where(left == 0.0, np.abs(right), np.where(right == 0.0, np.abs(left), smaller))
+    curving = np.clip(toward * accelerations * h2, 0.0, _SHAPE_ACCELERATION_CAP * room)
+    return (np.where(monotone, sign * speed / h, 0.0),
+            np.where(monotone, sign * along, toward * curving) / h2)
+
+
+def shape_preserving_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
+                                      accelerations: np.ndarray, dt: float,
+                                      shaped: np.ndarray | None = None
+                                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Return (velocities, accelerations, shaped): knots limited where a segment would overshoot.
+
+    A segment overshoots if it passes the range of its two end samples (by more than
+    rounding) where the samples around it are rough and monotone or have a plateau
+    (``_shape_candidates``: never a smooth motion or extremum). Both its knots are then
+    projected (``_projected_knots``) and marked in ``shaped`` (N, J); segments beside a
+    projected knot are checked again, until none overshoots. Knots not marked keep their values bit for bit (all of them on smooth data).
+
+    Why a segment between two projected knots stays inside its end samples' range when they
+    differ: with ``D = p1 - p0`` and ``x = h v / D``, ``y = h^2 a / D`` at each end, the
+    segment minus p0, divided by D, is ``H1 + x1 G1 + y1 K1`` plus ``x0 G0 + y0 K0`` (Hermite
+    basis functions), and one minus it is the mirror image. Each knot's two parts are >= 0 on
+    [0, 1] when ``x >= 0`` and ``y <= 8 x`` (the parts vanishing with s^3 resp. (1-s)^3 keep
+    their sign) and ``(10 - 15 s + 6 s^2) - x (1 - s)(4 - 3 s) + y (1 - s)^2 / 2 >= 0``,
+    which is linear in (x, y); on the polygon 0 <= x <= 2, -3 <= y <= 8 x its minimum over s
+    and the four corners is 0.5 (at (2, -3)), so the whole polygon is inside. The projection
+    maps every knot into it for both adjoining segments (time-reversed for the right one),
+    hence both parts hold. A Fritsch-Carlson cap of 3 (the cubic's) is not enough for a
+    quintic: at x = 3 the condition fails at s = 0. A segment between equal samples has
+    v = 0 at both ends and ``q - p0 = h^2 (a0 K0 + a1 K1)``: each knot curves it toward its
+    other neighbour, by at most 3 * 0.0173 (max K) of that neighbour's change, so it stays
+    within the range of the samples around it and never passes a plateau away from its
+    neighbours (holding it exactly flat would make a rest-to-ramp start, as rate limits
+    produce, 30 % over the acceleration limit: measured 13 vs 10 rad/s^2). ``shaped`` passed
+    in marks knots to project again first (after the limits changed them), then the check
+    runs as above.
+    """
+    num_samples = positions.shape[0]
+    if num_samples < 2:
+        return velocities, accelerations, np.zeros(positions.shape, dtype=bool)
+    projected_v = projected_a = None
+    if shaped is None:
+        shaped = np.zeros(positions.shape, dtype=bool)
+    elif shaped.any():
+        projected_v, projected_a = _projected_knots(positions, velocities, accelerations, dt)
+        velocities = np.where(shaped, projected_v, velocities)
+        accelerations = np.where(shaped, projected_a, accelerations)
+    candidates = _shape_candidates(positions)
+    for _ in range(num_samples):
+        excess = _segment_excess(positions, velocities, accelerations, dt)
+        # Rounding: a held stretch's one-sided end formulas leave ~1e-17 rad.
+        overshooting = candidates & (excess > KNOT_LIMIT_ROUNDING)
+        overshooting &= ~(shaped[:-1] & shaped[1:])
+        if not overshooting.any():
+            break
+        if projected_v is None:
+            projected_v, projected_a = _projected_knots(positions, velocities,
+                                                        accelerations, dt)
+        new = np.zeros_like(shaped)
+        new[:-1] |= overshooting
+        new[1:] |= overshooting
+        new &= ~shaped
+        shaped |= new
+        velocities = np.where(new, projected_v, velocities)
+        accelerations = np.where(new, projected_a, accelerations)
+    return velocities, accelerations, shaped
+
+
+def _plan_knot_derivatives(positions: np.ndarray, dt: float,
+                           limits: tuple[np.ndarray, np.ndarray] | None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Return the knot (v, a) of a plan: shape-preserving, then limited, then shaped again."""
+    velocities, accelerations = five_point_knot_derivatives(positions, dt)
+    velocities, accelerations, shaped = shape_preserving_knot_derivatives(
+        positions, velocities, accelerations, dt)
+    if limits is None:
+        return velocities, accelerations
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, dt,
+                                                  *limits)
+    if limited_v is velocities and limited_a is accelerations:
+        return velocities, accelerations
+    # The limits shrink |v| and keep or lessen a toward a limit, but the shape region ties a
+    # to v (|A| <= 8 V), and a knot whose v the limits stopped may now make its segment pass
+    # its samples: shape again. That only moves v and a toward 0 (every bound brackets 0),
+    # which keeps the limit condition met (it only loosens as they shrink).
+    velocities, accelerations, _ = shape_preserving_knot_derivatives(
+        positions, limited_v, limited_a, dt, shaped)
     return velocities, accelerations
 
 
@@ -328,10 +528,7 @@ class QuinticSpline:
         t0 = _validated_time(t0, 't0')
         dt = _validated_period(dt)
         limits = _validated_limits(lower, upper, p.shape[1])
-        velocities, accelerations = knot_derivatives(p, dt)
-        if limits is not None:
-            velocities, accelerations = limit_knot_derivatives(p, velocities, accelerations,
-                                                               dt, *limits)
+        velocities, accelerations = _plan_knot_derivatives(p, dt, limits)
         num_segments = p.shape[0] - 1
         starts = t0 + np.arange(num_segments) * dt
         durations = np.full(num_segments, dt)
@@ -394,10 +591,7 @@ class QuinticSpline:
             knot_v = np.zeros((1, num_joints))
             knot_a = np.zeros((1, num_joints))
         else:
-            velocities, accelerations = knot_derivatives(p, dt)
-            if limits is not None:
-                velocities, accelerations = limit_knot_derivatives(p, velocities,
-                                                                   accelerations, dt, *limits)
+            velocities, accelerations = _plan_knot_derivatives(p, dt, limits)
             knot_p = p[first:]
             knot_v = velocities[first:]
             knot_a = accelerations[first:]
