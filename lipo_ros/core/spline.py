@@ -23,6 +23,34 @@ machine), once per plan.
 ``from_state`` also checks its leading segment (65 points) and limits its end knot further only
 if that segment leaves the limits; a start state heading out of them is not changed (C2), so
 there the follower's guard remains the last resort.
+
+Steps (``shape_preserving_knot_derivatives``): five-point derivatives across a step ring (a
+gripper step 0 -> 0.04 gave -0.0041 ... 0.0441 rad at 400 Hz; a pulse, a plateau beside a
+step likewise). Where a segment passes its two end samples' range and the samples around it
+are rough (fourth difference > 1.8 x the nearby second differences) and monotone or with an
+exact plateau, both its knots are projected onto a region that provably keeps every segment
+between its end samples (v = 0 at extrema and plateaus, |v| <= 2 x the smaller secant, the
+acceleration bounded by 8 |v| and 3 x the secants; the cubic's Fritsch-Carlson cap of 3 is
+too much for a quintic). Decided by measurement:
+- Smooth data keeps the five-point values bit for bit: sinusoids up to 3 Hz at 30 Hz and
+  the synthetic task motions at 30 and 50 Hz (20 streams, 0 knots changed), so the support,
+  the frozen-window and C2-switch invariants and the 400 Hz jerk are those of before
+  (bench_motion --quick, LiPo + quintic RMS jerk 30.65 rad/s^3 before and after, every
+  motion metric identical). At 10 Hz 1.2 % of the synthetic knots are shaped: a 0.3 s
+  gripper move is 3 samples there, a step. A step's support grows by the shaped knots only.
+- Gating by overshoot size cannot tell a step from smooth data: the segment two before a
+  step rings by 1.5 % of it, a hold-to-reach start of the synthetic motions by up to 1.9 %
+  (4.5 % at 10 Hz). Roughness can: sinusoids (omega dt)^2 (0.18 at 2 Hz), rate-limited starts
+  and velocity kinks about 1, the synthetic motions at most 1.62, steps and pulses 2-3.
+  Three-sample ramps (0, 0.01, 0.03, 0.04) look like a rate-limited start and are left alone;
+  holding a plateau knot's acceleration at 0 broke the bypass rate limits (13 vs 10 rad/s^2),
+  so a plateau knot may curve toward its other neighbour (within the samples around it).
+- Limits compose: the knots are shaped, limited, then shaped again (that only moves v and a
+  toward 0, which keeps the limit condition).
+- Cost on a 50x7 plan (loaded 2-core machine, same run): ``knot_derivatives`` about 90 ->
+  440 us on smooth data (the roughness test, and the end segments, which the straight
+  continuation makes candidates, are checked), about 0.1 -> 1.0 ms with a gripper step;
+  ``through_samples`` 2.0x (smooth) and 2.8x (step), 0.3-0.9 ms more per plan.
 """
 
 import math
@@ -50,6 +78,8 @@ _ZERO_BASIS = (0.0,) * (3 * _NUM_COEFFICIENTS)
 # segments are checked at this many interior points; the projected knots' caps.
 _SHAPE_ROUGHNESS = 1.8
 _SHAPE_CHECK_POINTS = 15
+_SHAPE_CHECK_BASIS = np.vander(np.linspace(0.0, 1.0, _SHAPE_CHECK_POINTS + 2)[1:-1],
+                               _NUM_COEFFICIENTS, increasing=True)
 _SHAPE_SPEED_CAP = 2.0
 _SHAPE_ACCELERATION_CAP = 3.0
 
@@ -163,22 +193,25 @@ def five_point_knot_derivatives(positions: np.ndarray,
 
 
 def _segment_excess(positions: np.ndarray, velocities: np.ndarray, accelerations: np.ndarray,
-                    dt: float) -> np.ndarray:
+                    dt: float, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
     """
-    Return (N-1, J): how far each segment passes the range of its two end samples (<= 0: not).
+    Return (K,): how far segments [rows, rows + 1] of columns pass their end samples' range.
 
-    Checked at ``_SHAPE_CHECK_POINTS`` interior points; a segment that starts or ends heading
-    out of its range counts as leaving it by at least 0 (the sampled excess may be below).
+    Checked at ``_SHAPE_CHECK_POINTS`` interior points (<= 0: the segment stays inside).
     """
-    coefficients = quintic_hermite_coefficients(dt, positions[:-1], velocities[:-1],
-                                                accelerations[:-1], positions[1:],
-                                                velocities[1:], accelerations[1:])
-    s = np.linspace(0.0, 1.0, _SHAPE_CHECK_POINTS + 2)[1:-1]
-    values = np.einsum('kc,ncj->nkj', np.vander(s, _NUM_COEFFICIENTS, increasing=True),
-                       coefficients)
-    low = np.minimum(positions[:-1], positions[1:])
-    high = np.maximum(positions[:-1], positions[1:])
-    return np.maximum(values.max(axis=1) - high, low - values.min(axis=1))
+    flat = np.stack((positions, velocities * dt, accelerations * (dt * dt)))
+    p0, v0h, a0h2 = flat[:, rows, columns]
+    p1, v1h, a1h2 = flat[:, rows + 1, columns]
+    change = p1 - p0
+    # The coefficients of quintic_hermite_coefficients, for (K,) segments.
+    coefficients = np.stack((
+        p0, v0h, 0.5 * a0h2,
+        10.0 * change - 6.0 * v0h - 4.0 * v1h - 1.5 * a0h2 + 0.5 * a1h2,
+        -15.0 * change + 8.0 * v0h + 7.0 * v1h + 1.5 * a0h2 - a1h2,
+        6.0 * change - 3.0 * v0h - 3.0 * v1h - 0.5 * a0h2 + 0.5 * a1h2))
+    values = _SHAPE_CHECK_BASIS @ coefficients
+    return np.maximum(values.max(axis=0) - np.maximum(p0, p1),
+                      np.minimum(p0, p1) - values.min(axis=0))
 
 
 def _shape_candidates(positions: np.ndarray) -> np.ndarray:
@@ -198,26 +231,29 @@ def _shape_candidates(positions: np.ndarray) -> np.ndarray:
     its end samples, never qualifies, even when its two samples come out equal in float (a
     peak midway between them) or it is the plan's last segment.
     """
-    differences = np.diff(positions, axis=0)
-    padded = np.vstack((differences[:1], differences, differences[-1:]))
-    window = np.stack((padded[:-2], padded[1:-1], padded[2:]))
-    monotone = np.all(window >= 0.0, axis=0) | np.all(window <= 0.0, axis=0)
-    plateau = np.any(window == 0.0, axis=0)
-    if positions.shape[0] >= 3:
+    num_samples = positions.shape[0]
+    if num_samples >= 3:
         # Extended by point reflection at each end (a straight continuation, no kink).
-        p = np.vstack((2.0 * positions[0] - positions[2:0:-1], positions,
-                       2.0 * positions[-1] - positions[-2:-4:-1]))
-        second = np.abs(p[:-2] - 2.0 * p[1:-1] + p[2:])
+        p = np.concatenate((2.0 * positions[0] - positions[2:0:-1], positions,
+                            2.0 * positions[-1] - positions[-2:-4:-1]))
+        second = np.abs(np.diff(p, 2, axis=0))
         curvature = np.maximum(np.maximum(second[:-2], second[1:-1]), second[2:])
-        fourth = p[:-4] - 4.0 * (p[1:-3] + p[3:-1]) + 6.0 * p[2:-2] + p[4:]
         # Rounding-level differences in a hold (1e-17 rad) are not rough.
-        rough = np.abs(fourth) > _SHAPE_ROUGHNESS * curvature + KNOT_LIMIT_ROUNDING
+        rough = (np.abs(np.diff(p, 4, axis=0))
+                 > _SHAPE_ROUGHNESS * curvature + KNOT_LIMIT_ROUNDING)
+        if not rough.any():
+            return np.zeros((num_samples - 1, positions.shape[1]), dtype=bool)
     else:
         rough = np.ones(positions.shape, dtype=bool)
     # A step's foot is rough, the knot before it is not (its fourth difference only equals
     # the curvature beside it), yet its segment rings too: knots i-1..i+2 count.
-    padded_rough = np.vstack((rough[:1], rough, rough[-1:]))
+    padded_rough = np.concatenate((rough[:1], rough, rough[-1:]))
     near_rough = padded_rough[:-3] | padded_rough[1:-2] | padded_rough[2:-1] | padded_rough[3:]
+    differences = np.diff(positions, axis=0)
+    padded = np.concatenate((differences[:1], differences, differences[-1:]))
+    window = np.stack((padded[:-2], padded[1:-1], padded[2:]))
+    monotone = np.all(window >= 0.0, axis=0) | np.all(window <= 0.0, axis=0)
+    plateau = np.any(window == 0.0, axis=0)
     return (monotone | plateau) & near_rough
 
 
@@ -264,7 +300,8 @@ def shape_preserving_knot_derivatives(positions: np.ndarray, velocities: np.ndar
     rounding) where the samples around it are rough and monotone or have a plateau
     (``_shape_candidates``: never a smooth motion or extremum). Both its knots are then
     projected (``_projected_knots``) and marked in ``shaped`` (N, J); segments beside a
-    projected knot are checked again, until none overshoots. Knots not marked keep their values bit for bit (all of them on smooth data).
+    projected knot are checked again, until none overshoots. Knots not marked keep their
+    values bit for bit (all of them on smooth data).
 
     Why a segment between two projected knots stays inside its end samples' range when they
     differ: with ``D = p1 - p0`` and ``x = h v / D``, ``y = h^2 a / D`` at each end, the
@@ -295,24 +332,28 @@ def shape_preserving_knot_derivatives(positions: np.ndarray, velocities: np.ndar
         projected_v, projected_a = _projected_knots(positions, velocities, accelerations, dt)
         velocities = np.where(shaped, projected_v, velocities)
         accelerations = np.where(shaped, projected_a, accelerations)
-    candidates = _shape_candidates(positions)
-    for _ in range(num_samples):
-        excess = _segment_excess(positions, velocities, accelerations, dt)
+    # Only candidate segments are checked (none on smooth data: the common case costs the
+    # candidate test alone), and after the first round only those beside new projections.
+    rows, columns = np.nonzero(_shape_candidates(positions))
+    while rows.size:
+        excess = _segment_excess(positions, velocities, accelerations, dt, rows, columns)
         # Rounding: a held stretch's one-sided end formulas leave ~1e-17 rad.
-        overshooting = candidates & (excess > KNOT_LIMIT_ROUNDING)
-        overshooting &= ~(shaped[:-1] & shaped[1:])
-        if not overshooting.any():
+        over = (excess > KNOT_LIMIT_ROUNDING) & ~(shaped[rows, columns]
+                                                  & shaped[rows + 1, columns])
+        if not over.any():
             break
         if projected_v is None:
             projected_v, projected_a = _projected_knots(positions, velocities,
                                                         accelerations, dt)
         new = np.zeros_like(shaped)
-        new[:-1] |= overshooting
-        new[1:] |= overshooting
+        new[rows[over], columns[over]] = True
+        new[rows[over] + 1, columns[over]] = True
         new &= ~shaped
         shaped |= new
         velocities = np.where(new, projected_v, velocities)
         accelerations = np.where(new, projected_a, accelerations)
+        beside = new[rows, columns] | new[rows + 1, columns]
+        rows, columns = rows[beside], columns[beside]
     return velocities, accelerations, shaped
 
 
