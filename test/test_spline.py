@@ -627,3 +627,18 @@ def test_step_columns_stay_between_their_samples_and_smooth_columns_are_unchange
     if limited:
         assert_inside(spline.evaluate_many(dense_times(spline))[0], limits['lower'],
                       limits['upper'])
+
+
+@pytest.mark.parametrize('offset_steps', [0.0, 3.3, 9.5, 10.2])
+def test_from_state_on_a_step_plan_is_the_shaped_spline_and_c2(offset_steps):
+    # A switch onto a plan with a gripper step continues the same (shaped) knots: from the
+    # first knot on it equals through_samples, so the step does not ring after a switch.
+    column = np.array(STEP_COLUMNS['gripper step'])
+    positions = np.column_stack((column, 0.3 + 0.2 * np.sin(np.arange(column.size) * 0.3)))
+    plain = QuinticSpline.through_samples(0.0, DT, positions)
+    t = offset_steps * DT
+    started = QuinticSpline.from_state(t, *plain.evaluate(t), 0.0, DT, positions)
+    times = np.linspace(t, plain.end_time_s, 400)
+    for got, expected in zip(started.evaluate_many(times), plain.evaluate_many(times)):
+        assert_allclose(got, expected, rtol=0, atol=1e-9)
+    assert_c2_at_knots(started)
