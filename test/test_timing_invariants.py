@@ -27,7 +27,8 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from lipo_ros.core.chunk import validate_chunk
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.core.plan import HISTORY_STEPS
+from lipo_ros.core.plan import (DEFAULT_STOP_ACCELERATION_RAD_S2, HISTORY_STEPS,
+                                MAX_STOP_TAIL_STEPS)
 from lipo_ros.core.timeline import SWITCH_SUPPORT_STEPS, Timeline
 import numpy as np
 import pytest
@@ -197,8 +198,10 @@ def _checks_for(case, latest_handoff=False):
     rate, latency_fraction, jitter, processing, phase, seed = case
     config = config_for(rate, 0.0)
     dt = config.action_period_s
-    # Up to 12 steps, or as long as the chunk leaves a blend and a step after it.
-    longest = min(12.0, config.chunk_length_steps - 3 - config.min_blend_steps - jitter
+    # Up to 12 steps, or as long as the chunk leaves a blend and a step after it (after the
+    # support knot, and one step lost to resampling an off-grid chunk).
+    longest = min(12.0, config.chunk_length_steps - 3 - SWITCH_SUPPORT_STEPS - 1
+                  - config.min_blend_steps - jitter
                   - (config.commit_lookahead_s + processing + config.command_lead_s) / dt)
     latency_steps = latency_fraction * longest
     config = config.replace(initial_latency_s=latency_steps * dt)
@@ -307,7 +310,7 @@ def test_chunks_at_the_measured_latency_never_starve_and_the_stop_comes_to_rest(
     answer_for_s = 30 * dt + 0.5
     policy = RealLookingPolicy(config, latency_steps * dt, 0.0, seed)
     run = drive(config, policy,
-                answer_for_s + (config.chunk_length_steps + config.stop_tail_steps + 4) * dt,
+                answer_for_s + (config.chunk_length_steps + 4) * dt + 1.5,
                 stop_answering_s=answer_for_s)
     timeline = run.timeline
     # While the policy answers, the plan never runs out: a stop only after it went silent.
@@ -315,10 +318,19 @@ def test_chunks_at_the_measured_latency_never_starve_and_the_stop_comes_to_rest(
     last_arrival = max(s.arrival_s for s in run.switches)
     plan = timeline.plan
     assert plan.motion_end_time_s >= last_arrival
-    # The stop tail: at rest stop_tail_steps + 2 steps after the plan's last chunk sample.
-    assert plan.rest_time_s == pytest.approx(
-        plan.motion_end_time_s + (plan.num_steps - plan.motion_steps) * dt)
-    assert plan.num_steps - plan.motion_steps <= config.stop_tail_steps + 2
+    # The stop tail: at rest after it (at least stop_tail_steps + 2 steps; longer only as far
+    # as the stop deceleration asks: on the smoothed joints it decelerates within
+    # DEFAULT_STOP_ACCELERATION_RAD_S2, or within what the executed samples before it already
+    # did, which no stop can undo).
+    tail_steps = plan.num_steps - plan.motion_steps
+    assert plan.rest_time_s == pytest.approx(plan.motion_end_time_s + tail_steps * dt)
+    assert config.stop_tail_steps + 2 <= tail_steps <= MAX_STOP_TAIL_STEPS + 2
+    smoothed = config.smoothed_joint_mask
+    second = np.abs(np.diff(plan.samples[:, smoothed], n=2, axis=0)) / dt ** 2
+    tail_rows = HISTORY_STEPS + plan.motion_steps - 1
+    seam = second[tail_rows - 2:tail_rows].max(axis=0)
+    assert np.all(second[tail_rows:].max(axis=0)
+                  <= np.maximum(DEFAULT_STOP_ACCELERATION_RAD_S2, seam) + 1e-9)
     at_rest = [s for s in run.samples if s[0] >= plan.rest_time_s + 1e-9]
     assert at_rest
     final = plan.final_position
