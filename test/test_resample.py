@@ -181,3 +181,32 @@ def test_two_samples_and_the_fraction_ends():
 def test_bad_arguments_raise(samples, fraction):
     with pytest.raises(ValueError):
         resample_by_fraction(samples, fraction)
+
+
+@pytest.mark.parametrize('samples, fraction, message', [
+    (np.zeros(5), 0.5, 'samples must have shape (N, J) with N >= 2, got (5,)'),
+    (np.zeros((1, 2)), 0.5, 'samples must have shape (N, J) with N >= 2, got (1, 2)'),
+    (np.zeros((4, 2)), 1.5, 'fraction must be in [0, 1], got 1.5'),
+])
+def test_bad_arguments_say_what_is_wrong(samples, fraction, message):
+    with pytest.raises(ValueError) as raised:
+        resample_by_fraction(samples, fraction)
+    assert str(raised.value) == message
+
+
+def test_integer_samples_resample_like_floats():
+    # A gripper command sent as integers (0 closed, 1 open) next to a joint at rest.
+    samples = [[0, 2], [0, 2], [1, 2], [1, 2], [1, 3], [0, 3]]
+    for fraction in (0.25, 0.5, 0.8):
+        assert_allclose(resample_by_fraction(samples, fraction),
+                        resample_by_fraction(np.asarray(samples, dtype=float), fraction),
+                        rtol=0, atol=0)
+
+
+def test_three_samples_turning_smoothly_keep_the_cubic():
+    # The shortest chunk with a turning point: its one real curvature D_1 gives the allowance,
+    # so the cubic's rounding over the top (above both samples) is kept, not cut flat.
+    samples = np.array([[0.0], [1.0], [0.95]])
+    resampled = resample_by_fraction(samples, 0.5)
+    assert resampled[1, 0] > 1.0
+    assert_allclose(resampled, cubic_by_fraction(samples, 0.5), rtol=0, atol=1e-15)
