@@ -517,3 +517,122 @@ def test_invalid_limits_raise(limits):
     with pytest.raises(ValueError):
         QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0, 0], 0.0, DT, np.zeros((4, 2)),
                                  **limits)
+
+
+# Every rejection names the argument and the value at fault (the follower logs the message).
+NAN = float('nan')
+
+
+@pytest.mark.parametrize('build, message', [
+    (lambda: QuinticSpline.through_samples(NAN, DT, np.zeros((4, 2))),
+     't0 must be finite, got nan'),
+    (lambda: QuinticSpline.through_samples(0.0, 0.0, np.zeros((4, 2))),
+     'dt must be finite and > 0, got 0.0'),
+    (lambda: QuinticSpline.through_samples(0.0, DT, np.zeros((4, 0))),
+     'plan positions must have shape (N, J) with N, J >= 1, got shape (4, 0)'),
+    (lambda: QuinticSpline.through_samples(0.0, DT, [[0.0], [np.inf]]),
+     'plan positions contain NaN or infinite values'),
+    (lambda: QuinticSpline.through_samples(0.0, DT, np.zeros((4, 2)), lower=[0.0]),
+     'lower must be 2 numbers (no NaN), got [0.0]'),
+    (lambda: QuinticSpline.through_samples(0.0, DT, np.zeros((4, 2)), upper=[0.0, NAN]),
+     'upper must be 2 numbers (no NaN), got [0.0, nan]'),
+    (lambda: QuinticSpline.through_samples(0.0, DT, np.zeros((4, 2)), lower=[1.0, 1.0],
+                                           upper=[0.0, 2.0]),
+     'lower must be <= upper for every joint'),
+    (lambda: QuinticSpline.from_state(NAN, [0, 0], [0, 0], [0, 0], 0.0, DT, np.zeros((4, 2))),
+     't must be finite, got nan'),
+    (lambda: QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0, 0], NAN, DT, np.zeros((4, 2))),
+     't0 must be finite, got nan'),
+    (lambda: QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0, 0], 0.0, DT, np.zeros((4, 2)),
+                                      -1.0),
+     'min_first_gap_s must be finite and >= 0, got -1.0'),
+    (lambda: QuinticSpline.from_state(0.0, [0, 0, 0], [0, 0], [0, 0], 0.0, DT,
+                                      np.zeros((4, 2))),
+     'q must have 2 entries, got shape (3,)'),
+    (lambda: QuinticSpline.from_state(0.0, [0, 0], [[0], [NAN]], [0, 0], 0.0, DT,
+                                      np.zeros((4, 2))),
+     'qd contains NaN or infinite values'),
+    (lambda: QuinticSpline.from_state(0.0, [0, 0], [0, 0], [0], 0.0, DT, np.zeros((4, 2))),
+     'qdd must have 2 entries, got shape (1,)'),
+    (lambda: QuinticSpline.hold(NAN, [0.0]), 't must be finite, got nan'),
+    (lambda: QuinticSpline.hold(0.0, []), 'hold position must be a non-empty finite vector, '
+     'got []'),
+    (lambda: QuinticSpline.hold(0.0, [0.0, NAN]), 'hold position must be a non-empty finite '
+     'vector, got [ 0. nan]'),
+])
+def test_each_rejection_names_what_is_wrong(build, message):
+    with pytest.raises(ValueError) as raised:
+        build()
+    assert str(raised.value) == message
+
+
+@pytest.mark.parametrize('q', [[0.7], [[0.1], [-0.2], [0.3]]])
+def test_a_hold_stays_at_its_position_at_every_time(q):
+    hold = QuinticSpline.hold(2.0, q)
+    expected = np.array(q, dtype=float).reshape(-1)
+    assert hold.num_segments == 0 and hold.num_joints == expected.size
+    assert hold.start_time_s == hold.end_time_s == hold.rest_time_s == 2.0
+    np.testing.assert_array_equal(hold.final_position, expected)
+    times = np.array([0.0, 2.0, 2.5, 100.0])
+    q_many, qd_many, qdd_many = hold.evaluate_many(times)
+    np.testing.assert_array_equal(q_many, np.tile(expected, (4, 1)))
+    np.testing.assert_array_equal(qd_many, 0.0)
+    np.testing.assert_array_equal(qdd_many, 0.0)
+    for t in times:
+        state = hold.evaluate(t)
+        np.testing.assert_array_equal(state[0], expected)
+        np.testing.assert_array_equal(state[1], 0.0)
+        np.testing.assert_array_equal(state[2], 0.0)
+
+
+@pytest.mark.parametrize('num_samples', [2, 3, 4, 5, 6])
+def test_short_plans_get_exact_derivatives_where_the_formulas_promise_them(num_samples):
+    # A line (two samples), a parabola (three or four) and a quartic (five, six): the
+    # one-sided, three-point and five-point formulas are exact for these respectively.
+    dt = 0.05
+    t = np.arange(num_samples) * dt
+    if num_samples == 2:
+        p, v, a = 0.1 + 0.3 * t, np.full(2, 0.3), np.zeros(2)
+    elif num_samples <= 4:
+        p, v, a = 0.1 + 0.3 * t - 1.0 * t ** 2, 0.3 - 2.0 * t, np.full(num_samples, -2.0)
+    else:
+        p = 0.1 + 0.3 * t - 2.0 * t ** 2 + 5.0 * t ** 4
+        v = 0.3 - 4.0 * t + 20.0 * t ** 3
+        a = -4.0 + 60.0 * t ** 2
+    velocities, accelerations = knot_derivatives(p[:, None], dt)
+    if num_samples >= 5:
+        # Only the interior five-point knots are exact for a quartic.
+        velocities, accelerations, v, a = (x[2:-2] for x in (velocities, accelerations, v, a))
+    assert_allclose(velocities[:, 0], v, rtol=0, atol=1e-9)
+    assert_allclose(accelerations[:, 0], a, rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize('gap', [None, 0.0])
+def test_from_state_joins_the_first_knot_later_than_the_gap(gap):
+    # 32 Hz so that knot times, start times and the gap are exact in binary: the start times
+    # below put t + gap exactly on knots, just before and just after them, and past the end.
+    dt = 1.0 / 32.0
+    t0 = 4.0
+    positions = np.linspace(0.0, 0.3, 10)[:, None] + np.array([0.0, 0.1])
+    num_samples = positions.shape[0]
+    used_gap = 0.25 * dt if gap is None else gap
+    for knots_after_t0 in (-3.0, -1.0, 0.0, 0.5, 1.0, 2.0, 2.75, 7.0, 8.0, 8.5, 9.0, 12.0):
+        t = t0 + knots_after_t0 * dt - used_gap
+        for nudge in (-dt / 64, 0.0, dt / 64):
+            start = t + nudge
+            first = next(k for k in range(num_samples + 20)
+                         if t0 + k * dt > start + used_gap)
+            q = np.array([0.05, -0.02])
+            spline = QuinticSpline.from_state(start, q, [0.1, 0.0], [0.0, 0.0], t0, dt,
+                                              positions, gap)
+            if first >= num_samples:
+                # No knot left: one segment to rest at the last sample, on the grid.
+                assert spline.num_segments == 1
+                assert spline.end_time_s == t0 + first * dt
+                np.testing.assert_array_equal(spline.final_position, positions[-1])
+            else:
+                assert spline.num_segments == num_samples - first
+                assert spline.end_time_s == t0 + (num_samples - 1) * dt
+                assert_allclose(spline.evaluate(t0 + first * dt)[0], positions[first],
+                                rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(spline.evaluate(start)[0], q)
