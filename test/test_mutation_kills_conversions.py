@@ -10,6 +10,7 @@ docs/testing.md.
 import struct
 
 from builtin_interfaces.msg import Duration
+from lipo_ros import conversions
 from lipo_ros.conversions import (array_to_float64_multiarray, chunk_from_float64_array,
                                   chunk_from_joint_trajectory, jtc_trajectory_from_msg,
                                   plan_from_joint_trajectory, seconds_to_duration,
@@ -24,6 +25,14 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 CONFIG = LipoConfig(joint_names=('a', 'b', 'c'))
 DT = CONFIG.action_period_s
+
+
+@pytest.fixture(autouse=True)
+def empty_caches(monkeypatch):
+    # Joint orders and point layouts are cached per process: start each test without them,
+    # so that the mapping and layout code runs here (and is not skipped on a warm cache).
+    monkeypatch.setattr(conversions, '_COLUMNS', {})
+    monkeypatch.setattr(conversions, '_POINT_LAYOUTS', {})
 
 
 def chunk_positions(steps=20, seed=0):
