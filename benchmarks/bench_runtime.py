@@ -21,8 +21,14 @@ Scenarios, each ``--seconds`` long:
   idle      the interpolator streams a hold plan, no chunks
   stream    a policy answers requests (0.1 s latency; a new chunk every 25 steps)
   heavy     a policy answers a request every action step (30 chunks/s, 30x the normal load)
+  inputs1k  stream in sim time, with /clock and /joint_states at 1 kHz (a simulator's clock,
+            joint_state_broadcaster at a 1 kHz controller rate); the chain runs on
+            use_sim_time, so the 400 Hz ticks are a timer in the executor. Opt-in
+            (--scenarios stream,inputs1k --layouts one); targets against the stream row:
+            executor CPU <= 25 %, chunk -> plan p99 within 1.2x
 
-Reported per scenario and layout: interpolator achieved rate, period p50/p99/max, ticks with
+Reported per scenario and layout: executor thread CPU, interpolator achieved rate, period
+p50/p99/max (on the ROS clock in sim time), ticks with
 a gap > 5 ms (and > 3 ms), CPU per tick (thread time); chunk -> plan published (receiver
 callback entry to the return of the smoother's plan publish(), in the smoother's process),
 its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
@@ -73,10 +79,16 @@ def motion(t):
     return 0.4 * np.sin(1.2 * t + phase)
 
 
-def run_policy(latency_s, duration_s):
-    """Child process: publish the arm's joint state and answer chunk requests."""
+def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False):
+    """
+    Child process: publish the arm's joint state and answer chunk requests.
+
+    ``publish_clock``: also publish /clock (the wall time, as a simulator running in real
+    time) at ``input_rate_hz``, the rate of the joint states too.
+    """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
     from lipo_ros.nodes.simulation import PolicyStandIn
@@ -90,19 +102,33 @@ def run_policy(latency_s, duration_s):
     policy = PolicyStandIn(infer, latency_s, JOINTS, DT) if latency_s >= 0 else None
     state_node = rclpy.create_node('bench_joint_state')
     publisher = state_node.create_publisher(JointState, '/joint_states', 10)
+    clock_publisher = state_node.create_publisher(Clock, '/clock', 10) if publish_clock else None
+    state = JointState(name=JOINTS)
+    clock = Clock()
+    published = [0]
 
     def publish_state():
-        now = time.time()
-        publisher.publish(JointState(name=JOINTS, position=motion(now).tolist()))
+        published[0] += 1
+        now_ns = time.time_ns()
+        if clock_publisher is not None:
+            clock.clock.sec, clock.clock.nanosec = divmod(now_ns, 10**9)
+            clock_publisher.publish(clock)
+        state.header.stamp.sec, state.header.stamp.nanosec = divmod(now_ns, 10**9)
+        state.position = motion(now_ns * 1e-9).tolist()
+        publisher.publish(state)
 
-    state_node.create_timer(0.05, publish_state)
+    state_node.create_timer(1.0 / input_rate_hz, publish_state)
     executor = SingleThreadedExecutor()
     executor.add_node(state_node)
     if policy is not None:
         executor.add_node(policy)
-    deadline = time.monotonic() + duration_s
+    started = time.monotonic()
+    deadline = started + duration_s
     while time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.01)
+    if publish_clock or input_rate_hz > 100:   # can this process keep the rate it was given?
+        print(f'input publisher: {published[0] / (time.monotonic() - started):.0f} Hz '
+              f'of {input_rate_hz:.0f} Hz', flush=True)
     for node in [state_node] + ([policy] if policy else []):
         node.destroy_node()
     rclpy.try_shutdown()
@@ -162,6 +188,88 @@ def tick_summary(statistics):
     return stats
 
 
+OUTPUT_MODES = ('jtc_point', 'jtc_window')
+
+
+def output_overrides(mode):
+    """Return the parameters of one output group with every joint in ``mode`` (jtc_point...)."""
+    from rclpy.parameter import Parameter
+
+    return [Parameter('output_groups', value=['arm']), Parameter('arm.joints', value=JOINTS),
+            Parameter('arm.topic', value='/arm_controller/joint_trajectory'),
+            Parameter('arm.mode', value=mode)]
+
+
+def _sample_window_point_by_point(follower):
+    """Return a sample_many that calls follower.sample per time (the earlier window path)."""
+    def sample_many(times):
+        rows = [follower.sample(float(t)) for t in times]
+        return tuple(np.array(field) for field in zip(*rows))
+    return sample_many
+
+
+def tick_cost_alone(ticks=4000, block=200):
+    """
+    Measure the interpolator's tick alone (this process, no loop thread, no executor).
+
+    Variants: jtc_point, jtc_window (one sample_many per tick) and jtc_window sampled point by
+    point (12 follower.sample calls per tick, the previous code), each an Interpolator node
+    on sim time whose ``_tick`` is called at 400 Hz times over a moving plan; the variants
+    take turns in blocks of ``block`` ticks, so machine drift hits them alike. Reported: thread
+    CPU per tick (mean, p50, p99; the node's own TickStatistics) and the bytes per message
+    and per second at 400 Hz that each publishes (the real publisher, no subscriber).
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.time import Time
+
+    from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    variants = {'jtc_point': 'jtc_point', 'jtc_window': 'jtc_window',
+                'jtc_window point by point': 'jtc_window'}
+    nodes, sizes = {}, {}
+    plan_t = np.arange(0.0, ticks / 400.0 + 2.0, DT)
+    try:
+        for label, mode in variants.items():
+            node = Interpolator(subscribe_plans=False, context=context,
+                                node_name=f'bench_tick_{len(nodes)}', parameter_overrides=[
+                                    Parameter('use_sim_time', value=True),
+                                    Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(mode))
+            if label.endswith('point by point'):
+                node.follower.sample_many = _sample_window_point_by_point(node.follower)
+            node.submit_plan(0.0, DT, motion(plan_t))
+            node.statistics = TickStatistics(window=ticks + 10)
+            output = node.outputs[0]
+            original = output.publisher.publish
+
+            def publish(message, original=original, label=label):
+                sizes[label] = len(message)
+                original(message)
+
+            output.publisher.publish = publish
+            nodes[label] = node
+        for start in range(0, ticks, block):
+            for node in nodes.values():
+                for tick in range(start, min(start + block, ticks)):
+                    node._tick(Time(nanoseconds=int(0.5e9 + tick * 2.5e6)))
+        results = {}
+        for label, node in nodes.items():
+            cpu = np.array(node.statistics.cpu)
+            results[label] = {'cpu_per_tick_mean_us': float(np.mean(cpu) * 1e6),
+                              'cpu_per_tick_p50_us': float(np.percentile(cpu, 50) * 1e6),
+                              'cpu_per_tick_p99_us': float(np.percentile(cpu, 99) * 1e6),
+                              'bytes_per_message': sizes[label],
+                              'bytes_per_s_at_400hz': sizes[label] * 400}
+        return results
+    finally:
+        for node in nodes.values():
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
 def wait_until(executor, monotonic_s):
     """Spin ``executor`` until the monotonic clock reaches ``monotonic_s``."""
     while time.monotonic() < monotonic_s:
@@ -186,7 +294,8 @@ def plan_receipt_recorder(interpolator):
     return receipts
 
 
-def run_interpolator(measure_from, measure_until, out_path, plain_executor=False):
+def run_interpolator(measure_from, measure_until, out_path, plain_executor=False,
+                     output_mode='jtc_point'):
     """Child process (split layout): the ``interpolator`` executable's node, measured."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -196,7 +305,8 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
 
     rclpy.init()
-    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)])
+    interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)]
+                                + output_overrides(output_mode))
     if not plain_executor:
         interpolator.prioritise_executor_thread()   # as the interpolator executable does
     receipts = plan_receipt_recorder(interpolator)
@@ -284,7 +394,8 @@ class ChunkPathProbe:
         receiver_module.chunk_from_joint_trajectory = decode
         self._restore = (receiver_module, original_decode)
         for subscription in receiver.subscriptions:
-            if subscription.topic_name == receiver.parameters.value('chunk_topic'):
+            if subscription.topic_name == receiver.resolve_topic_name(
+                    receiver.parameters.value('chunk_topic')):
                 original_receive = subscription.callback
 
                 def on_trajectory(msg, original=original_receive):
@@ -379,7 +490,9 @@ class ChunkPathProbe:
         return result
 
 
-def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None):
+def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
+                 input_rate_hz=20.0, sim_time=False, events_executor=False,
+                 output_mode='jtc_point'):
     """Run one layout for ``seconds`` against a policy process; return the measurements."""
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -398,13 +511,21 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     rclpy.init(context=context)
     overrides = [Parameter('joint_names', value=JOINTS),
                  Parameter('execution_horizon_steps', value=horizon_steps)]
+    if layout == 'one':
+        overrides += output_overrides(output_mode)
     if qp_max_rounds is not None:
         overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
+    if sim_time:
+        overrides.append(Parameter('use_sim_time', value=True))
     nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
     interpolator = nodes[2] if layout == 'one' else None
-    executor = SingleThreadedExecutor(context=context)
+    if events_executor:
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor(context=context)
+    else:
+        executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
     probe = ChunkPathProbe(receiver, smoother)
@@ -415,7 +536,9 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     measure_until = measure_from + seconds
     children = [subprocess.Popen([sys.executable, __file__, '--role', 'policy',
                                   '--latency', str(latency_s),
-                                  '--seconds', str(measure_until + 1.0 - time.monotonic())])]
+                                  '--input-rate', str(input_rate_hz)]
+                                 + (['--publish-clock'] if sim_time else [])
+                                 + ['--seconds', str(measure_until + 1.0 - time.monotonic())])]
     reference_path = tempfile.mktemp(prefix='lipo_bench_reference_', suffix='.json')
     children.append(subprocess.Popen([sys.executable, __file__, '--role', 'reference',
                                       '--measure-from', repr(measure_from),
@@ -427,7 +550,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         children.append(subprocess.Popen([sys.executable, __file__, '--role', 'interpolator',
                                           '--measure-from', repr(measure_from),
                                           '--measure-until', repr(measure_until),
-                                          '--interpolator-out', out_path]
+                                          '--interpolator-out', out_path,
+                                          '--output-mode', output_mode]
                                          + (['--plain-executor'] if plain_executor else [])))
     if not plain_executor:
         # As the smoother executable does; only now: children inherit a parent's scheduling.
@@ -443,9 +567,11 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         receipts.clear()
         accepted_before = smoother.accepted
         cpu_start = time.process_time()
+        executor_cpu_start = time.thread_time()   # this thread spins the executor
         steal_start = steal_seconds()
         wait_until(executor, measure_until)
         cpu_percent = (time.process_time() - cpu_start) / seconds * 100.0
+        executor_cpu_percent = (time.thread_time() - executor_cpu_start) / seconds * 100.0
         steal_ms_per_s = (steal_seconds() - steal_start) / seconds * 1e3
         accepted = smoother.accepted - accepted_before
         if interpolator is not None:
@@ -470,8 +596,14 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         stats.update({
             'scenario': name,
             'layout': ('split-plain' if plain_executor else layout) + (
-                f' r{qp_max_rounds}' if qp_max_rounds is not None else ''),
+                f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
+                ' events' if events_executor else '') + (
+                ' window' if output_mode == 'jtc_window' else ''),
+            'output_mode': output_mode,
             'seconds': seconds,
+            'executor_cpu_percent': executor_cpu_percent,
+            'input_rate_hz': input_rate_hz,
+            'sim_time': sim_time,
             'chunks_accepted': accepted,
             'qp_solve_p50_ms': diagnostics['solve_time_p50_ms'],
             'qp_solve_p99_ms': diagnostics['solve_time_p99_ms'],
@@ -583,7 +715,7 @@ def print_table(results):
     """Print both layouts of every scenario side by side."""
     print('\nscenario layout      rate Hz  period p50/p99/p99.9/max ms  >5ms >3ms  '
           'CPU/tick mean/p99 us  chunk->plan p50/p99/max ms  ->interp p50/p99 ms  chunks  '
-          'reference loop max ms >5ms >3ms  steal ms/s  load')
+          'reference loop max ms >5ms >3ms  steal ms/s  load  executor CPU %')
     for r in results:
         reference = r['reference_loop']
         print(f"{r['scenario']:<8} {r['layout']:<11} {number(r.get('rate_hz'))} "
@@ -598,7 +730,8 @@ def print_table(results):
               f"{number(r['chunk_to_interpolator_p99_ms'])}  {r['chunks_accepted']:>6}  "
               f"{number(reference['period_max_ms'])} "
               f"{reference['gaps_over_5ms']:>4} {reference['gaps_over_3ms']:>4}"
-              f"  {number(r['steal_ms_per_s'], 1)}  {number(r['load_average'][0])}")
+              f"  {number(r['steal_ms_per_s'], 1)}  {number(r['load_average'][0])}"
+              f"  {number(r['executor_cpu_percent'], 1)}")
     print('\nchunk -> plan stages p50 / p99 ms (decode = receiver decode + validation, '
           'handover = receiver -> smoother, timeline incl. qp, encode = plan message, '
           'publish = publish() of the plan, other = the rest of the callbacks)')
@@ -609,6 +742,47 @@ def print_table(results):
             f"{stage} {number(r[f'stage_{stage}_p50_ms'])}/{number(r[f'stage_{stage}_p99_ms'])}"
             for stage in STAGES)
         print(f"{r['scenario']:<8} {r['layout']:<11} {stages}")
+
+
+def print_window_cost(results):
+    """Print each window-mode row against the point-mode row of its scenario and layout."""
+    pairs = []
+    for window in (r for r in results if r.get('output_mode') == 'jtc_window'):
+        layout = window['layout'][:-len(' window')]
+        point = [r for r in results if r['scenario'] == window['scenario']
+                 and r['layout'] == layout]
+        if point:
+            pairs.append((point[0], window))
+    if not pairs:
+        return
+    print('\nwindow vs point mode, same run (window / point): CPU per tick mean, period p99, '
+          'chunk -> plan p99')
+    for point, window in pairs:
+        cells = []
+        for key in ('cpu_per_tick_mean_us', 'period_p99_ms', 'chunk_to_plan_p99_ms'):
+            a, b = window.get(key), point.get(key)
+            cells.append(f'{number(a)} / {number(b)} = {number(a / b if a and b else None)}')
+        print(f"  {point['scenario']:<8} {point['layout']:<11} " + '   '.join(cells))
+
+
+def print_input_rate_checks(results):
+    """Compare each inputs1k row with the stream row of its layout (issue 15's targets)."""
+    quiet = {r['layout']: r for r in results if r['scenario'] == 'stream'}
+    for r in results:
+        if r['scenario'] != 'inputs1k':
+            continue
+        print(f"\ninputs1k / {r['layout']}: /clock and /joint_states at "
+              f"{r['input_rate_hz']:.0f} Hz, executor CPU {r['executor_cpu_percent']:.1f} %")
+        met = r['executor_cpu_percent'] <= 25.0
+        print(f"  {'met   ' if met else 'MISSED'} executor CPU "
+              f"{r['executor_cpu_percent']:.1f} % <= 25 %")
+        reference = quiet.get(r['layout'])
+        if reference is None or not reference['chunk_to_plan_p99_ms']:
+            continue
+        ratio = r['chunk_to_plan_p99_ms'] / reference['chunk_to_plan_p99_ms']
+        print(f"  {'met   ' if ratio <= 1.2 else 'MISSED'} chunk -> plan p99 "
+              f"{r['chunk_to_plan_p99_ms']:.3f} ms = {ratio:.2f}x the stream row "
+              f"({reference['chunk_to_plan_p99_ms']:.3f} ms) <= 1.2x")
 
 
 def main(argv=None):
@@ -624,6 +798,9 @@ def main(argv=None):
     parser.add_argument('--qp-max-rounds', default=None,
                         help='comma-separated qp_max_rounds values, each run for every layout '
                         '(rows "<layout> r<N>"); default: the configured value only')
+    parser.add_argument('--events-executor', action='store_true',
+                        help="spin the chain's process with rclpy.experimental.EventsExecutor "
+                        '(rows "<layout> events")')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
@@ -631,14 +808,21 @@ def main(argv=None):
     parser.add_argument('--measure-until', type=float, help=argparse.SUPPRESS)
     parser.add_argument('--interpolator-out', help=argparse.SUPPRESS)
     parser.add_argument('--plain-executor', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--input-rate', type=float, default=20.0, help=argparse.SUPPRESS)
+    parser.add_argument('--publish-clock', action='store_true', help=argparse.SUPPRESS)
+    parser.add_argument('--output-mode', default='jtc_point', help=argparse.SUPPRESS)
+    parser.add_argument('--window-scenarios', default=None,
+                        help='comma-separated scenarios also run with the output in '
+                        "jtc_window mode (rows '<layout> window'); default stream, "
+                        "'none' for none")
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
-        run_policy(args.latency, args.seconds)
+        run_policy(args.latency, args.seconds, args.input_rate, args.publish_clock)
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
-                         args.plain_executor)
+                         args.plain_executor, args.output_mode)
         return 0
     if args.role == 'reference':
         run_reference_loop(args.measure_from, args.measure_until, args.interpolator_out)
@@ -657,19 +841,38 @@ def main(argv=None):
         parser.error(f'--qp-max-rounds: comma-separated integers, got {args.qp_max_rounds!r}')
     print(f'machine: {machine_description()}')
     print(f'load average before: {os.getloadavg()}')
-    scenarios = {'idle': (-1.0, 25), 'stream': (0.1, 25), 'heavy': (0.1, 1)}
+    # latency, horizon, input rate (/joint_states and, in sim time, /clock), sim time
+    scenarios = {'idle': (-1.0, 25, 20.0, False), 'stream': (0.1, 25, 20.0, False),
+                 'heavy': (0.1, 1, 20.0, False), 'inputs1k': (0.1, 25, 1000.0, True)}
+    window_scenarios = ('stream' if args.window_scenarios is None
+                        else args.window_scenarios).split(',')
     results = []
     for name in args.scenarios.split(','):
-        latency, horizon = scenarios[name]
-        for layout in layouts:
-            for rounds in qp_rounds:
-                result = run_scenario(name, layout, seconds, latency, horizon, rounds)
-                results.append(result)
-                print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
-                      f"{result['load_average'][0]:.2f}")
-                for text, met in verdicts(result):
-                    print(f"  {'met   ' if met else 'MISSED'} {text}")
+        latency, horizon, input_rate, sim_time = scenarios[name]
+        modes = OUTPUT_MODES if name in window_scenarios else OUTPUT_MODES[:1]
+        for layout, rounds, mode in [(la, r, m) for la in layouts for r in qp_rounds
+                                     for m in modes]:
+            result = run_scenario(name, layout, seconds, latency, horizon, rounds,
+                                  input_rate, sim_time, args.events_executor, mode)
+            results.append(result)
+            print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
+                  f"{result['load_average'][0]:.2f}")
+            for text, met in verdicts(result):
+                print(f"  {'met   ' if met else 'MISSED'} {text}")
     print_table(results)
+    print_window_cost(results)
+    print_input_rate_checks(results)
+    tick_cost = tick_cost_alone(2000 if args.quick else 8000)
+    print('\ntick alone (this process, sim time, the variants take turns in blocks of 200 '
+          'ticks): CPU per tick mean / p50 / p99 us, bytes per message, bytes/s at 400 Hz')
+    for label, cost in tick_cost.items():
+        print(f"  {label:<26} {cost['cpu_per_tick_mean_us']:6.1f} / "
+              f"{cost['cpu_per_tick_p50_us']:6.1f} / {cost['cpu_per_tick_p99_us']:6.1f}"
+              f"  {cost['bytes_per_message']:6d}  {cost['bytes_per_s_at_400hz']:8d}")
+    ratio = (tick_cost['jtc_window']['cpu_per_tick_mean_us']
+             / tick_cost['jtc_point']['cpu_per_tick_mean_us'])
+    print(f"  {'met   ' if ratio <= 1.5 else 'MISSED'} window / point CPU per tick "
+          f'{ratio:.2f} <= 1.5')
     floors = {}
     for rounds, idle_s in [(r, i) for r in qp_rounds for i in (0.0, IDLE_BEFORE_CHUNK_S)]:
         floor = floors[rounds, idle_s] = path_floor(60 if args.quick else 300,
@@ -692,6 +895,7 @@ def main(argv=None):
     if args.out:
         with open(args.out, 'w', encoding='utf-8') as stream:
             json.dump({'machine': machine_description(), 'results': results,
+                       'tick_cost': tick_cost,
                        'path_floor': floor,
                        'path_floors': {f'r{r} idle {i}': v for (r, i), v in floors.items()}},
                       stream, indent=2)

@@ -21,18 +21,18 @@
     left_arm:
       joints: [left_waist, left_shoulder, left_elbow, left_forearm_roll, left_wrist_angle,
                left_wrist_rotate]
-      topic: /left_arm_controller/joint_trajectory
+      topic: left_arm_controller/joint_trajectory
       mode: jtc_window
     left_gripper:
       joints: [left_gripper]
-      topic: /left_gripper_controller/commands
+      topic: left_gripper_controller/commands
       mode: float64_array
     right_arm:
       joints: [right_waist, right_shoulder, right_elbow, right_forearm_roll, right_wrist_angle,
                right_wrist_rotate]
-      topic: /right_arm_controller/joint_trajectory
+      topic: right_arm_controller/joint_trajectory
       mode: jtc_window
     right_gripper:
       joints: [right_gripper]
-      topic: /right_gripper_controller/commands
+      topic: right_gripper_controller/commands
       mode: float64_array

@@ -17,11 +17,11 @@
     output_groups: [arm, gripper]
     arm:
       joints: [shoulder_pan, shoulder_lift, elbow, wrist_1, wrist_2, wrist_3]
-      topic: /arm_controller/joint_trajectory
+      topic: arm_controller/joint_trajectory
       mode: jtc_window
     gripper:
       joints: [gripper]
-      topic: /gripper_controller/commands
+      topic: gripper_controller/commands
       mode: float64_array
     # Task-space bound of the tool flange (diagnostics and /lipo/metrics, in mm). The URDF
     # comes from robot_description (robot_state_publisher); for the example robot set

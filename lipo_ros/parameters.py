@@ -59,19 +59,19 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='eps_path_rad'),
     _S('position_lower_rad', DOUBLE_ARRAY, [],
        'Joint lower position limits, rad, one per joint; empty = no limits.', -100.0, 100.0,
-       config_field='position_lower_rad'),
+       read_only=True, config_field='position_lower_rad'),
     _S('position_upper_rad', DOUBLE_ARRAY, [],
        'Joint upper position limits, rad, one per joint; empty = no limits.', -100.0, 100.0,
-       config_field='position_upper_rad'),
+       read_only=True, config_field='position_upper_rad'),
     _S('limit_tolerance_rad', DOUBLE, 0.02,
        'Chunk targets this far beyond a limit are clamped; farther rejects the chunk.', 0.0, 1.0,
-       config_field='limit_tolerance_rad'),
+       read_only=True, config_field='limit_tolerance_rad'),
     _S('velocity_limit_rad_s', DOUBLE_ARRAY, [],
        'Optional joint velocity limits inside the QP, rad/s; empty = none.', 0.0, 1000.0,
-       config_field='velocity_limit_rad_s'),
+       read_only=True, config_field='velocity_limit_rad_s'),
     _S('acceleration_limit_rad_s2', DOUBLE_ARRAY, [],
        'Optional joint acceleration limits inside the QP, rad/s^2; empty = none.', 0.0, 1e5,
-       config_field='acceleration_limit_rad_s2'),
+       read_only=True, config_field='acceleration_limit_rad_s2'),
     _S('execution_horizon_steps', INT, 25,
        'Request the next chunk after this many steps of the current one (closed-loop rate).',
        1, 2000, config_field='execution_horizon_steps'),
@@ -102,42 +102,55 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
        config_field='max_future_stamp_s'),
     _S('max_chunk_jump_rad', DOUBLE, 0.5,
        'Reject a chunk whose first usable action is this far from the plan, rad.', 0.001, 10.0,
-       config_field='max_chunk_jump_rad'),
+       read_only=True, config_field='max_chunk_jump_rad'),
     _S('startup_max_velocity_rad_s', DOUBLE, 0.5,
        'Peak joint speed of the start-up ramp to a far first chunk, rad/s.', 0.001, 100.0,
-       config_field='startup_max_velocity_rad_s'),
+       read_only=True, config_field='startup_max_velocity_rad_s'),
     _S('solver_time_limit_s', DOUBLE, 0.02,
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
-    _S('qp_max_rounds', INT, 1,
-       'Rounds of 40 OSQP iterations per QP (a second one runs only when the answer keeps '
-       'under 10 % of the reference jerk): 2 = nearer the optimum, 0.25-0.5 ms slower.', 1, 10,
+    _S('qp_max_rounds', INT, 6,
+       'Most rounds of 34 OSQP iterations per QP; they stop once a duality-gap bound certifies '
+       'the answer within 1 % of the optimum. 1 = a fixed 34-iteration budget.', 1, 10,
        config_field='qp_max_rounds'),
     _S('task_space_tolerance_mm', DOUBLE, 0.0,
        'With a kinematic chain (kinematics_tip_link), shrink eps per step so the worst-case '
        'tip deviation stays within this, mm; 0 = only report it.', 0.0, 10000.0,
        config_field='task_space_tolerance_mm'),
+    _S('max_abs_position_rad', DOUBLE, 12.57,
+       'Plausibility bound that holds without limits: a chunk target beyond +-this on any '
+       'joint (1e3 rad, degrees for radians) is rejected, rad.', 0.1, 1000.0, read_only=True,
+       config_field='max_abs_position_rad'),
+    _S('max_ramp_distance_rad', DOUBLE, 3.2,
+       'At rest, a chunk starting farther from the arm than this is rejected, not ramped to, '
+       'rad.', 0.001, 100.0, read_only=True, config_field='max_ramp_distance_rad'),
+    _S('max_ramp_duration_s', DOUBLE, 15.0,
+       'A start-up / resume ramp that would take longer is rejected, s.', 0.1, 600.0,
+       read_only=True, config_field='max_ramp_duration_s'),
+    _S('startup_max_acceleration_rad_s2', DOUBLE, 1.0,
+       'Peak joint acceleration of the start-up / resume ramp, rad/s^2.', 0.001, 1e4,
+       read_only=True, config_field='startup_max_acceleration_rad_s2'),
 )
 
 RECEIVER_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('chunk_topic', STRING, '/policy/action_chunk',
+    _S('chunk_topic', STRING, 'policy/action_chunk',
        'JointTrajectory chunks in (header.stamp = observation time).', read_only=True),
-    _S('chunk_array_topic', STRING, '/policy/action_chunk_array',
+    _S('chunk_array_topic', STRING, 'policy/action_chunk_array',
        'Float64MultiArray chunks in (layout [H, J] or flat H*J).', read_only=True),
     _S('array_latency_s', DOUBLE, 0.1,
        'Float64MultiArray chunks carry no stamp: observation = arrival - this latency, s.',
        0.0, 10.0),
-    _S('validated_chunk_topic', STRING, '/lipo/chunk',
+    _S('validated_chunk_topic', STRING, 'lipo/chunk',
        'Validated chunks out, in joint_names order.', read_only=True),
 )
 
 SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('validated_chunk_topic', STRING, '/lipo/chunk', 'Validated chunks in.', read_only=True),
-    _S('plan_topic', STRING, '/lipo/plan', 'Smoothed plan out (for the interpolator).',
+    _S('validated_chunk_topic', STRING, 'lipo/chunk', 'Validated chunks in.', read_only=True),
+    _S('plan_topic', STRING, 'lipo/plan', 'Smoothed plan out (for the interpolator).',
        read_only=True),
-    _S('request_topic', STRING, '/policy/chunk_request',
+    _S('request_topic', STRING, 'policy/chunk_request',
        'std_msgs/Header published when the next chunk should be inferred.', read_only=True),
-    _S('joint_states_topic', STRING, '/joint_states', 'Measured joint states in.',
+    _S('joint_states_topic', STRING, 'joint_states', 'Measured joint states in.',
        read_only=True),
     _S('joint_state_timeout_s', DOUBLE, 5.0,
        'Warn (ERROR diagnostic) when no joint state came within this time, s.', 0.1, 3600.0),
@@ -154,26 +167,32 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
        read_only=True),
     _S('urdf_path', STRING, '',
        'URDF file of the robot; empty = read robot_description_topic.', read_only=True),
-    _S('robot_description_topic', STRING, '/robot_description',
+    _S('robot_description_topic', STRING, 'robot_description',
        'URDF as std_msgs/String (transient local, as robot_state_publisher publishes it).',
        read_only=True),
     _S('executor_priority', INT, 20,
        'SCHED_FIFO priority of the thread that spins the smoother executable (the chunk -> '
        "plan path; keep it below the interpolator's realtime_priority); 0 = normal "
        'scheduling; falls back with a warning when not permitted.', 0, 98, read_only=True),
+    _S('allow_bypass', BOOL, False,
+       'Whether ~/bypass may switch the smoothing off (limits hold in bypass too).',
+       read_only=True),
+    _S('limits_from_urdf', BOOL, False,
+       'Take position and velocity limits from the URDF (urdf_path or robot_description_topic);'
+       ' a non-empty limit parameter overrides the URDF for every joint.', read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
-    _S('plan_topic', STRING, '/lipo/plan', 'Smoothed plan in.', read_only=True),
+    _S('plan_topic', STRING, 'lipo/plan', 'Smoothed plan in.', read_only=True),
     _S('rate_hz', DOUBLE, 400.0, 'Command rate to the controller, Hz.', 1.0, 2000.0,
        read_only=True),
     _S('output_mode', STRING, 'joint_trajectory',
        "'joint_trajectory' (JTC), 'float64_array' (forward_position_controller) or 'both'.",
        read_only=True),
-    _S('command_topic', STRING, '/arm_controller/joint_trajectory',
+    _S('command_topic', STRING, 'arm_controller/joint_trajectory',
        'JointTrajectory commands out (single point, positions + velocities + accelerations).',
        read_only=True),
-    _S('array_command_topic', STRING, '/forward_position_controller/commands',
+    _S('array_command_topic', STRING, 'forward_position_controller/commands',
        'Float64MultiArray position commands out.', read_only=True),
     _S('realtime_thread', BOOL, True,
        'Run the loop in a dedicated thread with absolute-time scheduling (off with sim time).',
@@ -181,6 +200,19 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('realtime_priority', INT, 50,
        'SCHED_FIFO priority of the loop thread (0 = normal scheduling); falls back with a '
        'warning when not permitted.', 0, 99, read_only=True),
+)
+
+# Declared by every node: how it presents itself next to other robots.
+NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
+    _S('hardware_id', STRING, '',
+       "hardware_id of this node's /diagnostics statuses, which tells robots apart; empty = "
+       "the node's namespace without the leading slash ('lipo_ros' in the root namespace).",
+       read_only=True),
+    _S('events_executor', BOOL, False,
+       "Spin the executable's process with rclpy.experimental.EventsExecutor instead of the "
+       'SingleThreadedExecutor (experimental in Jazzy): with /clock and /joint_states at '
+       '1 kHz the executor thread used 19 % of a core instead of 49 % (bench_runtime '
+       'inputs1k); any node of the process asking for it selects it.', read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')

@@ -1,26 +1,31 @@
 """What the three nodes share: parameter declaration and validation, QoS, diagnostics, main()."""
 
 from collections import Counter
+import copy
 import faulthandler
 import gc
 import os
 import signal
 import time
+import traceback
 from typing import Callable, Dict, Iterable, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
-                                 LIPO_PARAMETERS, ParameterSpec, STRING, STRING_ARRAY)
+                                 LIPO_PARAMETERS, NODE_PARAMETERS, ParameterSpec, STRING,
+                                 STRING_ARRAY)
 from lipo_ros.realtime import set_fifo_priority
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSProfile,
-                       ReliabilityPolicy)
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSPolicyKind,
+                       QoSProfile, ReliabilityPolicy)
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 # Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
 # are worth queueing (a backlog of old chunks would only be rejected as stale).
@@ -47,6 +52,56 @@ ROBOT_DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                                    reliability=ReliabilityPolicy.RELIABLE,
                                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
+# The subscriptions that users feed from their own publishers (chunks, joint states, the
+# URDF) take start-up overrides of the two policies that decide whether endpoints match at
+# all: qos_overrides.<resolved topic>.subscription.reliability / .durability (read-only
+# parameters, rclpy's QoSOverridingOptions). History and depth stay as designed above.
+FOREIGN_INPUT_OVERRIDES = QoSOverridingOptions(
+    policy_kinds=(QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
+
+
+class ForeignInputs:
+    """
+    Creates the subscriptions fed by the user's publishers, and says why one hears nothing.
+
+    A best-effort policy publisher (sensor-data QoS) never matches the reliable chunk
+    subscription, nor a volatile robot_description publisher the transient-local URDF
+    subscription: DDS then delivers nothing. On such a publisher a WARN names the topic, the
+    policy and the two fixes, and ``incompatible[topic]`` counts the events.
+    """
+
+    def __init__(self, node: Node):
+        self._node = node
+        self.incompatible: Counter = Counter()
+
+    def subscribe(self, msg_type, topic: str, callback, qos, **kwargs):
+        """Create the subscription with QoS overrides and the incompatible-QoS warning."""
+        resolved = self._node.resolve_topic_name(topic)
+        # A copy: rclpy writes the overrides into the profile it is given, and the profiles
+        # here are module constants shared by every node of the process.
+        qos = copy.copy(qos) if isinstance(qos, QoSProfile) else QoSProfile(depth=qos)
+        holder = []
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._on_incompatible(resolved, holder[0], info))
+        subscription = self._node.create_subscription(
+            msg_type, topic, callback, qos, event_callbacks=events,
+            qos_overriding_options=FOREIGN_INPUT_OVERRIDES, **kwargs)
+        holder.append(subscription)
+        return subscription
+
+    def _on_incompatible(self, topic: str, subscription, info) -> None:
+        self.incompatible[topic] += 1
+        policy = QoSPolicyKind(info.last_policy_kind).name.lower()
+        wanted = {'reliability': subscription.qos_profile.reliability.name.lower(),
+                  'durability': subscription.qos_profile.durability.name.lower()}
+        self._node.get_logger().warning(
+            f'a publisher on {topic} has QoS incompatible with this subscription ({policy}: '
+            f'it needs {wanted.get(policy, "a compatible setting")}): nothing it sends '
+            f'arrives. Publish with {policy} {wanted.get(policy, "matching")}, or start this '
+            f'node with -p qos_overrides.{topic}.subscription.{policy}:=<the value of the '
+            f'publisher> ({self.incompatible[topic]} such publishers so far)')
+
+
 _TYPES = {
     BOOL: Parameter.Type.BOOL, INT: Parameter.Type.INTEGER, DOUBLE: Parameter.Type.DOUBLE,
     STRING: Parameter.Type.STRING, DOUBLE_ARRAY: Parameter.Type.DOUBLE_ARRAY,
@@ -70,14 +125,37 @@ def descriptor_for(spec: ParameterSpec) -> ParameterDescriptor:
 
 
 def declare_specs(node: Node, specs: Iterable[ParameterSpec]) -> None:
-    """Declare every spec with its descriptor (empty array defaults are declared by type)."""
+    """Declare every spec with its descriptor and a value (empty arrays typed, not unset)."""
     for spec in specs:
         if node.has_parameter(spec.name):  # declared by another group already
             continue
         if isinstance(spec.default, list) and not spec.default:
-            node.declare_parameter(spec.name, _TYPES[spec.kind], descriptor_for(spec))
+            _declare_empty_array(node, spec)
         else:
             node.declare_parameter(spec.name, spec.default, descriptor_for(spec))
+
+
+def _declare_empty_array(node: Node, spec: ParameterSpec) -> None:
+    """
+    Declare an array parameter whose default is empty, initialised to a typed empty array.
+
+    rclpy infers [] as a byte array, so such a parameter is declared by type; left like that
+    it stays unset, and rclpy's get_parameters service then answers the whole request with an
+    empty list: ``ros2 param dump`` printed ``{}`` and rqt_reconfigure showed nothing. rclpy
+    cannot declare a typed empty value directly (Jazzy's declare_parameter rejects a
+    ParameterValue) and refuses to set a read-only one, so the value is set while the
+    parameter is still writable and the read-only descriptor applied afterwards.
+    """
+    descriptor = descriptor_for(spec)
+    writable = ParameterDescriptor()
+    writable.description = descriptor.description
+    node.declare_parameter(spec.name, _TYPES[spec.kind], writable)
+    try:
+        node.get_parameter(spec.name)
+    except ParameterUninitializedException:  # no override from a params file or the caller
+        node.set_parameters([Parameter(spec.name, _TYPES[spec.kind], [])])
+    descriptor.type = _TYPES[spec.kind].value
+    node.set_descriptor(spec.name, descriptor)
 
 
 def parameter_values(node: Node, specs: Iterable[ParameterSpec],
@@ -123,7 +201,8 @@ class LipoParameters:
                  on_config: Callable[[object], None],
                  extra_check: Optional[Callable[[Dict[str, object]], str]] = None):
         self._node = node
-        self._specs = {s.name: s for s in list(LIPO_PARAMETERS) + list(extra_specs)}
+        self._specs = {s.name: s for s in
+                       list(LIPO_PARAMETERS) + list(extra_specs) + list(NODE_PARAMETERS)}
         self._on_config = on_config
         self._extra_check = extra_check
         declare_specs(node, self._specs.values())
@@ -139,6 +218,10 @@ class LipoParameters:
     def value(self, name: str):
         """Return the value of one parameter (arrays as lists, unset arrays as [])."""
         return parameter_values(self._node, [self._specs[name]])[name]
+
+    def check(self, parameters: List[Parameter]) -> SetParametersResult:
+        """Validate a proposed change as this node would, without applying it."""
+        return self._validate(parameters)
 
     def _validate(self, parameters: List[Parameter]) -> SetParametersResult:
         changes = {p.name: p.value for p in parameters if p.name in self._specs}
@@ -164,6 +247,10 @@ class LipoParameters:
         self._on_config(self.config)
 
 
+# Reject reason of a message whose processing raised an unexpected exception.
+INTERNAL_ERROR = 'internal_error'
+
+
 class RejectCounter:
     """Counts rejects by reason and throttles their log lines per reason."""
 
@@ -182,6 +269,22 @@ class RejectCounter:
             self._node.get_logger().warning(
                 f'chunk rejected ({reason}, {self.counts[reason]} so far): {message}')
 
+    def internal_error(self, what: str) -> None:
+        """
+        Count the exception being handled as an ``internal_error`` reject of ``what``.
+
+        The first one logs its traceback (a bug to report), later ones one throttled line:
+        a message that trips the same bug at 30 Hz must not flood the log.
+        """
+        if not self.counts[INTERNAL_ERROR]:
+            self.counts[INTERNAL_ERROR] += 1
+            self._node.get_logger().error(
+                f'{what} rejected (internal_error): the node keeps running; please report '
+                f'this traceback:\n{traceback.format_exc()}')
+            self._last_log[INTERNAL_ERROR] = time.monotonic()
+            return
+        self.reject(INTERNAL_ERROR, f'{what}: {traceback.format_exc(limit=0).strip()}')
+
     @property
     def total(self) -> int:
         """Return the number of rejects so far."""
@@ -190,12 +293,25 @@ class RejectCounter:
 
 def publish_diagnostics(node: Node, publisher, component: str, level: bytes, message: str,
                         values: Dict[str, object]) -> None:
-    """Publish one DiagnosticArray with a single status named '<node>: <component>'."""
+    """
+    Publish one DiagnosticArray with a status named '<fully qualified node name>: <component>'.
+
+    The namespace in the name and the hardware_id tell robots apart on the one /diagnostics
+    topic they share (two robots' '/robot1/lipo_smoother: smoother' and
+    '/robot2/lipo_smoother: smoother'; before, both were 'lipo_smoother: smoother').
+    """
     array = DiagnosticArray()
     array.header.stamp = node.get_clock().now().to_msg()
-    array.status = [diagnostic_status(f'{node.get_name()}: {component}', 'lipo_ros', level,
-                                      message, values)]
+    array.status = [diagnostic_status(f'{node.get_fully_qualified_name()}: {component}',
+                                      hardware_id(node), level, message, values)]
     publisher.publish(array)
+
+
+def hardware_id(node: Node) -> str:
+    """Return the hardware_id parameter, or the namespace without '/' when it is empty."""
+    configured = node.get_parameter('hardware_id').value if node.has_parameter(
+        'hardware_id') else ''
+    return configured or node.get_namespace().strip('/') or 'lipo_ros'
 
 
 def diagnostic_status(name: str, hardware_id: str, level: bytes, message: str,
@@ -273,6 +389,22 @@ class StopRequest:
         return self.signal_number is not None
 
 
+def make_executor(nodes: Iterable[Node], context=None):
+    """
+    Return rclpy's EventsExecutor if a node sets ``events_executor``, else the single-threaded one.
+
+    The SingleThreadedExecutor rebuilds its wait set on every wake-up; at a simulator's 1 kHz
+    /clock plus joint_state_broadcaster at 1 kHz that alone took half a core (bench_runtime
+    inputs1k: 49 %, 19 % with the EventsExecutor, chunk -> plan p99 1.11x the quiet row).
+    The EventsExecutor is experimental in Jazzy, so it is opt-in.
+    """
+    if any(node.has_parameter('events_executor') and node.get_parameter('events_executor').value
+           for node in nodes):
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    return rclpy.executors.SingleThreadedExecutor(context=context)
+
+
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
     """Run nodes like demos' talker.py: clean exit on Ctrl-C, SIGTERM and external shutdown."""
     # `kill -USR1 <pid>` prints every thread's stack: what a stuck node is doing, on demand.
@@ -284,7 +416,7 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         nodes = node_factory()
         if not isinstance(nodes, (list, tuple)):
             nodes = [nodes]
-        executor = rclpy.executors.SingleThreadedExecutor()
+        executor = make_executor(nodes)
         for node in nodes:
             executor.add_node(node)
         freeze_startup_objects()

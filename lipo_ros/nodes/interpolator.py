@@ -12,7 +12,7 @@ every group of a tick from the same spline time:
   accelerations, so a late tick finds the controller still moving along the previous window;
 - ``float64_array``: positions only, for forward_position_controller and gripper controllers.
 
-A new plan is switched in at its first knot after everything already sampled, C2-continuously
+A new plan is switched in right after everything already sampled, C2-continuously
 (core PlanFollower); its spline is built on the executor thread and handed to the loop under a
 lock. "Sampled" is the tick's time + the point lead also for windows: a window's points past
 the next tick are provisional, JTC replaces the window with the next message before it gets
@@ -39,6 +39,7 @@ import signal
 import sys
 import threading
 import time
+import traceback
 from typing import Deque, Optional, Union
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -70,9 +71,9 @@ GAP_WARN_S = 0.005
 # plan; as an ordinary thread it was preempted there by other processes, and the 400 Hz loop
 # waited for the GIL: measured here with 30 plans/s, GIL waits up to 2.9 ms (1.1 ms with it).
 EXECUTOR_PRIORITY = 10
-# A plan switches in at the first knot after the last sampled time (strictly after it).
+# A plan switches in right after the last sampled time (strictly after it).
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
-MAX_SWITCH_ATTEMPTS = 3
+MAX_SWITCH_ATTEMPTS = 4
 
 
 class TickStatistics:
@@ -170,18 +171,23 @@ class Interpolator(Node):
         self.statistics = TickStatistics()
         self.plans_received = 0
         self.plans_rejected = 0
+        self.plan_internal_errors = 0
         self.last_command = None
         # The follower is shared by the executor thread (plan switches) and the 400 Hz loop
         # (samples): every access goes through this lock, held for microseconds.
         self._follower_lock = threading.Lock()
         self._last_sample_s = -math.inf    # latest spline time sampled (under the lock)
         self.switch_times: Deque[tuple] = deque(maxlen=1000)   # (plan received, switch) s
+        self._last_build_s = 0.0
+        self.late_switch_builds = 0
         self._point_lead_s = value('point_time_from_start_s')
         self.output_groups = self._declare_output_groups()
         spacing = value('window_point_spacing_s')
         # Points at 0, spacing, ..., window_duration_s (rounded to whole spacings).
         window_points = int(round(value('window_duration_s') / spacing)) + 1
         self._window_offsets_s = spacing * np.arange(window_points)
+        # A window tick samples the window's times and, last, the point's (the point lead).
+        self._tick_offsets_s = np.append(self._window_offsets_s, self._point_lead_s)
         self._window_stamped = value('window_time_base') == 'absolute'
         self.outputs = [GroupOutput(self, group, self.joint_names, self._point_lead_s,
                                     window_points, spacing) for group in self.output_groups]
@@ -245,6 +251,18 @@ class Interpolator(Node):
             self.plans_rejected += 1
             self.get_logger().error(f'plan rejected: {error}', throttle_duration_sec=2.0)
             return
+        except Exception:  # one message must never end the node (and its 400 Hz stream)
+            self.plans_rejected += 1
+            self.plan_internal_errors += 1
+            if self.plan_internal_errors == 1:
+                self.get_logger().error('plan rejected (internal_error); streaming on; please '
+                                        f'report this traceback:\n{traceback.format_exc()}')
+            else:
+                self.get_logger().error('plan rejected (internal_error, '
+                                        f'{self.plan_internal_errors} so far): '
+                                        f'{traceback.format_exc(limit=0).strip()}',
+                                        throttle_duration_sec=2.0)
+            return
         self.submit_plan(*plan)
 
     def submit_plan(self, start_s: float, dt: float, positions: np.ndarray) -> None:
@@ -253,27 +271,36 @@ class Interpolator(Node):
 
         Runs on the executor thread: the new spline is built here, off the 400 Hz loop, and
         handed over under ``_follower_lock`` (the loop samples under the same lock). The switch
-        happens at the first plan knot after the latest time the loop has sampled (clock +
-        point lead), so the trajectory already sent never changes (core/follower.py). If the
-        loop sampled past that knot while the spline was being built, it is built again for
-        the next knot.
+        happens just after the latest time the loop will have sampled (clock + point lead +
+        a margin for the build), so the trajectory already sent never changes
+        (core/follower.py). If the loop sampled past it while the spline was being built, it
+        is built again further ahead (counted in late_switch_builds).
         """
         self.plans_received += 1
         now_s = self.get_clock().now().nanoseconds * 1e-9
-        for _ in range(MAX_SWITCH_ATTEMPTS):
+        # The loop goes on sampling while the spline is built: switch a little after what it
+        # will have sampled by then (the last build's time, twice, at least one tick).
+        margin = max(1.0 / self.rate_hz, 2.0 * self._last_build_s)
+        for attempt in range(MAX_SWITCH_ATTEMPTS):
+            build_start = time.perf_counter()
             with self._follower_lock:
                 sampled_until = self._last_sample_s
             t_first_unused = max(sampled_until + SWITCH_AFTER_LAST_SAMPLE_S,
-                                 now_s + self._point_lead_s)
+                                 now_s + self._point_lead_s) + margin
             switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
+            self._last_build_s = time.perf_counter() - build_start
             with self._follower_lock:
                 if self._last_sample_s < switch.time_s:
                     self.follower.apply(switch)
                     self.switch_times.append((now_s, switch.time_s))
                     return
+            # Sampled past it meanwhile (a slow build, a preempted thread): further ahead.
+            self.late_switch_builds += 1
+            now_s = self.get_clock().now().nanoseconds * 1e-9
+            margin *= 4.0
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
-                                'knot while the spline was built', throttle_duration_sec=2.0)
+                                'time while the spline was built', throttle_duration_sec=2.0)
 
     def _tick(self, now: Time) -> None:
         """Sample the current plan at ``now`` + the point lead and publish the command."""
@@ -290,16 +317,21 @@ class Interpolator(Node):
         with self._follower_lock:
             if not self.follower.has_plan:
                 return
-            q, qd, qdd = self.follower.sample(sample_t)
             if self._window_outputs:
-                # Under the same lock: a plan switch cannot land between a tick's samples.
-                window = [self.follower.sample(t + offset) for offset in self._window_offsets_s]
+                # One vectorised call for the point and the window (1.9x cheaper per tick
+                # than 12 sample calls, module docstring), under the lock: a plan switch
+                # cannot land between a tick's samples.
+                window = self.follower.sample_many(t + self._tick_offsets_s)
+            else:
+                q, qd, qdd = self.follower.sample(sample_t)
             self._last_sample_s = max(self._last_sample_s, sample_t)
+        if window is not None:
+            q, qd, qdd = (field[-1] for field in window)
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
         if window is not None:
-            wq, wqd, wqdd = (np.array(field) for field in zip(*window))
+            wq, wqd, wqdd = (field[:-1] for field in window)
             stamp_s = t if self._window_stamped else 0.0
             for output in self._window_outputs:
                 output.publish_window(stamp_s, wq, wqd, wqdd)
@@ -363,6 +395,8 @@ class Interpolator(Node):
         values = self.statistics.summary()
         values.update({'plans_received': self.plans_received,
                        'plans_rejected': self.plans_rejected,
+                       'late_switch_builds': self.late_switch_builds,
+                       'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,

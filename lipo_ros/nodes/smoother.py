@@ -14,17 +14,19 @@ from typing import Deque, Optional
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lipo_ros.conversions import chunk_from_joint_trajectory, PlanEncoder
 from lipo_ros.core.chunk import Chunk, ChunkError, map_joint_names
-from lipo_ros.core.kinematics import KinematicsError, SerialChain
-from lipo_ros.core.qp import HISTORY_STEPS
+from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
+                                      urdf_joint_limits)
+from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, JOINT_STATE_QOS, LipoParameters,
-                                   PLAN_QOS, prioritise_calling_thread, publish_diagnostics,
-                                   RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
-                                   spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
+                                   LipoParameters, PLAN_QOS, prioritise_calling_thread,
+                                   publish_diagnostics, RejectCounter, REQUEST_QOS,
+                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, Header, MultiArrayDimension, String
@@ -41,6 +43,31 @@ HANDOFF_MARGIN_S = 0.005
 RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
+# limits_from_urdf: velocity of a joint the URDF gives none for while it does for others
+# (LipoConfig takes one value per joint): the parameter range's top, i.e. unbounded.
+UNBOUNDED_VELOCITY_RAD_S = 1000.0
+
+
+def with_urdf_limits(config, limits: JointLimits, positions_given: bool,
+                     velocity_given: bool):
+    """
+    Return config with the URDF's limits where the parameters give none.
+
+    A non-empty limit parameter wins for every joint (it holds one value per joint). A joint
+    without URDF position limits (continuous, or not in the URDF) is bounded by
+    +-max_abs_position_rad only.
+    """
+    changes = {}
+    if not positions_given and not np.all(np.isnan(limits.lower_rad)):
+        bound = config.max_abs_position_rad
+        changes['position_lower_rad'] = tuple(np.where(np.isnan(limits.lower_rad), -bound,
+                                                       limits.lower_rad))
+        changes['position_upper_rad'] = tuple(np.where(np.isnan(limits.upper_rad), bound,
+                                                       limits.upper_rad))
+    if not velocity_given and not np.all(np.isnan(limits.velocity_rad_s)):
+        changes['velocity_limit_rad_s'] = tuple(np.where(
+            np.isnan(limits.velocity_rad_s), UNBOUNDED_VELOCITY_RAD_S, limits.velocity_rad_s))
+    return config.replace(**changes) if changes else config
 
 
 def seconds(stamp: Time) -> float:
@@ -58,10 +85,16 @@ class Smoother(Node):
         config = self.parameters.config
         self.timeline = Timeline(config)
         self.rejects = RejectCounter(self)
+        # limits_from_urdf: the URDF's limits (None until read); the node does not start
+        # (no plan, every chunk rejected as not_started) before they are known.
+        self.urdf_limits: Optional[JointLimits] = None
+        self.urdf_limits_status = 'off (limits_from_urdf is false)'
+
         self.accepted = 0
         self.chunks_received = 0
         self.chunks_superseded = 0
         self.qp_fallbacks = 0
+        self.qp_time_limited = 0
         self.rate_limit_fallbacks = 0
         self.ramps = 0
         self.requests_sent = 0
@@ -92,20 +125,30 @@ class Smoother(Node):
                                                      PLAN_QOS)
         self._request_publisher = self.create_publisher(Header, value('request_topic'),
                                                         REQUEST_QOS)
-        self._metrics_publisher = self.create_publisher(Float64MultiArray, '/lipo/metrics', 10)
+        # Relative like every other topic, so it moves with the namespace (remap to rename).
+        self._metrics_publisher = self.create_publisher(Float64MultiArray, 'lipo/metrics', 10)
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
+        self.foreign_inputs = ForeignInputs(self)
         if subscribe_validated_chunks:
-            self.create_subscription(JointTrajectory, value('validated_chunk_topic'),
-                                     self._on_chunk_message, CHUNK_QOS, raw=True)
-        self.create_subscription(JointState, value('joint_states_topic'), self._on_joint_state,
-                                 JOINT_STATE_QOS)
+            self.foreign_inputs.subscribe(JointTrajectory, value('validated_chunk_topic'),
+                                          self._on_chunk_message, CHUNK_QOS, raw=True)
+        # raw: joint_state_broadcaster publishes at the controller rate (1 kHz is common),
+        # and converting every message to Python objects cost most of a core; the bytes are
+        # kept and decoded only when a state is needed (latest_joint_state()).
+        self._joint_state_bytes: Optional[bytes] = None
+        self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
+                                      self._on_joint_state, JOINT_STATE_QOS, raw=True)
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
-        self.create_timer(value('diagnostics_period_s'), self._publish_diagnostics)
+        self._diagnostics_timer = self.create_timer(value('diagnostics_period_s'),
+                                                    self._publish_diagnostics)
+        self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
+        if self.parameters.value('limits_from_urdf'):
+            self._set_up_urdf_limits()
 
     # ------------------------------------------------------------------------ parameters
     def _check_initial_positions(self, values) -> str:
@@ -115,11 +158,74 @@ class Smoother(Node):
                     f'joint) or none, got {len(initial)}')
         return ''
 
+    def _on_parameters_set(self, parameters) -> None:
+        for parameter in parameters:
+            if parameter.name == 'diagnostics_period_s':
+                # reset(): the new period counts from now, not after the old deadline.
+                self._diagnostics_timer.timer_period_ns = int(round(parameter.value * 1e9))
+                self._diagnostics_timer.reset()
+
     def _on_config(self, config) -> None:
         # Called between callbacks of this single-threaded node: the swap is atomic with
         # respect to chunk processing, and the running plan is kept (no jump).
-        self.timeline.set_config(config)
+        self.timeline.set_config(self._merged_config(config))
         self.get_logger().info('parameters updated; they apply from the next chunk')
+
+    # ----------------------------------------------------------------------- URDF limits
+    def _merged_config(self, config):
+        if self.urdf_limits is None:
+            return config
+        value = self.parameters.value
+        return with_urdf_limits(config, self.urdf_limits,
+                                bool(value('position_lower_rad') or value('position_upper_rad')),
+                                bool(value('velocity_limit_rad_s')))
+
+    @property
+    def waiting_for_urdf_limits(self) -> bool:
+        """Return True while limits_from_urdf is on and the URDF's limits are not known."""
+        return self.urdf_limits is None and self.parameters.value('limits_from_urdf')
+
+    def _set_up_urdf_limits(self) -> None:
+        path = self.parameters.value('urdf_path')
+        if path:
+            try:
+                with open(path, 'r', encoding='utf-8') as stream:
+                    urdf = stream.read()
+            except OSError as error:
+                self.urdf_limits_status = f'error: cannot read urdf_path: {error}'
+                self.get_logger().error(f'limits_from_urdf: cannot read urdf_path ({error}): '
+                                        'not starting')
+                return
+            self.load_urdf_limits(urdf, f'urdf_path {path}')
+            return
+        topic = self.parameters.value('robot_description_topic')
+        self.urdf_limits_status = f'waiting for the URDF on {topic}'
+        self.create_subscription(String, topic, lambda msg: self.load_urdf_limits(
+            msg.data, topic), ROBOT_DESCRIPTION_QOS)
+
+    def load_urdf_limits(self, urdf: str, source: str) -> bool:
+        """Merge the URDF's joint limits into the configuration (parameters win)."""
+        if self.timeline.started:
+            # The envelope of a running arm does not change under it (README: SROS2).
+            self.get_logger().warning(f'new URDF from {source} ignored for limits: they are '
+                                      'fixed once the arm started')
+            return False
+        try:
+            limits = urdf_joint_limits(urdf, self.timeline.config.joint_names)
+            self.urdf_limits = limits
+            config = self._merged_config(self.parameters.config)
+        except (KinematicsError, ValueError) as error:
+            self.urdf_limits = None
+            self.urdf_limits_status = f'error: {error}'
+            self.get_logger().error(f'limits_from_urdf: URDF from {source} unusable ({error}): '
+                                    'not starting')
+            return False
+        self.timeline.set_config(config)
+        self.urdf_limits_status = (
+            f'from {source}: position {config.position_lower_rad} .. '
+            f'{config.position_upper_rad}, velocity {config.velocity_limit_rad_s}')
+        self.get_logger().info(f'limits_from_urdf: {self.urdf_limits_status}')
+        return True
 
     # ------------------------------------------------------------------------ kinematics
     def _set_up_kinematics(self) -> None:
@@ -147,9 +253,9 @@ class Smoother(Node):
                 return
             self.load_kinematics(urdf, f'urdf_path {path}')
             return
-        topic = value('robot_description_topic')
+        topic = self.resolve_topic_name(value('robot_description_topic'))
         self.kinematics_status = f'waiting for the URDF on {topic}'
-        self.create_subscription(String, topic, lambda msg: self.load_kinematics(
+        self.foreign_inputs.subscribe(String, topic, lambda msg: self.load_kinematics(
             msg.data, topic), ROBOT_DESCRIPTION_QOS)
 
     def load_kinematics(self, urdf: str, source: str) -> bool:
@@ -177,9 +283,21 @@ class Smoother(Node):
         return True
 
     # ---------------------------------------------------------------------------- inputs
-    def _on_joint_state(self, msg: JointState) -> None:
+    def latest_joint_state(self) -> Optional[JointState]:
+        """Return the newest joint state received (decoded now), or None before the first."""
+        if self._joint_state_bytes is None:
+            return None
+        return deserialize_message(self._joint_state_bytes, JointState)
+
+    def _on_joint_state(self, data: bytes) -> None:
+        self._joint_state_bytes = data
         if self.timeline.started:
             return
+        if self.waiting_for_urdf_limits:
+            self.get_logger().warning('limits_from_urdf: waiting for the URDF before starting '
+                                      f'({self.urdf_limits_status})', throttle_duration_sec=5.0)
+            return
+        msg = self.latest_joint_state()
         config = self.timeline.config
         try:
             columns = map_joint_names(list(msg.name), config.joint_names)
@@ -196,7 +314,12 @@ class Smoother(Node):
 
     def _start(self, now_s: float, q, source: str) -> None:
         plan = self.timeline.reset(now_s, q)
-        self.get_logger().info(f'holding at the {source}; requesting chunks')
+        if plan.source == 'ramp':
+            self.get_logger().warning(
+                f'the {source} is outside the position limits: starting there and ramping '
+                'inside (velocity- and acceleration-bounded); requesting chunks')
+        else:
+            self.get_logger().info(f'holding at the {source}; requesting chunks')
         self._publish_plan(plan)
 
     def prioritise_executor_thread(self, below: Optional[int] = None) -> None:
@@ -236,6 +359,12 @@ class Smoother(Node):
         if msg is None:
             return
         self._last_processed_s = now_s
+        try:
+            self._process(msg, now_s)
+        except Exception:  # one message must never end the node (or the 400 Hz stream)
+            self.rejects.internal_error('chunk')
+
+    def _process(self, msg, now_s: float) -> None:
         started = time.perf_counter()
         if not self.timeline.started:
             self.rejects.reject('not_started', 'no joint state yet: the start position is '
@@ -281,6 +410,9 @@ class Smoother(Node):
                 self.qp_fallbacks += 1
                 self.get_logger().warning(f'QP fallback to the blended reference: {smooth.status}',
                                           throttle_duration_sec=2.0)
+            elif smooth.status == TIME_LIMITED_STATUS:
+                # Used: a checked answer that the budget cut short (not a fallback).
+                self.qp_time_limited += 1
             elif smooth.status == RATE_LIMITS_DROPPED:
                 # The defined fallback when the velocity/acceleration limits make the QP
                 # infeasible: eps bounds and position limits hold, the rate limits do not.
@@ -342,6 +474,8 @@ class Smoother(Node):
             self.last_state = result.state
 
     def _check_start_timeout(self, now_s: float) -> None:
+        if self.waiting_for_urdf_limits:
+            return
         timeout = self.parameters.value('joint_state_timeout_s')
         if now_s - self._started_s < timeout:
             return
@@ -352,8 +486,9 @@ class Smoother(Node):
             self._start(now_s, np.asarray(initial, dtype=float), 'configured initial position')
         elif not self._joint_state_warned:
             self._joint_state_warned = True
+            topic = self.resolve_topic_name(self.parameters.value('joint_states_topic'))
             self.get_logger().error(
-                f'no joint state on {self.parameters.value("joint_states_topic")} within '
+                f'no joint state on {topic} within '
                 f'{timeout:.1f} s: not moving until one arrives (set initial_positions to '
                 'start without one)')
 
@@ -378,6 +513,12 @@ class Smoother(Node):
         return response
 
     def _on_bypass(self, request, response):
+        if request.data and not self.parameters.value('allow_bypass'):
+            response.success = False
+            response.message = ('bypass refused: allow_bypass is false (read-only; set it at '
+                                'start-up to allow A/B comparisons)')
+            self.get_logger().warning(response.message)
+            return response
         self.timeline.smoothing_enabled = not request.data
         response.success = True
         response.message = ('bypass on: raw chunks after the frozen window' if request.data
@@ -407,11 +548,13 @@ class Smoother(Node):
             'eps_on_bound_fraction': (float(np.mean(self._on_bound)) if self._on_bound
                                       else 0.0),
             'qp_fallbacks': self.qp_fallbacks,
+            'qp_time_limited': self.qp_time_limited,
             'rate_limit_fallbacks': self.rate_limit_fallbacks,
             'startup_ramps': self.ramps,
             'starvation_events': self.timeline.starvation_events,
             'holding': self.timeline.holding,
             'bypass': not self.timeline.smoothing_enabled,
+            'urdf_limits': self.urdf_limits_status,
         }
         values['task_space_chain'] = self.kinematics_status
         if self.task_reports:
