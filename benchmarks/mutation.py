@@ -40,15 +40,17 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 COVERING_TESTS = {
     'core/reference.py': ['test/test_core_reference.py'],
     'core/timeline.py': ['test/test_core_timeline.py', 'test/test_timing_invariants.py'],
-    'core/qp.py': ['test/test_qp.py'],
-    'core/spline.py': ['test/test_spline.py'],
+    'core/qp.py': ['test/test_qp.py', 'test/test_qp_rate_limits.py'],
+    'core/spline.py': ['test/test_spline.py', 'test/test_core_envelope.py'],
     'core/follower.py': ['test/test_follower.py', 'test/test_output_limits.py'],
     'core/resample.py': ['test/test_resample.py'],
-    'core/chunk.py': ['test/test_core_chunk.py'],
-    'core/plan.py': ['test/test_core_timeline.py', 'test/test_timing_invariants.py'],
-    'core/config.py': ['test/test_core_config.py'],
+    'core/chunk.py': ['test/test_core_chunk.py', 'test/test_core_envelope.py'],
+    'core/plan.py': ['test/test_core_timeline.py', 'test/test_timing_invariants.py',
+                     'test/test_core_envelope.py'],
+    'core/config.py': ['test/test_core_config.py', 'test/test_core_envelope.py'],
     'core/task_space.py': ['test/test_core_kinematics.py', 'test/test_task_space_tool.py'],
-    'core/kinematics.py': ['test/test_core_kinematics.py', 'test/test_task_space_tool.py'],
+    'core/kinematics.py': ['test/test_core_kinematics.py', 'test/test_task_space_tool.py',
+                           'test/test_core_envelope.py'],
     'conversions.py': ['test/test_conversions.py'],
 }
 
