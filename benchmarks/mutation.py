@@ -5,6 +5,7 @@ Mutation testing of one module against the tests that cover it (mutmut 3.x).
     python benchmarks/mutation.py core/reference.py         # run, then print the score
     python benchmarks/mutation.py core/reference.py --diffs # ... and each survivor's diff
     python benchmarks/mutation.py core/reference.py --report # score of the last run only
+    python benchmarks/mutation.py core/spline.py --mutants NAME... # only these mutants
     python benchmarks/mutation.py --list                     # the module -> tests table
 
 Install once: ``.venv/bin/python -m pip install -r requirements-mutation.txt`` (mutmut is not
@@ -97,11 +98,12 @@ def configure_mutmut(module: str) -> None:
     configuration.reset_config()
 
 
-def run_mutmut(max_children: int) -> int:
-    """Run ``mutmut run`` in this process; return its exit status."""
+def run_mutmut(max_children: int, mutant_names=()) -> int:
+    """Run ``mutmut run`` (on ``mutant_names`` only, if given) here; return its exit status."""
     from mutmut.__main__ import cli
     try:
-        cli.main(['run', '--max-children', str(max_children)], standalone_mode=False)
+        cli.main(['run', '--max-children', str(max_children), *mutant_names],
+                 standalone_mode=False)
     except SystemExit as stop:
         return int(stop.code or 0)
     return 0
@@ -154,6 +156,9 @@ def main(argv=None) -> int:
     parser.add_argument('--diffs', action='store_true', help="print each survivor's diff")
     parser.add_argument('--keep', action='store_true',
                         help="reuse the module's mutants directory (mutmut's cache)")
+    parser.add_argument('--mutants', nargs='+', default=(), metavar='NAME',
+                        help='run only these mutants (names as printed, globs allowed): a '
+                             'quick re-check of the survivors; the score then counts only them')
     parser.add_argument('--max-children', type=int, default=os.cpu_count() or 2,
                         help='parallel mutant workers (default: the number of cores)')
     args = parser.parse_args(argv)
@@ -171,12 +176,17 @@ def main(argv=None) -> int:
         if not args.keep:
             shutil.rmtree(mutants_dir_for(args.module), ignore_errors=True)
         start = time.monotonic()
-        status = run_mutmut(args.max_children)
+        status = run_mutmut(args.max_children, args.mutants)
         elapsed_s = time.monotonic() - start
         if status != 0:
             print(f'mutmut run failed (exit status {status})', file=sys.stderr)
             return status
-    print_report(args.module, collect_results(), elapsed_s, args.diffs)
+    statuses = collect_results()
+    if args.mutants:
+        import fnmatch
+        statuses = {name: status for name, status in statuses.items()
+                    if any(fnmatch.fnmatchcase(name, pattern) for pattern in args.mutants)}
+    print_report(args.module, statuses, elapsed_s, args.diffs)
     return 0
 
 
