@@ -160,8 +160,8 @@ def test_bad_per_joint_limits_name_their_field(field):
     limits = {'position_lower_rad': -1.0, 'position_upper_rad': 1.0, field: 'abc'}
     with pytest.raises(ValueError) as error:
         make(**limits)
-    assert str(error.value) == (f"{field}: must be a number or one number per joint, "
-                                f"got 'abc'")
+    assert str(error.value) == (f'{field}: must be a number or one number per joint, '
+                                "got 'abc'")
 
 
 def test_per_joint_arrays_are_made_once_read_only_and_float():

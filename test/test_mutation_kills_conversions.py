@@ -218,7 +218,7 @@ def test_empty_trajectory_and_short_bytes_say_what_is_wrong():
 
 
 def big_endian_trajectory(sec, nanosec, name):
-    """A JointTrajectory without points in big-endian CDR (what rclpy is left to decode)."""
+    """Return a JointTrajectory without points in big-endian CDR (left to rclpy to decode)."""
     encoded = name.encode() + b'\x00'
     padding = b'\x00' * (-len(encoded) % 4)
     return (b'\x00\x00\x00\x00' + struct.pack('>iI', sec, nanosec) + struct.pack('>I', 1)
