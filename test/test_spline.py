@@ -583,6 +583,7 @@ def test_a_hold_stays_at_its_position_at_every_time(q):
     np.testing.assert_array_equal(qdd_many, 0.0)
     for t in times:
         state = hold.evaluate(t)
+        assert [x.shape for x in state] == [expected.shape] * 3
         np.testing.assert_array_equal(state[0], expected)
         np.testing.assert_array_equal(state[1], 0.0)
         np.testing.assert_array_equal(state[2], 0.0)
