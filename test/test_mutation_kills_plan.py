@@ -61,8 +61,8 @@ def test_the_shortest_plan_is_accepted_and_read_only():
 
 def test_a_hold_plan_holds_its_position():
     plan = Plan.hold(2.0, DT, [0.1, -0.2])
-    assert (plan.source, plan.sequence, plan.motion_steps, plan.frozen_steps) == ('hold', 0, 0,
-                                                                                   0)
+    assert (plan.source, plan.sequence) == ('hold', 0)
+    assert (plan.motion_steps, plan.frozen_steps) == (0, 0)
     assert plan.samples.shape == (HISTORY_STEPS + 3, 2) and plan.num_steps == 3
     np.testing.assert_array_equal(plan.samples, np.tile([0.1, -0.2], (HISTORY_STEPS + 3, 1)))
     assert Plan.hold(2.0, DT, [[0.1], [-0.2]], sequence=3).sequence == 3
@@ -114,4 +114,3 @@ def test_a_stop_toward_a_limit_ends_at_the_limit_on_either_side():
     free_tail = free.samples[HISTORY_STEPS + 9:]
     assert free_tail[:, 0].max() > upper[0] and free_tail[:, 1].min() < lower[1]
     assert tail[:, 0].max() == upper[0] and tail[:, 1].min() == lower[1]
-
