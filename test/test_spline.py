@@ -640,3 +640,38 @@ def test_from_state_joins_the_first_knot_later_than_the_gap(gap):
                 assert_allclose(spline.evaluate(t0 + first * dt)[0], positions[first],
                                 rtol=0, atol=1e-12)
             np.testing.assert_array_equal(spline.evaluate(start)[0], q)
+
+
+def test_knots_heading_into_either_limit_are_projected_onto_the_bound():
+    # A fast approach to the lower limit, checked knot by knot against
+    # limit_knot_derivatives' docstring: a knot fails if h |v| > 2.5 r + h^2 min(alpha, 0) / 8
+    # (r the room, alpha the acceleration away from the limit, both limits); a failing knot's
+    # acceleration toward a limit is capped at 20 r / h^2, then |v| set to the bound.
+    approach = np.array([-0.20, -0.30, -0.38, -0.44, -0.495, -0.50, -0.50])
+    # Joint 0 runs into its lower limit, joint 1 (mirrored) into its upper one.
+    positions = np.stack([approach, -approach], axis=1)
+    lower, upper = np.array([-0.5, -1.0]), np.array([1.0, 0.5])
+    velocities, accelerations = knot_derivatives(positions, DT)
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, DT,
+                                                  lower, upper)
+    h = DT
+
+    def bound(joint, p, a):
+        up, down = upper[joint] - p, p - lower[joint]
+        return min(2.5 * up + h * h * min(-a, 0.0) / 8.0, 2.5 * down + h * h * min(a, 0.0) / 8.0)
+
+    projected = 0
+    for knot, joint in np.ndindex(positions.shape):
+        p, v, a = positions[knot, joint], velocities[knot, joint], accelerations[knot, joint]
+        if h * abs(v) <= bound(joint, p, a):
+            assert (limited_v[knot, joint], limited_a[knot, joint]) == (v, a)
+            continue
+        projected += 1
+        capped = max(min(a, 20.0 * (upper[joint] - p) / h ** 2),
+                     -20.0 * (p - lower[joint]) / h ** 2)
+        assert limited_a[knot, joint] == pytest.approx(capped, rel=1e-12, abs=1e-12)
+        expected_v = np.sign(v) * max(bound(joint, p, capped), 0.0) / h
+        assert limited_v[knot, joint] == pytest.approx(expected_v, rel=1e-12, abs=1e-12)
+    assert projected == 4       # per joint: the knot on the limit and the one before it
+    spline = QuinticSpline.through_samples(0.0, DT, positions, lower=lower, upper=upper)
+    assert_inside(spline.evaluate_many(dense_times(spline))[0], lower, upper)
