@@ -180,6 +180,17 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('limits_from_urdf', BOOL, False,
        'Take position and velocity limits from the URDF (urdf_path or robot_description_topic);'
        ' a non-empty limit parameter overrides the URDF for every joint.', read_only=True),
+    _S('reanchor_max_mismatch_rad', DOUBLE, 0.2,
+       '~/resume re-anchors the plan at the measured joint state when the arm is at rest; a '
+       'measurement further than this from where the plan rests (any joint) is refused with '
+       'the reason (the arm was moved far, or the state is wrong), rad.', 0.0, 10.0),
+    _S('path_tolerance_rad', DOUBLE, 0.1,
+       'WARN on /diagnostics when a measured joint state differs from the commanded '
+       'trajectory by more than this while moving (like JTC path tolerances); 0 = off, rad.',
+       0.0, 10.0),
+    _S('clock_jump_forward_s', DOUBLE, 0.5,
+       'A forward clock jump larger than this (and any backward jump) resets the plan at the '
+       'measured joint state, s.', 0.01, 100.0, read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (

@@ -26,6 +26,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data, QoSPolicyKind,
                        QoSProfile, ReliabilityPolicy)
 from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.signals import SignalHandlerOptions
 
 # Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
 # are worth queueing (a backlog of old chunks would only be rejected as stale).
@@ -362,7 +363,8 @@ class StopRequest:
     ``RuntimeError: Unable to convert call argument`` while rclpy's own handler, which shuts
     the context down from a thread of its own, has not run yet: about one Ctrl-C in ten here
     ended in a traceback and exit status 1. A flag is read only between spin_once calls.
-    rclpy's handler, installed by rclpy.init() after this one, still runs first and calls it.
+    spin_node_main starts rclpy without its own handlers (SignalHandlerOptions.NO): they shut
+    the context down at once, and the smooth stop after the first signal needs it.
     """
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -405,12 +407,52 @@ def make_executor(nodes: Iterable[Node], context=None):
     return rclpy.executors.SingleThreadedExecutor(context=context)
 
 
+# Wall time a smooth stop on SIGINT / SIGTERM may take beyond its stop tail: well inside
+# launch's 5 s between SIGINT and SIGTERM (and SIGTERM and SIGKILL).
+STOP_MARGIN_S = 0.5
+MAX_STOP_WAIT_S = 4.0
+
+
+def stop_motion_smoothly(nodes: Iterable[Node], spin_once: Callable[[], None],
+                         wall_clock: Callable[[], float] = time.monotonic) -> bool:
+    """
+    Bring every node that drives motion to rest, spinning meanwhile; True if all came to rest.
+
+    A node drives motion if it has ``begin_smooth_stop()`` (it starts a stop tail from what
+    is committed and returns the wall time that may take, 0 if at rest) and ``at_rest()``
+    (the Smoother). Before, SIGINT / SIGTERM ended the command stream at once and JTC held
+    the last point: a velocity step. ``spin_once`` runs callbacks (the 400 Hz stream goes
+    on); the wait is bounded by the longest budget.
+    """
+    movers = [node for node in nodes if hasattr(node, 'begin_smooth_stop')]
+    budget_s = max([node.begin_smooth_stop() for node in movers], default=0.0)
+    if budget_s <= 0.0:
+        return True
+    deadline = wall_clock() + min(budget_s, MAX_STOP_WAIT_S)
+    while not all(node.at_rest() for node in movers):
+        if wall_clock() > deadline:
+            for node in movers:
+                if not node.at_rest():
+                    node.get_logger().error('shutdown: not at rest within '
+                                            f'{min(budget_s, MAX_STOP_WAIT_S):.2f} s; exiting')
+            return False
+        spin_once()
+    return True
+
+
 def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
-    """Run nodes like demos' talker.py: clean exit on Ctrl-C, SIGTERM and external shutdown."""
+    """
+    Run nodes like demos' talker.py: clean exit on Ctrl-C, SIGTERM and external shutdown.
+
+    On the first SIGINT / SIGTERM the arm is brought to rest first (stop_motion_smoothly),
+    then the nodes are destroyed; a second signal exits at once (StopRequest).
+    """
     # `kill -USR1 <pid>` prints every thread's stack: what a stuck node is doing, on demand.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = StopRequest()
-    rclpy.init(args=args)
+    # rclpy's own handler would shut the context down on the first signal: no publishing
+    # after it, so no smooth stop. The flag is the only reaction to the first signal.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes = []
     try:
         nodes = node_factory()
@@ -421,9 +463,11 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
             executor.add_node(node)
         freeze_startup_objects()
         # Not executor.spin(): the loop must look at the stop flag, and a bounded wait does so
-        # at least every SPIN_TIMEOUT_S even if rclpy's handler did not wake the wait set.
+        # at least every SPIN_TIMEOUT_S (nothing wakes the wait set on a signal).
         while rclpy.ok() and not stop.requested:
             executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        if rclpy.ok():
+            stop_motion_smoothly(nodes, lambda: executor.spin_once(timeout_sec=0.01))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

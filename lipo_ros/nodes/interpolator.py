@@ -55,6 +55,8 @@ from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_g
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -74,6 +76,8 @@ EXECUTOR_PRIORITY = 10
 # A plan switches in right after the last sampled time (strictly after it).
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-9
 MAX_SWITCH_ATTEMPTS = 4
+# clock_jump_forward_s's default (a smoother parameter), for an interpolator run alone.
+CLOCK_JUMP_FORWARD_S = 0.5
 
 
 class TickStatistics:
@@ -203,6 +207,17 @@ class Interpolator(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.clock_jumps = 0
+        # A clock jump (sim reset, bag loop, a clock step) makes the spline's times
+        # meaningless: sampled at the new time it jumps (a step of +1.5 s moved the command
+        # 1.164 rad in one tick). Hold the current output instead until the smoother's
+        # plan re-anchored at the new time arrives. Same forward threshold as the smoother.
+        forward_s = (value('clock_jump_forward_s') if self.has_parameter('clock_jump_forward_s')
+                     else CLOCK_JUMP_FORWARD_S)
+        self._jump_handler = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(seconds=forward_s),
+                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+            post_callback=self._on_clock_jump)
 
         self._stop = threading.Event()
         self._thread = None
@@ -302,6 +317,21 @@ class Interpolator(Node):
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
                                 'time while the spline was built', throttle_duration_sec=2.0)
 
+    def _on_clock_jump(self, jump) -> None:
+        """Hold the last command from the new time on; plans stamped before are superseded."""
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        with self._follower_lock:
+            if self.last_command is None:
+                return
+            q = self.last_command[1]
+            self.clock_jumps += 1
+            self.follower.reset(now_s, q)
+            # A hold plan, so the stream goes on (a reset follower has no plan to sample).
+            self.follower.set_plan(now_s, now_s, 1.0 / self.rate_hz, np.repeat(q[None, :], 2, 0))
+            self._last_sample_s = -math.inf
+        self.get_logger().warning(f'clock jumped to {now_s:.3f} s: holding the last command '
+                                  'until the re-anchored plan arrives')
+
     def _tick(self, now: Time) -> None:
         """Sample the current plan at ``now`` + the point lead and publish the command."""
         wall = time.monotonic()
@@ -398,6 +428,7 @@ class Interpolator(Node):
                        'late_switch_builds': self.late_switch_builds,
                        'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
+                       'clock_jumps': self.clock_jumps,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})

@@ -18,13 +18,15 @@ from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
                                       urdf_joint_limits)
 from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
-from lipo_ros.core.timeline import STATE_MOVING, STATE_STOPPING, Timeline
+from lipo_ros.core.timeline import STATE_MOVING, STATE_RAMPING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
                                    LipoParameters, PLAN_QOS, prioritise_calling_thread,
                                    publish_diagnostics, RejectCounter, REQUEST_QOS,
                                    ROBOT_DESCRIPTION_QOS, spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
@@ -41,6 +43,8 @@ METRIC_NAMES = ('latency_s', 'latency_estimate_s', 'solve_time_s', 'delay_steps'
 HANDOFF_MARGIN_S = 0.005
 # SmoothResult.status when the rate limits made the QP infeasible and were dropped.
 RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
+# Wall time a shutdown stop may take beyond its stop tail (transport, the last ticks).
+STOP_MARGIN_S = 0.5
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
 # limits_from_urdf: velocity of a joint the URDF gives none for while it does for others
@@ -145,6 +149,22 @@ class Smoother(Node):
         self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
         self._diagnostics_timer = self.create_timer(value('diagnostics_period_s'),
                                                     self._publish_diagnostics)
+        # Shutdown (SIGINT / SIGTERM): the rest time of the stop tail run before exiting.
+        self._shutdown_rest_s: Optional[float] = None
+        self.path_tolerance_violations = 0
+        self.path_deviation_rad = 0.0
+        self._path_violations_reported = 0
+        self.clock_jumps = 0
+        self.reanchors = 0
+        self._clock_jumped = False
+        # Sim time going back (a simulator reset, a bag loop) or a clock step forward: the
+        # plan's times are then meaningless, chunks all rejected as out of order (or the
+        # command moves a second's worth of trajectory in one tick). rcl calls this after
+        # such a jump of the ROS time override; the reset waits for the next tick or chunk.
+        self._jump_handler = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(seconds=value('clock_jump_forward_s')),
+                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+            post_callback=self._on_clock_jump)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
         if self.parameters.value('limits_from_urdf'):
@@ -289,6 +309,20 @@ class Smoother(Node):
             return None
         return deserialize_message(self._joint_state_bytes, JointState)
 
+    def measured_positions(self):
+        """Return the newest joint state's positions in joint_names order, or a reason str."""
+        msg = self.latest_joint_state()
+        if msg is None:
+            return 'no joint state received'
+        try:
+            columns = map_joint_names(list(msg.name), self.timeline.config.joint_names)
+            q = np.asarray(msg.position, dtype=float)[columns]
+        except (ChunkError, IndexError) as error:
+            return f'joint state unusable: {error}'
+        if not np.all(np.isfinite(q)):
+            return 'joint state has NaN/inf positions'
+        return q
+
     def _on_joint_state(self, data: bytes) -> None:
         self._joint_state_bytes = data
         if self.timeline.started:
@@ -366,6 +400,7 @@ class Smoother(Node):
 
     def _process(self, msg, now_s: float) -> None:
         started = time.perf_counter()
+        self._reset_after_clock_jump(now_s)
         if not self.timeline.started:
             self.rejects.reject('not_started', 'no joint state yet: the start position is '
                                 'unknown')
@@ -458,6 +493,7 @@ class Smoother(Node):
         if not self.timeline.started:
             self._check_start_timeout(now_s)
             return
+        self._reset_after_clock_jump(now_s)
         if self._pending_chunk is not None:
             self._process_pending(now_s)
         result = self.timeline.tick(now_s)
@@ -472,6 +508,80 @@ class Smoother(Node):
         if result.state != self.last_state:
             self.get_logger().info(f'state: {result.state}')
             self.last_state = result.state
+        self._check_path_tolerance(now_s, result.state)
+
+    def _check_path_tolerance(self, now_s: float, state: str) -> None:
+        """Compare the measured joint state with the plan while moving (JTC path tolerance)."""
+        tolerance = self.parameters.value('path_tolerance_rad')
+        if tolerance <= 0.0 or state not in (STATE_MOVING, STATE_RAMPING, STATE_STOPPING):
+            return
+        measured = self.measured_positions()
+        if isinstance(measured, str):
+            return
+        plan = self.timeline.plan
+        commanded = plan.positions_at_steps(int(round(plan.step_at(now_s))), 1)[0]
+        deviation = np.abs(measured - commanded)
+        self.path_deviation_rad = float(np.max(deviation))
+        if self.path_deviation_rad > tolerance:
+            self.path_tolerance_violations += 1
+            joint = self.timeline.config.joint_names[int(np.argmax(deviation))]
+            self.get_logger().warning(
+                f'measured joint state {self.path_deviation_rad:.3f} rad from the commanded '
+                f'trajectory on {joint} (path_tolerance_rad {tolerance}): is the controller '
+                'following?', throttle_duration_sec=2.0)
+
+    # ----------------------------------------------------------------------- clock jumps
+    def _on_clock_jump(self, jump) -> None:
+        # Before the start there is no plan whose times could be wrong.
+        if self.timeline.started:
+            self._clock_jumped = True
+            self.clock_jumps += 1
+
+    def _reset_after_clock_jump(self, now_s: float) -> None:
+        """After a clock jump, restart the timeline at the measured state (or the plan's)."""
+        if not self._clock_jumped or not self.timeline.started:
+            return
+        self._clock_jumped = False
+        measured = self.measured_positions()
+        source = 'measured joint state'
+        if isinstance(measured, str):
+            # No usable measurement: where the plan is now is the best guess of the arm.
+            measured, source = self.timeline.plan.final_position, f'plan ({measured})'
+        holding = self.timeline.holding
+        plan = self.timeline.reset(now_s, measured)
+        self._publish_plan(plan)
+        self.get_logger().warning(
+            f'clock jumped (#{self.clock_jumps}; now {now_s:.3f} s): plan restarted at the '
+            f'{source}{", still on operator hold" if holding else ""}; requesting chunks')
+
+    # ------------------------------------------------------------------------- shutdown
+    def begin_smooth_stop(self) -> float:
+        """
+        Stop smoothly for shutdown; return the wall time it may take, s (0: at rest already).
+
+        Called once after SIGINT / SIGTERM (common.stop_motion_smoothly), which then keeps
+        spinning until at_rest(): the interpolator streams the stop tail to rest.
+        """
+        if not self.timeline.started:
+            return 0.0
+        now_s = seconds(self.get_clock().now())
+        plan = self.timeline.plan
+        if now_s < plan.rest_time_s and not self.timeline.holding:
+            plan = self.timeline.hold(now_s)
+            self._publish_plan(plan)
+        if now_s >= plan.rest_time_s:
+            return 0.0
+        self._shutdown_rest_s = plan.rest_time_s
+        self.get_logger().info(f'shutting down: stopping smoothly (at rest in '
+                               f'{plan.rest_time_s - now_s:.3f} s)')
+        return plan.rest_time_s - now_s + STOP_MARGIN_S
+
+    def at_rest(self) -> bool:
+        """Return True once the clock passed the rest time of the plan (the stop tail)."""
+        if not self.timeline.started:
+            return True
+        # One command period past the rest time: the interpolator's tick there sent it.
+        return seconds(self.get_clock().now()) >= self.timeline.plan.rest_time_s + 0.005
 
     def _check_start_timeout(self, now_s: float) -> None:
         if self.waiting_for_urdf_limits:
@@ -505,12 +615,49 @@ class Smoother(Node):
         return response
 
     def _on_resume(self, request, response):
-        was_holding = self.timeline.holding
-        self.timeline.resume(seconds(self.get_clock().now()))
-        response.success = True
-        response.message = 'resumed: requesting chunks' if was_holding else 'was not holding'
-        self.get_logger().info('resume requested by operator')
+        response.success, response.message = self.resume(seconds(self.get_clock().now()))
+        log = self.get_logger().info if response.success else self.get_logger().warning
+        log(f'resume requested by operator: {response.message}')
         return response
+
+    def resume(self, now_s: float):
+        """
+        Leave the operator hold (activate); re-anchor at the measured state if at rest there.
+
+        After a controller switch, an e-stop or hand-guiding the arm is not where the plan
+        rests; the next command would be a stale target. At rest, a measurement that differs
+        from the plan's rest position restarts the timeline there (Timeline.reset: a hold, or
+        a ramp back inside the limits); one further than reanchor_max_mismatch_rad is refused
+        and the hold stays. Still stopping: resumed as is (the plan is what was commanded).
+        Returns (success, message).
+        """
+        if not self.timeline.holding:
+            return True, 'was not holding'
+        plan = self.timeline.plan
+        anchored = ''
+        if now_s >= plan.rest_time_s:
+            measured = self.measured_positions()
+            if isinstance(measured, str):
+                anchored = f' (not re-anchored: {measured})'
+            else:
+                mismatch = np.abs(measured - plan.final_position)
+                worst = int(np.argmax(mismatch))
+                limit = self.parameters.value('reanchor_max_mismatch_rad')
+                joint = self.timeline.config.joint_names[worst]
+                if mismatch[worst] > limit:
+                    return False, (f'refused: the measured joint state is {mismatch[worst]:.3f}'
+                                   f' rad from the held position on {joint} (more than '
+                                   f'reanchor_max_mismatch_rad {limit}); still holding')
+                if mismatch[worst] > 0.0:
+                    reset_plan = self.timeline.reset(now_s, measured)
+                    self._publish_plan(reset_plan)
+                    self.reanchors += 1
+                    anchored = (f'; re-anchored at the measured joint state '
+                                f'({mismatch[worst]:.4f} rad on {joint})')
+                    if reset_plan.source == 'ramp':
+                        anchored += ', ramping inside the position limits'
+        self.timeline.resume(now_s)
+        return True, 'resumed: requesting chunks' + anchored
 
     def _on_bypass(self, request, response):
         if request.data and not self.parameters.value('allow_bypass'):
@@ -553,6 +700,10 @@ class Smoother(Node):
             'startup_ramps': self.ramps,
             'starvation_events': self.timeline.starvation_events,
             'holding': self.timeline.holding,
+            'path_deviation_rad_last': self.path_deviation_rad,
+            'path_tolerance_violations': self.path_tolerance_violations,
+            'clock_jumps': self.clock_jumps,
+            'reanchors': self.reanchors,
             'bypass': not self.timeline.smoothing_enabled,
             'urdf_limits': self.urdf_limits_status,
         }
@@ -575,9 +726,16 @@ class Smoother(Node):
         new_rate_fallbacks = self.rate_limit_fallbacks - self._rate_fallbacks_reported
         self._fallbacks_reported, self._rejects_reported = self.qp_fallbacks, self.rejects.total
         self._rate_fallbacks_reported = self.rate_limit_fallbacks
+        new_path_violations = self.path_tolerance_violations - self._path_violations_reported
+        self._path_violations_reported = self.path_tolerance_violations
         if not self.timeline.started:
             level = DiagnosticStatus.ERROR if self._joint_state_warned else DiagnosticStatus.WARN
             message = 'waiting for the first joint state'
+        elif new_path_violations:
+            level, message = DiagnosticStatus.WARN, (
+                f'measured joint state off the commanded trajectory by '
+                f'{self.path_deviation_rad:.3f} rad (path_tolerance_rad '
+                f'{self.parameters.value("path_tolerance_rad")})')
         elif self.timeline.holding:
             level, message = DiagnosticStatus.WARN, 'operator hold'
         elif state == STATE_STOPPING:
