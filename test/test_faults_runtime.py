@@ -588,7 +588,8 @@ def test_hold_brings_the_arm_to_rest_ignores_chunks_and_resume_moves_again(ros_e
                           for s in during)
 
     response = call(ros_env, operator, Trigger, '/lipo_smoother/resume', Trigger.Request())
-    assert response.success and response.message == 'resumed: requesting chunks'
+    # The harness's joint state is from the start (stale): resumed without re-anchoring.
+    assert response.success and response.message.startswith('resumed: requesting chunks')
     resume_s = clock.now_s
     # Stale: observed during the hold, before the resume; the plan origin is the resume.
     stale_obs = resume_s - 0.2

@@ -22,7 +22,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 # Velocity change between two 400 Hz commands of a smooth stop (the stop tail decelerates at
-# most at the default 10 rad/s^2 stop acceleration: 0.025 rad/s per tick, plus the spline).
+# most at the default 5 rad/s^2 stop acceleration: 0.0125 rad/s per 400 Hz tick).
 SMOOTH_VELOCITY_STEP_RAD_S = 0.1
 
 
@@ -174,9 +174,11 @@ def test_measured_state_off_the_trajectory_while_moving_is_a_warning(ros_env):
     receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
     run_for(ros_env, clock, 0.5)
     assert smoother.path_tolerance_violations == 0
-    # The controller stopped following (a fault, a collision): the arm stays at the start.
-    _publish_state(ros_env, truth(START_S))
-    run_for(ros_env, clock, 1.0)
+    # The controller stopped following (a fault, a collision): the arm stays at the start,
+    # and joint_state_broadcaster says so (20 Hz of sim time).
+    for _ in range(20):
+        _publish_state(ros_env, truth(START_S))
+        run_for(ros_env, clock, 0.05)
     assert smoother.path_tolerance_violations > 0
     assert smoother.path_deviation_rad > 0.1
     statuses = []

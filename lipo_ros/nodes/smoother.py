@@ -45,6 +45,9 @@ HANDOFF_MARGIN_S = 0.005
 RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
 # Wall time a shutdown stop may take beyond its stop tail (transport, the last ticks).
 STOP_MARGIN_S = 0.5
+# path_tolerance_rad and the re-anchoring on resume use only a joint state received within
+# this (wall) time: an older one says where the arm was.
+JOINT_STATE_FRESH_S = 0.5
 # |eps| this close to its bound counts as "on the bound" in the diagnostics.
 ON_BOUND_RATIO = 0.99
 # limits_from_urdf: velocity of a joint the URDF gives none for while it does for others
@@ -141,6 +144,7 @@ class Smoother(Node):
         # and converting every message to Python objects cost most of a core; the bytes are
         # kept and decoded only when a state is needed (latest_joint_state()).
         self._joint_state_bytes: Optional[bytes] = None
+        self._joint_state_arrival = -math.inf
         self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
                                       self._on_joint_state, JOINT_STATE_QOS, raw=True)
         self.create_service(Trigger, '~/hold', self._on_hold)
@@ -309,11 +313,17 @@ class Smoother(Node):
             return None
         return deserialize_message(self._joint_state_bytes, JointState)
 
-    def measured_positions(self):
-        """Return the newest joint state's positions in joint_names order, or a reason str."""
+    def measured_positions(self, max_age_s: float = math.inf):
+        """
+        Return the newest joint state's positions in joint_names order, or a reason str.
+
+        ``max_age_s``: wall time since it arrived beyond which it is not where the arm is now.
+        """
         msg = self.latest_joint_state()
         if msg is None:
             return 'no joint state received'
+        if time.monotonic() - self._joint_state_arrival > max_age_s:
+            return f'no joint state in the last {max_age_s} s'
         try:
             columns = map_joint_names(list(msg.name), self.timeline.config.joint_names)
             q = np.asarray(msg.position, dtype=float)[columns]
@@ -325,6 +335,7 @@ class Smoother(Node):
 
     def _on_joint_state(self, data: bytes) -> None:
         self._joint_state_bytes = data
+        self._joint_state_arrival = time.monotonic()
         if self.timeline.started:
             return
         if self.waiting_for_urdf_limits:
@@ -515,7 +526,8 @@ class Smoother(Node):
         tolerance = self.parameters.value('path_tolerance_rad')
         if tolerance <= 0.0 or state not in (STATE_MOVING, STATE_RAMPING, STATE_STOPPING):
             return
-        measured = self.measured_positions()
+        # An old state says where the arm was, not whether it follows now.
+        measured = self.measured_positions(JOINT_STATE_FRESH_S)
         if isinstance(measured, str):
             return
         plan = self.timeline.plan
@@ -616,8 +628,10 @@ class Smoother(Node):
 
     def _on_resume(self, request, response):
         response.success, response.message = self.resume(seconds(self.get_clock().now()))
-        log = self.get_logger().info if response.success else self.get_logger().warning
-        log(f'resume requested by operator: {response.message}')
+        if response.success:
+            self.get_logger().info(f'resume requested by operator: {response.message}')
+        else:
+            self.get_logger().warning(f'resume requested by operator: {response.message}')
         return response
 
     def resume(self, now_s: float):
@@ -636,7 +650,7 @@ class Smoother(Node):
         plan = self.timeline.plan
         anchored = ''
         if now_s >= plan.rest_time_s:
-            measured = self.measured_positions()
+            measured = self.measured_positions(JOINT_STATE_FRESH_S)
             if isinstance(measured, str):
                 anchored = f' (not re-anchored: {measured})'
             else:
