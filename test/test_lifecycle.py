@@ -13,10 +13,11 @@ import subprocess
 import sys
 
 from diagnostic_msgs.msg import DiagnosticStatus
-from lipo_ros.nodes.common import stop_motion_smoothly
+from lipo_ros.nodes.common import ClockStepDetector, stop_motion_smoothly
 from node_harness import chain, JOINTS, run_for, START_S, TICK, truth
 import numpy as np
 from numpy.testing import assert_allclose
+import pytest
 from ros_helpers import spin_until, wait_for_matched
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -235,3 +236,32 @@ def test_forward_clock_step_does_not_move_the_command_in_one_tick(ros_env):
     assert np.max(np.abs(np.diff(positions, axis=0))) < 0.01
     assert smoother.clock_jumps == 1
     assert smoother.accepted >= accepted + 2, smoother.rejects.counts
+
+
+def test_clock_step_detector_sees_steps_not_late_ticks():
+    detector = ClockStepDetector(0.5)
+    assert not detector.check(10.0, 1000.0)
+    assert not detector.check(10.0025, 1000.0025)
+    assert not detector.check(10.2, 1000.2)       # a tick 200 ms late: both clocks moved
+    assert detector.check(11.7025, 1000.2025)     # NTP stepped the clock +1.5 s
+    assert not detector.check(11.705, 1000.205)
+    assert detector.check(11.0, 1000.2075)        # stepped back
+
+
+def test_wall_time_clock_step_restarts_the_smoother_at_the_measured_state(ros_env):
+    # Under wall time rcl calls no jump callback for a system clock step; the smoother's tick
+    # compares ROS time with the steady clock. Ticks are driven by hand with chosen times.
+    from lipo_ros.nodes.smoother import Smoother
+    from rclpy.parameter import Parameter
+    from rclpy.time import Time
+    smoother = ros_env.add_node(Smoother(context=ros_env.context, parameter_overrides=[
+        Parameter('joint_names', value=JOINTS),
+        Parameter('initial_positions', value=[0.1, 0.2, 0.3])]))
+    start_s = smoother.get_clock().now().nanoseconds * 1e-9
+    smoother._start(start_s, np.array([0.1, 0.2, 0.3]), 'test position')
+    smoother._tick(Time(nanoseconds=int(start_s * 1e9)))
+    assert smoother.clock_jumps == 0
+    smoother._tick(Time(nanoseconds=int((start_s + 1.5) * 1e9)))
+    assert smoother.clock_jumps == 1
+    # The reset plan starts at the stepped time (requests resume at once).
+    assert smoother.timeline.plan.start_time_s == pytest.approx(start_s + 1.5, abs=1e-6)

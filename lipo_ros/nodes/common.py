@@ -329,6 +329,31 @@ def _format(value) -> str:
     return str(value)
 
 
+class ClockStepDetector:
+    """
+    Sees a step of the ROS clock under wall time, which rcl reports to no jump callback.
+
+    rcl calls jump callbacks only for the ROS time override (sim time); a system clock step
+    (NTP at boot on a robot without an RTC) changes ROS time between two ticks by more (or
+    less) than the steady clock did. ``check`` compares the two between calls: a late tick
+    moves both equally, so load is not a jump.
+    """
+
+    def __init__(self, forward_threshold_s: float):
+        """Detect steps forward beyond ``forward_threshold_s`` and any step backward."""
+        self._forward_threshold_s = forward_threshold_s
+        self._last: Optional[tuple] = None
+
+    def check(self, ros_s: float, steady_s: float) -> bool:
+        """Return True if ROS time jumped since the last call (ROS and steady seconds)."""
+        last, self._last = self._last, (ros_s, steady_s)
+        if last is None:
+            return False
+        step_s = (ros_s - last[0]) - (steady_s - last[1])
+        # 1 ms backward: below that, the two clocks' read-out order.
+        return step_s > self._forward_threshold_s or step_s < -1e-3
+
+
 SPIN_TIMEOUT_S = 0.1
 
 

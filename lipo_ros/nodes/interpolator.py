@@ -47,7 +47,7 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+from lipo_ros.nodes.common import (ClockStepDetector, COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    spin_node_main)
@@ -218,6 +218,9 @@ class Interpolator(Node):
             JumpThreshold(min_forward=Duration(seconds=forward_s),
                           min_backward=Duration(nanoseconds=-1), on_clock_change=True),
             post_callback=self._on_clock_jump)
+        # Under wall time no callback comes for a system clock step: compared per tick.
+        self._clock_steps = (None if self.get_parameter('use_sim_time').value
+                             else ClockStepDetector(forward_s))
 
         self._stop = threading.Event()
         self._thread = None
@@ -337,6 +340,8 @@ class Interpolator(Node):
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
+        if self._clock_steps is not None and self._clock_steps.check(t, wall):
+            self._on_clock_jump(None)
         if t < self.delay_ticks_until_s:
             return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory

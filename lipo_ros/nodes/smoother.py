@@ -19,10 +19,11 @@ from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
 from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_RAMPING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs, JOINT_STATE_QOS,
-                                   LipoParameters, PLAN_QOS, prioritise_calling_thread,
-                                   publish_diagnostics, RejectCounter, REQUEST_QOS,
-                                   ROBOT_DESCRIPTION_QOS, spin_node_main)
+from lipo_ros.nodes.common import (CHUNK_QOS, ClockStepDetector, DIAGNOSTICS_QOS,
+                                   ForeignInputs, JOINT_STATE_QOS, LipoParameters, PLAN_QOS,
+                                   prioritise_calling_thread, publish_diagnostics,
+                                   RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
+                                   spin_node_main)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.clock import JumpThreshold
@@ -169,6 +170,9 @@ class Smoother(Node):
             JumpThreshold(min_forward=Duration(seconds=value('clock_jump_forward_s')),
                           min_backward=Duration(nanoseconds=-1), on_clock_change=True),
             post_callback=self._on_clock_jump)
+        # Under wall time no callback comes for a system clock step: compared per tick.
+        self._clock_steps = (None if self.get_parameter('use_sim_time').value
+                             else ClockStepDetector(value('clock_jump_forward_s')))
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
         if self.parameters.value('limits_from_urdf'):
@@ -501,6 +505,8 @@ class Smoother(Node):
         now_s = seconds(now)
         if self._started_s is None:
             self._started_s = now_s
+        if self._clock_steps is not None and self._clock_steps.check(now_s, time.monotonic()):
+            self._on_clock_jump(None)
         if not self.timeline.started:
             self._check_start_timeout(now_s)
             return
