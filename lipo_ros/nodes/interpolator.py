@@ -60,7 +60,7 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+from lipo_ros.nodes.common import (ClockStepDetector, COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    spin_node_main)
@@ -68,6 +68,8 @@ from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_g
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -90,6 +92,8 @@ EXECUTOR_PRIORITY = 10
 SWITCH_AFTER_LAST_SAMPLE_S = 1e-6
 MAX_SWITCH_ATTEMPTS = 4
 MIN_SWITCH_MARGIN_S = 0.0005
+# clock_jump_forward_s's default (a smoother parameter), for an interpolator run alone.
+CLOCK_JUMP_FORWARD_S = 0.5
 
 
 class TickStatistics:
@@ -235,6 +239,20 @@ class Interpolator(Node):
         self._diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics',
                                                   DIAGNOSTICS_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.clock_jumps = 0
+        # A clock jump (sim reset, bag loop, a clock step) makes the spline's times
+        # meaningless: sampled at the new time it jumps (a step of +1.5 s moved the command
+        # 1.164 rad in one tick). Hold the current output instead until the smoother's
+        # plan re-anchored at the new time arrives. Same forward threshold as the smoother.
+        forward_s = (value('clock_jump_forward_s') if self.has_parameter('clock_jump_forward_s')
+                     else CLOCK_JUMP_FORWARD_S)
+        self._jump_handler = self.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(seconds=forward_s),
+                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+            post_callback=self._on_clock_jump)
+        # Under wall time no callback comes for a system clock step: compared per tick.
+        self._clock_steps = (None if self.get_parameter('use_sim_time').value
+                             else ClockStepDetector(forward_s))
 
         self._stop = threading.Event()
         self._thread = None
@@ -363,11 +381,28 @@ class Interpolator(Node):
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
                                 'time while the spline was built', throttle_duration_sec=2.0)
 
+    def _on_clock_jump(self, jump) -> None:
+        """Hold the last command from the new time on; plans stamped before are superseded."""
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        with self._follower_lock:
+            if self.last_command is None:
+                return
+            q = self.last_command[1]
+            self.clock_jumps += 1
+            self.follower.reset(now_s, q)
+            # A hold plan, so the stream goes on (a reset follower has no plan to sample).
+            self.follower.set_plan(now_s, now_s, 1.0 / self.rate_hz, np.repeat(q[None, :], 2, 0))
+            self._last_sample_s = -math.inf
+        self.get_logger().warning(f'clock jumped to {now_s:.3f} s: holding the last command '
+                                  'until the re-anchored plan arrives')
+
     def _tick(self, now: Time) -> None:
         """Sample the current plan at ``now`` + the point lead and publish the command."""
         wall = time.monotonic()
         cpu = time.thread_time()
         t = now.nanoseconds * 1e-9
+        if self._clock_steps is not None and self._clock_steps.check(t, wall):
+            self._on_clock_jump(None)
         if t < self.delay_ticks_until_s:
             return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
@@ -492,6 +527,7 @@ class Interpolator(Node):
                        'late_switch_builds': self.late_switch_builds,
                        'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
+                       'clock_jumps': self.clock_jumps,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
