@@ -265,3 +265,18 @@ def test_wall_time_clock_step_restarts_the_smoother_at_the_measured_state(ros_en
     assert smoother.clock_jumps == 1
     # The reset plan starts at the stepped time (requests resume at once).
     assert smoother.timeline.plan.start_time_s == pytest.approx(start_s + 1.5, abs=1e-6)
+
+
+def test_the_wall_clock_step_detector_ignores_read_out_skew_and_late_ticks():
+    from lipo_ros.nodes.common import ClockStepDetector
+    detector = ClockStepDetector(0.5)
+    assert not detector.check(100.0, 5.0)
+    # A tick 200 ms late moves both clocks; a thread preempted between the two reads sees them
+    # a few ms apart either way (a loaded demo run: a 1 ms backward tolerance restarted the
+    # plan at the measured state).
+    assert not detector.check(100.2, 5.2)
+    assert not detector.check(100.23, 5.234)
+    assert not detector.check(100.26, 5.26)
+    # Real steps: NTP forward by 1.5 s, or backward by a second.
+    assert detector.check(101.79, 5.29)
+    assert detector.check(100.8, 5.32)

@@ -329,6 +329,10 @@ def _format(value) -> str:
     return str(value)
 
 
+# A backward step of the ROS clock under wall time smaller than this is not acted on.
+CLOCK_STEP_BACKWARD_S = 0.05
+
+
 class ClockStepDetector:
     """
     Sees a step of the ROS clock under wall time, which rcl reports to no jump callback.
@@ -350,8 +354,11 @@ class ClockStepDetector:
         if last is None:
             return False
         step_s = (ros_s - last[0]) - (steady_s - last[1])
-        # 1 ms backward: below that, the two clocks' read-out order.
-        return step_s > self._forward_threshold_s or step_s < -1e-3
+        # Backward only beyond CLOCK_STEP_BACKWARD_S: the two clocks are read one after the
+        # other, and a thread preempted between the reads (the 400 Hz loop takes the GIL every
+        # 50 us) sees a difference of milliseconds. With 1 ms a loaded demo run took one such
+        # read-out for a step and restarted the plan at the measured state, a 0.18 rad jerk.
+        return step_s > self._forward_threshold_s or step_s < -CLOCK_STEP_BACKWARD_S
 
 
 SPIN_TIMEOUT_S = 0.1
