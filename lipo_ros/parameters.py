@@ -130,6 +130,13 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('startup_max_acceleration_rad_s2', DOUBLE, 1.0,
        'Peak joint acceleration of the start-up / resume ramp, rad/s^2.', 0.001, 1e4,
        read_only=True, config_field='startup_max_acceleration_rad_s2'),
+    _S('transition_max_velocity_rad_s', DOUBLE, 3.0,
+       'Peak joint velocity of the blend into a chunk near the plan (a larger gap gets a '
+       'longer blend), rad/s.', 0.001, 1e4, read_only=True,
+       config_field='transition_max_velocity_rad_s'),
+    _S('transition_max_acceleration_rad_s2', DOUBLE, 50.0,
+       'Peak joint acceleration of the blend into a chunk near the plan, rad/s^2.', 0.001,
+       1e5, read_only=True, config_field='transition_max_acceleration_rad_s2'),
 )
 
 RECEIVER_PARAMETERS: Tuple[ParameterSpec, ...] = (

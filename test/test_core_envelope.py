@@ -176,8 +176,9 @@ def test_stop_tails_stay_within_the_limits_or_the_default_deceleration(
     speed, accel = sample_rates(plan.samples, tail_from - 2)
     assert np.all(speed <= v_max) and np.all(accel <= a_max)
     assert_within(spline_rates(plan, plan.motion_end_time_s), v_max, a_max)
-    # Operator hold in the middle of the motion.
-    held = timeline.hold(0.5)
+    # Operator hold on the straight line (the blend from rest into the moving line, longer
+    # with the transition limits, is over by 1.1 s; during it see test_core_transition).
+    held = timeline.hold(1.2)
     cut = HISTORY_STEPS + held.motion_steps
     speed, accel = sample_rates(held.samples, cut - 2)
     assert np.all(speed <= v_max) and np.all(accel <= a_max)

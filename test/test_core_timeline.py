@@ -331,14 +331,16 @@ def test_velocity_and_acceleration_limits_inside_the_qp():
 
 def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
     config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05, solver_time_limit_s=1.0)
-    timeline = started_timeline(config)
-    outcomes, _ = run(timeline, FakePolicy(config, latency_s=0.1), 0.0, 1.5)
-    statuses = {o.smooth.status for _, _, o in outcomes if o.smooth is not None}
-    # The motion itself moves faster than 0.05 rad/s: no eps within the box can fix that.
-    assert statuses == {'solved_without_rate_limits'}
-    for _, _, outcome in outcomes:
-        deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
-        assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    # The chunk itself moves at 0.1 rad/s, faster than 0.05: no eps within the box can fix
+    # that. (Its start, 0.02 rad from the plan, is blended within the limit over 25 steps; a
+    # policy much faster than the limit gets rejects and ramps: test_core_transition.)
+    line = np.outer(np.arange(50) * DT, [0.1, -0.1, 0.05])
+    outcome = timeline.on_chunk(0.1, validate_chunk(line, 0.0, config))
+    assert outcome.smooth.status == 'solved_without_rate_limits'
+    deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
+    assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
 
 
 def test_retuning_the_latency_estimate_keeps_what_was_measured():

@@ -251,9 +251,21 @@ def test_the_blend_keeps_its_length_and_the_output_is_c2_across_switches(case):
         if outcome.ramp:
             continue
         steps = outcome.q_new.shape[0]
-        expected = min(blend_length, steps - 2 - outcome.delay_steps)
-        assert outcome.blend_end_steps - outcome.delay_steps == max(expected,
-                                                                    config.min_blend_steps)
+        expected = max(min(blend_length, steps - 2 - outcome.delay_steps),
+                       config.min_blend_steps)
+        blend = outcome.blend_end_steps - outcome.delay_steps
+        if blend != expected:
+            # Longer only for a gap the configured zone cannot blend within the transition
+            # limits (core/config.py): at 30 Hz from 0.217 rad (chunks whose offsets of up to
+            # 0.2 rad point in opposite directions), at 50 Hz (a 0.1 s zone) from 0.078 rad.
+            zone_s = expected * config.action_period_s
+            threshold = min(0.9 * config.transition_max_velocity_rad_s * zone_s / 1.875,
+                            0.9 * config.transition_max_acceleration_rad_s2 * zone_s ** 2
+                            / (10.0 / math.sqrt(3.0)))
+            d = outcome.delay_steps
+            assert blend > expected
+            # q_ref[d] is the plan one step before the gap is measured: half the threshold.
+            assert np.max(np.abs(outcome.q_new[d + 1] - outcome.q_ref[d])) > 0.5 * threshold
         for left, right, tolerance in zip(switch.left, switch.right, SWITCH_TOLERANCES):
             np.testing.assert_allclose(right, left, rtol=0, atol=tolerance)
 

@@ -84,6 +84,17 @@ class LipoConfig:
     # Peak acceleration of the start-up / resume ramp and of the ramp back inside the limits
     # (with acceleration_limit_rad_s2 the smaller one counts).
     startup_max_acceleration_rad_s2: float = 1.0
+    # Bounds of the blend between the plan and a chunk up to max_chunk_jump_rad from it (with
+    # velocity / acceleration limits configured the smaller value counts). A gap whose
+    # minimum-jerk transition over the blend zone would exceed them gets a longer zone (as far
+    # as the chunk allows; beyond that a ramp at rest, else a jump_too_large reject). The
+    # defaults leave the blend of a 0.2 rad offset at the default 5-step zone, bit for bit
+    # (a 0.2 rad gap needs 2.25 rad/s and 41.5 rad/s^2 by that sizing; the 30 Hz plan reaches
+    # 1.39 rad/s, 18.5 rad/s^2, its 400 Hz spline 1.40 rad/s, 24.1 rad/s^2) and lengthen it from
+    # 0.217 rad: 0.49 rad gets 11 steps instead of 5, 3.68 -> 1.67 rad/s and 99.6 -> 29.4
+    # rad/s^2 on the spline (test_core_transition).
+    transition_max_velocity_rad_s: float = 3.0
+    transition_max_acceleration_rad_s2: float = 50.0
 
     def __post_init__(self):
         # Arrays derived from the (immutable) fields, made on first use: they are read on
@@ -116,7 +127,8 @@ class LipoConfig:
                      'max_future_stamp_s', 'max_chunk_jump_rad', 'limit_tolerance_rad',
                      'startup_max_velocity_rad_s', 'solver_time_limit_s',
                      'task_space_tolerance_mm', 'max_abs_position_rad', 'max_ramp_distance_rad',
-                     'max_ramp_duration_s', 'startup_max_acceleration_rad_s2'):
+                     'max_ramp_duration_s', 'startup_max_acceleration_rad_s2',
+                     'transition_max_velocity_rad_s', 'transition_max_acceleration_rad_s2'):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value):
                 raise ValueError(f'{name}: must be a finite number, got {value!r}')
@@ -153,7 +165,8 @@ class LipoConfig:
         self._require(self.task_space_tolerance_mm >= 0, 'task_space_tolerance_mm',
                       'must be >= 0 (0 = report only)')
         for name in ('max_abs_position_rad', 'max_ramp_distance_rad', 'max_ramp_duration_s',
-                     'startup_max_acceleration_rad_s2'):
+                     'startup_max_acceleration_rad_s2', 'transition_max_velocity_rad_s',
+                     'transition_max_acceleration_rad_s2'):
             self._require(getattr(self, name) > 0, name, 'must be > 0')
 
         object.__setattr__(self, 'eps_blend_rad', self._per_joint('eps_blend_rad',

@@ -394,6 +394,42 @@ class Timeline:
                 f'{num_steps}-step chunk: no usable part is left')
         return blend_end
 
+    def transition_limits(self):
+        """
+        Return the per-joint (velocity, acceleration) bounds of the blend into a chunk.
+
+        transition_max_* capped by the configured rate limits. Pass-through joints (a gripper)
+        follow their chunk's steps; without a configured limit they do not lengthen the blend.
+        """
+        config = self._config
+        velocity = np.full(config.num_joints, config.transition_max_velocity_rad_s)
+        acceleration = np.full(config.num_joints, config.transition_max_acceleration_rad_s2)
+        mask = config.smoothed_joint_mask
+        if config.velocity_limit_rad_s is None:
+            velocity = np.where(mask, velocity, np.inf)
+        else:
+            velocity = np.minimum(velocity, config.array('velocity_limit_rad_s'))
+        if config.acceleration_limit_rad_s2 is None:
+            acceleration = np.where(mask, acceleration, np.inf)
+        else:
+            acceleration = np.minimum(acceleration, config.array('acceleration_limit_rad_s2'))
+        return velocity, acceleration
+
+    def _transition_blend_end(self, delay: int, blend_end: int, num_steps: int,
+                              gaps: np.ndarray) -> Optional[int]:
+        """
+        Return a blend end whose zone closes ``gaps`` within the transition limits, or None.
+
+        The zone is sized as a minimum-jerk move over the gap (ramp_duration_s: peak velocity
+        1.875 D / T, acceleration 5.77 D / T^2, 0.9 margin); the linear blend smoothed by the
+        QP stays below that (test_core_transition). The configured zone is kept when it is long
+        enough; a zone longer than the chunk leaves (num_steps - 2) gives None.
+        """
+        duration_s = ramp_duration_s(gaps, *self.transition_limits())
+        zone = int(math.ceil(duration_s / self._config.action_period_s - GRID_TOLERANCE_S))
+        wanted = max(blend_end, delay + zone)
+        return wanted if wanted <= num_steps - 2 else None
+
     def state_at(self, t: float) -> str:
         """Describe what the arm is doing at time t."""
         plan = self.plan
@@ -559,13 +595,26 @@ class Timeline:
         history, q_past = past[:HISTORY_STEPS], past[HISTORY_STEPS:]
 
         at_rest = t_arrival >= plan.rest_time_s
-        gap = float(np.max(np.abs(q_new[delay + 1] - q_past[delay + 1])))
+        gaps = np.abs(q_new[delay + 1] - q_past[delay + 1])
+        gap = float(np.max(gaps))
         if gap > config.max_chunk_jump_rad:
             if at_rest:
                 return self._startup_ramp(t_arrival, t_obs, grid_index, q_new, latency_s)
             raise ChunkJumpError(
                 f'first usable action is {gap:.3f} rad from the plan (limit '
                 f'{config.max_chunk_jump_rad:.3f} rad)')
+        transition_end = self._transition_blend_end(delay, blend_end, num_steps, gaps)
+        if transition_end is None:
+            if at_rest:
+                return self._startup_ramp(t_arrival, t_obs, grid_index, q_new, latency_s)
+            raise ChunkJumpError(
+                f'first usable action is {gap:.3f} rad from the plan: blending it within '
+                f'the transition limits needs more than the {num_steps - 2 - delay} steps '
+                f'the chunk leaves after the delay window')
+        if transition_end > blend_end:
+            blend_end = transition_end
+            past = plan.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + blend_end + 1)
+            history, q_past = past[:HISTORY_STEPS], past[HISTORY_STEPS:]
 
         lower, upper = self._config.position_limits()
         if self.smoothing_enabled:
