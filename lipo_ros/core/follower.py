@@ -171,7 +171,13 @@ class PlanFollower:
                                                        upper=self._upper_limits)
             return PlanSwitch(t_first_unused, new_spline, [(-math.inf, new_spline)],
                               self._generation, t0, dt, positions)
-        switch_s = t_first_unused
+        # Never before a switch already applied: that one pruned the splines before it that
+        # only an earlier switch would still need (below), so an earlier switch time read a
+        # spline before its start, i.e. its start state milliseconds ahead (a 2-5 mrad step
+        # at the output). The interpolator's margin shrinks after a fast build, so its next
+        # t_first_unused can be earlier (test_interpolator_threads); switching later than the
+        # caller's first unused time is always safe.
+        switch_s = max(t_first_unused, self._last_switch_time_s)
         old_spline = self._active_spline(switch_s)
         q, qd, qdd = old_spline.evaluate(switch_s)
         gap = self._min_switch_gap_s
