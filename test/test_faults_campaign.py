@@ -1,7 +1,7 @@
 """The fault campaign, short (issue 13): random bad chunks in every arm state, output checked."""
 
 from fault_campaign import Campaign, check_output
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import given, HealthCheck, Phase, settings, strategies as st
 from ros_helpers import ros_test_env
 
 # Per example: chunks over the real topics, 20 in each arm state in turn. The full 10 000
@@ -9,7 +9,9 @@ from ros_helpers import ros_test_env
 CHUNKS_PER_RUN = 120
 
 
+# No shrinking: one example is a whole campaign (15 s); a failure reports its seed.
 @settings(max_examples=4, deadline=None, derandomize=True,
+          phases=[Phase.explicit, Phase.generate],
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(st.integers(0, 2 ** 31), st.booleans())
 def test_random_chunks_in_every_arm_state_never_crash_jump_or_leave_the_limits(seed, limits):
