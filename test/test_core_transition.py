@@ -68,7 +68,8 @@ def test_blend_of_a_gap_up_to_the_jump_threshold_stays_within_the_limits(gap, ov
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.floats(-0.5, 0.5), min_size=3, max_size=3),
+# Up to 0.45 rad: the moving plan and chunk differ by a few mrad more at the first free step.
+@given(st.lists(st.floats(-0.45, 0.45), min_size=3, max_size=3),
        st.floats(-0.3, 0.3), st.booleans())
 def test_random_gaps_on_a_moving_arm_stay_within_the_limits(offset, velocity, limited):
     overrides = LIMITED if limited else {}
