@@ -59,7 +59,12 @@
     max_ramp_distance_rad: 3.2      # at rest, a chunk farther away is rejected, not ramped to
     max_ramp_duration_s: 15.0       # a ramp that would take longer is rejected
     allow_bypass: false             # ~/bypass may switch smoothing off (limits still hold)
+    transition_max_velocity_rad_s: 3.0       # a blend to a new chunk is lengthened to stay
+    transition_max_acceleration_rad_s2: 50.0 # within these (and the rate limits, if set)
     joint_state_timeout_s: 5.0      # ERROR diagnostic when no joint state came by then
+    reanchor_max_mismatch_rad: 0.2  # ~/resume re-anchors at the measured state up to this
+    path_tolerance_rad: 0.1         # WARN when the measured state is farther from the command
+    clock_jump_forward_s: 0.5       # a forward clock step beyond this (or any back) resets
     # Start without joint states (simulation only) from here. Uncomment:
     # initial_positions: [0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0]
 

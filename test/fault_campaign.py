@@ -30,13 +30,14 @@ LIMITS = [Parameter('position_lower_rad', value=LOWER),
           Parameter('velocity_limit_rad_s', value=[2.0, 2.0, 2.0]),
           Parameter('acceleration_limit_rad_s2', value=[20.0, 20.0, 20.0])]
 SPECIAL_VALUES = (np.nan, np.inf, -np.inf, 1e308, -1e308, 5e-324, -5e-324, 1e3, -1e3, 12.6)
-# Per-tick output change bounds. Position: 4 rad/s (transition_max_velocity_rad_s 3 plus the
-# chunk's own motion). Velocity and acceleration: OPEN FINDING (issue 13): the first runs
+# Per-tick output change bounds. Position: continuity against the commanded velocity
+# (POSITION_JUMP_RAD; the node tests measure up to 3e-5 at plan switches). Velocity and
+# acceleration: OPEN FINDING (issue 13): the first runs
 # measured velocity steps of 0.22-0.26 rad/s in one tick (86-102 rad/s^2), with the 20 rad/s^2
 # limit on as well as without limits, where a normal stream stays under 0.05
 # (faults_harness.QD_STEP_RAD_S). Until that is found and fixed the campaign asserts a bound
 # that catches jumps (0.5 rad/s, 30 rad/s^2 per tick) and reports the measured maxima.
-Q_STEP_RAD = 4.0 * 1.0 / 400.0
+POSITION_JUMP_RAD = 1e-4
 QD_STEP_RAD_S = 0.5
 QDD_STEP_RAD_S2 = 30.0
 # The arm stays near the truth's range plus a ramp (max_ramp_distance_rad 3.2): a chunk of
@@ -194,7 +195,12 @@ def check_output(campaign):
     steps = [float(np.max(np.abs(np.diff(x, axis=0)))) for x in (q, qd, qdd)]
     worst_tick = int(np.argmax(np.max(np.abs(np.diff(qd, axis=0)), axis=1)))
     in_phase = [p for s, p in campaign.phase_starts if s <= t[worst_tick]]
-    assert steps[0] < Q_STEP_RAD, f'position step {steps[0]:.4g} rad in one tick'
+    # Continuity of position: consecutive commands step by their mean velocity over a tick
+    # (trapezoid rule; the error is tick^3 / 12 times the jerk). A jump breaks this by its
+    # size, fast motion does not (seed 7674: 0.0108 rad per tick at 4.33 rad/s, 1e-7 off).
+    position_jump = float(np.max(np.abs(np.diff(q, axis=0)
+                                        - 0.5 * (qd[1:] + qd[:-1]) * TICK)))
+    assert position_jump < POSITION_JUMP_RAD, f'position jump {position_jump:.4g} rad'
     assert steps[1] < QD_STEP_RAD_S, f'velocity step {steps[1]:.4g} rad/s in one tick'
     assert steps[2] < QDD_STEP_RAD_S2, f'acceleration step {steps[2]:.4g} rad/s^2 in one tick'
     assert np.max(np.abs(q)) < SANE_POSITION_RAD, 'the arm went toward an absurd target'
@@ -203,7 +209,8 @@ def check_output(campaign):
         violations = int(np.count_nonzero((q < np.array(LOWER) - 1e-9)
                                           | (q > np.array(UPPER) + 1e-9)))
     assert violations == 0, f'{violations} samples outside the position limits'
-    return {'ticks': int(t.size), 'max_q_step_rad': steps[0], 'max_qd_step_rad_s': steps[1],
+    return {'ticks': int(t.size), 'max_q_step_rad': steps[0], 'max_position_jump_rad':
+            position_jump, 'max_qd_step_rad_s': steps[1],
             'max_qdd_step_rad_s2': steps[2], 'max_period_s': float(np.max(np.diff(t))),
             'max_speed_rad_s': float(np.max(np.abs(qd))),
             'max_acceleration_rad_s2': float(np.max(np.abs(qdd))),
