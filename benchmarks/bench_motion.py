@@ -780,9 +780,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-if __name__ == '__main__':
-    sys.exit(main())
-
 
 # --------------------------------------------------------------------------- latency sweep
 # Chunks observed every SWEEP_OBSERVATION_STEPS steps (open loop, the same stream for both
@@ -984,3 +981,7 @@ def run_latency_sweep(num_seeds: int, duration_s: float, num_joints: int,
                              'rejected': rejected, 'met': met,
                              'per_stream': per_stream})
     return rows
+
+
+if __name__ == '__main__':
+    sys.exit(main())

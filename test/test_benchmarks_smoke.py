@@ -26,3 +26,17 @@ def test_run_all_quick_writes_every_result(tmp_path):
     assert all(r['ticks'] > 1000 for r in scenarios.values())
     assert scenarios['stream']['chunks_accepted'] >= 2
     assert (tmp_path / 'motion.png').stat().st_size > 10000
+
+
+def test_the_latency_sweep_runs_and_reports_every_cell(tmp_path):
+    out = tmp_path / 'motion.json'
+    completed = subprocess.run(
+        [sys.executable, os.path.join(REPO, 'benchmarks', 'bench_motion.py'), '--quick',
+         '--seeds', '1', '--duration', '4', '--latency-sweep', '--out', str(out)],
+        cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
+    sweep = json.loads(out.read_text())['latency_sweep']
+    assert {(r['latency_steps'], r['jitter_steps']) for r in sweep} == {
+        (latency, jitter) for latency in (1, 3, 5, 7, 9) for jitter in (0, 1)}
+    for row in sweep:
+        assert all(value > 0 for value in row['ratios'].values()), row
