@@ -780,7 +780,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-
 # --------------------------------------------------------------------------- latency sweep
 # Chunks observed every SWEEP_OBSERVATION_STEPS steps (open loop, the same stream for both
 # methods), arriving a fixed latency after their observation, +- jitter.
