@@ -842,7 +842,10 @@ def paper_offline(chunks: Sequence, config: LipoConfig, q0: np.ndarray,
         del sequence[row:]
         sequence.extend(new[HISTORY_STEPS:])
         seams.append(t_start_s + (start + delay + 1) * dt)
-    # Held at the end (the package's plans end in a stop tail; here the last action is held).
+    # The package's stop tail at the end, as lipo_ros's last plan has (an abrupt hold would
+    # add a jerk that is not the method's).
+    from lipo_ros.core.plan import stop_tail
+    sequence.extend(stop_tail(np.array(sequence[-HISTORY_STEPS:]), config.stop_tail_steps))
     sequence.extend([sequence[-1]] * 20)
     q = np.array(sequence[HISTORY_STEPS:])
     return t_start_s + dt * np.arange(q.shape[0]), q, seams
