@@ -357,7 +357,7 @@ def test_tiny_time_limit_gives_a_checked_answer_or_the_reference():
         np.testing.assert_allclose(result.objective, jerk_objective(x_ref), rtol=1e-12)
 
 
-class _SlowClock:
+class SlowClock:
     """A perf_counter whose every reading is ``step_s`` after the previous one."""
 
     def __init__(self, step_s):
@@ -374,7 +374,7 @@ def test_an_answer_finished_past_the_budget_is_used_not_thrown_away(monkeypatch)
     # checked solution (eps = 0) once the wall time had passed the budget.
     instance = bench_qp.transition_instance(np.random.default_rng(21), 'ACT mix')
     unhurried = JerkSmoother(max_rounds=1).solve(*instance)
-    monkeypatch.setattr(qp.time, 'perf_counter', _SlowClock(0.025))  # the budget gone at once
+    monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))  # the budget gone at once
     result = JerkSmoother(time_limit_s=0.02, max_rounds=1).solve(*instance)
     assert result.status == 'solved' and not result.used_fallback
     assert_box_and_frozen(result, *instance[1:])
@@ -385,7 +385,7 @@ def test_an_answer_finished_past_the_budget_is_used_not_thrown_away(monkeypatch)
 
 def test_a_slow_round_ends_the_rounds_with_the_best_answer(monkeypatch):
     instance = smooth_instance(np.random.default_rng(22))
-    monkeypatch.setattr(qp.time, 'perf_counter', _SlowClock(0.004))
+    monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.004))
     result = JerkSmoother(time_limit_s=0.02).solve(*instance)
     assert result.status == 'solved'
     assert_box_and_frozen(result, *instance[1:])

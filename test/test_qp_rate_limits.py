@@ -13,6 +13,7 @@ from lipo_ros.core import qp
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 import numpy as np
 import pytest
+from test_qp import SlowClock
 
 DEFAULT_BUDGET_S = 0.02      # LipoConfig.solver_time_limit_s
 
@@ -168,25 +169,13 @@ def test_invalid_limits_raise_value_error(limit):
                                           np.full_like(step, limit), second)
 
 
-class _SlowClock:
-    """A perf_counter whose every reading is ``step_s`` after the previous one."""
-
-    def __init__(self, step_s):
-        self.now = 0.0
-        self.step_s = step_s
-
-    def __call__(self):
-        self.now += self.step_s
-        return self.now
-
-
 def test_an_answer_finished_past_the_budget_is_used_not_thrown_away(monkeypatch):
     # Issue 12 item 4 on this path: the final check of the wall time against the budget
     # replaced a finished, checked answer by eps = 0.
     x_ref, free_from, lower, upper, step, second = _seam_instance()
     smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
     smoother.prepare(x_ref.shape[0], free_from, x_ref.shape[1], rate_limit_orders=(1, 2))
-    monkeypatch.setattr(qp.time, 'perf_counter', _SlowClock(0.025))   # the budget gone at once
+    monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))   # the budget gone at once
     result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
     assert result.status == 'solved' and not result.used_fallback
     assert result.solve_time_s > DEFAULT_BUDGET_S
