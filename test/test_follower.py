@@ -333,3 +333,37 @@ def test_sample_many_equals_sample_across_a_switch_and_at_the_guard(seed):
         assert_same_state(batched.sample_many(times), expected, atol=1e-12)
         t += TICK
     assert batched.num_clamped_samples == looped.num_clamped_samples > 0
+
+
+def test_a_plan_entirely_in_the_past_that_ends_elsewhere_is_joined_over_a_full_step():
+    # Review finding: no knot ahead counted as agreeing, so the spline came to rest on a last
+    # sample 0.2 rad away within a quarter step (14 rad/s, 1700 rad/s^2).
+    dt = 0.1
+    follower = PlanFollower(1)
+    follower.reset(0.0, [0.0])
+    follower.set_plan(0.0, 0.0, dt, np.zeros((12, 1)))
+    past = np.full((5, 1), 0.2)
+    switch = follower.set_plan(1.074, 0.0, dt, past)
+    times = switch + np.linspace(0.0, 2 * dt, 401)
+    q, qd, qdd = follower.sample_many(times)
+    assert np.max(np.abs(qd)) < 4.0 and np.max(np.abs(qdd)) < 100.0
+    np.testing.assert_allclose(q[-1], [0.2], atol=1e-12)
+
+
+@pytest.mark.parametrize('t0, dt', [(np.inf, DT), (0.0, 0.0), (0.0, np.nan), (-1e300, DT)])
+def test_bad_plan_times_raise_value_error_before_any_arithmetic(t0, dt):
+    follower = PlanFollower(1)
+    follower.reset(0.0, [0.0])
+    with pytest.raises(ValueError):
+        follower.prepare_switch(0.5, t0, dt, np.zeros((5, 1)))
+
+
+def test_a_switch_prepared_before_a_reset_is_refused_and_the_generation_tells():
+    follower = PlanFollower(1)
+    follower.reset(0.0, [0.0])
+    switch = follower.prepare_switch(0.1, 0.0, DT, np.zeros((10, 1)))
+    assert switch.generation == follower.generation
+    follower.reset(0.2, [0.0])
+    assert switch.generation != follower.generation
+    with pytest.raises(RuntimeError):
+        follower.apply(switch)

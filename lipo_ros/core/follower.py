@@ -9,6 +9,8 @@ from .spline import QuinticSpline
 
 # Knots closer than this to the running trajectory count as "the same plan" at a switch.
 SWITCH_AGREEMENT_RAD = 1e-6
+# A plan starting farther than this many periods from its switch time is refused.
+MAX_PLAN_OFFSET_STEPS = 1e7
 # Positions past a limit by less than this are float rounding of a spline that touches it
 # (measured: 1.1e-16 on limit-aware splines): clipped, but not counted or treated as clamped.
 LIMIT_ROUNDING_RAD = 1e-12
@@ -149,7 +151,8 @@ class PlanFollower:
         return switch.time_s
 
     def prepare_switch(self, t_first_unused: float, t0: float, dt: float,
-                       positions: np.ndarray) -> 'PlanSwitch':
+                       positions: np.ndarray,
+                       sampled_until_s: float | None = None) -> 'PlanSwitch':
         """
         Build the switch to a plan without changing what ``sample`` returns (see set_plan).
 
@@ -165,6 +168,18 @@ class PlanFollower:
         t_first_unused = float(t_first_unused)
         if not math.isfinite(t_first_unused):
             raise ValueError(f't_first_unused must be finite, got {t_first_unused}')
+        if positions.shape[0] == 0 or not np.all(np.isfinite(positions)):
+            raise ValueError(f'plan positions must be a finite, non-empty (N, '
+                             f'{self._num_joints}) array')
+        t0, dt = float(t0), float(dt)
+        if not (math.isfinite(t0) and math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f'plan start and period must be finite (period > 0), got t0={t0}, '
+                             f'dt={dt}')
+        if abs(t0 - t_first_unused) > MAX_PLAN_OFFSET_STEPS * dt:
+            # Knot arithmetic this far from now loses float resolution (and means a clock or
+            # stamp error, not a plan).
+            raise ValueError(f'plan start {t0} is {abs(t0 - t_first_unused):.3g} s from the '
+                             f'switch time {t_first_unused}: not a plan for now')
         if self._spline is None:
             new_spline = QuinticSpline.through_samples(t0, dt, positions,
                                                        lower=self._lower_limits,
@@ -190,9 +205,15 @@ class PlanFollower:
                                               min_first_gap_s=gap,
                                               lower=self._lower_limits, upper=self._upper_limits)
         # Splines that start at or after the switch are superseded; those whose successor
-        # starts before t_first_unused will never be sampled again.
+        # starts at or before the last time already sampled will never be sampled again.
+        # (Not t_first_unused: a caller's margin can put that beyond its next samples, which
+        # may still need the spline before a switch already applied: pruning it made them
+        # read that switch's spline before its start, a held position, 2 mrad in one tick in
+        # test_interpolator_threads.)
+        prune_until = t_first_unused if sampled_until_s is None else min(
+            t_first_unused, float(sampled_until_s))
         kept = [entry for entry in self._splines if entry[0] < switch_s]
-        while len(kept) > 1 and kept[1][0] <= t_first_unused:
+        while len(kept) > 1 and kept[1][0] <= prune_until:
             kept.pop(0)
         kept.append((switch_s, new_spline))
         return PlanSwitch(switch_s, new_spline, kept, self._generation, t0, dt, positions)
@@ -216,7 +237,11 @@ class PlanFollower:
         first = max(int(math.floor((t_switch - t0) / dt)) + 1, 0)
         knots = positions[first:first + 2]
         if knots.shape[0] == 0:
-            return True
+            # The whole plan is in the past: the spline will come to rest on its last sample,
+            # which must be where the trajectory is, or the connection gets a full step
+            # (a quarter step to a plan ending 0.2 rad away: 14 rad/s, 1700 rad/s^2).
+            here = old_spline.evaluate(t_switch)[0]
+            return bool(np.max(np.abs(here - positions[-1])) <= SWITCH_AGREEMENT_RAD)
         times = t0 + dt * np.arange(first, first + knots.shape[0])
         expected, _, _ = old_spline.evaluate_many(times)
         return bool(np.max(np.abs(expected - knots)) <= SWITCH_AGREEMENT_RAD)
@@ -321,6 +346,11 @@ class PlanFollower:
         for row, t in enumerate(times):
             q[row], qd[row], qdd[row] = self.sample(float(t))
         return q, qd, qdd
+
+    @property
+    def generation(self) -> int:
+        """Count of applied switches and resets: a prepared switch is valid while it is equal."""
+        return self._generation
 
     @property
     def num_joints(self) -> int:

@@ -365,14 +365,22 @@ class Interpolator(Node):
                 spacing = self._window_spacing_s
                 t_first_unused = spacing * (math.floor(t_first_unused / spacing) + 1) + (
                     SWITCH_AFTER_LAST_SAMPLE_S)
-            switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions)
+            try:
+                switch = self.follower.prepare_switch(t_first_unused, start_s, dt, positions,
+                                                      sampled_until_s=sampled_until)
+            except ValueError as error:     # a plan built in-process skips the decoder's checks
+                self.plans_rejected += 1
+                self.get_logger().error(f'plan rejected: {error}', throttle_duration_sec=2.0)
+                return
             self._last_build_s = time.perf_counter() - build_start
             with self._follower_lock:
-                if self._last_sample_s < switch.time_s:
+                if (self._last_sample_s < switch.time_s
+                        and switch.generation == self.follower.generation):
                     self.follower.apply(switch)
                     self.switch_times.append((now_s, switch.time_s))
                     return
-            # Sampled past it meanwhile (a slow build, a preempted thread): further ahead.
+            # Sampled past it meanwhile, or the follower was reset (a clock jump) or switched
+            # by another caller since: prepare it again on the trajectory now in force.
             self.late_switch_builds += 1
             if not explicit_time:
                 now_s = self.get_clock().now().nanoseconds * 1e-9
