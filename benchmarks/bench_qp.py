@@ -207,22 +207,31 @@ class ClarabelSolver:
         return eps
 
 
+def exact_reduced_qp(rows, free_from, joints):
+    """
+    Return (linear_map, P, size, solver) of the reduced QP for an exact piqp solve.
+
+    The frozen rows are eliminated; ``linear_map @ x_ref`` is the linear term per joint, P the
+    (joint-major) Hessian, and the piqp solver comes with 1e-10 tolerances, not yet set up.
+    """
+    jerk_rows = third_difference(rows)[free_from - 3:]
+    free_block = jerk_rows[:, free_from:]
+    P = sparse.kron(sparse.identity(joints), sparse.csc_matrix(free_block.T @ free_block))
+    solver = piqp.SparseSolver()
+    options = solver.settings
+    options.eps_abs = options.eps_rel = 1e-10
+    options.eps_duality_gap_abs = options.eps_duality_gap_rel = 1e-10
+    options.max_iter = 500
+    return free_block.T @ jerk_rows, sparse.triu(P, format='csc'), (rows - free_from) * joints, (
+        solver)
+
+
 class ExactSolver:
     """piqp on the reduced QP (frozen rows eliminated) at 1e-10 tolerances."""
 
     def __init__(self, rows, free_from, joints):
-        jerk_rows = third_difference(rows)[free_from - 3:]
-        free_block = jerk_rows[:, free_from:]
-        self.linear_map = free_block.T @ jerk_rows
-        size = (rows - free_from) * joints
-        P = sparse.kron(sparse.identity(joints), sparse.csc_matrix(free_block.T @ free_block))
-        self.solver = piqp.SparseSolver()
-        options = self.solver.settings
-        options.eps_abs = options.eps_rel = 1e-10
-        options.eps_duality_gap_abs = options.eps_duality_gap_rel = 1e-10
-        options.max_iter = 500
-        self.solver.setup(sparse.triu(P, format='csc'), np.zeros(size), x_l=-np.ones(size),
-                          x_u=np.ones(size))
+        self.linear_map, P, size, self.solver = exact_reduced_qp(rows, free_from, joints)
+        self.solver.setup(P, np.zeros(size), x_l=-np.ones(size), x_u=np.ones(size))
         self.rows, self.joints = rows, joints
 
     def solve(self, x_ref, free_from, lower, upper):
@@ -259,23 +268,14 @@ class ExactRateSolver:
     """piqp on the reduced QP with the velocity and acceleration rows as inequalities."""
 
     def __init__(self, rows, free_from, joints):
-        jerk_rows = third_difference(rows)[free_from - 3:]
-        free_block = jerk_rows[:, free_from:]
-        self.linear_map = free_block.T @ jerk_rows
-        size = (rows - free_from) * joints
-        P = sparse.kron(sparse.identity(joints), sparse.csc_matrix(free_block.T @ free_block))
+        self.linear_map, P, size, self.solver = exact_reduced_qp(rows, free_from, joints)
         blocks = []
         for order in (1, 2):
             full, _ = difference_rows(rows, free_from, order)
             blocks.append(sparse.kron(sparse.identity(joints),
                                       sparse.csc_matrix(full[:, free_from:])))
         self.G = sparse.vstack(blocks, format='csc')
-        self.solver = piqp.SparseSolver()
-        options = self.solver.settings
-        options.eps_abs = options.eps_rel = 1e-10
-        options.eps_duality_gap_abs = options.eps_duality_gap_rel = 1e-10
-        options.max_iter = 500
-        self.solver.setup(sparse.triu(P, format='csc'), np.zeros(size), G=self.G,
+        self.solver.setup(P, np.zeros(size), G=self.G,
                           h_l=-np.ones(self.G.shape[0]), h_u=np.ones(self.G.shape[0]),
                           x_l=-np.ones(size), x_u=np.ones(size))
         self.rows, self.joints, self.free_from = rows, joints, free_from

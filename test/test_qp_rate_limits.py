@@ -6,29 +6,13 @@ sample reach back to the frozen rows (and, right after a switch, to the history 
 exact reference is piqp with the limits as inequalities (benchmarks/bench_qp.py).
 """
 
-import importlib.util
-import os
-
 from lipo_ros.core import qp
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 import numpy as np
 import pytest
-from test_qp import SlowClock
+from test_qp import bench_qp, SlowClock  # the benchmark's instance generators
 
 DEFAULT_BUDGET_S = 0.02      # LipoConfig.solver_time_limit_s
-
-
-def _load_bench_qp():
-    """Import benchmarks/bench_qp.py: its instance generators are the benchmark's."""
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                        'benchmarks', 'bench_qp.py')
-    spec = importlib.util.spec_from_file_location('bench_qp', path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-bench_qp = _load_bench_qp()
 
 
 def limit_excess(positions, free_from, step_limit, second_limit):
