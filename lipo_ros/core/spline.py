@@ -713,6 +713,13 @@ class QuinticSpline:
         if t >= self._end_time_s:
             zeros = np.zeros(self._num_joints)
             return self._final_position.copy(), zeros, zeros.copy()
+        index, row = self._basis_row(t)
+        # One (3, 6) @ (6, J) product gives q, qd, qdd: the cheapest form from Python.
+        state = np.dot(np.array(row).reshape(3, _NUM_COEFFICIENTS), self._coefficients[index])
+        return state[0], state[1], state[2]
+
+    def _basis_row(self, t: float) -> tuple[int, tuple]:
+        """Return the segment of t and the 18 values of its (q, qd, qdd) basis rows."""
         index = self._segment_index(t)
         inverse_h = self._inverse_durations_list[index]
         s = (t - self._segment_starts_list[index]) * inverse_h
@@ -720,16 +727,12 @@ class QuinticSpline:
         s3 = s2 * s
         s4 = s3 * s
         inverse_h2 = inverse_h * inverse_h
-        # One (3, 6) @ (6, J) product gives q, qd, qdd: the cheapest form from Python.
-        basis = np.array((
+        return index, (
             1.0, s, s2, s3, s4, s4 * s,
             0.0, inverse_h, 2.0 * s * inverse_h, 3.0 * s2 * inverse_h, 4.0 * s3 * inverse_h,
             5.0 * s4 * inverse_h,
             0.0, 0.0, 2.0 * inverse_h2, 6.0 * s * inverse_h2, 12.0 * s2 * inverse_h2,
-            20.0 * s3 * inverse_h2,
-        )).reshape(3, _NUM_COEFFICIENTS)
-        state = np.dot(basis, self._coefficients[index])
-        return state[0], state[1], state[2]
+            20.0 * s3 * inverse_h2)
 
     def evaluate_many(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Return (q, qd, qdd) at each of the K times, each a (K, J) array."""
@@ -771,7 +774,7 @@ class QuinticSpline:
         """
         Return ``evaluate_many(times)`` for a few times: the basis rows in Python, one matmul.
 
-        The rows are those of ``evaluate`` (the same values to 1e-16); see _FEW_TIMES for why.
+        The rows are those of ``evaluate`` (``_basis_row``); see _FEW_TIMES for why.
         """
         rows = []
         indices = []
@@ -782,19 +785,8 @@ class QuinticSpline:
                 rows.extend(_ZERO_BASIS)
                 indices.append(0)
                 continue
-            index = self._segment_index(t)
-            inverse_h = self._inverse_durations_list[index]
-            s = (t - self._segment_starts_list[index]) * inverse_h
-            s2 = s * s
-            s3 = s2 * s
-            s4 = s3 * s
-            inverse_h2 = inverse_h * inverse_h
-            rows.extend((
-                1.0, s, s2, s3, s4, s4 * s,
-                0.0, inverse_h, 2.0 * s * inverse_h, 3.0 * s2 * inverse_h,
-                4.0 * s3 * inverse_h, 5.0 * s4 * inverse_h,
-                0.0, 0.0, 2.0 * inverse_h2, 6.0 * s * inverse_h2, 12.0 * s2 * inverse_h2,
-                20.0 * s3 * inverse_h2))
+            index, row = self._basis_row(t)
+            rows.extend(row)
             indices.append(index)
         if self._num_segments:
             basis = np.array(rows).reshape(len(times), 3, _NUM_COEFFICIENTS)
