@@ -18,6 +18,8 @@ from lipo_ros.realtime import set_fifo_priority
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
@@ -359,6 +361,24 @@ class ClockStepDetector:
         # 50 us) sees a difference of milliseconds. With 1 ms a loaded demo run took one such
         # read-out for a step and restarted the plan at the measured state, a 0.18 rad jerk.
         return step_s > self._forward_threshold_s or step_s < -CLOCK_STEP_BACKWARD_S
+
+
+def watch_clock_jumps(node: Node, forward_s: float, on_jump: Callable):
+    """
+    Call ``on_jump(jump)`` after the node's ROS time jumps; return (handler, step detector).
+
+    rcl reports a backward jump, or a forward one beyond ``forward_s``, of the ROS time
+    override (sim time) to the callback; keep the handler alive. Under wall time no callback
+    comes for a system clock step: the returned ClockStepDetector (None under sim time) is for
+    the caller's tick to compare ROS time with the steady clock.
+    """
+    handler = node.get_clock().create_jump_callback(
+        JumpThreshold(min_forward=Duration(seconds=forward_s),
+                      min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+        post_callback=on_jump)
+    detector = (None if node.get_parameter('use_sim_time').value
+                else ClockStepDetector(forward_s))
+    return handler, detector
 
 
 SPIN_TIMEOUT_S = 0.1

@@ -60,16 +60,14 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (ClockStepDetector, COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
-                                   spin_node_main)
+                                   spin_node_main, watch_clock_jumps)
 from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
-from rclpy.clock import JumpThreshold
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -246,13 +244,9 @@ class Interpolator(Node):
         # plan re-anchored at the new time arrives. Same forward threshold as the smoother.
         forward_s = (value('clock_jump_forward_s') if self.has_parameter('clock_jump_forward_s')
                      else CLOCK_JUMP_FORWARD_S)
-        self._jump_handler = self.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=Duration(seconds=forward_s),
-                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
-            post_callback=self._on_clock_jump)
         # Under wall time no callback comes for a system clock step: compared per tick.
-        self._clock_steps = (None if self.get_parameter('use_sim_time').value
-                             else ClockStepDetector(forward_s))
+        self._jump_handler, self._clock_steps = watch_clock_jumps(self, forward_s,
+                                                                  self._on_clock_jump)
 
         self._stop = threading.Event()
         self._thread = None

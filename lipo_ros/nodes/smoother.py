@@ -19,15 +19,13 @@ from lipo_ros.core.kinematics import (JointLimits, KinematicsError, SerialChain,
 from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_RAMPING, STATE_STOPPING, Timeline
-from lipo_ros.nodes.common import (CHUNK_QOS, ClockStepDetector, DIAGNOSTICS_QOS,
-                                   ForeignInputs, JOINT_STATE_QOS, LipoParameters, PLAN_QOS,
+from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs,
+                                   JOINT_STATE_QOS, LipoParameters, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
-                                   spin_node_main)
+                                   spin_node_main, watch_clock_jumps)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
-from rclpy.clock import JumpThreshold
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
@@ -166,13 +164,9 @@ class Smoother(Node):
         # plan's times are then meaningless, chunks all rejected as out of order (or the
         # command moves a second's worth of trajectory in one tick). rcl calls this after
         # such a jump of the ROS time override; the reset waits for the next tick or chunk.
-        self._jump_handler = self.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=Duration(seconds=value('clock_jump_forward_s')),
-                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
-            post_callback=self._on_clock_jump)
         # Under wall time no callback comes for a system clock step: compared per tick.
-        self._clock_steps = (None if self.get_parameter('use_sim_time').value
-                             else ClockStepDetector(value('clock_jump_forward_s')))
+        self._jump_handler, self._clock_steps = watch_clock_jumps(
+            self, value('clock_jump_forward_s'), self._on_clock_jump)
         self.add_post_set_parameters_callback(self._on_parameters_set)
         self._set_up_kinematics()
         if self.parameters.value('limits_from_urdf'):
