@@ -215,10 +215,10 @@ def test_absolute_windows_lie_on_the_spline_on_the_grid_also_across_plan_switche
 
 @pytest.mark.parametrize('mode', ['jtc_point', 'jtc_window'])
 def test_a_plan_arriving_when_the_last_sample_is_on_a_knot_is_not_dropped(ros_env, mode):
-    # The switch goes to the first knot after the last sampled time. When that time was a
-    # knot itself (the tick + point lead landing on one: here 0.3 s = 9 plan steps), the
-    # 1e-9 s added to it was inside the knot tolerance of switch_time_for, the switch landed
-    # on the sampled time, and the plan was refused three times and dropped.
+    # The switch goes just after the last sampled time. When that time is a knot (the tick +
+    # point lead landing on one: here 0.3 s = 9 plan steps), an earlier, knot-based switch
+    # rule put the switch on the sampled time itself (1e-9 s was inside its knot tolerance),
+    # and the plan was refused three times and dropped.
     from jtc_stall_harness import PLAN_DT, plan_positions, replanned_positions
     from rclpy.time import Time
 
