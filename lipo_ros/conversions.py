@@ -13,7 +13,7 @@ from typing import List, Optional, Sequence, Tuple, Union
 
 from builtin_interfaces.msg import Duration, Time
 from lipo_ros.core.chunk import (Chunk, ChunkError, ChunkShapeError, EmptyChunkError,
-                                 map_joint_names, validate_chunk)
+                                 map_joint_names, TIME_TOLERANCE_S, validate_chunk)
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.spline import knot_derivatives
 from lipo_ros.sim.jtc import JtcPoint, JtcTrajectory
@@ -500,6 +500,11 @@ def plan_from_joint_trajectory(msg: Union[JointTrajectory, bytes],
     dt = float(times[1] - times[0])
     if not dt > 0:
         raise ChunkShapeError('plan points are not increasing in time')
+    # The follower puts knots dt apart: a plan spaced otherwise would be retimed, not followed.
+    steps = np.diff(times)
+    if not np.all(np.abs(steps - dt) <= TIME_TOLERANCE_S * 10):
+        raise ChunkShapeError(f'plan points are not evenly spaced in time (steps '
+                              f'{float(steps.min()):.6f}..{float(steps.max()):.6f} s)')
     if not np.all(np.isfinite(positions)):
         raise ChunkShapeError('plan has non-finite positions')
     return arrays.stamp_s + float(times[0]), dt, positions

@@ -190,6 +190,11 @@ def test_plan_with_a_late_first_point_starts_at_that_point():
     ([0.0], [[0.0, 0.0, 0.0]], 'plan needs at least two points'),
     ([0.1, 0.1], [[0.0] * 3] * 2, 'plan points are not increasing in time'),
     ([0.0, 0.1], [[0.0] * 3, [np.nan, 0.0, 0.0]], 'plan has non-finite positions'),
+    # Knots are followed dt = t1 - t0 apart: an uneven plan would be retimed silently.
+    ([0.0, 0.1, 0.3], [[0.0] * 3] * 3,
+     'plan points are not evenly spaced in time (steps 0.100000..0.200000 s)'),
+    ([0.0, 0.1, 0.2, 0.15], [[0.0] * 3] * 4,
+     'plan points are not evenly spaced in time (steps -0.050000..0.100000 s)'),
 ])
 def test_bad_plans_say_what_is_wrong(times_s, positions, message):
     msg = JointTrajectory(joint_names=['a', 'b', 'c'])
