@@ -11,7 +11,7 @@ steps, blend bound 0.02 rad, path bound 0.003 rad):
 
 * ``lipo_ros``: ``lipo_ros.core.qp.JerkSmoother`` with its defaults (OSQP rounds until the
   duality gap is certified within 1 %).
-* ``lipo r1``: the same with ``max_rounds=1`` (``qp_max_rounds: 1``): a fixed 40 iterations.
+* ``lipo r1``: the same with ``max_rounds=1`` (``qp_max_rounds: 1``): a fixed 34 iterations.
 * ``compare``: with ``--compare-with``, the defaults of the ``JerkSmoother`` in another copy of
   ``core/qp.py`` (e.g. the previous commit's), for before/after numbers from one run.
 * ``clarabel``: the paper's solver at its default settings on the paper's form of the QP (every
@@ -38,6 +38,10 @@ times the limits had to be dropped, and the largest limit excess of any answer t
 Timing is interleaved: every instance is solved by every solver, in an order that rotates from
 instance to instance, so that background load affects all solvers alike. Times are wall times
 of one call from Python (``time.perf_counter``), including each method's own data preparation.
+On the limits-on row every solver solves each instance ``RATE_TIMING_REPEATS`` times in a row:
+"p99" is over the first calls (as elsewhere), "p99 best" over each instance's fastest call.
+On a shared machine the first is mostly the other processes' preemptions (a 4 ms time slice
+landing in a 1 ms solve), the second the method's own worst case (with warm caches).
 """
 
 import argparse
@@ -71,6 +75,7 @@ TARGETS = {'p99_ms': 2.0, 'time_vs_exact': 1.0, 'max_gap': 0.01, 'max_violation_
 RATE_TARGETS = {'p99_ms': 2.0, 'fallbacks': 0, 'max_limit_excess_rad': 0.0,
                 'max_violation_rad': 0.0}
 SOLVER_TIME_LIMIT_S = 0.02     # the default solver_time_limit_s
+RATE_TIMING_REPEATS = 3        # solves of each instance in a row on the limits-on row
 SOLVERS = ('lipo_ros', 'lipo r1', 'compare', 'clarabel', 'exact', 'floor')
 CLOSED_LOOP = 'policy'   # QPs posed while following lipo_ros.synthetic's policy, 50 x 7
 
@@ -409,26 +414,29 @@ def run_rate_limited(instances, compare_class=None):
         key = (instance[0].shape[0], instance[1], instance[0].shape[1])
         order = names[index % len(names):] + names[:index % len(names)]
         for name in order:
-            start = time.perf_counter()
-            if name == 'exact':
-                eps, status = exact[key].solve(*instance), 'solved'
-                status = 'infeasible' if eps is None else status
-                eps = np.zeros_like(instance[0]) if eps is None else eps
-            else:
-                result = smoothers[name].solve_rate_limited(*instance)
-                eps, status = result.eps, result.status
-            elapsed = time.perf_counter() - start
-            records[name].append((elapsed, status, eps))
+            elapsed = []
+            for _ in range(RATE_TIMING_REPEATS):    # the same answer every time (cold starts)
+                start = time.perf_counter()
+                if name == 'exact':
+                    eps, status = exact[key].solve(*instance), 'solved'
+                else:
+                    result = smoothers[name].solve_rate_limited(*instance)
+                    eps, status = result.eps, result.status
+                elapsed.append(time.perf_counter() - start)
+            if eps is None:
+                eps, status = np.zeros_like(instance[0]), 'infeasible'
+            records[name].append((elapsed[0], status, eps, min(elapsed)))
     stats = {}
-    feasible = [status == 'solved' for _, status, _ in records['exact']]
-    optimum = np.array([jerk_objective(instance[0] + eps) for instance, (_, _, eps)
+    feasible = [status == 'solved' for _, status, _, _ in records['exact']]
+    optimum = np.array([jerk_objective(instance[0] + eps) for instance, (_, _, eps, _)
                         in zip(instances, records['exact'])])
     for name in names:
-        t_ms = 1e3 * np.array([elapsed for elapsed, _, _ in records[name]])
-        statuses = [status for _, status, _ in records[name]]
+        t_ms = 1e3 * np.array([elapsed for elapsed, _, _, _ in records[name]])
+        best_ms = 1e3 * np.array([best for _, _, _, best in records[name]])
+        statuses = [status for _, status, _, _ in records[name]]
         gaps, excess = [], [0.0]
         rows = zip(instances, feasible, optimum, records[name])
-        for instance, ok, best, (_, status, eps) in rows:
+        for instance, ok, best, (_, status, eps, _) in rows:
             if status == 'solved':
                 excess.append(rate_limit_excess(instance[0] + eps, instance[1], *instance[4:]))
                 if ok:
@@ -436,6 +444,8 @@ def run_rate_limited(instances, compare_class=None):
         feasible_ms = t_ms[np.array(feasible)]
         stats[name] = {
             'median_ms': float(np.median(t_ms)), 'p99_ms': float(np.percentile(t_ms, 99)),
+            'p99_best_ms': float(np.percentile(best_ms, 99)),
+            'median_best_ms': float(np.median(best_ms)),
             'p99_feasible_ms': float(np.percentile(feasible_ms, 99)) if feasible_ms.size
             else float('nan'),
             'fallbacks': sum(status.startswith('fallback') for status in statuses),
@@ -446,7 +456,7 @@ def run_rate_limited(instances, compare_class=None):
             'max_gap': float(np.max(gaps)) if gaps else float('nan'),
             'max_limit_excess_rad': float(max(excess)),
             'max_violation_rad': float(max(violation(eps, *instance[1:4]) for instance,
-                                           (_, _, eps) in zip(instances, records[name]))),
+                                           (_, _, eps, _) in zip(instances, records[name]))),
             'references_over_a_limit': sum(rate_limit_excess(instance[0], instance[1],
                                                              *instance[4:]) > 0.0
                                            for instance in instances)}
@@ -564,13 +574,14 @@ def print_table(results, machine):
               f'{ACCELERATION_LIMIT_RAD_S2} rad/s^2, budget {SOLVER_TIME_LIMIT_S * 1e3:.0f} ms; '
               f'{exact["references_over_a_limit"]} references over a limit, '
               f'{exact["infeasible"]} infeasible for piqp)')
-        header = (f"{'solver':>9} {'median ms':>10} {'p99 ms':>8} {'p99 feas':>9} "
+        header = (f"{'solver':>9} {'median ms':>10} {'p99 ms':>8} {'p99 best':>9} {'p99 feas':>9} "
                   f"{'fallbacks':>10} {'dropped':>8} {'median gap':>11} {'max gap':>9} "
                   f"{'limit excess':>13} {'max viol rad':>13}")
         print(header)
         print('-' * len(header))
         for name, row in stats.items():
             line = (f"{name:>9} {row['median_ms']:>10.3f} {row['p99_ms']:>8.3f} "
+                    f"{row['p99_best_ms']:>9.3f} "
                     f"{row['p99_feasible_ms']:>9.3f} {row['fallbacks']:>10d} "
                     f"{row['limits_dropped']:>8d} "
                     f"{row['median_gap']:>11.1e} {row['max_gap']:>9.1e} "
@@ -581,7 +592,8 @@ def print_table(results, machine):
             print(line)
         print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
               'violation 0 (dropped: limits dropped as infeasible; p99 feas: over the '
-              'instances piqp finds feasible)')
+              f'instances piqp finds feasible; p99 best: each instance solved '
+              f'{RATE_TIMING_REPEATS}x in a row, the fastest, i.e. without preemptions)')
 
 
 def main(argv=None):

@@ -21,8 +21,9 @@
     eps_blend_rad: [0.02]           # |eps| bound in the blend zone; 1 value or 1 per joint
     eps_path_rad: [0.003]           # |eps| bound after the blend zone; 1 value or 1 per joint
     solver_time_limit_s: 0.02       # QP budget; on overrun the blended reference is used
-    qp_max_rounds: 6                # most OSQP rounds of 34 iterations; they stop once the
-                                    # answer is certified within 1 % of the QP optimum
+    qp_max_rounds: 3                # most OSQP rounds of 34 iterations; they stop once the
+                                    # answer is certified within 1 % of the QP optimum (3: the
+                                    # fewest that keep every benchmark family within 1 %)
     # Task space (needs kinematics_tip_link below): shrink eps per step so that the worst-case
     # tip deviation stays within this many mm. 0 = only report it (diagnostics, /lipo/metrics).
     task_space_tolerance_mm: 0.0

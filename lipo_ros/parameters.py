@@ -109,7 +109,7 @@ LIPO_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('solver_time_limit_s', DOUBLE, 0.02,
        'QP time budget; on overrun the blended reference is used, s.', 1e-5, 1.0,
        config_field='solver_time_limit_s'),
-    _S('qp_max_rounds', INT, 6,
+    _S('qp_max_rounds', INT, 3,
        'Most rounds of 34 OSQP iterations per QP; they stop once a duality-gap bound certifies '
        'the answer within 1 % of the optimum. 1 = a fixed 34-iteration budget.', 1, 10,
        config_field='qp_max_rounds'),

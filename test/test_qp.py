@@ -152,8 +152,17 @@ def test_objective_within_one_percent_when_the_optimum_is_tiny():
     assert gaps.max() <= 0.01, f'worst gap {gaps.max():.2e}'
 
 
+def test_the_default_rounds_are_the_fewest_that_keep_one_percent():
+    # Issue 12: qp_max_rounds 6 cost chunk -> plan time in the nodes; 3 is the fewest rounds
+    # that keep every measured family within 1 % (core/qp.py). On these 100 tiny-optimum QPs
+    # 2 rounds leave 6 over 1 % (worst 1.4 %), 3 rounds none (worst 0.7 %).
+    assert qp.DEFAULT_MAX_ROUNDS == 3
+    assert tiny_optimum_gaps(JerkSmoother(max_rounds=qp.DEFAULT_MAX_ROUNDS - 1)).max() > 0.01
+    assert tiny_optimum_gaps(JerkSmoother()).max() <= 0.01
+
+
 def test_one_round_is_a_fixed_budget_and_says_how_far_it_may_be():
-    # max_rounds=1: 40 iterations whatever the certificate says; the bound it reports is honest.
+    # max_rounds=1: 34 iterations whatever the certificate says; the bound it reports is honest.
     smoother = JerkSmoother(max_rounds=1)
     rng = np.random.default_rng(20240603)
     for _ in range(20):

@@ -165,3 +165,102 @@ def test_an_answer_finished_past_the_budget_is_used_not_thrown_away(monkeypatch)
     assert result.solve_time_s > DEFAULT_BUDGET_S
     assert_box_and_frozen(result, free_from, lower, upper)
     assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+
+
+def test_limits_nothing_can_meet_cost_no_round_on_the_rate_limited_problem():
+    # Issue 13 item 3 (p99 with limits on): about one reference in four of the bench family
+    # cannot be brought within the limits inside the box, and each paid three rate-limited
+    # OSQP rounds and four failed repairs before the box-only problem (136 iterations, 2.5 ms,
+    # the p99 of the limits-on row). Relaxations now prove it before any round.
+    rng = np.random.default_rng(20241303)
+    instances = bench_qp.rate_limited_instances(rng, 80)
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    exact = {}
+    infeasible = recognised = 0
+    for instance in instances:
+        x_ref, free_from, lower, upper, step, second = instance
+        key = (x_ref.shape[0], free_from, x_ref.shape[1])
+        exact.setdefault(key, bench_qp.ExactRateSolver(*key))
+        if exact[key].solve(*instance) is not None:
+            continue
+        infeasible += 1
+        result = smoother.solve_rate_limited(*instance)
+        assert result.status == 'solved_without_rate_limits'
+        assert_box_and_frozen(result, free_from, lower, upper)
+        box_iterations = box_only.solve(x_ref, free_from, lower, upper).iterations
+        # At most one round of max_iter on the rate-limited problem, usually none.
+        assert result.iterations <= box_iterations + qp.DEFAULT_OSQP_SETTINGS['max_iter']
+        recognised += result.iterations == box_iterations
+    assert infeasible >= 15
+    assert recognised >= 0.9 * infeasible, (recognised, infeasible)
+
+
+def test_at_most_one_round_on_the_rate_limited_problem():
+    # After a failed repair, a second and third round (and a repair each) saved 1 QP in 600
+    # (measured: its limits held instead of being dropped) and made the limits-on row's
+    # slowest solves (136-170 iterations, 2.5-3 ms): one round, then the repair.
+    rng = np.random.default_rng(5)
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    round_iterations = qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    dropped = 0
+    for x_ref, free_from, lower, upper, step, second in bench_qp.rate_limited_instances(
+            rng, 260):
+        result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
+        assert not result.used_fallback
+        if result.status == 'solved':
+            assert result.iterations == round_iterations
+        else:
+            dropped += 1
+            box = box_only.solve(x_ref, free_from, lower, upper)
+            assert result.iterations - box.iterations <= round_iterations
+    assert dropped >= 40
+
+
+def _relaxed_instances(rng, count):
+    """Return rate-limited instances, half of them with limits or bounds tightened."""
+    instances = []
+    for index, instance in enumerate(bench_qp.rate_limited_instances(rng, count)):
+        x_ref, free_from, lower, upper, step, second = instance
+        if index % 2:
+            factor = rng.uniform(0.3, 1.0)
+            step, second = step * factor, second * rng.uniform(0.3, 1.0)
+            lower, upper = lower * factor, upper * factor
+        instances.append((x_ref, free_from, lower, upper, step, second))
+    return instances
+
+
+@pytest.mark.parametrize('orders', [(1,), (2,), (1, 2)])
+def test_the_infeasibility_relaxations_never_reject_a_feasible_problem(orders):
+    # They decide to drop the limits without a solve: only where piqp finds no solution.
+    rng = np.random.default_rng(20241305)
+    instances = _relaxed_instances(rng, 60)
+    proven = 0
+    for x_ref, free_from, lower, upper, step, second in instances:
+        limits = {order: limit for order, limit in ((1, step), (2, second)) if order in orders}
+        if not qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:],
+                                           upper[free_from:], limits):
+            continue
+        proven += 1
+        rows, joints = x_ref.shape
+        solver = bench_qp.ExactRateSolver(rows, free_from, joints)
+        # piqp with the other limit switched off (a huge limit) where only one is tested.
+        huge = np.full(joints, 1e3)
+        assert solver.solve(x_ref, free_from, lower, upper, limits.get(1, huge),
+                            limits.get(2, huge)) is None
+    assert proven >= 5
+
+
+def test_a_seam_no_sample_can_follow_is_recognised_before_any_round():
+    # The frozen part moves at twice the step limit (the seam): proven without a QP round.
+    x_ref, free_from, lower, upper, step, second = _seam_instance()
+    x_ref = 2.0 * x_ref
+    assert qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:], upper[free_from:],
+                                       {1: step, 2: second})
+    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
+        x_ref, free_from, lower, upper, step, second)
+    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(x_ref, free_from, lower, upper)
+    assert result.status == 'solved_without_rate_limits'
+    assert result.iterations == box.iterations
+    np.testing.assert_array_equal(result.eps, box.eps)

@@ -68,8 +68,13 @@ class LipoConfig:
     solver_time_limit_s: float = 0.02
     # Most rounds of 34 OSQP iterations per QP; rounds stop as soon as a duality-gap bound
     # certifies the answer within 1 % of the optimum (core/qp.py: qp.DEFAULT_MAX_ROUNDS).
-    # 1 = a fixed 34-iteration budget.
-    qp_max_rounds: int = 6
+    # 1 = a fixed 34-iteration budget. 3 (was 6), measured side by side: the fewest that keeps
+    # the true gap within 1 % on every bench_qp family (worst on 360 closed-loop QPs with at
+    # most 1 / 2 / 3 / 6 rounds: 23 / 2.1 / 0.61 / 0.24 %); in the one-process nodes the QP's
+    # p99 on bench_runtime's stream was 1.1-1.4 / 2.4 / 3.1-3.7 ms with 1 / 3 / 6 rounds
+    # (load average 4.5-8) and one round vs six left the demo's 400 Hz jerk unchanged (20.58 vs
+    # 20.57 rad/s^3): rounds beyond what the 1 % needs only cost chunk -> plan time.
+    qp_max_rounds: int = 3
     # With a kinematic chain attached to the timeline, eps is shrunk per step so that the
     # worst-case tip deviation stays within this (0 = only report the deviation).
     task_space_tolerance_mm: float = 0.0

@@ -54,6 +54,34 @@ How it is solved, and why (measured on the 2-core development machine, 50 x 7 un
   1 %, 60 QPs per family: offsets on 1 / 2 joints 1.10 (2) / 1.08 (2), gripper step 1.03 (2),
   mixed 1.15 (2), closed-loop 2.43 (4). Starting at the RMS fit and then alternating it halved
   with the stiffest: 1.13, 1.12, 1.43, 1.50, 2.77 (5); a constant RMS rho: up to 6 rounds.
+* ``DEFAULT_MAX_ROUNDS`` (``qp_max_rounds``) 3, was 6 (issue 12: in the one-process demo chunk
+  -> plan p99 rose to 11-30 ms with the certified rounds), decided by gap and runtime side by
+  side (2026-12-18, load average 3-8 on the 2 cores, so times as ratios within one run). Gap
+  (true, against piqp at 1e-10): on 360 closed-loop QPs (bench_qp's ``policy`` family, the one
+  that needs most rounds) the certificate reached 1 % after 1 / 2 / 3 / 4 rounds on 2 / 177 /
+  156 / 25 of them, and the worst true gap with at most 1 / 2 / 3 / 4 / 6 rounds was 23 / 2.1 /
+  0.61 / 0.24 / 0.24 %; on the transition families 3 rounds gave the same worst gaps as 6
+  (bench_qp, 150 QPs a family, three runs: 0.13-0.26 %; policy 0.35 % against 0.21 %). So 3
+  is the fewest that keeps every bench_qp family within 1 % (2 left 1.5-2.1 % on the policy
+  QPs, 1 up to 23 %); the certificate then sometimes stops short of certifying 1 % while the
+  true gap is below it (the bound is 2-5x the true gap). Runtime: bench_runtime's stream QPs
+  (smooth motion with a per-chunk bias of up to 10 mrad: the optimum keeps ~1.5 % of the
+  reference's jerk, the most rounds of anything measured) take 4.7 rounds on average with 6
+  (worst true gap 1.5 %) and 3.0 with 3 (worst 4.3-6.6 %, over 1 % on 59 of 150). In the
+  nodes (bench_runtime, one process, 30 s rows; 1 and 6 rounds three runs, 3 two, 2 one) the
+  QP took p50 / p99 0.67-0.78 / 1.08-1.38 ms with 1 round, 1.06 / 1.47 with 2, 1.79-2.10 /
+  2.40-3.29 with 3 and 2.42-2.62 / 3.13-3.74 with 6 on the stream scenario, and chunk -> plan
+  published p99 2.66-2.84, 2.69, 4.34-5.09 and 4.39-5.54 ms (heavy scenario, whose QPs
+  certify sooner: 2.32-3.79, 2.58, 3.92-4.72, 3.25-5.68 ms). So 3 rounds instead of 6 takes a
+  fifth off the QP's median there; the rest of the gap to one round (~2 ms at p99) is the price
+  of the 1 % target. One round instead of six changed the demo recording's
+  400 Hz jerk by 0.05 % (20.58 vs 20.57 rad/s^3): the rounds buy the 1 % target, not visible
+  smoothness. Measured and not taken: stopping at an absolute gap (1e-5 - 1e-4 of the
+  reference's jerk) saved no rounds on the stream QPs (their 1 % is 1.5e-4 of it) and left
+  1.6-3.6 % on the closed-loop ones; halving rho faster per round (0.35^k or 0.25^k instead of
+  0.5^k) took the stream QPs from 4.7 to 4.1-4.3 rounds but gripper steps to 6; warm-starting
+  from the box-projected unconstrained minimiser (a banded Cholesky solve) needed more rounds
+  everywhere (stream QPs 4.7 -> 5.6; over 1 % after 6 rounds on 32 of 100 instead of 1).
 * Every solve starts cold. Warm-starting from the previous chunk's solution, which belongs to a
   different reference and different bounds, turned a 40-iteration solve into 18x the optimal
   jerk on one instance out of 40; starting from zero never did. Same input, same answer.
@@ -73,22 +101,54 @@ limit somewhere, by a little), at the default 20 ms budget:
 
 * The previous method, OSQP at 1e-8 tolerances with adaptive rho and polishing, needed 2 500 -
   6 750 iterations (median 24 ms here): 47 of 60 QPs ended in fallback_time_limit.
-* Now: the box path's settings with ``RATE_LIMITED_RHO_FACTOR`` (2) times its rho fit, then an
-  exact repair: forward over the free rows (from the first difference that breaks a limit),
+* Then: the box path's settings with ``RATE_LIMITED_RHO_FACTOR`` (2) times its rho fit, then
+  an exact repair: forward over the free rows (from the first difference that breaks a limit),
   each sample is clamped into what the box, the step limit from the previous sample and the
   second-difference limit from the two before allow, with ``REPAIR_MARGIN_RAD`` to spare for
-  rounding, and the result is checked. Another round follows only while the repair finds no way
-  through or adds more than ``RATE_REPAIR_TOLERANCE`` (1 %) to the iterate's jerk, up to
-  ``RATE_LIMITED_MAX_ROUNDS``. On 96 feasible QPs: mean 34 iterations (one round; at most
-  two), gap to piqp median 3.8e-4, worst 5.1e-3, no limits dropped. With the plain rho fit
-  (40-iteration rounds): one repair 3.4x the optimal jerk (greedy clamping from a poor
-  iterate); with half of it, gaps up to 2.4 %; limits tightened by 1-5 % inside the QP (so
-  that less repair is needed) only made the worst gaps larger. bench_qp, 200 QPs, one run:
-  fallbacks 0 (before: 133), limit excess 0, gap median 4.1e-4, worst 4.3e-3, median time
-  0.82x piqp's (before: 6.8x). The limits are infeasible from this start for about one QP in
-  four of this family (56 of 200; piqp finds exactly the same 56): those are solved without
-  the limits, status ``solved_without_rate_limits``. p99 is the machine's (piqp's p99 was as
-  high in the same run: 12 ms at a load average of 6 on 2 cores).
+  rounding, and the result is checked. On 96 feasible QPs: gap to piqp median 3.8e-4, worst
+  5.1e-3. With the plain rho fit (40-iteration rounds): one repair 3.4x the optimal jerk
+  (greedy clamping from a poor iterate); with half of it, gaps up to 2.4 %; limits tightened by
+  1-5 % inside the QP (so that less repair is needed) only made the worst gaps larger. bench_qp,
+  200 QPs: fallbacks 0 (before: 133), limit excess 0, median time 0.82x piqp's (before 6.8x).
+* Where its p99 went (issue 13 item 3: 6.3 ms on bench_qp's limits-on row, 2.2 ms over the
+  feasible QPs; target 2 ms): not set-up (every shape the timeline can pose is prepared) and not
+  rho updates (20-40 us), but the QPs the limits make infeasible from their start, about one in
+  four of this family. Each paid three rate-limited rounds (0.45 ms each, twice a box round:
+  three constraint blocks), four failed repairs (0.1-0.45 ms each) and the box-only QP: 136
+  iterations, 2.5 ms at best of 5 solves, against 0.7 ms for a feasible one. The feasible tail
+  was the few whose repair failed after round 1 (three rounds, 2.5-3 ms). Now:
+
+  - ``_rate_limits_unreachable``, before any round (40-100 us): three relaxations, each a system
+    of difference constraints on a path, decided exactly by running extremes (the step limit
+    on the samples in their box; the velocities, each in the range the box allows it on its
+    own, with the acceleration limit between consecutive ones; the positions reachable from
+    the frozen samples). They drop constraints, so they only ever prove a problem infeasible
+    that is: on 1800 QPs of this family, 407 of the 408 that piqp finds infeasible, and no
+    feasible one (each relaxation also caught some the others miss: 21, 132 and 25). Those go
+    straight to the box-only problem: 0.6 ms instead of 2.5.
+  - ``RATE_LIMITED_MAX_ROUNDS`` 1 (was 3): after a failed repair, rounds 2 and 3 rescued 1 QP in
+    600 (its limits then held) and made the slowest feasible solves; at best of 3 solves per QP
+    (600 QPs) p99 1.54 / 1.92 / 2.67 ms with 1 / 2 / 3 rounds. About 1 % of the feasible QPs
+    are "thin corridors" (the optimum rides on the box and on the limits on consecutive
+    samples, so the greedy repair with its 1e-10 margin finds no way through, even from piqp's
+    optimum: 19 of 1392): their limits are dropped, as before.
+  - The repair clamps joint by joint in Python floats (the same results, bit for bit, on 1800
+    repairs; a failing repair 100 instead of 175 us).
+  - Tried and dropped: a Farkas certificate from OSQP's dual iterate after a round (y and its
+    change over a round; any y proves infeasibility when the box minimum of ``(A^T y) . x``
+    exceeds y's support over the limits, per joint): 49 of 55 infeasible QPs after one round,
+    53 after two, but the relaxations catch them before the first; the relaxations only after
+    a failed repair (free for feasible QPs): best-of-3 p99 1.7-3.8 ms against 1.5-2.3 ms
+    before the first round (600 QPs, two runs, load average 3-4).
+
+  Side by side with the previous code (2026-12-18, load average 5-7 on the 2 cores: absolute
+  times are mostly other processes' time slices). bench_qp's limits-on row, 150 QPs, three
+  runs: p99 16.4 / 17.3 / 17.0 ms against 22.0 / 20.6 / 34.3 (piqp's 16.9 / 10.3 / 47.7), p99
+  of each QP's best of 3 solves 3.0 / 1.3 / 9.4 against 7.7 / 8.4 / 15.4 ms, fallbacks 0, limit
+  excess 0, limits dropped 39 / 36 / 44 against 38 / 35 / 43 (piqp: 37 / 35 / 41 infeasible),
+  worst gap 0.4-0.5 % both. 600 QPs, three runs, best of 3: p99 1.67 / 1.50 / 1.43 ms against
+  7.59 / 8.54 / 7.48, median 0.90 / 0.94 / 0.86 against 0.83 / 0.87 / 0.79 ms (the relaxations
+  cost 40-100 us on every QP); first solves p99 9.7 / 9.6 / 9.0 against 13.4 / 12.1 / 12.9 ms.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -145,7 +205,7 @@ ABSOLUTE_GAP_FRACTION = 1e-9
 # modes move faster at a smaller rho).
 STIFF_JOINT_RHO_FACTOR = 2.0
 SMOOTH_MODES_RHO_FACTOR = 0.5
-DEFAULT_MAX_ROUNDS = 6
+DEFAULT_MAX_ROUNDS = 3
 
 # rho = RHO_GAIN * stiffness ** RHO_POWER, fitted on random LiPo-like instances.
 RHO_GAIN = 0.0168
@@ -161,13 +221,15 @@ NO_GAIN_TOLERANCE = 0.01
 # by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
 RATE_LIMITED_OSQP_SETTINGS = {}
 RATE_LIMITED_ROUNDS = 1        # before the first repair
-RATE_LIMITED_MAX_ROUNDS = 3    # while the repair finds no way through or costs too much
+RATE_LIMITED_MAX_ROUNDS = 1    # while the repair finds no way through or costs too much
 RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
 # A repair that adds more than this (relative) to the iterate's jerk asks for another round.
 RATE_REPAIR_TOLERANCE = 0.01
 RATE_LIMIT_MARGIN = 0.0
 # The repair keeps this far inside every rate limit, so rounding cannot cross it.
 REPAIR_MARGIN_RAD = 1e-10
+# Rounding allowance of the cheap infeasibility tests (in favour of "feasible").
+UNREACHABLE_TOLERANCE_RAD = 1e-12
 
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
@@ -600,12 +662,13 @@ class JerkSmoother:
         ``max_second_difference`` (J,) bounds |x[i+1] - 2 x[i] + x[i-1]| (acceleration limit *
         dt**2) on every difference that touches a free row, including the first ones, which
         reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
-        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, rounds of 34
-        iterations) goes through ``_repair_rate_limits`` and is checked (see the module
+        do the bounds on eps: OSQP's near-feasible answer (the box path's settings, one round of
+        34 iterations) goes through ``_repair_rate_limits`` and is checked (see the module
         docstring). ValueError for a limit that is negative or not finite. If no repair is found
-        (the reference or the frozen samples break the limits by more than the box can fix),
-        the box-only problem is solved instead and the status says
-        ``solved_without_rate_limits``: the bounds on eps still hold, the rate limits do not.
+        (the reference or the frozen samples break the limits by more than the box can fix;
+        ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
+        problem is solved instead and the status says ``solved_without_rate_limits``: the
+        bounds on eps still hold, the rate limits do not.
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
@@ -620,7 +683,10 @@ class JerkSmoother:
         half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
         iterations = 0
         eps = None
-        if half_width > 0.0:
+        # No repair can succeed where a relaxation of the problem has no solution: then the
+        # box-only problem at once, without a round on this one (see the module docstring).
+        unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
+        if half_width > 0.0 and not unreachable:
             scale = 1.0 / half_width
             lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
             for order, limit in sorted(limits.items()):
@@ -673,7 +739,7 @@ class JerkSmoother:
                         break
             except Exception:  # as in solve(): nothing may escape into a control loop
                 eps = None
-        if eps is None:
+        if eps is None and not unreachable:
             # The reference itself, repaired, when the QP gave nothing usable.
             eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
                                       lower_free, upper_free, limits)
@@ -756,6 +822,67 @@ def _validated_limits(num_joints, max_step_change, max_second_difference) -> dic
     return limits
 
 
+def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -> bool:
+    """
+    Tell whether cheap relaxations already prove that no point of the box meets the limits.
+
+    They drop constraints, so they only ever say True for a problem without a solution. Each
+    is a system of difference constraints on a path (``_pairwise_unreachable``, exact for
+    it): the samples in their box with the step limit (the last frozen sample included); the
+    velocities (first differences), each in the range the box and the step limit allow it on
+    its own, with the second-difference limit between consecutive ones (the frozen velocity
+    first); and the positions reachable from the frozen samples when the velocity after j steps
+    is within ``v_0 +- j a`` and the step limit (the box on the samples in between left out).
+    """
+    step, second = limits.get(1), limits.get(2)
+    num_joints = x_ref.shape[1]
+    last = x_ref[free_from - 1]
+    # Columns: the positions' range, then (with a second-difference limit) the velocities'.
+    width = num_joints if second is None else 2 * num_joints
+    low = np.empty((x_ref.shape[0] - free_from + 1, width))
+    high = np.empty_like(low)
+    position_low, position_high = low[:, :num_joints], high[:, :num_joints]
+    position_low[0] = position_high[0] = last
+    np.add(x_ref[free_from:], lower_free, out=position_low[1:])
+    np.add(x_ref[free_from:], upper_free, out=position_high[1:])
+    if second is None:
+        return _pairwise_unreachable(low, high, step)
+    speed = np.inf if step is None else step
+    velocity = last - x_ref[free_from - 2]
+    velocity_low, velocity_high = low[:, num_joints:], high[:, num_joints:]
+    velocity_low[0] = velocity_high[0] = velocity
+    np.maximum(position_low[1:] - position_high[:-1], -speed, out=velocity_low[1:])
+    np.minimum(position_high[1:] - position_low[:-1], speed, out=velocity_high[1:])
+    # Reachable from the frozen samples: the velocity j steps on is within v_0 +- j a.
+    growth = np.arange(1.0, low.shape[0])[:, None] * second
+    tolerance = UNREACHABLE_TOLERANCE_RAD
+    if ((position_low[1:] - last
+         > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance).any()
+            or (position_high[1:] - last
+                < np.maximum(velocity - growth, -speed).cumsum(axis=0) - tolerance).any()):
+        return True
+    if step is None:
+        return _pairwise_unreachable(velocity_low, velocity_high, second)
+    return _pairwise_unreachable(low, high, np.concatenate([step, second]))
+
+
+def _pairwise_unreachable(low, high, step) -> bool:
+    """
+    Tell whether no sequence with low <= y_k <= high (rows) and |y_k - y_(k-1)| <= step exists.
+
+    A system of difference constraints on a path: feasible exactly when ``low_k - high_i <= (k
+    - i) step`` and ``low_i - high_k <= (k - i) step`` for all i < k (running extremes). An
+    empty interval (low > high) is caught as the pair i = k.
+    """
+    tolerance = UNREACHABLE_TOLERANCE_RAD
+    reach = np.arange(float(low.shape[0]))[:, None] * step
+    lowest_high = np.minimum.accumulate(high - reach, axis=0)
+    if (low - reach > lowest_high + tolerance).any():
+        return True
+    highest_low = np.maximum.accumulate(low + reach, axis=0)
+    return bool((high + reach < highest_low - tolerance).any())
+
+
 def _rate_excess_rows(positions, free_from, limits, room):
     """Return a (rows, J) mask: differences ending at that row exceed ``room`` (per order)."""
     num_rows, num_joints = positions.shape
@@ -772,7 +899,7 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
 
     From the first difference that breaks a limit, each sample is clamped into the interval
     that the box, the step limit from the previous sample and the second-difference limit from
-    the two before allow (all joints that need it at once); samples that already fit are left
+    the two before allow (joint by joint: they are independent); samples that already fit are left
     as they are, so the sweep ends two unchanged rows after the last violation. The limits are
     met with a margin of ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross
     them; the result is checked as the tests check it. None when some interval is empty
@@ -783,37 +910,40 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
     eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
     room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
     over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
-    joints = np.flatnonzero(over.any(axis=0))
-    if joints.size:
-        x = x_ref[:, joints] + eps[:, joints]
-        low_box = x_ref[free_from:, joints] + lower_free[:, joints]
-        high_box = x_ref[free_from:, joints] + upper_free[:, joints]
-        rows = np.flatnonzero(over[:, joints].any(axis=1))
+    step, second = room.get(1), room.get(2)
+    for joint in np.flatnonzero(over.any(axis=0)):
+        # One joint at a time in Python floats: a few tens of rows, where numpy's per-call
+        # cost on 7-element rows made a repair 0.1-0.45 ms.
+        rows = np.flatnonzero(over[:, joint])
+        x = (x_ref[:, joint] + eps[:, joint]).tolist()
+        low_box = (x_ref[free_from:, joint] + lower_free[:, joint]).tolist()
+        high_box = (x_ref[free_from:, joint] + upper_free[:, joint]).tolist()
+        joint_step = None if step is None else float(step[joint])
+        joint_second = None if second is None else float(second[joint])
         last_violation = int(rows[-1])
-        step, second = room.get(1), room.get(2)
-        step = None if step is None else step[joints]
-        second = None if second is None else second[joints]
         unchanged = 0
         for row in range(int(rows[0]), num_rows):
             if row > last_violation and unchanged >= 2:
                 break
             low = low_box[row - free_from]
             high = high_box[row - free_from]
-            if step is not None:
-                low = np.maximum(low, x[row - 1] - step)
-                high = np.minimum(high, x[row - 1] + step)
-            if second is not None:
+            if joint_step is not None:
+                previous = x[row - 1]
+                low = max(low, previous - joint_step)
+                high = min(high, previous + joint_step)
+            if joint_second is not None:
                 predicted = 2.0 * x[row - 1] - x[row - 2]
-                low = np.maximum(low, predicted - second)
-                high = np.minimum(high, predicted + second)
-            if np.any(low > high):
+                low = max(low, predicted - joint_second)
+                high = min(high, predicted + joint_second)
+            if low > high:
                 return None
-            clamped = np.minimum(np.maximum(x[row], low), high)
-            unchanged = unchanged + 1 if np.array_equal(clamped, x[row]) else 0
+            value = x[row]
+            clamped = low if value < low else (high if value > high else value)
+            unchanged = unchanged + 1 if clamped == value else 0
             x[row] = clamped
-        eps[free_from:, joints] = np.minimum(np.maximum(
-            x[free_from:] - x_ref[free_from:, joints], lower_free[:, joints]),
-            upper_free[:, joints])
+        eps[free_from:, joint] = np.minimum(np.maximum(
+            np.array(x[free_from:]) - x_ref[free_from:, joint], lower_free[:, joint]),
+            upper_free[:, joint])
     if _rate_excess_rows(x_ref + eps, free_from, limits, limits).any():
         return None
     return eps
