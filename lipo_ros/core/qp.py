@@ -221,7 +221,7 @@ NO_GAIN_TOLERANCE = 0.01
 # by RATE_LIMIT_MARGIN (relative), then an exact repair (see solve_rate_limited).
 RATE_LIMITED_OSQP_SETTINGS = {}
 RATE_LIMITED_ROUNDS = 1        # before the first repair
-RATE_LIMITED_MAX_ROUNDS = 1    # while the repair finds no way through or costs too much
+RATE_LIMITED_MAX_ROUNDS = 1    # more rounds after a failed repair rescued 1 QP in 600 (docstring)
 RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
 # A repair that adds more than this (relative) to the iterate's jerk asks for another round.
 RATE_REPAIR_TOLERANCE = 0.01
