@@ -307,10 +307,9 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
                      output_mode='jtc_point'):
     """Child process (split layout): the ``interpolator`` executable's node, measured."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from lipo_ros.nodes.common import freeze_startup_objects, SPIN_TIMEOUT_S
+    from lipo_ros.nodes.common import freeze_startup_objects, make_executor, SPIN_TIMEOUT_S
     from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
 
     rclpy.init()
@@ -319,7 +318,7 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     if not plain_executor:
         interpolator.prioritise_executor_thread()   # as the interpolator executable does
     receipts = plan_receipt_recorder(interpolator)
-    executor = SingleThreadedExecutor()
+    executor = make_executor([interpolator])   # as spin_node_main chooses it
     executor.add_node(interpolator)
     freeze_startup_objects()   # as spin_node_main does
     deadline = measure_from
@@ -500,9 +499,15 @@ class ChunkPathProbe:
 
 
 def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
-                 input_rate_hz=20.0, sim_time=False, events_executor=False,
+                 input_rate_hz=20.0, sim_time=False, executor_kind='default',
                  output_mode='jtc_point'):
-    """Run one layout for ``seconds`` against a policy process; return the measurements."""
+    """
+    Run one layout for ``seconds`` against a policy process; return the measurements.
+
+    ``executor_kind``: 'default' spins the chain's process with the executor its parameters
+    select, as the executables do (common.make_executor); 'single' / 'events' force rclpy's
+    SingleThreadedExecutor / EventsExecutor (rows '<layout> single' / '<layout> events').
+    """
     plain_executor = layout == 'split-plain'
     if plain_executor:
         layout = 'split'
@@ -514,7 +519,7 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
     from rclpy.parameter import Parameter
 
     from lipo_ros.nodes.bringup import make_chain
-    from lipo_ros.nodes.common import freeze_startup_objects
+    from lipo_ros.nodes.common import freeze_startup_objects, make_executor
 
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -530,11 +535,13 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
     interpolator = nodes[2] if layout == 'one' else None
-    if events_executor:
+    if executor_kind == 'events':
         from rclpy.experimental import EventsExecutor
         executor = EventsExecutor(context=context)
-    else:
+    elif executor_kind == 'single':
         executor = SingleThreadedExecutor(context=context)
+    else:
+        executor = make_executor(nodes, context=context)
     for node in nodes:
         executor.add_node(node)
     probe = ChunkPathProbe(receiver, smoother)
@@ -606,11 +613,12 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
             'scenario': name,
             'layout': ('split-plain' if plain_executor else layout) + (
                 f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
-                ' events' if events_executor else '') + (
+                f' {executor_kind}' if executor_kind != 'default' else '') + (
                 ' window' if output_mode == 'jtc_window' else ''),
             'output_mode': output_mode,
             'seconds': seconds,
             'executor_cpu_percent': executor_cpu_percent,
+            'executor': type(executor).__name__,
             'input_rate_hz': input_rate_hz,
             'sim_time': sim_time,
             'chunks_accepted': accepted,
@@ -807,9 +815,14 @@ def main(argv=None):
     parser.add_argument('--qp-max-rounds', default=None,
                         help='comma-separated qp_max_rounds values, each run for every layout '
                         '(rows "<layout> r<N>"); default: the configured value only')
+    parser.add_argument('--executors', default='default',
+                        help="comma-separated executors for the chain's process, each run for "
+                        'every layout and scenario: default (what the parameters select, as '
+                        'the executables), single (SingleThreadedExecutor), events '
+                        '(rclpy.experimental.EventsExecutor); rows "<layout> single" / '
+                        '"<layout> events"')
     parser.add_argument('--events-executor', action='store_true',
-                        help="spin the chain's process with rclpy.experimental.EventsExecutor "
-                        '(rows "<layout> events")')
+                        help='same as --executors events')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
@@ -843,6 +856,10 @@ def main(argv=None):
     unknown = set(layouts) - {'one', 'split', 'split-plain'}
     if unknown:
         parser.error(f'unknown layouts {sorted(unknown)}')
+    executor_kinds = ['events'] if args.events_executor else args.executors.split(',')
+    unknown = set(executor_kinds) - {'default', 'single', 'events'}
+    if unknown:
+        parser.error(f'unknown executors {sorted(unknown)}')
     try:
         qp_rounds = ([int(r) for r in args.qp_max_rounds.split(',')] if args.qp_max_rounds
                      else [None])
@@ -859,10 +876,10 @@ def main(argv=None):
     for name in args.scenarios.split(','):
         latency, horizon, input_rate, sim_time = scenarios[name]
         modes = OUTPUT_MODES if name in window_scenarios else OUTPUT_MODES[:1]
-        for layout, rounds, mode in [(la, r, m) for la in layouts for r in qp_rounds
-                                     for m in modes]:
+        for layout, rounds, mode, kind in [(la, r, m, k) for la in layouts for r in qp_rounds
+                                           for m in modes for k in executor_kinds]:
             result = run_scenario(name, layout, seconds, latency, horizon, rounds,
-                                  input_rate, sim_time, args.events_executor, mode)
+                                  input_rate, sim_time, kind, mode)
             results.append(result)
             print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
                   f"{result['load_average'][0]:.2f}")

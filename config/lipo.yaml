@@ -80,8 +80,8 @@
     plan_topic: lipo/plan                          # smoother -> interpolator
     diagnostics_period_s: 1.0
     hardware_id: ''                 # of the /diagnostics statuses; '' = the namespace
-    events_executor: false          # rclpy's experimental EventsExecutor: far less executor
-                                    # CPU with 1 kHz /clock and joint states (README)
+    events_executor: true           # rclpy's EventsExecutor (false: SingleThreadedExecutor):
+                                    # far less executor CPU with 1 kHz inputs (README)
     # Task-space deviation bound (paper Sec. III-D): the chain base -> tip of the robot's URDF.
     # Empty tip link = off. The URDF comes from urdf_path, or else from robot_description_topic
     # (std_msgs/String, transient local, as robot_state_publisher publishes it).

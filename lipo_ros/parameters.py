@@ -226,11 +226,12 @@ NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
        "hardware_id of this node's /diagnostics statuses, which tells robots apart; empty = "
        "the node's namespace without the leading slash ('lipo_ros' in the root namespace).",
        read_only=True),
-    _S('events_executor', BOOL, False,
-       "Spin the executable's process with rclpy.experimental.EventsExecutor instead of the "
-       'SingleThreadedExecutor (experimental in Jazzy): with /clock and /joint_states at '
-       '1 kHz the executor thread used 19 % of a core instead of 49 % (bench_runtime '
-       'inputs1k); any node of the process asking for it selects it.', read_only=True),
+    _S('events_executor', BOOL, True,
+       "Spin the executable's process with rclpy.experimental.EventsExecutor (default) or, "
+       'false, with the SingleThreadedExecutor: with /clock and /joint_states at 1 kHz the '
+       'executor thread used 18-19 % of a core instead of 41-49 % (bench_runtime inputs1k); '
+       'any node of the process setting it false selects the SingleThreadedExecutor.',
+       read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')

@@ -6,6 +6,8 @@ The team's rules for node tests:
   ``domain_coordinator.domain_id()``, so parallel test runs on one machine never cross-talk;
 - all nodes of a test are spun by one ``SingleThreadedExecutor(context=ctx)``, and the test
   decides when callbacks run (``spin_until``, ``spin_pending``, ``spin_future``);
+  ``LIPO_TEST_EXECUTOR=events`` runs them with rclpy's EventsExecutor instead (the
+  executables' default, common.make_executor), to check the nodes under both;
 - time-dependent behaviour is driven with ``use_sim_time`` and :class:`SimClock`, never by
   sleeping; waits on the wall clock are upper bounds for "it never happened", not measurements.
 
@@ -35,6 +37,23 @@ from rosgraph_msgs.msg import Clock
 
 # Longest single wait inside the spin loops, so a predicate is re-checked often.
 _SPIN_SLICE_S = 0.05
+# Which executor the tests spin: 'single' (default) or 'events' (LIPO_TEST_EXECUTOR).
+TEST_EXECUTOR = os.environ.get('LIPO_TEST_EXECUTOR', 'single')
+# spin_pending under the EventsExecutor: it cannot say whether a callback is ready (no
+# wait_for_ready_callbacks, and a spin of 0 s runs nothing), so it runs what is ready for this
+# long of wall time.
+_EVENTS_PENDING_S = 0.005
+
+
+def make_test_executor(context):
+    """Return the executor the tests spin (TEST_EXECUTOR), bound to ``context``."""
+    if TEST_EXECUTOR == 'events':
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor(context=context)
+    if TEST_EXECUTOR != 'single':
+        raise ValueError(f"LIPO_TEST_EXECUTOR must be 'single' or 'events', got "
+                         f'{TEST_EXECUTOR!r}')
+    return SingleThreadedExecutor(context=context)
 
 
 class RosTestEnv:
@@ -46,7 +65,7 @@ class RosTestEnv:
         self.context = Context()
         # No arguments: pytest's own command line is not for rcl.
         rclpy.init(args=[], context=self.context, domain_id=domain_id)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = make_test_executor(self.context)
         self._nodes = []
 
     def create_node(self, name, **node_kwargs):
@@ -136,8 +155,15 @@ def spin_pending(executor, max_callbacks=10000):
     Run every callback that is ready right now, without waiting; return how many ran.
 
     This is how a test lets timers fire after :meth:`SimClock.advance` without letting more
-    wall time pass than the callbacks take.
+    wall time pass than the callbacks take. Under the EventsExecutor (which cannot tell what
+    is ready) it spins for _EVENTS_PENDING_S of wall time and returns None.
     """
+    if not hasattr(executor, 'wait_for_ready_callbacks'):
+        # Jazzy's EventsExecutor.spin() takes no timeout; spin_once runs at most one callback.
+        deadline = time.monotonic() + _EVENTS_PENDING_S
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=_EVENTS_PENDING_S / 10)
+        return None
     for ran in range(max_callbacks):
         try:
             handler, _, _ = executor.wait_for_ready_callbacks(timeout_sec=0.0)

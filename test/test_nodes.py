@@ -387,7 +387,7 @@ def test_events_executor_is_chosen_by_parameter_and_runs_the_chain(ros_env, even
             if publisher.get_subscription_count():
                 publisher.publish(JointState(name=JOINTS, position=truth(START_S).tolist()))
             executor.spin_once(timeout_sec=0.01)
-            ros_env.executor.spin_once(timeout_sec=0.0)
+            ros_env.executor.spin_once(timeout_sec=0.001)
         assert nodes[1].timeline.started and len(commands) >= 50
     finally:
         for node in nodes:

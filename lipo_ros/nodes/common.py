@@ -445,18 +445,24 @@ class StopRequest:
 
 def make_executor(nodes: Iterable[Node], context=None):
     """
-    Return rclpy's EventsExecutor if a node sets ``events_executor``, else the single-threaded one.
+    Return rclpy's EventsExecutor unless a node sets ``events_executor`` false.
 
-    The SingleThreadedExecutor rebuilds its wait set on every wake-up; at a simulator's 1 kHz
-    /clock plus joint_state_broadcaster at 1 kHz that alone took half a core (bench_runtime
-    inputs1k: 49 %, 19 % with the EventsExecutor, chunk -> plan p99 1.11x the quiet row).
-    The EventsExecutor is experimental in Jazzy, so it is opt-in.
+    The SingleThreadedExecutor rebuilds its wait set in Python on every wake-up; at a
+    simulator's 1 kHz /clock plus joint_state_broadcaster at 1 kHz that alone took 41-49 % of
+    a core, and under sim time the 400 Hz ticks (a timer in the executor) then came at
+    257-273 per second. The EventsExecutor (C++, one event per message) took 18-19 % with 397
+    ticks per second (bench_runtime inputs1k, side by side, README Benchmarks). It was
+    opt-in while it was experimental in Jazzy; every node test also runs with it
+    (LIPO_TEST_EXECUTOR=events), including sim-time timers, services, the SIGTERM stop and
+    clock jumps, so it is the default now, and ``events_executor: false`` is the way back.
+    A node without the parameter does not vote.
     """
-    if any(node.has_parameter('events_executor') and node.get_parameter('events_executor').value
-           for node in nodes):
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor(context=context)
-    return rclpy.executors.SingleThreadedExecutor(context=context)
+    nodes = list(nodes)
+    if any(node.has_parameter('events_executor')
+           and not node.get_parameter('events_executor').value for node in nodes):
+        return rclpy.executors.SingleThreadedExecutor(context=context)
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor(context=context)
 
 
 # Wall time a smooth stop on SIGINT / SIGTERM may take beyond its stop tail: well inside
