@@ -90,6 +90,26 @@ class RateLimits:
         return ratios[0], ratios[1]
 
 
+def stop_limits_for(config) -> RateLimits:
+    """
+    Return the bounds of a stop tail under ``config`` (a LipoConfig): its rate limits.
+
+    With no acceleration limit the tail decelerates at most at
+    DEFAULT_STOP_ACCELERATION_RAD_S2 (pass-through joints, e.g. a gripper, then unbounded:
+    their own steps must not stretch the arm's stop to seconds); with no velocity limit its
+    speed is not checked (a stop only slows down what the plan did). The same rule as
+    Timeline.stop_limits, for stops made outside a timeline (the interpolator run alone).
+    """
+    velocity = (None if config.velocity_limit_rad_s is None
+                else config.array('velocity_limit_rad_s'))
+    if config.acceleration_limit_rad_s2 is None:
+        acceleration = np.where(config.smoothed_joint_mask, DEFAULT_STOP_ACCELERATION_RAD_S2,
+                                np.inf)
+    else:
+        acceleration = config.array('acceleration_limit_rad_s2')
+    return RateLimits(config.action_period_s, velocity, acceleration)
+
+
 def stop_tail(last_samples: np.ndarray, tail_steps: int, lower: Optional[np.ndarray] = None,
               upper: Optional[np.ndarray] = None,
               limits: Optional[RateLimits] = None) -> np.ndarray:

@@ -60,10 +60,11 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
+from lipo_ros.core.plan import stop_limits_for, stop_tail
 from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
-                                   spin_node_main, watch_clock_jumps)
+                                   spin_node_main, STOP_MARGIN_S, watch_clock_jumps)
 from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
@@ -229,6 +230,11 @@ class Interpolator(Node):
         self._window_outputs = [o for o in self.outputs if o.group.mode == 'jtc_window']
         # Test hook (stall injection): ticks before this time are late, they publish nothing.
         self.delay_ticks_until_s = -np.inf
+        # Shutdown stop (begin_smooth_stop): run alone (plans from the topic), the interpolator
+        # brings the arm to rest itself; in the one-process chain the smoother does.
+        self._stops_alone = subscribe_plans
+        self._stop_rest_s: Optional[float] = None   # spline time at rest, once stopping
+        self.plans_ignored_stopping = 0
         if subscribe_plans:
             # raw: the callback decodes the bytes with numpy (far less GIL time than rclpy's
             # conversion to one Python object per point, taken from the 400 Hz loop).
@@ -306,6 +312,11 @@ class Interpolator(Node):
             self.follower.set_limits(*config.position_limits())
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
+        if self._stop_rest_s is not None:
+            # Shutting down: the own stop tail is in force (a smoother stopping too sends a
+            # hold plan of its own; both would be stops, the one in force stays).
+            self.plans_ignored_stopping += 1
+            return
         try:
             plan = plan_from_joint_trajectory(msg, self.joint_names)
         except ChunkError as error:
@@ -382,6 +393,58 @@ class Interpolator(Node):
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
                                 'time while the spline was built', throttle_duration_sec=2.0)
+
+    # ------------------------------------------------------------------------- shutdown
+    def begin_smooth_stop(self) -> float:
+        """
+        Bring the arm to rest from the trajectory in force; return the wall time it may take.
+
+        Called once after SIGINT / SIGTERM (common.stop_motion_smoothly) when the interpolator
+        runs alone (split deployment): before, its stream ended where it was and JTC held the
+        last point, a velocity step. The stop is the smoother's stop tail (core plan.py:
+        minimum-jerk to rest within the configured velocity / acceleration limits, or
+        DEFAULT_STOP_ACCELERATION_RAD_S2), continued from the spline's (q, qd, qdd) after
+        what was sampled and switched in like any plan (C2, core PlanFollower); plans that
+        arrive afterwards are ignored (``plans_ignored_stopping``). In the one-process chain
+        the smoother stops the arm (0 here: nothing to wait for).
+        """
+        if not self._stops_alone:
+            return 0.0
+        with self._follower_lock:
+            if not self.follower.has_plan:
+                return 0.0
+            spline = self.follower.spline
+            # The latest spline is in force from its switch time on.
+            start_s = max(self._last_sample_s, self.follower.last_switch_time_s)
+        now_s = self.get_clock().now().nanoseconds * 1e-9
+        if not math.isfinite(start_s):
+            start_s = now_s + self._point_lead_s
+        config = self.parameters.config
+        dt = config.action_period_s
+        q, qd, qdd = spline.evaluate(start_s)
+        # The motion at start_s as the last three samples of a plan (second-order Taylor).
+        offsets = dt * np.array([-2.0, -1.0, 0.0])
+        history = q + offsets[:, None] * qd + 0.5 * (offsets ** 2)[:, None] * qdd
+        tail = stop_tail(history, config.stop_tail_steps, *config.position_limits(),
+                         limits=stop_limits_for(config))
+        positions = np.vstack([history, tail])
+        switches = self.follower.num_switches
+        self._stop_rest_s = start_s + (positions.shape[0] - 3) * dt
+        self.submit_plan(start_s - 2.0 * dt, dt, positions)
+        if self.follower.num_switches == switches:
+            self.get_logger().error('shutting down: the stop could not be switched in; the '
+                                    'stream ends on the trajectory in force')
+            self._stop_rest_s = -math.inf
+            return 0.0
+        self.get_logger().info(f'shutting down: stopping smoothly (at rest in '
+                               f'{self._stop_rest_s - now_s:.3f} s)')
+        return self._stop_rest_s - now_s + STOP_MARGIN_S
+
+    def at_rest(self) -> bool:
+        """Return True once the loop sampled one period past the shutdown stop's rest time."""
+        if self._stop_rest_s is None:
+            return True
+        return self._last_sample_s >= self._stop_rest_s + 1.0 / self.rate_hz
 
     def _on_clock_jump(self, jump) -> None:
         """Hold the last command from the new time on; plans stamped before are superseded."""
@@ -530,6 +593,7 @@ class Interpolator(Node):
                        'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
                        'clock_jumps': self.clock_jumps,
+                       'plans_ignored_stopping': self.plans_ignored_stopping,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
