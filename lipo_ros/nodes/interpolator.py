@@ -42,7 +42,18 @@ cached (its points move with the tick) and keeps the 5x cost.
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
 thread cannot hold it for Python's default 5 ms; with use_sim_time an rclpy timer on the ROS
-clock drives it, so tests can step /clock deterministically.
+clock drives it, so tests can step /clock deterministically. Under wall time the spline is
+evaluated on a steady time base too (core/timebase.py): the monotonic clock plus an offset
+that follows ROS time at most 1 % faster or slower, so a system clock that is slewed or
+stepped (chrony, NTP at boot) never steps the spline time or runs it backwards; a step beyond
+clock_jump_forward_s (or back beyond 50 ms) is a clock jump (hold, then the re-anchored
+plan). ROS time stamps the windows (grid time + the offset's current difference). Before,
+the spline ran at ROS time: a step of +0.3 s (below the jump threshold) moved the command 0.3 s
+along the trajectory in one tick, one of -30 ms ran it backwards (test_interpolator_timebase).
+
+Shutdown: run alone (split deployment), SIGINT / SIGTERM switch in a stop tail to rest
+(begin_smooth_stop; within the velocity / acceleration limits or the default stop
+deceleration) before the process exits; in the one-process chain the smoother's stop does it.
 """
 
 from collections import deque
@@ -61,7 +72,9 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.core.plan import stop_limits_for, stop_tail
-from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+from lipo_ros.core.timebase import SteadyTimeBase
+from lipo_ros.nodes.common import (CLOCK_STEP_BACKWARD_S, COMMAND_QOS, declare_specs,
+                                   DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    spin_node_main, STOP_MARGIN_S, watch_clock_jumps)
@@ -250,13 +263,19 @@ class Interpolator(Node):
         # plan re-anchored at the new time arrives. Same forward threshold as the smoother.
         forward_s = (value('clock_jump_forward_s') if self.has_parameter('clock_jump_forward_s')
                      else CLOCK_JUMP_FORWARD_S)
-        # Under wall time no callback comes for a system clock step: compared per tick.
-        self._jump_handler, self._clock_steps = watch_clock_jumps(self, forward_s,
-                                                                  self._on_clock_jump)
+        # Under wall time no callback comes for a system clock step: the steady time base
+        # below sees it (its own step detection replaces the ClockStepDetector here).
+        self._jump_handler, _ = watch_clock_jumps(self, forward_s, self._on_clock_jump)
+        use_sim_time = self.get_parameter('use_sim_time').value
+        # The spline's time under wall time: the steady clock plus a slewed offset to ROS time
+        # (core/timebase.py); under sim time the ROS clock (/clock). ``steady_clock`` is the
+        # steady clock read (time.monotonic; tests inject their own).
+        self.steady_clock = time.monotonic
+        self.time_base = (None if use_sim_time
+                          else SteadyTimeBase(forward_s, CLOCK_STEP_BACKWARD_S))
 
         self._stop = threading.Event()
         self._thread = None
-        use_sim_time = self.get_parameter('use_sim_time').value
         # On a simulated clock the tick period is a matter of sim time; the wall time between
         # ticks only measures how fast the simulation runs.
         self._periods_on_ros_clock = bool(use_sim_time)
@@ -353,7 +372,7 @@ class Interpolator(Node):
         self.plans_received += 1
         explicit_time = now_s is not None      # tests drive the node in explicit time
         if not explicit_time:
-            now_s = self.get_clock().now().nanoseconds * 1e-9
+            now_s = self.spline_now_s()
         # The loop goes on sampling while the spline is built: switch a little after what it
         # will have sampled by then (twice the last build's time, at least MIN_SWITCH_MARGIN_S;
         # not a tick: at a low message rate a tick is 10 ms of reaction).
@@ -388,7 +407,7 @@ class Interpolator(Node):
             # by another caller since: prepare it again on the trajectory now in force.
             self.late_switch_builds += 1
             if not explicit_time:
-                now_s = self.get_clock().now().nanoseconds * 1e-9
+                now_s = self.spline_now_s()
             margin *= 4.0
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
@@ -416,7 +435,7 @@ class Interpolator(Node):
             spline = self.follower.spline
             # The latest spline is in force from its switch time on.
             start_s = max(self._last_sample_s, self.follower.last_switch_time_s)
-        now_s = self.get_clock().now().nanoseconds * 1e-9
+        now_s = self.spline_now_s()
         if not math.isfinite(start_s):
             start_s = now_s + self._point_lead_s
         config = self.parameters.config
@@ -446,9 +465,23 @@ class Interpolator(Node):
             return True
         return self._last_sample_s >= self._stop_rest_s + 1.0 / self.rate_hz
 
-    def _on_clock_jump(self, jump) -> None:
+    def spline_now_s(self) -> float:
+        """
+        Return the spline time now: the steady time base under wall time, else ROS time.
+
+        Plans are stamped in ROS time; the time base follows it (module timebase), so plan
+        times and the spline time agree up to the offset's slew lag.
+        """
+        if self.time_base is not None:
+            now_s = self.time_base.time_at(self.steady_clock())
+            if now_s is not None:
+                return now_s
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_clock_jump(self, jump, now_s: Optional[float] = None) -> None:
         """Hold the last command from the new time on; plans stamped before are superseded."""
-        now_s = self.get_clock().now().nanoseconds * 1e-9
+        if now_s is None:
+            now_s = self.get_clock().now().nanoseconds * 1e-9
         with self._follower_lock:
             if self.last_command is None:
                 return
@@ -462,12 +495,21 @@ class Interpolator(Node):
                                   'until the re-anchored plan arrives')
 
     def _tick(self, now: Time) -> None:
-        """Sample the current plan at ``now`` + the point lead and publish the command."""
-        wall = time.monotonic()
+        """
+        Sample the current plan at the spline time + the point lead and publish the command.
+
+        ``now`` is the ROS time of the tick. Under wall time the spline time is the steady
+        time base's (a ROS clock step is a clock jump, a slew is followed at a bounded rate,
+        module timebase); ROS time then only stamps the windows.
+        """
+        wall = self.steady_clock()
         cpu = time.thread_time()
-        t = now.nanoseconds * 1e-9
-        if self._clock_steps is not None and self._clock_steps.check(t, wall):
-            self._on_clock_jump(None)
+        ros_t = now.nanoseconds * 1e-9
+        t = ros_t
+        if self.time_base is not None:
+            t, stepped = self.time_base.update(wall, ros_t)
+            if stepped:
+                self._on_clock_jump(None, t)
         if t < self.delay_ticks_until_s:
             return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
@@ -489,6 +531,8 @@ class Interpolator(Node):
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
+        if window_outputs and self._window_stamped:
+            stamp_s += ros_t - t    # the grid time as ROS time (JTC's clock)
         for output in window_outputs:
             output.publish_window(stamp_s, window)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
