@@ -500,15 +500,13 @@ class ChunkPathProbe:
 
 def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=None,
                  input_rate_hz=20.0, sim_time=False, executor_kind='default',
-                 output_mode='jtc_point', joint_states='default'):
+                 output_mode='jtc_point'):
     """
     Run one layout for ``seconds`` against a policy process; return the measurements.
 
     ``executor_kind``: 'default' spins the chain's process with the executor its parameters
     select, as the executables do (common.make_executor); 'single' / 'events' force rclpy's
     SingleThreadedExecutor / EventsExecutor (rows '<layout> single' / '<layout> events').
-    ``joint_states``: 'callback' / 'on_demand' set the smoother's joint_states_on_demand
-    (rows '<layout> js-callback' / '<layout> js-on_demand'); 'default' leaves it.
     """
     plain_executor = layout == 'split-plain'
     if plain_executor:
@@ -533,8 +531,6 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         overrides.append(Parameter('qp_max_rounds', value=qp_max_rounds))
     if sim_time:
         overrides.append(Parameter('use_sim_time', value=True))
-    if joint_states != 'default':
-        overrides.append(Parameter('joint_states_on_demand', value=joint_states == 'on_demand'))
     nodes = make_chain(with_interpolator=(layout == 'one'), context=context,
                        parameter_overrides=overrides)
     receiver, smoother = nodes[0], nodes[1]
@@ -618,7 +614,6 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
             'layout': ('split-plain' if plain_executor else layout) + (
                 f' r{qp_max_rounds}' if qp_max_rounds is not None else '') + (
                 f' {executor_kind}' if executor_kind != 'default' else '') + (
-                f' js-{joint_states}' if joint_states != 'default' else '') + (
                 ' window' if output_mode == 'jtc_window' else ''),
             'output_mode': output_mode,
             'seconds': seconds,
@@ -828,10 +823,6 @@ def main(argv=None):
                         '"<layout> events"')
     parser.add_argument('--events-executor', action='store_true',
                         help='same as --executors events')
-    parser.add_argument('--joint-states', default='default',
-                        help='comma-separated: default, callback (a callback per joint state '
-                        'message), on_demand (taken when needed); each run for every layout, '
-                        'scenario and executor (rows "<layout> js-<mode>")')
     parser.add_argument('--out', help='write results JSON here')
     parser.add_argument('--role', default='bench', help=argparse.SUPPRESS)
     parser.add_argument('--latency', type=float, default=0.1, help=argparse.SUPPRESS)
@@ -869,10 +860,6 @@ def main(argv=None):
     unknown = set(executor_kinds) - {'default', 'single', 'events'}
     if unknown:
         parser.error(f'unknown executors {sorted(unknown)}')
-    joint_state_modes = args.joint_states.split(',')
-    unknown = set(joint_state_modes) - {'default', 'callback', 'on_demand'}
-    if unknown:
-        parser.error(f'unknown joint state modes {sorted(unknown)}')
     try:
         qp_rounds = ([int(r) for r in args.qp_max_rounds.split(',')] if args.qp_max_rounds
                      else [None])
@@ -889,11 +876,10 @@ def main(argv=None):
     for name in args.scenarios.split(','):
         latency, horizon, input_rate, sim_time = scenarios[name]
         modes = OUTPUT_MODES if name in window_scenarios else OUTPUT_MODES[:1]
-        for layout, rounds, mode, kind, states in [
-                (la, r, m, k, j) for la in layouts for r in qp_rounds for m in modes
-                for k in executor_kinds for j in joint_state_modes]:
+        for layout, rounds, mode, kind in [(la, r, m, k) for la in layouts for r in qp_rounds
+                                           for m in modes for k in executor_kinds]:
             result = run_scenario(name, layout, seconds, latency, horizon, rounds,
-                                  input_rate, sim_time, kind, mode, states)
+                                  input_rate, sim_time, kind, mode)
             results.append(result)
             print(f"\n[{name} / {result['layout']}] {seconds:.0f} s, load average "
                   f"{result['load_average'][0]:.2f}")

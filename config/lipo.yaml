@@ -65,7 +65,6 @@
     reanchor_max_mismatch_rad: 0.2  # ~/resume re-anchors at the measured state up to this
     path_tolerance_rad: 0.1         # WARN when the measured state is farther from the command
     clock_jump_forward_s: 0.5       # a forward clock step beyond this (or any back) resets
-    joint_states_on_demand: true    # take the newest joint state when needed, not per message
     # Start without joint states (simulation only) from here. Uncomment:
     # initial_positions: [0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0]
 

@@ -198,11 +198,6 @@ SMOOTHER_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('clock_jump_forward_s', DOUBLE, 0.5,
        'A forward clock jump larger than this (and any backward jump) resets the plan at the '
        'measured joint state, s.', 0.01, 100.0, read_only=True),
-    _S('joint_states_on_demand', BOOL, True,
-       'Take the newest joint state only when one is needed (start-up, each action tick while '
-       'moving for the path tolerance, resume, clock jumps) instead of a callback per '
-       'message: joint_state_broadcaster at 1 kHz then never wakes the executor; false = a '
-       'callback per message (raw bytes).', read_only=True),
 )
 
 INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (

@@ -353,40 +353,9 @@ def test_the_one_process_chain_takes_clock_with_one_subscription(ros_env):
 def test_joint_states_are_kept_raw_and_decoded_only_on_demand(ros_env):
     # At 1 kHz (joint_state_broadcaster at the controller rate) converting every message cost
     # most of a core; the smoother needs a state only at start-up (or when asked).
-    receiver, smoother, interpolator, policy, clock, recorder = chain(
-        ros_env, extra=[Parameter('joint_states_on_demand', value=False)])
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
     subscription, = [s for s in smoother.subscriptions if s.topic_name == '/joint_states']
     assert subscription.raw
-    state_node = ros_env.create_node('later_state_pub')
-    publisher = state_node.create_publisher(JointState, '/joint_states', 10)
-    assert wait_for_matched(ros_env.executor, publisher, 10.0)
-    later = (truth(START_S) + np.array([0.05, 0.0, -0.02])).tolist()
-    publisher.publish(JointState(name=JOINTS, position=later))
-    assert ros_env.spin_until(
-        lambda: list(smoother.latest_joint_state().position) == later, 5.0)
-    assert list(smoother.latest_joint_state().name) == JOINTS
-
-
-def test_joint_states_are_taken_on_demand_without_waking_the_executor(ros_env):
-    # Even raw, a callback per message woke the executor 1000 times a second at 1 kHz. By
-    # default the subscription is out of the executors' sight (not in Node.subscriptions):
-    # the newest state is taken when needed (start-up in the tick, latest_joint_state()).
-    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
-    assert smoother.timeline.started
-    assert not [s for s in smoother.subscriptions if s.topic_name == '/joint_states']
-    assert smoother._joint_state_on_demand.raw
-    state_node = ros_env.create_node('later_state_pub')
-    publisher = state_node.create_publisher(JointState, '/joint_states', 10)
-    assert wait_for_matched(ros_env.executor, publisher, 10.0)
-    later = (truth(START_S) + np.array([0.05, 0.0, -0.02])).tolist()
-    publisher.publish(JointState(name=JOINTS, position=later))
-    # Nothing is spun for it: the state is taken when asked for.
-    deadline = time.monotonic() + 5.0
-    while (list(smoother.latest_joint_state().position) != later
-           and time.monotonic() < deadline):
-        time.sleep(0.01)
-    assert list(smoother.latest_joint_state().position) == later
-    assert smoother.measured_positions(0.5) == pytest.approx(later)
     state_node = ros_env.create_node('later_state_pub')
     publisher = state_node.create_publisher(JointState, '/joint_states', 10)
     assert wait_for_matched(ros_env.executor, publisher, 10.0)

@@ -49,10 +49,6 @@ COMMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          durability=DurabilityPolicy.VOLATILE)
 # Joint states: sensor data (best effort matches both reliable and best-effort publishers).
 JOINT_STATE_QOS = qos_profile_sensor_data
-# Taken on demand (Smoother joint_states_on_demand): only the newest one is ever wanted.
-JOINT_STATE_ON_DEMAND_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                                       reliability=qos_profile_sensor_data.reliability,
-                                       durability=qos_profile_sensor_data.durability)
 DIAGNOSTICS_QOS = 10
 # As robot_state_publisher publishes the URDF: latched, so a node started later still gets it.
 ROBOT_DESCRIPTION_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,

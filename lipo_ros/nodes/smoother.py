@@ -20,8 +20,7 @@ from lipo_ros.core.qp import HISTORY_STEPS, TIME_LIMITED_STATUS
 from lipo_ros.core.task_space import TaskSpaceBound
 from lipo_ros.core.timeline import STATE_MOVING, STATE_RAMPING, STATE_STOPPING, Timeline
 from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs,
-                                   JOINT_STATE_ON_DEMAND_QOS, JOINT_STATE_QOS,
-                                   LipoParameters, PLAN_QOS,
+                                   JOINT_STATE_QOS, LipoParameters, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
                                    spin_node_main, watch_clock_jumps)
@@ -145,19 +144,8 @@ class Smoother(Node):
         # kept and decoded only when a state is needed (latest_joint_state()).
         self._joint_state_bytes: Optional[bytes] = None
         self._joint_state_arrival = -math.inf
-        on_demand = value('joint_states_on_demand')
-        subscription = self.foreign_inputs.subscribe(
-            JointState, value('joint_states_topic'), self._on_joint_state,
-            JOINT_STATE_ON_DEMAND_QOS if on_demand else JOINT_STATE_QOS, raw=True)
-        # On demand: the subscription is kept out of every executor's sight (rclpy's
-        # executors spin what Node.subscriptions lists), its reader keeps the newest message
-        # only (depth 1) and _take_joint_state() takes it when a state is needed. Even raw, a
-        # callback per message woke the executor 1000 times a second (bench_runtime inputs1k,
-        # README Benchmarks). Its incompatible-QoS event still runs in the executor.
-        self._joint_state_on_demand = None
-        if on_demand:
-            self._subscriptions.remove(subscription)
-            self._joint_state_on_demand = subscription
+        self.foreign_inputs.subscribe(JointState, value('joint_states_topic'),
+                                      self._on_joint_state, JOINT_STATE_QOS, raw=True)
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
@@ -319,40 +307,9 @@ class Smoother(Node):
     # ---------------------------------------------------------------------------- inputs
     def latest_joint_state(self) -> Optional[JointState]:
         """Return the newest joint state received (decoded now), or None before the first."""
-        self._take_joint_state()
         if self._joint_state_bytes is None:
             return None
         return deserialize_message(self._joint_state_bytes, JointState)
-
-    def _take_joint_state(self) -> None:
-        """
-        Take the newest joint state waiting on the on-demand subscription (no-op otherwise).
-
-        Its arrival (for the freshness checks, JOINT_STATE_FRESH_S) is the middleware's
-        reception time, converted to the monotonic clock: a message left waiting since the
-        publisher stopped is as old as it is, not as new as the take (0 from an rmw that does
-        not report it: the take's time).
-        """
-        subscription = self._joint_state_on_demand
-        if subscription is None:
-            return
-        while True:
-            with subscription.handle:
-                taken = subscription.handle.take_message(subscription.msg_type, True)
-            if taken is None:
-                return
-            self._joint_state_bytes = taken[0]
-            now = time.monotonic()
-            received_ns = taken[1].get('received_timestamp') or 0
-            age_s = (time.time_ns() - received_ns) * 1e-9 if received_ns > 0 else 0.0
-            self._joint_state_arrival = now - min(max(age_s, 0.0), 1e6)
-
-    def destroy_node(self):
-        """Destroy the on-demand joint state subscription (no longer the node's), then the node."""
-        if self._joint_state_on_demand is not None:
-            self._joint_state_on_demand.destroy()
-            self._joint_state_on_demand = None
-        return super().destroy_node()
 
     def measured_positions(self, max_age_s: float = math.inf):
         """
@@ -377,11 +334,7 @@ class Smoother(Node):
     def _on_joint_state(self, data: bytes) -> None:
         self._joint_state_bytes = data
         self._joint_state_arrival = time.monotonic()
-        self._start_from_joint_state()
-
-    def _start_from_joint_state(self) -> None:
-        """Start the timeline at the newest joint state, if there is one and it is usable."""
-        if self.timeline.started or self._joint_state_bytes is None:
+        if self.timeline.started:
             return
         if self.waiting_for_urdf_limits:
             self.get_logger().warning('limits_from_urdf: waiting for the URDF before starting '
@@ -548,9 +501,6 @@ class Smoother(Node):
             self._started_s = now_s
         if self._clock_steps is not None and self._clock_steps.check(now_s, time.monotonic()):
             self._on_clock_jump(None)
-        if not self.timeline.started:
-            self._take_joint_state()
-            self._start_from_joint_state()
         if not self.timeline.started:
             self._check_start_timeout(now_s)
             return
