@@ -4,7 +4,7 @@ Runtime benchmark: the real nodes in wall-clock time, in both deployment layouts
 
 Layouts, each run for every scenario in one invocation (side by side):
   one       one process hosts the chain exactly like the ``smoother`` executable (one
-            SingleThreadedExecutor for receiver + smoother + the interpolator's timer, spun
+            executor (--executors) for receiver + smoother + the interpolator's timer, spun
             at SCHED_FIFO executor_priority; the interpolator's own real-time loop thread;
             plans handed over in-process)
   split     receiver + smoother in one process (``make_chain(with_interpolator=False)``, the

@@ -229,7 +229,8 @@ NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('events_executor', BOOL, True,
        "Spin the executable's process with rclpy.experimental.EventsExecutor (default) or, "
        'false, with the SingleThreadedExecutor: with /clock and /joint_states at 1 kHz the '
-       'executor thread used 18-19 % of a core instead of 41-49 % (bench_runtime inputs1k); '
+       'executor thread used 17.5-21.6 % of a core instead of 21-41 %, and kept 354-398 of '
+       'the 400 sim-time ticks/s instead of 114-258 (bench_runtime inputs1k, 7 runs); '
        'any node of the process setting it false selects the SingleThreadedExecutor.',
        read_only=True),
 )

@@ -448,14 +448,16 @@ def make_executor(nodes: Iterable[Node], context=None):
     Return rclpy's EventsExecutor unless a node sets ``events_executor`` false.
 
     The SingleThreadedExecutor rebuilds its wait set in Python on every wake-up; at a
-    simulator's 1 kHz /clock plus joint_state_broadcaster at 1 kHz that alone took 41-49 % of
-    a core, and under sim time the 400 Hz ticks (a timer in the executor) then came at
-    257-273 per second. The EventsExecutor (C++, one event per message) took 18-19 % with 397
-    ticks per second (bench_runtime inputs1k, side by side, README Benchmarks). It was
-    opt-in while it was experimental in Jazzy; every node test also runs with it
-    (LIPO_TEST_EXECUTOR=events), including sim-time timers, services, the SIGTERM stop and
-    clock jumps, so it is the default now, and ``events_executor: false`` is the way back.
-    A node without the parameter does not vote.
+    simulator's 1 kHz /clock plus joint_state_broadcaster at 1 kHz that took 21-41 % of a
+    core (while its process took only 378-766 of the 1000 messages a second), and under sim
+    time the 400 Hz ticks (a timer in the executor) came at 114-258 per second. The
+    EventsExecutor (C++, one event per message) took 17.5-21.6 % with 354-398 ticks per
+    second (bench_runtime inputs1k, 7 runs, each side by side; README Benchmarks). It was
+    opt-in while it was experimental in Jazzy; the node tests also run with it
+    (LIPO_TEST_EXECUTOR=events: sim-time timers, services, the SIGTERM stops, clock jumps
+    pass; at the first /clock its 400 Hz timer once fires twice at one sim time and skips a
+    period, README), so it is the default now, and ``events_executor: false`` is the way
+    back. A node without the parameter does not vote.
     """
     nodes = list(nodes)
     if any(node.has_parameter('events_executor')
