@@ -226,11 +226,13 @@ NODE_PARAMETERS: Tuple[ParameterSpec, ...] = (
        "hardware_id of this node's /diagnostics statuses, which tells robots apart; empty = "
        "the node's namespace without the leading slash ('lipo_ros' in the root namespace).",
        read_only=True),
-    _S('events_executor', BOOL, False,
-       "Spin the executable's process with rclpy.experimental.EventsExecutor instead of the "
-       'SingleThreadedExecutor (experimental in Jazzy): with /clock and /joint_states at '
-       '1 kHz the executor thread used 19 % of a core instead of 49 % (bench_runtime '
-       'inputs1k); any node of the process asking for it selects it.', read_only=True),
+    _S('events_executor', BOOL, True,
+       "Spin the executable's process with rclpy.experimental.EventsExecutor (default) or, "
+       'false, with the SingleThreadedExecutor: with /clock and /joint_states at 1 kHz the '
+       'executor thread used 17.5-21.6 % of a core instead of 21-41 %, and kept 354-398 of '
+       'the 400 sim-time ticks/s instead of 114-258 (bench_runtime inputs1k, 7 runs); '
+       'any node of the process setting it false selects the SingleThreadedExecutor.',
+       read_only=True),
 )
 
 OUTPUT_MODES = ('joint_trajectory', 'float64_array', 'both')

@@ -42,7 +42,18 @@ cached (its points move with the tick) and keeps the 5x cost.
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
 thread cannot hold it for Python's default 5 ms; with use_sim_time an rclpy timer on the ROS
-clock drives it, so tests can step /clock deterministically.
+clock drives it, so tests can step /clock deterministically. Under wall time the spline is
+evaluated on a steady time base too (core/timebase.py): the monotonic clock plus an offset
+that follows ROS time at most 1 % faster or slower, so a system clock that is slewed or
+stepped (chrony, NTP at boot) never steps the spline time or runs it backwards; a step beyond
+clock_jump_forward_s (or back beyond 50 ms) is a clock jump (hold, then the re-anchored
+plan). ROS time stamps the windows (grid time + the offset's current difference). Before,
+the spline ran at ROS time: a step of +0.3 s (below the jump threshold) moved the command 0.3 s
+along the trajectory in one tick, one of -30 ms ran it backwards (test_interpolator_timebase).
+
+Shutdown: run alone (split deployment), SIGINT / SIGTERM switch in a stop tail to rest
+(begin_smooth_stop; within the velocity / acceleration limits or the default stop
+deceleration) before the process exits; in the one-process chain the smoother's stop does it.
 """
 
 from collections import deque
@@ -60,10 +71,13 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
+from lipo_ros.core.plan import stop_limits_for, stop_tail
+from lipo_ros.core.timebase import SteadyTimeBase
+from lipo_ros.nodes.common import (CLOCK_STEP_BACKWARD_S, COMMAND_QOS, declare_specs,
+                                   DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
-                                   spin_node_main, watch_clock_jumps)
+                                   spin_node_main, STOP_MARGIN_S, watch_clock_jumps)
 from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
@@ -229,6 +243,11 @@ class Interpolator(Node):
         self._window_outputs = [o for o in self.outputs if o.group.mode == 'jtc_window']
         # Test hook (stall injection): ticks before this time are late, they publish nothing.
         self.delay_ticks_until_s = -np.inf
+        # Shutdown stop (begin_smooth_stop): run alone (plans from the topic), the interpolator
+        # brings the arm to rest itself; in the one-process chain the smoother does.
+        self._stops_alone = subscribe_plans
+        self._stop_rest_s: Optional[float] = None   # spline time at rest, once stopping
+        self.plans_ignored_stopping = 0
         if subscribe_plans:
             # raw: the callback decodes the bytes with numpy (far less GIL time than rclpy's
             # conversion to one Python object per point, taken from the 400 Hz loop).
@@ -244,13 +263,19 @@ class Interpolator(Node):
         # plan re-anchored at the new time arrives. Same forward threshold as the smoother.
         forward_s = (value('clock_jump_forward_s') if self.has_parameter('clock_jump_forward_s')
                      else CLOCK_JUMP_FORWARD_S)
-        # Under wall time no callback comes for a system clock step: compared per tick.
-        self._jump_handler, self._clock_steps = watch_clock_jumps(self, forward_s,
-                                                                  self._on_clock_jump)
+        # Under wall time no callback comes for a system clock step: the steady time base
+        # below sees it (its own step detection replaces the ClockStepDetector here).
+        self._jump_handler, _ = watch_clock_jumps(self, forward_s, self._on_clock_jump)
+        use_sim_time = self.get_parameter('use_sim_time').value
+        # The spline's time under wall time: the steady clock plus a slewed offset to ROS time
+        # (core/timebase.py); under sim time the ROS clock (/clock). ``steady_clock`` is the
+        # steady clock read (time.monotonic; tests inject their own).
+        self.steady_clock = time.monotonic
+        self.time_base = (None if use_sim_time
+                          else SteadyTimeBase(forward_s, CLOCK_STEP_BACKWARD_S))
 
         self._stop = threading.Event()
         self._thread = None
-        use_sim_time = self.get_parameter('use_sim_time').value
         # On a simulated clock the tick period is a matter of sim time; the wall time between
         # ticks only measures how fast the simulation runs.
         self._periods_on_ros_clock = bool(use_sim_time)
@@ -306,6 +331,11 @@ class Interpolator(Node):
             self.follower.set_limits(*config.position_limits())
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
+        if self._stop_rest_s is not None:
+            # Shutting down: the own stop tail is in force (a smoother stopping too sends a
+            # hold plan of its own; both would be stops, the one in force stays).
+            self.plans_ignored_stopping += 1
+            return
         try:
             plan = plan_from_joint_trajectory(msg, self.joint_names)
         except ChunkError as error:
@@ -342,7 +372,7 @@ class Interpolator(Node):
         self.plans_received += 1
         explicit_time = now_s is not None      # tests drive the node in explicit time
         if not explicit_time:
-            now_s = self.get_clock().now().nanoseconds * 1e-9
+            now_s = self.spline_now_s()
         # The loop goes on sampling while the spline is built: switch a little after what it
         # will have sampled by then (twice the last build's time, at least MIN_SWITCH_MARGIN_S;
         # not a tick: at a low message rate a tick is 10 ms of reaction).
@@ -377,15 +407,81 @@ class Interpolator(Node):
             # by another caller since: prepare it again on the trajectory now in force.
             self.late_switch_builds += 1
             if not explicit_time:
-                now_s = self.get_clock().now().nanoseconds * 1e-9
+                now_s = self.spline_now_s()
             margin *= 4.0
         self.plans_rejected += 1
         self.get_logger().error('plan dropped: the 400 Hz loop kept sampling past its switch '
                                 'time while the spline was built', throttle_duration_sec=2.0)
 
-    def _on_clock_jump(self, jump) -> None:
+    # ------------------------------------------------------------------------- shutdown
+    def begin_smooth_stop(self) -> float:
+        """
+        Bring the arm to rest from the trajectory in force; return the wall time it may take.
+
+        Called once after SIGINT / SIGTERM (common.stop_motion_smoothly) when the interpolator
+        runs alone (split deployment): before, its stream ended where it was and JTC held the
+        last point, a velocity step. The stop is the smoother's stop tail (core plan.py:
+        minimum-jerk to rest within the configured velocity / acceleration limits, or
+        DEFAULT_STOP_ACCELERATION_RAD_S2), continued from the spline's (q, qd, qdd) after
+        what was sampled and switched in like any plan (C2, core PlanFollower); plans that
+        arrive afterwards are ignored (``plans_ignored_stopping``). In the one-process chain
+        the smoother stops the arm (0 here: nothing to wait for).
+        """
+        if not self._stops_alone:
+            return 0.0
+        with self._follower_lock:
+            if not self.follower.has_plan:
+                return 0.0
+            spline = self.follower.spline
+            # The latest spline is in force from its switch time on.
+            start_s = max(self._last_sample_s, self.follower.last_switch_time_s)
+        now_s = self.spline_now_s()
+        if not math.isfinite(start_s):
+            start_s = now_s + self._point_lead_s
+        config = self.parameters.config
+        dt = config.action_period_s
+        q, qd, qdd = spline.evaluate(start_s)
+        # The motion at start_s as the last three samples of a plan (second-order Taylor).
+        offsets = dt * np.array([-2.0, -1.0, 0.0])
+        history = q + offsets[:, None] * qd + 0.5 * (offsets ** 2)[:, None] * qdd
+        tail = stop_tail(history, config.stop_tail_steps, *config.position_limits(),
+                         limits=stop_limits_for(config))
+        positions = np.vstack([history, tail])
+        switches = self.follower.num_switches
+        self._stop_rest_s = start_s + (positions.shape[0] - 3) * dt
+        self.submit_plan(start_s - 2.0 * dt, dt, positions)
+        if self.follower.num_switches == switches:
+            self.get_logger().error('shutting down: the stop could not be switched in; the '
+                                    'stream ends on the trajectory in force')
+            self._stop_rest_s = -math.inf
+            return 0.0
+        self.get_logger().info(f'shutting down: stopping smoothly (at rest in '
+                               f'{self._stop_rest_s - now_s:.3f} s)')
+        return self._stop_rest_s - now_s + STOP_MARGIN_S
+
+    def at_rest(self) -> bool:
+        """Return True once the loop sampled one period past the shutdown stop's rest time."""
+        if self._stop_rest_s is None:
+            return True
+        return self._last_sample_s >= self._stop_rest_s + 1.0 / self.rate_hz
+
+    def spline_now_s(self) -> float:
+        """
+        Return the spline time now: the steady time base under wall time, else ROS time.
+
+        Plans are stamped in ROS time; the time base follows it (module timebase), so plan
+        times and the spline time agree up to the offset's slew lag.
+        """
+        if self.time_base is not None:
+            now_s = self.time_base.time_at(self.steady_clock())
+            if now_s is not None:
+                return now_s
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_clock_jump(self, jump, now_s: Optional[float] = None) -> None:
         """Hold the last command from the new time on; plans stamped before are superseded."""
-        now_s = self.get_clock().now().nanoseconds * 1e-9
+        if now_s is None:
+            now_s = self.get_clock().now().nanoseconds * 1e-9
         with self._follower_lock:
             if self.last_command is None:
                 return
@@ -399,12 +495,21 @@ class Interpolator(Node):
                                   'until the re-anchored plan arrives')
 
     def _tick(self, now: Time) -> None:
-        """Sample the current plan at ``now`` + the point lead and publish the command."""
-        wall = time.monotonic()
+        """
+        Sample the current plan at the spline time + the point lead and publish the command.
+
+        ``now`` is the ROS time of the tick. Under wall time the spline time is the steady
+        time base's (a ROS clock step is a clock jump, a slew is followed at a bounded rate,
+        module timebase); ROS time then only stamps the windows.
+        """
+        wall = self.steady_clock()
         cpu = time.thread_time()
-        t = now.nanoseconds * 1e-9
-        if self._clock_steps is not None and self._clock_steps.check(t, wall):
-            self._on_clock_jump(None)
+        ros_t = now.nanoseconds * 1e-9
+        t = ros_t
+        if self.time_base is not None:
+            t, stepped = self.time_base.update(wall, ros_t)
+            if stepped:
+                self._on_clock_jump(None, t)
         if t < self.delay_ticks_until_s:
             return
         # The point is to be reached point_time_from_start_s from now, so it is the trajectory
@@ -426,6 +531,8 @@ class Interpolator(Node):
         self.last_command = (sample_t, q, qd, qdd)
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
+        if window_outputs and self._window_stamped:
+            stamp_s += ros_t - t    # the grid time as ROS time (JTC's clock)
         for output in window_outputs:
             output.publish_window(stamp_s, window)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
@@ -530,6 +637,7 @@ class Interpolator(Node):
                        'plans_rejected_internal_error': self.plan_internal_errors,
                        'plan_switches': self.follower.num_switches,
                        'clock_jumps': self.clock_jumps,
+                       'plans_ignored_stopping': self.plans_ignored_stopping,
                        'clamped_samples': self.follower.num_clamped_samples,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
