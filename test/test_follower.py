@@ -1,7 +1,7 @@
 """Tests of PlanFollower: the interpolator's plan switches, sampling and position guard."""
 
 from hypothesis import given, HealthCheck, settings, strategies as st
-from lipo_ros.core.follower import GUARD_FADE_S, PlanFollower
+from lipo_ros.core.follower import GUARD_FADE_S, JOIN_SMOOTH_KNOTS, PlanFollower
 from lipo_ros.core.spline import QuinticSpline
 import numpy as np
 from numpy.testing import assert_allclose
@@ -85,6 +85,7 @@ def test_switch_to_a_different_plan_is_c2(seed):
     t_switch = new_t0 + 1.3 * DT + rng.uniform(0, TICK)
     before_switch = follower.sample(t_switch)
     just_before = follower.sample(t_switch - 1e-10)
+    earlier = follower.sample(t_switch - 0.01)
     follower.set_plan(t_switch, new_t0, DT, new_plan)
     assert follower.num_switches == 2
     assert_same_state(follower.sample(t_switch), before_switch)
@@ -92,9 +93,12 @@ def test_switch_to_a_different_plan_is_c2(seed):
     just_after = follower.sample(t_switch + 1e-10)
     for left, right, atol in zip(just_before, just_after, (1e-9, 1e-7, 1e-4)):
         assert_allclose(left, right, rtol=0, atol=atol)
-    # Samples before the switch time still come from the old trajectory.
-    old_spline = QuinticSpline.through_samples(0.0, DT, old_plan)
-    assert_same_state(follower.sample(t_switch - 0.01), old_spline.evaluate(t_switch - 0.01))
+    # Samples before the switch time still come from the old trajectory (which runs through
+    # the old plan's samples after the full step it took to leave the held start).
+    assert_same_state(follower.sample(t_switch - 0.01), earlier)
+    old_times = np.arange(2, 7) * DT
+    assert_allclose([follower.sample(t)[0] for t in old_times], old_plan[2:7], rtol=0,
+                    atol=1e-12)
     # After the switch the trajectory runs exactly through the new plan's samples.
     later_times = new_t0 + np.arange(3, len(new_plan)) * DT
     q = np.array([follower.sample(t)[0] for t in later_times])
@@ -281,12 +285,16 @@ def test_a_late_plan_that_disagrees_is_joined_over_a_full_step():
     quick = QuinticSpline.from_state(t_switch, *state, 0.0, DT, late, min_first_gap_s=0.25 * DT)
     _, _, quick_acc = quick.evaluate_many(times)
     assert np.max(np.abs(quick_acc - state[2])) > 3 * np.max(np.abs(accelerations - state[2]))
-    # A plan that agrees keeps the quarter-step rule and reproduces the running spline.
+    # A plan that agrees keeps the quarter-step rule: joined at the next knot 0.4 dt away.
+    later_state = follower.sample(t_switch + DT)
     follower.set_plan(t_switch + DT, 0.0, DT, late)
-    np.testing.assert_allclose(follower.sample(t_switch + 1.5 * DT)[0],
-                               QuinticSpline.from_state(t_switch, *state, 0.0, DT, late,
-                                                        min_first_gap_s=DT).evaluate(
-                                   t_switch + 1.5 * DT)[0], atol=1e-9)
+    for min_gap_s, same in ((0.25 * DT, True), (DT, False)):
+        expected = QuinticSpline.from_state(t_switch + DT, *later_state, 0.0, DT, late,
+                                            min_first_gap_s=min_gap_s,
+                                            smooth_knots=JOIN_SMOOTH_KNOTS)
+        difference = np.max(np.abs(follower.sample(t_switch + 1.5 * DT)[0]
+                                   - expected.evaluate(t_switch + 1.5 * DT)[0]))
+        assert (difference <= 1e-9) == same
 
 
 def test_a_start_outside_the_limits_comes_back_in_without_a_jump_and_never_goes_farther():

@@ -14,6 +14,10 @@ MAX_PLAN_OFFSET_STEPS = 1e7
 # Positions past a limit by less than this are float rounding of a spline that touches it
 # (measured: 1.1e-16 on limit-aware splines): clipped, but not counted or treated as clamped.
 LIMIT_ROUNDING_RAD = 1e-12
+# A switch's new spline chooses the velocity and acceleration of this many plan knots after
+# its start to minimise the jerk integral from the running spline's state (QuinticSpline.
+# from_state, smooth_knots): the measured alternatives are in PlanFollower's docstring.
+JOIN_SMOOTH_KNOTS = 6
 # When the position guard clamps a joint, its reported velocity and acceleration fade to zero
 # over this time (and back when the joint leaves the limit), instead of stepping in one tick:
 # at 400 Hz 8 ticks, so a joint clamped at 1 rad/s changes its qd by 0.125 rad/s per tick.
@@ -203,7 +207,8 @@ class PlanFollower:
             gap = max(gap if gap is not None else 0.0, dt)
         new_spline = QuinticSpline.from_state(switch_s, q, qd, qdd, t0, dt, positions,
                                               min_first_gap_s=gap,
-                                              lower=self._lower_limits, upper=self._upper_limits)
+                                              lower=self._lower_limits, upper=self._upper_limits,
+                                              smooth_knots=JOIN_SMOOTH_KNOTS)
         # Splines that start at or after the switch are superseded; those whose successor
         # starts at or before the last time already sampled will never be sampled again.
         # (Not t_first_unused: a caller's margin can put that beyond its next samples, which

@@ -53,6 +53,7 @@ too much for a quintic). Decided by measurement:
   ``through_samples`` 2.0x (smooth) and 2.8x (step), 0.3-0.9 ms more per plan.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -479,6 +480,111 @@ def _limited_first_knot(start_state, lead_s: float, dt: float, knot_p: np.ndarra
     return knot_v, knot_a
 
 
+def _segment_jerk_form(duration_steps: float) -> np.ndarray:
+    """
+    Return the (6, 6) Q with ``x^T Q x`` the jerk integral of a quintic Hermite segment.
+
+    ``x = (p0, v0, a0, p1, v1, a1)`` in units of the grid: time in steps (velocity times dt,
+    acceleration times dt^2), the segment ``duration_steps`` long; the integral is then in
+    rad^2 / step^5 (a constant factor from rad^2 / s^5, so the same minimiser).
+    """
+    h = float(duration_steps)
+    scale = np.array([1.0, h, h * h, 1.0, h, h * h])
+    return _HERMITE_JERK_GRAM * np.outer(scale, scale) / h ** 5
+
+
+@functools.lru_cache(maxsize=16)
+def _unit_step_jerk_system(num_free: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Return (hessian, free, fixed) of ``minimum_jerk_knot_derivatives`` without its lead.
+
+    The hessian (read-only) sums the one-step segments 1..num_free over the states (start,
+    knots 0..num_free), three each; ``free`` / ``fixed`` index the free (v, a) and the rest.
+    """
+    size = 3 * (num_free + 2)
+    hessian = np.zeros((size, size))
+    unit = _segment_jerk_form(1.0)
+    for segment in range(1, num_free + 1):
+        hessian[3 * segment:3 * segment + 6, 3 * segment:3 * segment + 6] += unit
+    free = np.ravel(np.column_stack((4 + 3 * np.arange(num_free), 5 + 3 * np.arange(num_free))))
+    fixed = np.setdiff1d(np.arange(size), free)
+    for array in (hessian, free, fixed):
+        array.flags.writeable = False
+    return hessian, free, fixed
+
+
+def minimum_jerk_knot_derivatives(start_state, lead_steps: float, knot_p: np.ndarray,
+                                  knot_v: np.ndarray, knot_a: np.ndarray, dt: float,
+                                  num_free: int) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return (v, a) of knots 0..num_free-1 that minimise the jerk integral after a start state.
+
+    The trajectory runs from ``start_state`` (q, qd, qdd) over ``lead_steps`` steps to knot
+    0, then over one step per knot; knot ``num_free`` keeps its given (v, a) (the plan's),
+    and every knot keeps its position. The jerk integral over these ``num_free + 1`` quintic
+    Hermite segments is quadratic in the free (v, a), so the minimum is one linear solve of
+    size 2 num_free, the same matrix for every joint. Knots are (K, J) arrays with K >
+    num_free >= 1; the returned arrays are (num_free, J).
+    """
+    unit_hessian, free, fixed = _unit_step_jerk_system(num_free)
+    hessian = unit_hessian.copy()
+    hessian[:6, :6] += _segment_jerk_form(lead_steps)
+    states = np.empty((hessian.shape[0], knot_p.shape[1]))
+    states[0], states[1], states[2] = start_state[0], start_state[1] * dt, start_state[2] * dt * dt
+    states[3::3] = knot_p[:num_free + 1]
+    states[4::3] = knot_v[:num_free + 1] * dt
+    states[5::3] = knot_a[:num_free + 1] * (dt * dt)
+    solution = -np.linalg.solve(hessian[np.ix_(free, free)],
+                                hessian[np.ix_(free, fixed)] @ states[fixed])
+    return solution[0::2] / dt, solution[1::2] / (dt * dt)
+
+
+def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
+                           accelerations: np.ndarray, dt: float, first: int, start_state,
+                           lead_s: float, smooth_knots: int,
+                           limits: tuple[np.ndarray, np.ndarray] | None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return the plan's knot (v, a) with knots first..first+smooth_knots-1 of minimum jerk.
+
+    See ``from_state``. Only joints whose knots first..first+smooth_knots kept their
+    five-point values (not shaped, not limited) are changed; then the shape and the limit
+    conditions are enforced again as in ``_plan_knot_derivatives`` (shaped, limited, shaped),
+    so a knot that the new values would make overshoot a step or leave the limits is
+    projected like any other.
+    """
+    num_free = min(smooth_knots, positions.shape[0] - 1 - first)
+    if num_free <= 0:
+        return velocities, accelerations
+    knots = slice(first, first + num_free + 1)
+    # Five-point values at these knots need the samples two on either side.
+    low = max(first - 2, 0)
+    five_v, five_a = five_point_knot_derivatives(positions[low:first + num_free + 3], dt)
+    local = slice(first - low, first - low + num_free + 1)
+    plain = np.all((five_v[local] == velocities[knots])
+                   & (five_a[local] == accelerations[knots]), axis=0)
+    if not plain.any():
+        return velocities, accelerations
+    free_v, free_a = minimum_jerk_knot_derivatives(
+        start_state, lead_s / dt, positions[knots], velocities[knots], accelerations[knots],
+        dt, num_free)
+    velocities, accelerations = velocities.copy(), accelerations.copy()
+    free = slice(first, first + num_free)
+    velocities[free] = np.where(plain, free_v, velocities[free])
+    accelerations[free] = np.where(plain, free_a, accelerations[free])
+    velocities, accelerations, shaped = shape_preserving_knot_derivatives(
+        positions, velocities, accelerations, dt)
+    if limits is None:
+        return velocities, accelerations
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, dt,
+                                                  *limits)
+    if limited_v is velocities and limited_a is accelerations:
+        return velocities, accelerations
+    velocities, accelerations, _ = shape_preserving_knot_derivatives(
+        positions, limited_v, limited_a, dt, shaped)
+    return velocities, accelerations
+
+
 def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarray:
     """
     Return the (..., 6, J) coefficients b_k of q(s) = sum_k b_k s**k, s = (t - t_start) / h.
@@ -501,6 +607,25 @@ def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarr
         -15.0 * change + 8.0 * v0h + 7.0 * v1h + 1.5 * a0h2 - a1h2,
         6.0 * change - 3.0 * v0h - 3.0 * v1h - 0.5 * a0h2 + 0.5 * a1h2,
     ], axis=-2)
+
+
+def _hermite_jerk_gram() -> np.ndarray:
+    """Return the (6, 6) jerk Gram matrix of a unit quintic Hermite segment in its end states."""
+    # Column k: the coefficients of the segment whose k-th end value is 1, the others 0.
+    unit = np.eye(_NUM_COEFFICIENTS)[:, :, None]
+    coefficients = quintic_hermite_coefficients(
+        np.ones(_NUM_COEFFICIENTS), unit[:, 0], unit[:, 1], unit[:, 2],
+        unit[:, 3], unit[:, 4], unit[:, 5])[:, :, 0].T
+    # int_0^1 of the third derivatives of s^i and s^j.
+    powers = np.arange(_NUM_COEFFICIENTS)
+    third = powers * (powers - 1) * (powers - 2)
+    exponent = np.maximum(powers[:, None] + powers[None, :] - 5, 1)
+    moments = np.where((powers[:, None] >= 3) & (powers[None, :] >= 3),
+                       np.outer(third, third) / exponent, 0.0)
+    return coefficients.T @ moments @ coefficients
+
+
+_HERMITE_JERK_GRAM = _hermite_jerk_gram()
 
 
 class QuinticSpline:
@@ -585,7 +710,7 @@ class QuinticSpline:
     @classmethod
     def from_state(cls, t: float, q, qd, qdd, t0: float, dt: float, positions: np.ndarray,
                    min_first_gap_s: float | None = None, *, lower=None,
-                   upper=None) -> 'QuinticSpline':
+                   upper=None, smooth_knots: int = 0) -> 'QuinticSpline':
         """
         Return a spline that starts at time ``t`` in state (q, qd, qdd) and joins the plan.
 
@@ -615,6 +740,9 @@ class QuinticSpline:
         gap = 0.25 * dt if min_first_gap_s is None else float(min_first_gap_s)
         if not (math.isfinite(gap) and gap >= 0.0):
             raise ValueError(f'min_first_gap_s must be finite and >= 0, got {min_first_gap_s}')
+        if int(smooth_knots) != smooth_knots or smooth_knots < 0:
+            raise ValueError(f'smooth_knots must be an integer >= 0, got {smooth_knots}')
+        smooth_knots = int(smooth_knots)
         start_state = tuple(_validated_joint_vector(x, num_joints, name)
                             for x, name in ((q, 'q'), (qd, 'qd'), (qdd, 'qdd')))
         limits = _validated_limits(lower, upper, num_joints)
@@ -633,6 +761,10 @@ class QuinticSpline:
             knot_a = np.zeros((1, num_joints))
         else:
             velocities, accelerations = _plan_knot_derivatives(p, dt, limits)
+            if smooth_knots:
+                velocities, accelerations = _join_knot_derivatives(
+                    p, velocities, accelerations, dt, first, start_state,
+                    t0 + first * dt - t, smooth_knots, limits)
             knot_p = p[first:]
             knot_v = velocities[first:]
             knot_a = accelerations[first:]
