@@ -375,3 +375,46 @@ def test_a_switch_prepared_before_a_reset_is_refused_and_the_generation_tells():
     assert switch.generation != follower.generation
     with pytest.raises(RuntimeError):
         follower.apply(switch)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_a_late_switch_keeps_what_was_sampled_and_joins_no_rougher_than_the_plan(seed):
+    # As on the latency sweep: a chunk observed at t_o arrives late, its plan keeps the old
+    # samples up to the window d and blends away after; the interpolator switches about 1.4
+    # steps before the end of the window, where the running spline's segment already leans
+    # on the old plan's sample d + 1. Everything sampled stays bit for bit, the switch is C2,
+    # and the 400 Hz jerk around it is below the one of the spline through the samples the
+    # arm executes. (With five-point knots after the join, 1.14-1.18 times that spline's.)
+    rng = np.random.default_rng(seed)
+    num_joints, start, delay = 3, 20, 7
+    old_plan = random_plan(rng, num_joints, num_moving=76)
+    new_plan = old_plan[start:start + 50].copy()
+    s = np.clip((np.arange(50) - delay) / 6.0, 0.0, 1.0)
+    new_plan += np.outer(s ** 3 * (10 - 15 * s + 6 * s * s), rng.uniform(-0.1, 0.1, num_joints))
+    follower = PlanFollower(num_joints)
+    follower.reset(0.0, old_plan[0])
+    follower.set_plan(0.0, 0.0, DT, old_plan)
+    t_o = start * DT
+    ticks = np.arange(round((t_o - DT) / TICK), round((t_o + 20 * DT) / TICK)) * TICK
+    t_switch = t_o + (delay - 1.4) * DT
+    sampled = ticks[ticks < t_switch]
+    before = [follower.sample(t) for t in sampled]
+    first_unused = sampled[-1] + TICK
+    follower.set_plan(first_unused, t_o, DT, new_plan)
+    for t, state in zip(sampled, before):
+        assert_same_state(follower.sample(t), state)
+    just_before = follower.sample(first_unused - 1e-10)
+    just_after = follower.sample(first_unused + 1e-10)
+    for left, right, atol in zip(just_before, just_after, (1e-9, 1e-7, 1e-4)):
+        assert_allclose(left, right, rtol=0, atol=atol)
+    knots = t_o + np.arange(delay, 50) * DT
+    assert_allclose([follower.sample(t)[0] for t in knots], new_plan[delay:], rtol=0,
+                    atol=1e-12)
+    window = ticks[(ticks >= t_switch - DT) & (ticks < t_switch + 3 * DT)]
+    q = np.array([follower.sample(t)[0] for t in window])
+    executed = QuinticSpline.through_samples(0.0, DT, np.vstack((old_plan[:start], new_plan)))
+
+    def rms_jerk(positions):
+        return np.sqrt(np.mean((np.diff(positions, 3, axis=0) / TICK ** 3) ** 2))
+
+    assert rms_jerk(q) < 0.9 * rms_jerk(executed.evaluate_many(window)[0])

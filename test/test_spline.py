@@ -797,3 +797,95 @@ def test_knots_heading_into_either_limit_are_projected_onto_the_bound():
     assert projected == 4       # per joint: the knot on the limit and the one before it
     spline = QuinticSpline.through_samples(0.0, DT, positions, lower=lower, upper=upper)
     assert_inside(spline.evaluate_many(dense_times(spline))[0], lower, upper)
+
+
+def jerk_integral(spline, start, end, num=4001):
+    """Return the integral of the squared jerk over [start, end] (from dense qdd)."""
+    times = np.linspace(start, end, num)
+    qdd = spline.evaluate_many(times)[2]
+    jerk = np.diff(qdd, axis=0) / np.diff(times)[:, None]
+    return float(np.sum(jerk ** 2) * (times[1] - times[0]))
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_smooth_knots_keep_the_start_state_the_knots_and_c2_and_minimise_the_jerk(seed):
+    # The follower's join: from a state off the new plan's own spline (the running spline
+    # was aimed at the old plan's samples), the knots after the join get the (v, a) of least
+    # jerk instead of the five-point values.
+    rng = np.random.default_rng(seed)
+    t0, positions = random_plan(rng, num_moving=40, num_joints=3)
+    t_start = t0 + 9.4 * DT
+    on_plan = QuinticSpline.through_samples(t0, DT, positions).evaluate(t_start)
+    state = tuple(x + rng.uniform(-1, 1, 3) * scale
+                  for x, scale in zip(on_plan, (0.0, 0.05, 2.0)))
+    smooth_knots = 6
+    plain = QuinticSpline.from_state(t_start, *state, t0, DT, positions)
+    smooth = QuinticSpline.from_state(t_start, *state, t0, DT, positions,
+                                      smooth_knots=smooth_knots)
+    for got, requested in zip(smooth.evaluate(t_start), state):
+        assert_allclose(got, requested, rtol=0, atol=1e-12)
+    times = knot_times(t0, len(positions))
+    assert_allclose(smooth.evaluate_many(times[10:])[0], positions[10:], rtol=0, atol=1e-12)
+    assert_c2_at_knots(smooth)
+    # From the last fixed knot (10 + smooth_knots) on it is the plan's spline, bit for bit.
+    later = np.linspace(times[10 + smooth_knots] + 0.01 * DT, times[-1] - 1e-9, 200)
+    for got, expected in zip(smooth.evaluate_many(later), plain.evaluate_many(later)):
+        np.testing.assert_array_equal(got, expected)
+    end = times[10 + smooth_knots]
+    least = jerk_integral(smooth, t_start, end)
+    assert least < 0.9 * jerk_integral(plain, t_start, end)
+    # A minimum: moving any free knot's (v, a) raises the jerk integral.
+    free_v, free_a = (np.array([smooth.evaluate(t)[k] for t in times[10:16]])
+                      for k in (1, 2))
+    for _ in range(5):
+        knot_p = positions[10:]
+        v = np.vstack((free_v + rng.normal(0, 0.05, free_v.shape),
+                       plain.evaluate_many(times[16:])[1]))
+        a = np.vstack((free_a + rng.normal(0, 1.0, free_a.shape),
+                       plain.evaluate_many(times[16:])[2]))
+        durations = np.concatenate(([times[10] - t_start], np.full(len(knot_p) - 1, DT)))
+        coefficients = quintic_hermite_coefficients(
+            durations, np.vstack((state[0], knot_p[:-1])), np.vstack((state[1], v[:-1])),
+            np.vstack((state[2], a[:-1])), knot_p, v, a)
+        moved = QuinticSpline(start_time_s=t_start, start_state=state,
+                              final_position=knot_p[-1],
+                              segment_start_times_s=np.concatenate(([t_start], times[10:-1])),
+                              segment_durations_s=durations, coefficients=coefficients,
+                              num_leading_segments=1, uniform_origin_s=times[10],
+                              uniform_dt_s=DT, end_time_s=times[-1])
+        assert jerk_integral(moved, t_start, end) > least
+
+
+@pytest.mark.parametrize('offset_steps', [3.3, 8.6, 9.5])
+def test_smooth_knots_leave_steps_unshaken_and_stay_inside_the_limits(offset_steps):
+    # A gripper step and a joint on its limit next to a smooth joint: the step joint keeps
+    # its shaped knots (no ringing), the limited joint stays inside, the smooth one is joined
+    # with least jerk; C2 throughout.
+    column = np.array(STEP_COLUMNS['gripper step'] * 2)
+    smooth_column = 0.3 + 0.2 * np.sin(np.arange(column.size) * 0.3)
+    at_limit = np.minimum(0.5 + 0.3 * np.sin(np.arange(column.size) * 0.25), 0.7)
+    positions = np.column_stack((column, smooth_column, at_limit))
+    lower, upper = np.array([0.0, -1.0, -1.0]), np.array([0.04, 1.0, 0.7])
+    old = QuinticSpline.through_samples(0.0, DT, positions + [0.0, 0.0, 0.0], lower=lower,
+                                        upper=upper)
+    t = offset_steps * DT
+    state = old.evaluate(t)
+    moved = positions.copy()
+    moved[int(offset_steps) + 3:, 1] += 0.02           # the smooth joint's plan changed
+    plain = QuinticSpline.from_state(t, *state, 0.0, DT, moved, lower=lower, upper=upper)
+    smooth = QuinticSpline.from_state(t, *state, 0.0, DT, moved, lower=lower, upper=upper,
+                                      smooth_knots=6)
+    times = np.arange(t, smooth.end_time_s, 1.0 / 400.0)
+    q = smooth.evaluate_many(times)[0]
+    assert_inside(q, lower, upper)
+    assert q[:, 0].min() >= 0.0 and q[:, 0].max() <= 0.04
+    np.testing.assert_array_equal(q[:, 0], plain.evaluate_many(times)[0][:, 0])
+    assert np.abs(q[:, 1] - plain.evaluate_many(times)[0][:, 1]).max() > 1e-6
+    assert_c2_at_knots(smooth)
+
+
+def test_smooth_knots_must_be_a_non_negative_integer():
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match='smooth_knots must be an integer >= 0'):
+            QuinticSpline.from_state(0.0, [0.0], [0.0], [0.0], 0.0, DT, np.zeros((4, 1)),
+                                     smooth_knots=bad)

@@ -17,7 +17,7 @@ LIMIT_ROUNDING_RAD = 1e-12
 # A switch's new spline chooses the velocity and acceleration of this many plan knots after
 # its start to minimise the jerk integral from the running spline's state (QuinticSpline.
 # from_state, smooth_knots): the measured alternatives are in PlanFollower's docstring.
-JOIN_SMOOTH_KNOTS = 6
+JOIN_SMOOTH_KNOTS = 10
 # When the position guard clamps a joint, its reported velocity and acceleration fade to zero
 # over this time (and back when the joint leaves the limit), instead of stepping in one tick:
 # at 400 Hz 8 ticks, so a joint clamped at 1 rad/s changes its qd by 0.125 rad/s per tick.
@@ -48,7 +48,8 @@ class PlanFollower:
     (q, qd, qdd) and joins the new plan at its first knot at least a quarter step later
     (a full step when the plan disagrees with the running trajectory there: it came after
     its frozen window, or is unrelated), so the output is continuous in all three whatever
-    the new plan does.
+    the new plan does; the knots right after the join take the velocity and acceleration of
+    least jerk (``JOIN_SMOOTH_KNOTS``), every sample its plan position.
 
     Where to switch was decided by measurement (bench_motion --latency-sweep, 400 Hz RMS
     jerk / max seam acceleration step relative to the paper's offline stitching at
@@ -58,6 +59,46 @@ class PlanFollower:
     window, because the old spline reaches that knot with derivatives aimed at the old
     plan's next samples (five-point stencils), and 1.03-1.08 / 1.06-1.31 only with a window
     one step longer (33 ms later reaction to every chunk).
+
+    How the new spline joins the plan was decided by measurement next (the same sweep, all 20
+    cells: latencies 1-9 steps, +-0/1 of jitter, 4 synthetic streams of 20 s and 2 recorded
+    demo streams each; ranges over the cells of the median 400 Hz / seam ratios; (g) is
+    bench_motion's synthetic LiPo row, 400 Hz RMS jerk rad/s^3 / seam acceleration step
+    max rad/s^2). Splitting every stream's squared 400 Hz jerk by where it falls around each
+    switch, against the spline through the samples the arm executed: all of the excess was in
+    the join segment (4-28 % of the stream's total on synthetic streams at 3-9 steps, 12-16 %
+    on recorded ones), none in the running spline's last steps before the switch and none
+    after the join knot: the join has 0.25-1.25 steps to bend from a state aimed at the old
+    plan's samples to five-point derivatives aimed at the new plan's. At 1 step of latency
+    on the recorded streams (0 excess on synthetic ones) 41-79 % in the join and 14 % in the
+    step after it: an off-grid observation moves the plan's start to the next grid step, the
+    switch falls 0.2-0.5 steps after it, and the join knot (the plan's second sample) has
+    only three-point derivatives, as a plan carries no samples before its start.
+
+    - five-point knots after the join (before): 0.93-1.39 / 0.86-1.37, (g) 24.9 / 1.60.
+    - join at least half a step / a full step later: 0.93-1.23 / 0.86-1.20, (g) 23.9 / 1.54;
+      0.76-1.01 / 0.37-1.15, (g) 22.4 / 1.20, but a full step skips the next knot, a frozen
+      sample, and passed it by up to 2.1 mrad (p99 0.7 mrad; a quarter step 2e-5 rad).
+    - minimum-jerk knots (``QuinticSpline.from_state`` with ``smooth_knots`` = K: the v and
+      a of the K knots after the join minimise the jerk integral up to the next knot; every
+      knot keeps its position, C2): K = 1 0.88-1.04 / 0.68-1.15, (g) 23.5 / 1.35; K = 2
+      0.85-1.00 / 0.58-1.15, 22.5 / 1.07; K = 4 0.82-0.96 / 0.52-1.15, 21.9 / 1.03; K = 6
+      0.81-0.96 / 0.51-1.06, 21.8 / 1.03; K = 10 0.81-0.95 / 0.51-1.02, 21.7 / 1.03. The
+      join differs from the five-point one by 3e-5 rad (median; at most 0.65 mrad) whatever K.
+    - a full step and K = 3: 0.74-0.96 / 0.31-1.15, (g) 21.3 / 0.89: the skipped knot again.
+    - K = 6 only on joints without shape candidates near the join: 0.82-1.02, (g) 22.6 /
+      1.17 (most joints near a switch have rough-looking segments the shape check leaves
+      alone; the new values go through that check instead).
+
+    So the join is at least a quarter step and ``JOIN_SMOOTH_KNOTS`` = 10 knots are chosen
+    for least jerk (that also replaces the three-point knots after a plan's start). Part of
+    the gain is the interpolant, not the switch: on synthetic streams at 1 step of latency,
+    where the plans agree around the switch and there was no excess, it gives 0.88 (the
+    five-point spline is not the least-jerk one through the samples). Seam ratios above 0.95
+    remain only on the recorded streams at 7-9 steps, where the spline through lipo_ros's own
+    executed samples has the same step (its window is one step longer than the offline
+    stitching's). Cost: about 0.4 ms more per ``prepare_switch`` (50x7 plan; off the
+    real-time thread).
     """
 
     def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,

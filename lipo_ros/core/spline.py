@@ -5,8 +5,8 @@ A plan is sampled at ``t0 + i * dt``. Every knot gets a position, velocity and a
 (central differences inside, one-sided second-order formulas at the ends, rest at a held end),
 and each segment is the unique quintic matching both ends' (p, v, a). The spline is therefore C2
 by construction, exact at the knots and local: segment ``[t_i, t_i+1]`` depends on
-``p[i-1..i+2]`` only. That locality is what makes plan switches inside LiPo's frozen window
-invisible: two plans that agree on the samples around a time produce the same segments there.
+``p[i-2..i+3]`` only (five-point knot derivatives), so two plans that agree on the samples
+around a time produce the same segments there.
 
 Limits (``lower``/``upper`` on ``through_samples`` and ``from_state``, passed by the follower):
 a quintic through knots inside the limits can still pass them between knots (measured before:
@@ -23,6 +23,13 @@ machine), once per plan.
 ``from_state`` also checks its leading segment (65 points) and limits its end knot further only
 if that segment leaves the limits; a start state heading out of them is not changed (C2), so
 there the follower's guard remains the last resort.
+
+Switches (``from_state`` with ``smooth_knots``): the follower starts a new spline from the
+running one's state and lets the knots right after it take the velocity and acceleration of
+least jerk (one small linear solve, ``minimum_jerk_knot_derivatives``) instead of the
+five-point values, so the connection does not have to bend within a fraction of a step from a
+state aimed at the old plan's samples to derivatives aimed at the new plan's; positions stay
+exact at every knot. Measured alternatives: core/follower.py.
 
 Steps (``shape_preserving_knot_derivatives``): five-point derivatives across a step ring (a
 gripper step 0 -> 0.04 gave -0.0041 ... 0.0441 rad at 400 Hz; a pulse, a plateau beside a
@@ -496,10 +503,11 @@ def _segment_jerk_form(duration_steps: float) -> np.ndarray:
 @functools.lru_cache(maxsize=16)
 def _unit_step_jerk_system(num_free: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
-    Return (hessian, free, fixed) of ``minimum_jerk_knot_derivatives`` without its lead.
+    Return (free-free, free-fixed, fixed) of ``minimum_jerk_knot_derivatives`` without lead.
 
-    The hessian (read-only) sums the one-step segments 1..num_free over the states (start,
-    knots 0..num_free), three each; ``free`` / ``fixed`` index the free (v, a) and the rest.
+    The states are (start, knots 0..num_free), three each (q, v, a); the hessian sums the
+    one-step segments 1..num_free; the blocks are read-only, ``fixed`` indexes the states
+    that are not free (each knot's v and a but the last's are free).
     """
     size = 3 * (num_free + 2)
     hessian = np.zeros((size, size))
@@ -508,9 +516,10 @@ def _unit_step_jerk_system(num_free: int) -> tuple[np.ndarray, np.ndarray, np.nd
         hessian[3 * segment:3 * segment + 6, 3 * segment:3 * segment + 6] += unit
     free = np.ravel(np.column_stack((4 + 3 * np.arange(num_free), 5 + 3 * np.arange(num_free))))
     fixed = np.setdiff1d(np.arange(size), free)
-    for array in (hessian, free, fixed):
+    blocks = (hessian[np.ix_(free, free)], hessian[np.ix_(free, fixed)], fixed)
+    for array in blocks:
         array.flags.writeable = False
-    return hessian, free, fixed
+    return blocks
 
 
 def minimum_jerk_knot_derivatives(start_state, lead_steps: float, knot_p: np.ndarray,
@@ -526,16 +535,20 @@ def minimum_jerk_knot_derivatives(start_state, lead_steps: float, knot_p: np.nda
     size 2 num_free, the same matrix for every joint. Knots are (K, J) arrays with K >
     num_free >= 1; the returned arrays are (num_free, J).
     """
-    unit_hessian, free, fixed = _unit_step_jerk_system(num_free)
-    hessian = unit_hessian.copy()
-    hessian[:6, :6] += _segment_jerk_form(lead_steps)
-    states = np.empty((hessian.shape[0], knot_p.shape[1]))
+    unit_free, unit_fixed, fixed = _unit_step_jerk_system(num_free)
+    # The lead segment couples the start state (fixed: 0, 1, 2) and knot 0 (p fixed: 3;
+    # v, a free: the first two free unknowns).
+    lead = _segment_jerk_form(lead_steps)
+    free_free = unit_free.copy()
+    free_free[:2, :2] += lead[4:, 4:]
+    free_fixed = unit_fixed.copy()
+    free_fixed[:2, :4] += lead[4:, :4]
+    states = np.empty((3 * (num_free + 2), knot_p.shape[1]))
     states[0], states[1], states[2] = start_state[0], start_state[1] * dt, start_state[2] * dt * dt
     states[3::3] = knot_p[:num_free + 1]
     states[4::3] = knot_v[:num_free + 1] * dt
     states[5::3] = knot_a[:num_free + 1] * (dt * dt)
-    solution = -np.linalg.solve(hessian[np.ix_(free, free)],
-                                hessian[np.ix_(free, fixed)] @ states[fixed])
+    solution = -np.linalg.solve(free_free, free_fixed @ states[fixed])
     return solution[0::2] / dt, solution[1::2] / (dt * dt)
 
 
@@ -551,15 +564,20 @@ def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
     five-point values (not shaped, not limited) are changed; then the shape and the limit
     conditions are enforced again as in ``_plan_knot_derivatives`` (shaped, limited, shaped),
     so a knot that the new values would make overshoot a step or leave the limits is
-    projected like any other.
+    projected like any other. Where no segment beside the new knots is a shape candidate
+    (smooth data) the shape check could change nothing and the limits only the new knots, so
+    only those are checked (the same result, a third of the cost).
     """
     num_free = min(smooth_knots, positions.shape[0] - 1 - first)
     if num_free <= 0:
         return velocities, accelerations
     knots = slice(first, first + num_free + 1)
-    # Five-point values at these knots need the samples two on either side.
-    low = max(first - 2, 0)
-    five_v, five_a = five_point_knot_derivatives(positions[low:first + num_free + 3], dt)
+    # Five-point values need two samples on either side, the shape candidates of segments
+    # first-1..first+num_free-1 three before to four after them, and a slice's reflected
+    # ends reach two samples in: with 6 more on either side the slice gives the plan's.
+    low = max(first - 7, 0)
+    window = positions[low:first + num_free + 7]
+    five_v, five_a = five_point_knot_derivatives(window, dt)
     local = slice(first - low, first - low + num_free + 1)
     plain = np.all((five_v[local] == velocities[knots])
                    & (five_a[local] == accelerations[knots]), axis=0)
@@ -572,6 +590,12 @@ def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
     free = slice(first, first + num_free)
     velocities[free] = np.where(plain, free_v, velocities[free])
     accelerations[free] = np.where(plain, free_a, accelerations[free])
+    beside = slice(max(first - 1, 0) - low, first + num_free - low)
+    if not np.any(_shape_candidates(window)[beside][:, plain]):
+        if limits is not None:
+            velocities[free], accelerations[free] = limit_knot_derivatives(
+                positions[free], velocities[free], accelerations[free], dt, *limits)
+        return velocities, accelerations
     velocities, accelerations, shaped = shape_preserving_knot_derivatives(
         positions, velocities, accelerations, dt)
     if limits is None:
@@ -731,6 +755,19 @@ class QuinticSpline:
         same knots, so the C2 coincidence above still holds). The first segment starts from the
         given state, which is not changed: if that state is heading out of the limits the first
         segment may leave them (the follower's guard then acts).
+
+        ``smooth_knots`` > 0 (the follower's join, ``JOIN_SMOOTH_KNOTS``): the velocity and
+        acceleration of the first ``smooth_knots`` knots after ``t`` are those that minimise
+        the jerk integral from the start state to the knot after them, which keeps the plan's
+        values (``minimum_jerk_knot_derivatives``); positions stay the plan's, so the spline
+        still runs through every sample and is C2. A joint whose knots there were shaped or
+        limited keeps them, and the new values go through the shape and limit checks like any
+        others. The start state of a switch was aimed at the old plan's samples; five-point
+        values at the join knot make the join segment bend to the new plan within 0.25-1.25
+        steps, which was where all of the 400 Hz excess over the offline stitching came from
+        (see the follower's docstring). The coincidence with an older spline above no longer
+        holds on those segments (they are smoother instead); from the knot after them on the
+        spline is the plan's.
         """
         p = _validated_positions(positions)
         num_samples, num_joints = p.shape
