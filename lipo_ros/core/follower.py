@@ -83,22 +83,30 @@ class PlanFollower:
       a of the K knots after the join minimise the jerk integral up to the next knot; every
       knot keeps its position, C2): K = 1 0.88-1.04 / 0.68-1.15, (g) 23.5 / 1.35; K = 2
       0.85-1.00 / 0.58-1.15, 22.5 / 1.07; K = 4 0.82-0.96 / 0.52-1.15, 21.9 / 1.03; K = 6
-      0.81-0.96 / 0.51-1.06, 21.8 / 1.03; K = 10 0.81-0.95 / 0.51-1.02, 21.7 / 1.03. The
-      join differs from the five-point one by 3e-5 rad (median; at most 0.65 mrad) whatever K.
+      0.81-0.96 / 0.51-1.06, 21.8 / 1.03; K = 10 0.81-0.95 / 0.51-1.02, 21.7 / 1.03; K = 16
+      / 24 at most 0.949 / 0.948, (g) 21.6 / 21.5 (the spline from the switch on becomes the
+      least-jerk interpolant of the plan). The join differs from the five-point one by 3e-5
+      rad (median; at most 0.65 mrad) whatever K.
     - a full step and K = 3: 0.74-0.96 / 0.31-1.15, (g) 21.3 / 0.89: the skipped knot again.
     - K = 6 only on joints without shape candidates near the join: 0.82-1.02, (g) 22.6 /
       1.17 (most joints near a switch have rough-looking segments the shape check leaves
       alone; the new values go through that check instead).
 
     So the join is at least a quarter step and ``JOIN_SMOOTH_KNOTS`` = 10 knots are chosen
-    for least jerk (that also replaces the three-point knots after a plan's start). Part of
-    the gain is the interpolant, not the switch: on synthetic streams at 1 step of latency,
-    where the plans agree around the switch and there was no excess, it gives 0.88 (the
-    five-point spline is not the least-jerk one through the samples). Seam ratios above 0.95
-    remain only on the recorded streams at 7-9 steps, where the spline through lipo_ros's own
-    executed samples has the same step (its window is one step longer than the offline
-    stitching's). Cost: about 0.4 ms more per ``prepare_switch`` (50x7 plan; off the
-    real-time thread).
+    for least jerk (that also replaces the three-point knots after a plan's start). With it
+    the squared 400 Hz jerk is 0.71-0.89 of that of the spline through the executed samples
+    in every cell: no excess is left at any switch, and the 30 Hz plan is 0.98-1.01 of the
+    offline stitching's. Part of the gain is the interpolant, not the switch: on synthetic
+    streams at 1 step of latency, where the plans agree around the switch and there was no
+    excess, it gives 0.88 (the five-point spline is not the least-jerk one through the
+    samples). Seam ratios above 0.95 remain only on the recorded streams at 7-9 steps, where
+    the spline through lipo_ros's own executed samples has the same step (its window is one
+    step longer than the offline stitching's). Costs: about 0.4 ms more per
+    ``prepare_switch`` (50x7 plan; off the real-time thread); a stream's largest 400 Hz
+    acceleration changed by -8 % to +12 % (the worst at a fast throw two steps after a
+    switch; per joint up to +15 %), its peak velocity by -1.4 % to +0.2 %; clipping the new
+    knots' accelerations to the five-point ones around them did not lower that (the peak is
+    inside a segment) and cost jerk (K = 10: at most 0.968, (g) 22.1 / 1.12).
     """
 
     def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,
