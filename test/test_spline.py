@@ -889,3 +889,34 @@ def test_smooth_knots_must_be_a_non_negative_integer():
         with pytest.raises(ValueError, match='smooth_knots must be an integer >= 0'):
             QuinticSpline.from_state(0.0, [0.0], [0.0], [0.0], 0.0, DT, np.zeros((4, 1)),
                                      smooth_knots=bad)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plan=steps_beside_smooth(), limited=st.booleans(), offset_steps=st.floats(0.0, 5.0))
+def test_a_smooth_join_keeps_steps_between_their_samples_and_inside_the_limits(plan, limited,
+                                                                              offset_steps):
+    # The follower's join (smooth_knots) from the plan's own spline state: step columns keep
+    # their shape after the join knot, every column stays inside limits touching its samples,
+    # the knots keep their positions and the spline is C2.
+    positions, step_columns = plan
+    limits = ({'lower': positions.min(axis=0), 'upper': positions.max(axis=0)} if limited
+              else {})
+    old = QuinticSpline.through_samples(0.0, DT, positions, **limits)
+    t = offset_steps * DT
+    if t >= old.end_time_s - 2 * DT:
+        return
+    new = QuinticSpline.from_state(t, *old.evaluate(t), 0.0, DT, positions, smooth_knots=10,
+                                   **limits)
+    first = int(np.floor(offset_steps + 0.25)) + 1
+    times = knot_times(0.0, len(positions))[first:]
+    assert_allclose(new.evaluate_many(times)[0], positions[first:], rtol=0, atol=1e-12)
+    assert_c2_at_knots(new)
+    after = np.linspace(times[0], new.end_time_s, 40 * len(times))
+    q = new.evaluate_many(after)[0]
+    index = np.clip(np.floor(after / DT + 1e-9).astype(int), 0, len(positions) - 2)
+    padded = np.vstack((positions[:1], positions, positions[-1:]))
+    around = np.stack([padded[index + k] for k in range(4)])   # samples i-1 .. i+2
+    excess = np.maximum(q - around.max(axis=0), around.min(axis=0) - q).max(axis=0)
+    assert np.all(excess[step_columns] <= 1e-12)
+    if limited:
+        assert_inside(q, limits['lower'], limits['upper'])
