@@ -893,8 +893,8 @@ def test_smooth_knots_must_be_a_non_negative_integer():
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(plan=steps_beside_smooth(), limited=st.booleans(), offset_steps=st.floats(0.0, 5.0))
-def test_a_smooth_join_keeps_steps_between_their_samples_and_inside_the_limits(plan, limited,
-                                                                              offset_steps):
+def test_a_smooth_join_keeps_steps_between_their_samples_and_inside_the_limits(
+        plan, limited, offset_steps):
     # The follower's join (smooth_knots) from the plan's own spline state: step columns keep
     # their shape after the join knot, every column stays inside limits touching its samples,
     # the knots keep their positions and the spline is C2.
