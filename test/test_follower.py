@@ -1,7 +1,7 @@
 """Tests of PlanFollower: the interpolator's plan switches, sampling and position guard."""
 
 from hypothesis import given, HealthCheck, settings, strategies as st
-from lipo_ros.core.follower import GUARD_FADE_S, PlanFollower
+from lipo_ros.core.follower import GUARD_FADE_S, JOIN_SMOOTH_KNOTS, PlanFollower
 from lipo_ros.core.spline import QuinticSpline
 import numpy as np
 from numpy.testing import assert_allclose
@@ -85,6 +85,7 @@ def test_switch_to_a_different_plan_is_c2(seed):
     t_switch = new_t0 + 1.3 * DT + rng.uniform(0, TICK)
     before_switch = follower.sample(t_switch)
     just_before = follower.sample(t_switch - 1e-10)
+    earlier = follower.sample(t_switch - 0.01)
     follower.set_plan(t_switch, new_t0, DT, new_plan)
     assert follower.num_switches == 2
     assert_same_state(follower.sample(t_switch), before_switch)
@@ -92,9 +93,12 @@ def test_switch_to_a_different_plan_is_c2(seed):
     just_after = follower.sample(t_switch + 1e-10)
     for left, right, atol in zip(just_before, just_after, (1e-9, 1e-7, 1e-4)):
         assert_allclose(left, right, rtol=0, atol=atol)
-    # Samples before the switch time still come from the old trajectory.
-    old_spline = QuinticSpline.through_samples(0.0, DT, old_plan)
-    assert_same_state(follower.sample(t_switch - 0.01), old_spline.evaluate(t_switch - 0.01))
+    # Samples before the switch time still come from the old trajectory (which runs through
+    # the old plan's samples after the full step it took to leave the held start).
+    assert_same_state(follower.sample(t_switch - 0.01), earlier)
+    old_times = np.arange(2, 7) * DT
+    assert_allclose([follower.sample(t)[0] for t in old_times], old_plan[2:7], rtol=0,
+                    atol=1e-12)
     # After the switch the trajectory runs exactly through the new plan's samples.
     later_times = new_t0 + np.arange(3, len(new_plan)) * DT
     q = np.array([follower.sample(t)[0] for t in later_times])
@@ -281,12 +285,16 @@ def test_a_late_plan_that_disagrees_is_joined_over_a_full_step():
     quick = QuinticSpline.from_state(t_switch, *state, 0.0, DT, late, min_first_gap_s=0.25 * DT)
     _, _, quick_acc = quick.evaluate_many(times)
     assert np.max(np.abs(quick_acc - state[2])) > 3 * np.max(np.abs(accelerations - state[2]))
-    # A plan that agrees keeps the quarter-step rule and reproduces the running spline.
+    # A plan that agrees keeps the quarter-step rule: joined at the next knot 0.4 dt away.
+    later_state = follower.sample(t_switch + DT)
     follower.set_plan(t_switch + DT, 0.0, DT, late)
-    np.testing.assert_allclose(follower.sample(t_switch + 1.5 * DT)[0],
-                               QuinticSpline.from_state(t_switch, *state, 0.0, DT, late,
-                                                        min_first_gap_s=DT).evaluate(
-                                   t_switch + 1.5 * DT)[0], atol=1e-9)
+    for min_gap_s, same in ((0.25 * DT, True), (DT, False)):
+        expected = QuinticSpline.from_state(t_switch + DT, *later_state, 0.0, DT, late,
+                                            min_first_gap_s=min_gap_s,
+                                            smooth_knots=JOIN_SMOOTH_KNOTS)
+        difference = np.max(np.abs(follower.sample(t_switch + 1.5 * DT)[0]
+                                   - expected.evaluate(t_switch + 1.5 * DT)[0]))
+        assert (difference <= 1e-9) == same
 
 
 def test_a_start_outside_the_limits_comes_back_in_without_a_jump_and_never_goes_farther():
@@ -367,3 +375,46 @@ def test_a_switch_prepared_before_a_reset_is_refused_and_the_generation_tells():
     assert switch.generation != follower.generation
     with pytest.raises(RuntimeError):
         follower.apply(switch)
+
+
+@pytest.mark.parametrize('seed', SEEDS)
+def test_a_late_switch_keeps_what_was_sampled_and_joins_no_rougher_than_the_plan(seed):
+    # As on the latency sweep: a chunk observed at t_o arrives late, its plan keeps the old
+    # samples up to the window d and blends away after; the interpolator switches about 1.4
+    # steps before the end of the window, where the running spline's segment already leans
+    # on the old plan's sample d + 1. Everything sampled stays bit for bit, the switch is C2,
+    # and the 400 Hz jerk around it is below the one of the spline through the samples the
+    # arm executes. (With five-point knots after the join, 1.14-1.18 times that spline's.)
+    rng = np.random.default_rng(seed)
+    num_joints, start, delay = 3, 20, 7
+    old_plan = random_plan(rng, num_joints, num_moving=76)
+    new_plan = old_plan[start:start + 50].copy()
+    s = np.clip((np.arange(50) - delay) / 6.0, 0.0, 1.0)
+    new_plan += np.outer(s ** 3 * (10 - 15 * s + 6 * s * s), rng.uniform(-0.1, 0.1, num_joints))
+    follower = PlanFollower(num_joints)
+    follower.reset(0.0, old_plan[0])
+    follower.set_plan(0.0, 0.0, DT, old_plan)
+    t_o = start * DT
+    ticks = np.arange(round((t_o - DT) / TICK), round((t_o + 20 * DT) / TICK)) * TICK
+    t_switch = t_o + (delay - 1.4) * DT
+    sampled = ticks[ticks < t_switch]
+    before = [follower.sample(t) for t in sampled]
+    first_unused = sampled[-1] + TICK
+    follower.set_plan(first_unused, t_o, DT, new_plan)
+    for t, state in zip(sampled, before):
+        assert_same_state(follower.sample(t), state)
+    just_before = follower.sample(first_unused - 1e-10)
+    just_after = follower.sample(first_unused + 1e-10)
+    for left, right, atol in zip(just_before, just_after, (1e-9, 1e-7, 1e-4)):
+        assert_allclose(left, right, rtol=0, atol=atol)
+    knots = t_o + np.arange(delay, 50) * DT
+    assert_allclose([follower.sample(t)[0] for t in knots], new_plan[delay:], rtol=0,
+                    atol=1e-12)
+    window = ticks[(ticks >= t_switch - DT) & (ticks < t_switch + 3 * DT)]
+    q = np.array([follower.sample(t)[0] for t in window])
+    executed = QuinticSpline.through_samples(0.0, DT, np.vstack((old_plan[:start], new_plan)))
+
+    def rms_jerk(positions):
+        return np.sqrt(np.mean((np.diff(positions, 3, axis=0) / TICK ** 3) ** 2))
+
+    assert rms_jerk(q) < 0.9 * rms_jerk(executed.evaluate_many(window)[0])

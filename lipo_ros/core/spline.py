@@ -5,8 +5,8 @@ A plan is sampled at ``t0 + i * dt``. Every knot gets a position, velocity and a
 (central differences inside, one-sided second-order formulas at the ends, rest at a held end),
 and each segment is the unique quintic matching both ends' (p, v, a). The spline is therefore C2
 by construction, exact at the knots and local: segment ``[t_i, t_i+1]`` depends on
-``p[i-1..i+2]`` only. That locality is what makes plan switches inside LiPo's frozen window
-invisible: two plans that agree on the samples around a time produce the same segments there.
+``p[i-2..i+3]`` only (five-point knot derivatives), so two plans that agree on the samples
+around a time produce the same segments there.
 
 Limits (``lower``/``upper`` on ``through_samples`` and ``from_state``, passed by the follower):
 a quintic through knots inside the limits can still pass them between knots (measured before:
@@ -23,6 +23,13 @@ machine), once per plan.
 ``from_state`` also checks its leading segment (65 points) and limits its end knot further only
 if that segment leaves the limits; a start state heading out of them is not changed (C2), so
 there the follower's guard remains the last resort.
+
+Switches (``from_state`` with ``smooth_knots``): the follower starts a new spline from the
+running one's state and lets the knots right after it take the velocity and acceleration of
+least jerk (one small linear solve, ``minimum_jerk_knot_derivatives``) instead of the
+five-point values, so the connection does not have to bend within a fraction of a step from a
+state aimed at the old plan's samples to derivatives aimed at the new plan's; positions stay
+exact at every knot. Measured alternatives: core/follower.py.
 
 Steps (``shape_preserving_knot_derivatives``): five-point derivatives across a step ring (a
 gripper step 0 -> 0.04 gave -0.0041 ... 0.0441 rad at 400 Hz; a pulse, a plateau beside a
@@ -53,6 +60,7 @@ too much for a quintic). Decided by measurement:
   ``through_samples`` 2.0x (smooth) and 2.8x (step), 0.3-0.9 ms more per plan.
 """
 
+import functools
 import math
 
 import numpy as np
@@ -479,6 +487,128 @@ def _limited_first_knot(start_state, lead_s: float, dt: float, knot_p: np.ndarra
     return knot_v, knot_a
 
 
+def _segment_jerk_form(duration_steps: float) -> np.ndarray:
+    """
+    Return the (6, 6) Q with ``x^T Q x`` the jerk integral of a quintic Hermite segment.
+
+    ``x = (p0, v0, a0, p1, v1, a1)`` in units of the grid: time in steps (velocity times dt,
+    acceleration times dt^2), the segment ``duration_steps`` long; the integral is then in
+    rad^2 / step^5 (a constant factor from rad^2 / s^5, so the same minimiser).
+    """
+    h = float(duration_steps)
+    scale = np.array([1.0, h, h * h, 1.0, h, h * h])
+    return _HERMITE_JERK_GRAM * np.outer(scale, scale) / h ** 5
+
+
+@functools.lru_cache(maxsize=16)
+def _unit_step_jerk_system(num_free: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Return (free-free, free-fixed, fixed) of ``minimum_jerk_knot_derivatives`` without lead.
+
+    The states are (start, knots 0..num_free), three each (q, v, a); the hessian sums the
+    one-step segments 1..num_free; the blocks are read-only, ``fixed`` indexes the states
+    that are not free (each knot's v and a but the last's are free).
+    """
+    size = 3 * (num_free + 2)
+    hessian = np.zeros((size, size))
+    unit = _segment_jerk_form(1.0)
+    for segment in range(1, num_free + 1):
+        hessian[3 * segment:3 * segment + 6, 3 * segment:3 * segment + 6] += unit
+    free = np.ravel(np.column_stack((4 + 3 * np.arange(num_free), 5 + 3 * np.arange(num_free))))
+    fixed = np.setdiff1d(np.arange(size), free)
+    blocks = (hessian[np.ix_(free, free)], hessian[np.ix_(free, fixed)], fixed)
+    for array in blocks:
+        array.flags.writeable = False
+    return blocks
+
+
+def minimum_jerk_knot_derivatives(start_state, lead_steps: float, knot_p: np.ndarray,
+                                  knot_v: np.ndarray, knot_a: np.ndarray, dt: float,
+                                  num_free: int) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return (v, a) of knots 0..num_free-1 that minimise the jerk integral after a start state.
+
+    The trajectory runs from ``start_state`` (q, qd, qdd) over ``lead_steps`` steps to knot
+    0, then over one step per knot; knot ``num_free`` keeps its given (v, a) (the plan's),
+    and every knot keeps its position. The jerk integral over these ``num_free + 1`` quintic
+    Hermite segments is quadratic in the free (v, a), so the minimum is one linear solve of
+    size 2 num_free, the same matrix for every joint. Knots are (K, J) arrays with K >
+    num_free >= 1; the returned arrays are (num_free, J).
+    """
+    unit_free, unit_fixed, fixed = _unit_step_jerk_system(num_free)
+    # The lead segment couples the start state (fixed: 0, 1, 2) and knot 0 (p fixed: 3;
+    # v, a free: the first two free unknowns).
+    lead = _segment_jerk_form(lead_steps)
+    free_free = unit_free.copy()
+    free_free[:2, :2] += lead[4:, 4:]
+    free_fixed = unit_fixed.copy()
+    free_fixed[:2, :4] += lead[4:, :4]
+    states = np.empty((3 * (num_free + 2), knot_p.shape[1]))
+    states[0], states[1], states[2] = start_state[0], start_state[1] * dt, start_state[2] * dt * dt
+    states[3::3] = knot_p[:num_free + 1]
+    states[4::3] = knot_v[:num_free + 1] * dt
+    states[5::3] = knot_a[:num_free + 1] * (dt * dt)
+    solution = -np.linalg.solve(free_free, free_fixed @ states[fixed])
+    return solution[0::2] / dt, solution[1::2] / (dt * dt)
+
+
+def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
+                           accelerations: np.ndarray, dt: float, first: int, start_state,
+                           lead_s: float, smooth_knots: int,
+                           limits: tuple[np.ndarray, np.ndarray] | None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return the plan's knot (v, a) with knots first..first+smooth_knots-1 of minimum jerk.
+
+    See ``from_state``. Only joints whose knots first..first+smooth_knots kept their
+    five-point values (not shaped, not limited) are changed; then the shape and the limit
+    conditions are enforced again as in ``_plan_knot_derivatives`` (shaped, limited, shaped),
+    so a knot that the new values would make overshoot a step or leave the limits is
+    projected like any other. Where no segment beside the new knots is a shape candidate
+    (smooth data) the shape check could change nothing and the limits only the new knots, so
+    only those are checked (the same result, a third of the cost).
+    """
+    num_free = min(smooth_knots, positions.shape[0] - 1 - first)
+    if num_free <= 0:
+        return velocities, accelerations
+    knots = slice(first, first + num_free + 1)
+    # Five-point values need two samples on either side, the shape candidates of segments
+    # first-1..first+num_free-1 three before to four after them, and a slice's reflected
+    # ends reach two samples in: with 6 more on either side the slice gives the plan's.
+    low = max(first - 7, 0)
+    window = positions[low:first + num_free + 7]
+    five_v, five_a = five_point_knot_derivatives(window, dt)
+    local = slice(first - low, first - low + num_free + 1)
+    plain = np.all((five_v[local] == velocities[knots])
+                   & (five_a[local] == accelerations[knots]), axis=0)
+    if not plain.any():
+        return velocities, accelerations
+    free_v, free_a = minimum_jerk_knot_derivatives(
+        start_state, lead_s / dt, positions[knots], velocities[knots], accelerations[knots],
+        dt, num_free)
+    velocities, accelerations = velocities.copy(), accelerations.copy()
+    free = slice(first, first + num_free)
+    velocities[free] = np.where(plain, free_v, velocities[free])
+    accelerations[free] = np.where(plain, free_a, accelerations[free])
+    beside = slice(max(first - 1, 0) - low, first + num_free - low)
+    if not np.any(_shape_candidates(window)[beside][:, plain]):
+        if limits is not None:
+            velocities[free], accelerations[free] = limit_knot_derivatives(
+                positions[free], velocities[free], accelerations[free], dt, *limits)
+        return velocities, accelerations
+    velocities, accelerations, shaped = shape_preserving_knot_derivatives(
+        positions, velocities, accelerations, dt)
+    if limits is None:
+        return velocities, accelerations
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, dt,
+                                                  *limits)
+    if limited_v is velocities and limited_a is accelerations:
+        return velocities, accelerations
+    velocities, accelerations, _ = shape_preserving_knot_derivatives(
+        positions, limited_v, limited_a, dt, shaped)
+    return velocities, accelerations
+
+
 def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarray:
     """
     Return the (..., 6, J) coefficients b_k of q(s) = sum_k b_k s**k, s = (t - t_start) / h.
@@ -501,6 +631,25 @@ def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarr
         -15.0 * change + 8.0 * v0h + 7.0 * v1h + 1.5 * a0h2 - a1h2,
         6.0 * change - 3.0 * v0h - 3.0 * v1h - 0.5 * a0h2 + 0.5 * a1h2,
     ], axis=-2)
+
+
+def _hermite_jerk_gram() -> np.ndarray:
+    """Return the (6, 6) jerk Gram matrix of a unit quintic Hermite segment in its end states."""
+    # Column k: the coefficients of the segment whose k-th end value is 1, the others 0.
+    unit = np.eye(_NUM_COEFFICIENTS)[:, :, None]
+    coefficients = quintic_hermite_coefficients(
+        np.ones(_NUM_COEFFICIENTS), unit[:, 0], unit[:, 1], unit[:, 2],
+        unit[:, 3], unit[:, 4], unit[:, 5])[:, :, 0].T
+    # int_0^1 of the third derivatives of s^i and s^j.
+    powers = np.arange(_NUM_COEFFICIENTS)
+    third = powers * (powers - 1) * (powers - 2)
+    exponent = np.maximum(powers[:, None] + powers[None, :] - 5, 1)
+    moments = np.where((powers[:, None] >= 3) & (powers[None, :] >= 3),
+                       np.outer(third, third) / exponent, 0.0)
+    return coefficients.T @ moments @ coefficients
+
+
+_HERMITE_JERK_GRAM = _hermite_jerk_gram()
 
 
 class QuinticSpline:
@@ -585,7 +734,7 @@ class QuinticSpline:
     @classmethod
     def from_state(cls, t: float, q, qd, qdd, t0: float, dt: float, positions: np.ndarray,
                    min_first_gap_s: float | None = None, *, lower=None,
-                   upper=None) -> 'QuinticSpline':
+                   upper=None, smooth_knots: int = 0) -> 'QuinticSpline':
         """
         Return a spline that starts at time ``t`` in state (q, qd, qdd) and joins the plan.
 
@@ -606,6 +755,19 @@ class QuinticSpline:
         same knots, so the C2 coincidence above still holds). The first segment starts from the
         given state, which is not changed: if that state is heading out of the limits the first
         segment may leave them (the follower's guard then acts).
+
+        ``smooth_knots`` > 0 (the follower's join, ``JOIN_SMOOTH_KNOTS``): the velocity and
+        acceleration of the first ``smooth_knots`` knots after ``t`` are those that minimise
+        the jerk integral from the start state to the knot after them, which keeps the plan's
+        values (``minimum_jerk_knot_derivatives``); positions stay the plan's, so the spline
+        still runs through every sample and is C2. A joint whose knots there were shaped or
+        limited keeps them, and the new values go through the shape and limit checks like any
+        others. The start state of a switch was aimed at the old plan's samples; five-point
+        values at the join knot make the join segment bend to the new plan within 0.25-1.25
+        steps, which was where all of the 400 Hz excess over the offline stitching came from
+        (see the follower's docstring). The coincidence with an older spline above no longer
+        holds on those segments (they are smoother instead); from the knot after them on the
+        spline is the plan's.
         """
         p = _validated_positions(positions)
         num_samples, num_joints = p.shape
@@ -615,6 +777,9 @@ class QuinticSpline:
         gap = 0.25 * dt if min_first_gap_s is None else float(min_first_gap_s)
         if not (math.isfinite(gap) and gap >= 0.0):
             raise ValueError(f'min_first_gap_s must be finite and >= 0, got {min_first_gap_s}')
+        if int(smooth_knots) != smooth_knots or smooth_knots < 0:
+            raise ValueError(f'smooth_knots must be an integer >= 0, got {smooth_knots}')
+        smooth_knots = int(smooth_knots)
         start_state = tuple(_validated_joint_vector(x, num_joints, name)
                             for x, name in ((q, 'q'), (qd, 'qd'), (qdd, 'qdd')))
         limits = _validated_limits(lower, upper, num_joints)
@@ -633,6 +798,10 @@ class QuinticSpline:
             knot_a = np.zeros((1, num_joints))
         else:
             velocities, accelerations = _plan_knot_derivatives(p, dt, limits)
+            if smooth_knots:
+                velocities, accelerations = _join_knot_derivatives(
+                    p, velocities, accelerations, dt, first, start_state,
+                    t0 + first * dt - t, smooth_knots, limits)
             knot_p = p[first:]
             knot_v = velocities[first:]
             knot_a = accelerations[first:]
