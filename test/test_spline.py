@@ -1,6 +1,6 @@
 """Tests of the C2 quintic Hermite spline through uniformly sampled plans."""
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.spline import (knot_derivatives, limit_knot_derivatives,
                                   quintic_hermite_coefficients, QuinticSpline)
 import numpy as np
@@ -893,6 +893,11 @@ def test_smooth_knots_must_be_a_non_negative_integer():
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(plan=steps_beside_smooth(), limited=st.booleans(), offset_steps=st.floats(0.0, 5.0))
+# Found by this test after the merge: the least-jerk knots curved a held gripper by 11 urad.
+@example(plan=(np.array([[0.06094764, -0.42954912], [0.06094764, -0.41643618],
+                         [0.06094764, -0.40336481], [0.0, -0.39038042], [0.0, -0.37752813],
+                         [0.0, -0.36485261], [0.0, -0.35239789], [0.0, -0.34020725]]),
+               np.array([True, False])), limited=False, offset_steps=3.75)
 def test_a_smooth_join_keeps_steps_between_their_samples_and_inside_the_limits(
         plan, limited, offset_steps):
     # The follower's join (smooth_knots) from the plan's own spline state: step columns keep

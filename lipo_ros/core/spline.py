@@ -588,8 +588,17 @@ def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
         dt, num_free)
     velocities, accelerations = velocities.copy(), accelerations.copy()
     free = slice(first, first + num_free)
-    velocities[free] = np.where(plain, free_v, velocities[free])
-    accelerations[free] = np.where(plain, free_a, accelerations[free])
+    # A knot beside an exact plateau (a held gripper, a joint at rest) keeps its value: the
+    # least-jerk one would curve through the hold (11 urad beside a gripper step, found by
+    # test_a_smooth_join_keeps_steps_between_their_samples_and_inside_the_limits), and far
+    # from the step the samples are not rough, so the shape check would not see it.
+    steps = np.diff(positions[max(first - 1, 0):first + num_free + 1], axis=0)
+    if first == 0:
+        steps = np.vstack((np.ones_like(steps[:1]), steps))
+    held = (steps[:-1] == 0.0) | (steps[1:] == 0.0)
+    change = plain & ~held
+    velocities[free] = np.where(change, free_v, velocities[free])
+    accelerations[free] = np.where(change, free_a, accelerations[free])
     beside = slice(max(first - 1, 0) - low, first + num_free - low)
     if not np.any(_shape_candidates(window)[beside][:, plain]):
         if limits is not None:
