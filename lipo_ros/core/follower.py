@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 
+from .guard import DEFAULT_ACCELERATION_RAD_S2, RateGuard
 from .spline import QuinticSpline
 
 # Knots closer than this to the running trajectory count as "the same plan" at a switch.
@@ -57,13 +58,19 @@ class PlanFollower:
     """
 
     def __init__(self, num_joints: int, *, min_switch_gap_s: float | None = None,
-                 lower_limits=None, upper_limits=None):
+                 lower_limits=None, upper_limits=None, guard_period_s: float | None = None,
+                 velocity_limits=None, acceleration_limits=None,
+                 default_acceleration=DEFAULT_ACCELERATION_RAD_S2):
         """
         Create a follower for ``num_joints`` joints, without a trajectory yet.
 
         ``min_switch_gap_s`` is passed to ``QuinticSpline.from_state`` (None: a quarter of the
         plan's dt). The
-        optional limits clamp sampled positions as a last-resort guard.
+        optional limits clamp sampled positions as a last-resort guard. With
+        ``guard_period_s`` (the caller's tick) the rate guard (core/guard.py) keeps every
+        sample within ``velocity_limits`` / ``acceleration_limits`` ((J,) or None; without an
+        acceleration limit ``default_acceleration``, inf for none) and continuous; the
+        position guard then clips without a fade (the rate guard makes the clip continuous).
         """
         if int(num_joints) != num_joints or num_joints < 1:
             raise ValueError(f'num_joints must be a positive integer, got {num_joints}')
@@ -92,6 +99,32 @@ class PlanFollower:
         # trajectory that starts outside (a measured start beyond a limit) come back in, and
         # only stops it from going farther out.
         self._outside_q: np.ndarray | None = None
+        self._rate_guard: RateGuard | None = None
+        self._clipped_at_s = None
+        self._num_guard_activations = 0
+        if guard_period_s is not None:
+            self._rate_guard = RateGuard(
+                self._num_joints, guard_period_s, self._reference, self._reference_many,
+                velocity_limit_rad_s=velocity_limits,
+                acceleration_limit_rad_s2=acceleration_limits,
+                default_acceleration_rad_s2=default_acceleration,
+                lower_limits=self._lower_limits, upper_limits=self._upper_limits)
+
+    def set_rate_limits(self, velocity_limits=None, acceleration_limits=None,
+                        default_acceleration=DEFAULT_ACCELERATION_RAD_S2) -> None:
+        """Change the rate guard's limits (from the next unsampled time on); needs a guard."""
+        if self._rate_guard is None:
+            raise RuntimeError('this follower has no rate guard (guard_period_s)')
+        self._rate_guard.set_limits(velocity_limits, acceleration_limits,
+                                    default_acceleration, self._lower_limits,
+                                    self._upper_limits)
+        self._resplit_guard()
+
+    def _resplit_guard(self) -> None:
+        """The reference or the limits changed now: re-decide the guard after the last sample."""
+        guard = self._rate_guard
+        if guard is not None and guard.started and guard.last_output() is not None:
+            guard.split(guard.committed_s + 1e-6)
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -101,6 +134,11 @@ class PlanFollower:
             raise ValueError('lower_limits must be <= upper_limits for every joint')
         self._lower_limits, self._upper_limits = lower, upper
         self._clamps = lower_limits is not None or upper_limits is not None
+        guard = getattr(self, '_rate_guard', None)
+        if guard is not None:
+            guard.set_limits(guard.velocity_limits, guard.configured_acceleration,
+                             guard.default_acceleration, lower, upper)
+            self._resplit_guard()
 
     def _limit_vector(self, limits, name: str, default: float) -> np.ndarray:
         """Return limits as a (J,) float array (NaN not allowed, inf allowed) or raise."""
@@ -125,6 +163,12 @@ class PlanFollower:
         self._guard_time_s = float(t)
         self._has_plan = False
         self._last_switch_time_s = -math.inf
+        guard = self._rate_guard
+        if guard is not None:
+            # A reset re-times the trajectory (a clock jump): the output goes on from where it
+            # was, within the limits, toward the new hold.
+            last = guard.last_output()
+            guard.restart(t, last) if last is not None else guard.forget()
 
     def _active_spline(self, t: float) -> QuinticSpline:
         """Return the spline in force at time t."""
@@ -229,6 +273,8 @@ class PlanFollower:
         self._has_plan = True
         self._num_switches += 1
         self._last_switch_time_s = switch.time_s
+        if self._rate_guard is not None:
+            self._rate_guard.split(switch.time_s)
 
     @staticmethod
     def _agrees_ahead(old_spline: QuinticSpline, t_switch: float, t0: float, dt: float,
@@ -264,6 +310,72 @@ class PlanFollower:
                                'there is no trajectory to sample yet')
         if not math.isfinite(t):
             raise ValueError(f'sample time must be finite, got {t}')
+        if self._rate_guard is not None:
+            return self._guarded_sample(float(t), commit=True)
+        return self._position_guarded_sample(t)
+
+    def sample_ahead(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """
+        Return (q, qd, qdd) at t for a point sent ahead of the ticks (a window's).
+
+        The same value ``sample`` returns when it gets there (the rate guard decides by time,
+        not by call order), but it does not count as sampled. Without a rate guard: sample.
+        """
+        if self._rate_guard is None:
+            return self.sample(t)
+        if self._spline is None:
+            raise RuntimeError('PlanFollower.sample_ahead called before reset() or set_plan()')
+        if not math.isfinite(t):
+            raise ValueError(f'sample time must be finite, got {t}')
+        return self._guarded_sample(float(t), commit=False)
+
+    def _guarded_sample(self, t: float, commit: bool):
+        guard = self._rate_guard
+        before = guard.activations
+        q, qd, qdd = guard.sample(t, commit=commit)
+        self._num_guard_activations += guard.activations - before
+        if commit:
+            if self._clipped_at_s == t and not guard.active:
+                self._num_clamped_samples += 1
+            self._track_outside(q)
+        return q, qd, qdd
+
+    def _reference(self, t: float):
+        """The rate guard's reference: the spline at t, clipped to the limits (no fade)."""
+        q, qd, qdd = self._active_spline(t).evaluate(t)
+        if not self._clamps:
+            return q, qd, qdd
+        lower, upper = self._envelope()
+        outside = (q < lower) | (q > upper)
+        if not outside.any():
+            return q, qd, qdd
+        clamped = np.abs(q - np.clip(q, lower, upper)) > LIMIT_ROUNDING_RAD
+        if clamped.any():
+            self._clipped_at_s = t
+        # Beyond a limit the reference is to rest on it (the guard brakes there).
+        return (np.clip(q, lower, upper), np.where(clamped, 0.0, qd),
+                np.where(clamped, 0.0, qdd))
+
+    def _reference_many(self, times):
+        q, qd, qdd = self._raw_many(times)
+        if not self._clamps:
+            return q, qd, qdd
+        lower, upper = self._envelope()
+        clamped = (np.abs(q - np.clip(q, lower, upper)) > LIMIT_ROUNDING_RAD)
+        if not np.any((q < lower) | (q > upper)):
+            return q, qd, qdd
+        return (np.clip(q, lower, upper), np.where(clamped, 0.0, qd),
+                np.where(clamped, 0.0, qdd))
+
+    def _envelope(self):
+        lower, upper = self._lower_limits, self._upper_limits
+        if self._outside_q is not None:
+            lower = np.fmin(lower, self._outside_q)
+            upper = np.fmax(upper, self._outside_q)
+        return lower, upper
+
+    def _position_guarded_sample(self, t: float):
+        """Sample without a rate guard: the spline, clamped with the fade (see sample)."""
         q, qd, qdd = self._active_spline(t).evaluate(t)
         if not self._clamps:
             return q, qd, qdd
@@ -323,19 +435,12 @@ class PlanFollower:
         times = np.asarray(times, dtype=float).reshape(-1)
         if not np.all(np.isfinite(times)):
             raise ValueError(f'sample times must be finite, got {times}')
-        splines = self._splines
-        if times.min() >= splines[-1][0]:
-            q, qd, qdd = splines[-1][1].evaluate_many(times)    # the usual case: one spline
-        else:
-            q = np.empty((times.size, self._num_joints))
-            qd = np.empty_like(q)
-            qdd = np.empty_like(q)
-            # Spline i is in force from its start time to the next one's (_active_spline).
-            starts = np.array([entry[0] for entry in splines[1:]])
-            owner = np.searchsorted(starts, times, side='right')
-            for index in np.unique(owner):
-                rows = owner == index
-                q[rows], qd[rows], qdd[rows] = splines[index][1].evaluate_many(times[rows])
+        if self._rate_guard is not None:
+            before = self._rate_guard.activations
+            result = self._rate_guard.sample_many(times)
+            self._num_guard_activations += self._rate_guard.activations - before
+            return result
+        q, qd, qdd = self._raw_many(times)
         if not self._clamps:
             return q, qd, qdd
         if (self._guard_weights is None and self._outside_q is None
@@ -346,6 +451,37 @@ class PlanFollower:
         for row, t in enumerate(times):
             q[row], qd[row], qdd[row] = self.sample(float(t))
         return q, qd, qdd
+
+    def _raw_many(self, times: np.ndarray):
+        """Return the splines in force at each of the (K,) times, unclamped."""
+        splines = self._splines
+        if times.min() >= splines[-1][0]:
+            return splines[-1][1].evaluate_many(times)    # the usual case: one spline
+        q = np.empty((times.size, self._num_joints))
+        qd = np.empty_like(q)
+        qdd = np.empty_like(q)
+        # Spline i is in force from its start time to the next one's (_active_spline).
+        starts = np.array([entry[0] for entry in splines[1:]])
+        owner = np.searchsorted(starts, times, side='right')
+        for index in np.unique(owner):
+            rows = owner == index
+            q[rows], qd[rows], qdd[rows] = splines[index][1].evaluate_many(times[rows])
+        return q, qd, qdd
+
+    @property
+    def num_guard_activations(self) -> int:
+        """How often the rate guard took over from the plan (0 on valid plans)."""
+        return self._num_guard_activations
+
+    @property
+    def num_guarded_samples(self) -> int:
+        """How many sampled (committed) times the rate guard's output replaced the plan's."""
+        return 0 if self._rate_guard is None else self._rate_guard.guarded_samples
+
+    @property
+    def rate_guard_active(self) -> bool:
+        """Whether the last sample was the rate guard's, not the plan's."""
+        return self._rate_guard is not None and self._rate_guard.active
 
     @property
     def generation(self) -> int:

@@ -60,6 +60,7 @@ from lipo_ros.conversions import (CommandEncoder, plan_from_joint_trajectory,
                                   seconds_to_duration, WindowEncoder)
 from lipo_ros.core.chunk import ChunkError
 from lipo_ros.core.follower import PlanFollower
+from lipo_ros.core.guard import DEFAULT_ACCELERATION_RAD_S2
 from lipo_ros.nodes.common import (COMMAND_QOS, declare_specs, DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
@@ -201,6 +202,7 @@ class Interpolator(Node):
         self.plans_rejected = 0
         self.plan_internal_errors = 0
         self.last_command = None
+        self._guard_activations_logged = 0
         # The follower is shared by the executor thread (plan switches) and the 400 Hz loop
         # (samples): every access goes through this lock, held for microseconds.
         self._follower_lock = threading.Lock()
@@ -298,12 +300,26 @@ class Interpolator(Node):
 
     def _make_follower(self, config) -> PlanFollower:
         lower, upper = config.position_limits()
-        return PlanFollower(config.num_joints, lower_limits=lower, upper_limits=upper)
+        velocity, acceleration, default = self._rate_limits(config)
+        return PlanFollower(config.num_joints, lower_limits=lower, upper_limits=upper,
+                            guard_period_s=1.0 / self.rate_hz, velocity_limits=velocity,
+                            acceleration_limits=acceleration, default_acceleration=default)
+
+    @staticmethod
+    def _rate_limits(config):
+        """Return the rate guard's (velocity, acceleration, default acceleration) limits."""
+        velocity = (None if config.velocity_limit_rad_s is None
+                    else config.array('velocity_limit_rad_s'))
+        acceleration = (None if config.acceleration_limit_rad_s2 is None
+                        else config.array('acceleration_limit_rad_s2'))
+        return velocity, acceleration, DEFAULT_ACCELERATION_RAD_S2
 
     def _on_config(self, config) -> None:
-        # Limits may change at runtime; the follower keeps its spline, only the clamp changes.
+        # Limits may change at runtime; the follower keeps its spline, only the guards change
+        # (from the next unsampled time on, continuously: the rate guard takes the step).
         with self._follower_lock:
             self.follower.set_limits(*config.position_limits())
+            self.follower.set_rate_limits(*self._rate_limits(config))
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         try:
@@ -424,12 +440,27 @@ class Interpolator(Node):
                 window = self.follower.sample_many(t + self._window_offsets_s)
             self._last_sample_s = max(self._last_sample_s, sample_t)
         self.last_command = (sample_t, q, qd, qdd)
+        if self.follower.num_guard_activations != self._guard_activations_logged:
+            self._log_guard_activation()
         for output in self._point_outputs:
             output.publish_point(q, qd, qdd)
         for output in window_outputs:
             output.publish_window(stamp_s, window)
         self.statistics.record(t if self._periods_on_ros_clock else wall,
                                time.thread_time() - cpu)
+
+    def _log_guard_activation(self) -> None:
+        """Log the rate guard's activations: the first one in full, then throttled."""
+        count = self.follower.num_guard_activations
+        first = self._guard_activations_logged == 0
+        self._guard_activations_logged = count
+        message = ('last guard: the plan broke the velocity/acceleration limits or continuity '
+                   f'({count} times so far); the output follows it within the limits and '
+                   'returns to it when it is valid again (a plan bug upstream: please report)')
+        if first:
+            self.get_logger().warning(message)
+        else:
+            self.get_logger().warning(message, throttle_duration_sec=5.0)
 
     def _sample_grid_window(self, t: float):
         """
@@ -461,7 +492,7 @@ class Interpolator(Node):
         if reuse:
             # Usually one new point: sample() has less fixed cost than sample_many.
             for row in range(reuse, count):
-                states[row] = follower.sample((first + row) * spacing)
+                states[row] = follower.sample_ahead((first + row) * spacing)
         else:
             states[:] = np.stack(follower.sample_many(
                 spacing * np.arange(first, first + count)), axis=1)
@@ -531,6 +562,8 @@ class Interpolator(Node):
                        'plan_switches': self.follower.num_switches,
                        'clock_jumps': self.clock_jumps,
                        'clamped_samples': self.follower.num_clamped_samples,
+                       'guard_activations': self.follower.num_guard_activations,
+                       'guarded_samples': self.follower.num_guarded_samples,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
         level, message = DiagnosticStatus.OK, 'streaming'

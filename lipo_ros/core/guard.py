@@ -1,0 +1,455 @@
+"""
+The last guard at the 400 Hz output: velocity, acceleration and continuity (issue 13).
+
+Whatever the splines upstream do (a plan whose samples break the rate limits, a spline that
+overshoots them between samples, a discontinuous reference after a reset or a limit change),
+every sample the interpolator sends stays within the configured ``velocity_limit_rad_s`` and
+``acceleration_limit_rad_s2`` (per joint) and continuous, and returns to the plan as soon as
+the plan is valid again. On a valid plan it is inactive and the output is the plan's, bit for
+bit.
+
+How (``RateGuard``): time is cut at the absolute grid ``k * period_s`` (the 400 Hz tick) and at
+every plan switch. Each segment between two cuts is decided once, from what is known at its
+start and the reference at its end:
+
+- inactive (the reference itself): when the reference at the segment's end is a valid step from
+  its start (``step_is_valid``: velocity and acceleration within the limits, the velocity
+  change within acceleration x duration, the position and velocity changes consistent with
+  the trapezoid rule to ``POSITION_TOLERANCE_RAD`` / ``VELOCITY_TOLERANCE_RAD_S``, and with an
+  acceleration limit and position limits, still able to stop before a limit);
+- guarding: otherwise, a constant acceleration from the output's state at the segment's start
+  (``track``): a two-step deadbeat law on the error to the reference (with the reference's
+  own velocity change as feed-forward) where that is within the limits, else the braking curve
+  (error velocity toward sqrt(2 x BRAKING_FRACTION x a x |error|)), clipped to the
+  acceleration limit and to what keeps the velocity within its limit over the segment. So
+  |qdd| <= a, |qd| <= v (for a start inside the limits) and q is exactly the integral of qd:
+  continuity holds by construction, between any two sample times.
+- back to the reference when the output is within ``RETURN_POSITION_RAD`` and
+  ``RETURN_VELOCITY_FRACTION`` x a x period of it and the next step of the reference is valid.
+
+Decisions depend only on the reference and the cuts, never on when or in which order the
+caller samples: a window of points sent ahead (``sample_many``, ``sample(commit=False)``) holds
+exactly what the ticks will sample later, unless a plan switch changes the reference after its
+switch time (like the switch itself: what lies before it stays). Inactive runs are checked
+``CHECK_BLOCK`` grid points at a time (one vectorised evaluation), so a tick on a valid plan
+costs a comparison and the reference's own evaluation.
+
+With no acceleration limit configured, ``default_acceleration_rad_s2`` bounds the acceleration
+(DEFAULT_ACCELERATION_RAD_S2 for the interpolator's smoothed joints; pass-through joints none);
+with no velocity limit, velocity is not bounded (a valid chunk is followed at its own speed),
+and position and velocity continuity are checked all the same.
+
+Ruckig (a jerk-limited, time-optimal online trajectory generator, ``pip install ruckig``) was
+measured side by side as the guarding law (benchmarks/bench_guard.py: the same scenarios, its
+trajectory re-planned at every cut toward the reference's state there, 7 joints, 2 rad/s,
+20 rad/s^2, jerk 4000 rad/s^3): see the numbers under DECISION below.
+"""
+
+import bisect
+import math
+
+import numpy as np
+
+# Trapezoid-rule residual of a step that counts as continuous: q1 - q0 - (qd0 + qd1) h / 2. A
+# quintic's is h^3 / 12 x its jerk: measured up to 3e-5 rad at 400 Hz ticks and 5.9e-5 over
+# a 2.47 ms cut on the connecting segments of plan switches (test_interpolator_lead, qdd
+# 114 rad/s^2 there); the campaign's jump threshold.
+POSITION_TOLERANCE_RAD = 1e-4
+# The same for velocity (qd1 - qd0 - (qdd0 + qdd1) h / 2): a quintic's jerk steps at its knots
+# (C2), about h^2 / 8 x the step; a normal stream changes qd by < 0.05 rad/s per tick.
+VELOCITY_TOLERANCE_RAD_S = 0.05
+# Limits hold to this relative rounding (a spline at exactly the limit).
+LIMIT_TOLERANCE = 1e-9
+# Back on the reference when the output is this close to it (the remaining step is a jump).
+RETURN_POSITION_RAD = 1e-7
+RETURN_VELOCITY_FRACTION = 0.01
+RETURN_ACCELERATION_FRACTION = 0.1
+# The braking curve uses this fraction of the acceleration: the rest follows the reference.
+BRAKING_FRACTION = 0.5
+# Inactive runs are checked this many grid points at a time.
+CHECK_BLOCK = 16
+# With no acceleration limit configured, the guarding law (only while it guards) catches up at
+# this (transition_max_acceleration_rad_s2's default): its own velocity residual across a
+# tick stays below a h / 4 (0.031 rad/s) < VELOCITY_TOLERANCE_RAD_S.
+DEFAULT_ACCELERATION_RAD_S2 = 50.0
+# Cuts closer than this are one cut (float rounding of grid times).
+_SAME_TIME_S = 1e-9
+
+REFERENCE, GUARDING = 0, 1
+
+
+def _vector(value, num_joints: int, name: str) -> np.ndarray:
+    """Return a (J,) positive float vector (inf: no limit) or raise ValueError."""
+    array = np.array(np.inf if value is None else value, dtype=float).reshape(-1)
+    if array.size == 1:
+        array = np.full(num_joints, float(array[0]))
+    if array.shape != (num_joints,) or np.any(np.isnan(array)) or np.any(array <= 0.0):
+        raise ValueError(f'{name} must be {num_joints} positive numbers (inf: none), got '
+                         f'{value}')
+    return array
+
+
+def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, upper=None,
+                  braking=None) -> np.ndarray:
+    """
+    Tell for each pair of states whether going from ``start`` to ``end`` is a valid step.
+
+    ``start`` and ``end`` are (q, qd, qdd) tuples of (K, J) arrays, ``duration_s`` (K,) or a
+    float; ``velocity`` / ``acceleration`` (J,) limits (inf: none). ``braking`` (J,) (with
+    finite ``lower`` / ``upper``): the state at ``end`` must be able to stop before a limit
+    with that deceleration. Returns a (K,) bool array.
+    """
+    q0, qd0, qdd0 = start
+    q1, qd1, qdd1 = end
+    h = np.reshape(np.asarray(duration_s, dtype=float), (-1, 1))
+    dv = qd1 - qd0
+    ok = np.abs(q1 - q0 - 0.5 * (qd0 + qd1) * h) <= POSITION_TOLERANCE_RAD
+    ok &= np.abs(dv - 0.5 * (qdd0 + qdd1) * h) <= VELOCITY_TOLERANCE_RAD_S
+    slack = 1.0 + LIMIT_TOLERANCE
+    ok &= np.abs(qd1) <= velocity * slack
+    ok &= np.abs(qdd1) <= acceleration * slack
+    ok &= np.abs(dv) <= acceleration * h * slack + 1e-12
+    if braking is not None and lower is not None:
+        # Stopping distance qd^2 / 2a within the room to the limit ahead (where inside).
+        room = np.where(qd1 > 0.0, upper - q1, q1 - lower)
+        stop = qd1 * qd1 / (2.0 * braking)
+        ok &= (room < 0.0) | (stop <= room * slack + 1e-12)
+    return np.all(ok, axis=1)
+
+
+class RateGuard:
+    """
+    Keeps sampled (q, qd, qdd) within velocity / acceleration limits and continuous.
+
+    ``reference(t)`` returns the plan's (q, qd, qdd) at t ((J,) arrays), ``reference_many``
+    the same at (K,) times as (K, J) arrays; both must be pure functions of t (between
+    ``split`` calls). See the module docstring.
+    """
+
+    def __init__(self, num_joints: int, period_s: float, reference, reference_many, *,
+                 velocity_limit_rad_s=None, acceleration_limit_rad_s2=None,
+                 default_acceleration_rad_s2=DEFAULT_ACCELERATION_RAD_S2,
+                 lower_limits=None, upper_limits=None):
+        """Create a guard; ``restart`` gives it its first time (see the class docstring)."""
+        self._num_joints = int(num_joints)
+        period_s = float(period_s)
+        if not (math.isfinite(period_s) and period_s > 0.0):
+            raise ValueError(f'period_s must be finite and > 0, got {period_s}')
+        self._period_s = period_s
+        self._reference = reference
+        self._reference_many = reference_many
+        self.activations = 0
+        self.guarded_samples = 0
+        self.set_limits(velocity_limit_rad_s, acceleration_limit_rad_s2,
+                        default_acceleration_rad_s2, lower_limits, upper_limits)
+        self._clear()
+
+    def set_limits(self, velocity_limit_rad_s=None, acceleration_limit_rad_s2=None,
+                   default_acceleration_rad_s2=DEFAULT_ACCELERATION_RAD_S2,
+                   lower_limits=None, upper_limits=None) -> None:
+        """Set the limits (None: not configured); decisions already made are kept."""
+        j = self._num_joints
+        self.velocity_limits = velocity_limit_rad_s
+        self.configured_acceleration = acceleration_limit_rad_s2
+        self.default_acceleration = default_acceleration_rad_s2
+        self._velocity = _vector(velocity_limit_rad_s, j, 'velocity_limit_rad_s')
+        self._acceleration = _vector(acceleration_limit_rad_s2, j, 'acceleration_limit_rad_s2')
+        # The guarding law needs a finite acceleration: without a limit the default (only
+        # while it guards; a valid plan is followed at its own acceleration).
+        default = _vector(default_acceleration_rad_s2, j, 'default_acceleration_rad_s2')
+        self._tracking_acceleration = np.where(np.isfinite(self._acceleration),
+                                               self._acceleration, default)
+        configured = acceleration_limit_rad_s2 is not None
+        lower = np.full(j, -np.inf) if lower_limits is None else np.array(
+            lower_limits, dtype=float).reshape(j)
+        upper = np.full(j, np.inf) if upper_limits is None else np.array(
+            upper_limits, dtype=float).reshape(j)
+        self._lower, self._upper = lower, upper
+        bounded = configured and bool(np.any(np.isfinite(lower) | np.isfinite(upper)))
+        self._braking = self._acceleration if bounded else None
+
+    # ------------------------------------------------------------------ schedule
+    def _clear(self) -> None:
+        # Decided segments: start times, kinds, and for GUARDING ones the state at the start
+        # (3, J) and the acceleration (J,). The schedule is decided up to _end_s, where the
+        # output arrives with _end_state (the reference's there if the last is REFERENCE).
+        self._starts: list = []
+        self._kinds: list = []
+        self._states: list = []
+        self._controls: list = []
+        self._end_s = None
+        self._end_state = None
+        self._cuts: list = []          # plan switch times after _end_s, sorted
+        self._committed_s = -math.inf
+        self._last_output = None
+        self._pending_kind = REFERENCE
+
+    def restart(self, t: float, state=None) -> None:
+        """
+        Start a new schedule at time t (a reset: the reference's times changed).
+
+        ``state`` (q, qd, qdd): where the output is (it continues from there within the
+        limits); None: from the reference at t.
+        """
+        self._clear()
+        t = float(t)
+        self._end_s = t
+        if state is None:
+            self._end_state = tuple(np.array(x, dtype=float) for x in self._reference(t))
+            self._pending_kind = REFERENCE
+        else:
+            self._end_state = tuple(np.array(x, dtype=float) for x in state)
+            self._pending_kind = GUARDING
+
+    def forget(self) -> None:
+        """Drop the schedule; the next sample starts from the reference there."""
+        self._clear()
+
+    @property
+    def committed_s(self) -> float:
+        """Return the latest committed sample time (-inf before any)."""
+        return self._committed_s
+
+    @property
+    def started(self) -> bool:
+        """Whether ``restart`` gave the guard a time."""
+        return self._end_s is not None
+
+    def last_output(self):
+        """Return the last committed (q, qd, qdd), or None."""
+        return self._last_output
+
+    def split(self, t: float) -> None:
+        """
+        The reference changes from time t on (a plan switch): re-decide what follows t.
+
+        What was decided before t stays (the caller never sampled past its switch time).
+        """
+        t = float(t)
+        if self._end_s is None:
+            return
+        if t >= self._end_s - _SAME_TIME_S:
+            bisect.insort(self._cuts, t)
+            return
+        index = max(bisect.bisect_right(self._starts, t) - 1, 0)
+        kind = self._kinds[index]
+        if self._starts[index] >= t - _SAME_TIME_S:
+            # The cut is this segment's start: decide it again from its start state.
+            state = (self._states[index] if kind == GUARDING
+                     else tuple(np.array(x) for x in self._reference(self._starts[index])))
+            t = self._starts[index]
+            del self._starts[index:], self._kinds[index:]
+            del self._states[index:], self._controls[index:]
+            self._pending_kind = kind
+        else:
+            state = self._output(index, t)
+            del self._starts[index + 1:], self._kinds[index + 1:]
+            del self._states[index + 1:], self._controls[index + 1:]
+            self._pending_kind = kind
+            if kind == REFERENCE:
+                state = tuple(np.array(x) for x in self._reference(t))
+        self._end_s, self._end_state = t, state
+        self._cuts = [c for c in self._cuts if c > t + _SAME_TIME_S]
+
+    def _next_cut(self, b: float) -> float:
+        grid = (math.floor(b / self._period_s + _SAME_TIME_S / self._period_s) + 1) * (
+            self._period_s)
+        while self._cuts and self._cuts[0] <= b + _SAME_TIME_S:
+            self._cuts.pop(0)
+        if self._cuts and self._cuts[0] < grid - _SAME_TIME_S:
+            return self._cuts[0]
+        return grid
+
+    def _append(self, start, kind, state=None, control=None) -> None:
+        if kind == REFERENCE and self._kinds and self._kinds[-1] == REFERENCE:
+            return                       # one entry per run of reference segments
+        self._starts.append(start)
+        self._kinds.append(kind)
+        self._states.append(state)
+        self._controls.append(control)
+
+    def _decide_until(self, t: float) -> None:
+        """Decide segments until the one containing t is decided."""
+        while self._end_s <= t + _SAME_TIME_S:
+            if self._pending_kind == REFERENCE:
+                self._decide_reference_run(t)
+            else:
+                self._decide_guarding()
+
+    def _decide_reference_run(self, t: float) -> None:
+        """From _end_s on the output is the reference: extend the run while it is valid."""
+        b = self._end_s
+        ends = []
+        cut = b
+        count = max(CHECK_BLOCK, int(math.ceil((t - b) / self._period_s)) + 2)
+        for _ in range(count):
+            cut = self._next_cut(cut)
+            ends.append(cut)
+            if self._cuts and abs(cut - self._cuts[0]) <= _SAME_TIME_S:
+                break                    # a plan switch: the reference after it is not known
+        ends = np.array(ends)
+        q, qd, qdd = self._reference_many(ends)
+        start = self._end_state
+        q0 = np.vstack([start[0][None], q[:-1]])
+        qd0 = np.vstack([start[1][None], qd[:-1]])
+        qdd0 = np.vstack([start[2][None], qdd[:-1]])
+        durations = np.diff(np.concatenate([[b], ends]))
+        valid = step_is_valid((q0, qd0, qdd0), (q, qd, qdd), durations, self._velocity,
+                              self._acceleration, self._lower, self._upper, self._braking)
+        bad = int(np.argmin(valid)) if not valid.all() else valid.size
+        if bad > 0:
+            self._append(b, REFERENCE)
+            self._end_s = float(ends[bad - 1])
+            self._end_state = (q[bad - 1].copy(), qd[bad - 1].copy(), qdd[bad - 1].copy())
+        if bad < valid.size:
+            self._pending_kind = GUARDING
+            self.activations += 1
+            self._on_activation(self._end_s)
+
+    def _on_activation(self, t: float) -> None:
+        """Hook for the owner (a log line); called once per activation."""
+
+    def _decide_guarding(self) -> None:
+        """Decide one segment from a state that is not (or no longer) the reference."""
+        b = self._end_s
+        e = self._next_cut(b)
+        h = e - b
+        state = self._end_state
+        rq, rqd, rqdd = (np.asarray(x) for x in self._reference(b))
+        eq, eqd, eqdd = (np.asarray(x) for x in self._reference(e))
+        a = self._tracking_acceleration
+        close = (np.all(np.abs(state[0] - rq) <= RETURN_POSITION_RAD)
+                 and np.all(np.abs(state[1] - rqd) <= RETURN_VELOCITY_FRACTION * a * h)
+                 and np.all(np.abs(state[2] - rqdd) <= RETURN_ACCELERATION_FRACTION * a))
+        if close:
+            reference_start = (rq[None], rqd[None], rqdd[None])
+            if step_is_valid(reference_start, (eq[None], eqd[None], eqdd[None]), h,
+                             self._velocity, self._acceleration, self._lower, self._upper,
+                             self._braking)[0]:
+                # Back on the plan: this segment is the reference's (decided here, so the
+                # run that follows starts from a checked step).
+                self._append(b, REFERENCE)
+                self._end_s, self._end_state = e, (eq, eqd, eqdd)
+                self._pending_kind = REFERENCE
+                return
+        u = self.track(state, (rq, rqd, rqdd), (eq, eqd, eqdd), h)
+        self._append(b, GUARDING, state, (u - state[2]) / h)
+        self._end_s = e
+        self._end_state = self._cubic(state, (u - state[2]) / h, h)
+
+    def track(self, state, reference_start, reference_end, h: float) -> np.ndarray:
+        """
+        Return the guarding segment's end acceleration (J,) for a segment of h from ``state``.
+
+        The acceleration goes linearly from the state's to this over the segment (q cubic):
+        continuous, and a change of sign inside a tick breaks the trapezoid consistency of q
+        by at most h^2 / 12 x the change (2.6e-5 rad for 2 x 100 rad/s^2 at 400 Hz).
+        """
+        q, qd, qdd = state
+        a = self._tracking_acceleration
+        v = self._velocity
+        lower, upper = self._lower, self._upper
+        target_q = np.clip(reference_start[0], lower, upper)
+        end_q = np.clip(reference_end[0], lower, upper)
+        # Where the reference is beyond a limit the target is to rest on it.
+        target_qd = np.where(target_q == reference_start[0],
+                             np.clip(reference_start[1], -v, v), 0.0)
+        end_qd = np.where(end_q == reference_end[0], np.clip(reference_end[1], -v, v), 0.0)
+        feed = np.clip((end_qd - target_qd) / h, -a, a)
+        # The reference's deviation from constant acceleration over the segment.
+        d = 0.5 * (end_qd - target_qd) * h - (end_q - target_q - target_qd * h)
+        # The second-order law gives the mean acceleration over the segment: two-step deadbeat
+        # on the error where that is within reach, else the braking curve.
+        error = q - target_q
+        error_rate = qd - target_qd
+        deadbeat = feed - (error + 1.5 * error_rate * h + 2.0 * d) / (h * h)
+        following = np.abs(error_rate + (deadbeat - feed) * h) / h
+        linear = (np.abs(deadbeat) <= a) & (following <= a)
+        wanted = -np.sign(error) * np.sqrt(2.0 * BRAKING_FRACTION * a * np.abs(error))
+        braking = feed + (wanted - error_rate) / h
+        mean = np.clip(np.where(linear, deadbeat, braking), -a, a)
+        # The end acceleration that gives that mean over the segment.
+        u = np.clip(2.0 * mean - qdd, -a, a)
+        # Velocity within its limit inside the segment: the end state keeps room for its own
+        # acceleration to come back to 0 within a segment (qd + max(qdd, 0) h / 2 <= v, and
+        # mirrored), toward a position limit no faster than what stops on it at a.
+        room_up = np.maximum(upper - q - qd * h, 0.0)
+        room_down = np.maximum(q + qd * h - lower, 0.0)
+        v_up = np.minimum(v, np.sqrt(2.0 * a * room_up))
+        v_down = np.minimum(v, np.sqrt(2.0 * a * room_down))
+        high = np.where((v_up - qd - 0.5 * qdd * h) >= 0.0,
+                        (v_up - qd - 0.5 * qdd * h) / h,
+                        np.minimum(0.0, 2.0 * (v_up - qd) / h - qdd))
+        low = np.where((-v_down - qd - 0.5 * qdd * h) <= 0.0,
+                       (-v_down - qd - 0.5 * qdd * h) / h,
+                       np.maximum(0.0, 2.0 * (-v_down - qd) / h - qdd))
+        high = np.minimum(high, a)
+        low = np.maximum(low, -a)
+        return np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
+
+    # ------------------------------------------------------------------ sampling
+    def _output(self, index: int, t: float):
+        if self._kinds[index] == REFERENCE:
+            return self._reference(t)
+        return self._cubic(self._states[index], self._controls[index],
+                           t - self._starts[index])
+
+    @staticmethod
+    def _cubic(state, jerk, tau):
+        """Return the state reached from ``state`` after tau at a constant jerk."""
+        q, qd, qdd = state
+        return (q + tau * (qd + tau * (0.5 * qdd + tau * jerk / 6.0)),
+                qd + tau * (qdd + 0.5 * tau * jerk), qdd + tau * jerk)
+
+    def _index(self, t: float) -> int:
+        if t >= self._starts[-1]:
+            return len(self._starts) - 1
+        return max(bisect.bisect_right(self._starts, t) - 1, 0)
+
+    def sample(self, t: float, commit: bool = True):
+        """
+        Return the guarded (q, qd, qdd) at t.
+
+        ``commit``: t is a sample that was sent now (a tick): earlier decisions may be
+        dropped. Samples sent ahead (windows) pass False.
+        """
+        t = float(t)
+        if self._end_s is None:
+            self.restart(t)
+        self._decide_until(t)
+        index = self._index(t)
+        result = self._output(index, t)
+        if commit:
+            guarded = self._kinds[index] == GUARDING
+            self.guarded_samples += guarded
+            self._last_output = tuple(np.array(x) for x in result)
+            if t > self._committed_s:
+                self._committed_s = t
+                if index > 8:
+                    # Segments before the one in force will not be sampled again.
+                    del self._starts[:index], self._kinds[:index]
+                    del self._states[:index], self._controls[:index]
+        return result
+
+    def sample_many(self, times):
+        """Return the guarded (q, qd, qdd) at each of the (K,) times as (K, J) arrays."""
+        times = np.asarray(times, dtype=float).reshape(-1)
+        if self._end_s is None:
+            self.restart(float(times.min()))
+        self._decide_until(float(times.max()))
+        first, last = self._index(float(times.min())), self._index(float(times.max()))
+        if first == last and self._kinds[first] == REFERENCE:
+            return self._reference_many(times)
+        q = np.empty((times.size, self._num_joints))
+        qd = np.empty_like(q)
+        qdd = np.empty_like(q)
+        for row, t in enumerate(times):
+            q[row], qd[row], qdd[row] = self._output(self._index(float(t)), float(t))
+        return q, qd, qdd
+
+    @property
+    def active(self) -> bool:
+        """Whether the segment of the last committed sample was guarded."""
+        if not self._starts:
+            return False
+        return self._kinds[self._index(self._committed_s)] == GUARDING
