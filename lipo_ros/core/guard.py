@@ -72,6 +72,8 @@ CHECK_BLOCK = 16
 # this (transition_max_acceleration_rad_s2's default): its own velocity residual across a
 # tick stays below a h / 4 (0.031 rad/s) < VELOCITY_TOLERANCE_RAD_S.
 DEFAULT_ACCELERATION_RAD_S2 = 50.0
+# Decided segments are kept this long after the last sample (then dropped).
+KEEP_S = 0.5
 # Cuts closer than this are one cut (float rounding of grid times).
 _SAME_TIME_S = 1e-9
 
@@ -112,7 +114,7 @@ def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, up
     if braking is not None and lower is not None:
         # Stopping distance qd^2 / 2a within the room to the limit ahead (where inside).
         room = np.where(qd1 > 0.0, upper - q1, q1 - lower)
-        stop = qd1 * qd1 / (2.0 * braking)
+        stop = qd1 * qd1 / (2.0 * braking) + 2.0 * np.abs(qd1) * h
         ok &= (room < 0.0) | (stop <= room * slack + 1e-12)
     return np.all(ok, axis=1)
 
@@ -372,27 +374,35 @@ class RateGuard:
         u = np.clip(2.0 * mean - qdd, -a, a)
         # Velocity within its limit inside the segment: the end state keeps room for its own
         # acceleration to come back to 0 within a segment (qd + max(qdd, 0) h / 2 <= v, and
-        # mirrored), toward a position limit no faster than what stops on it at a.
-        room_up = np.maximum(upper - q - qd * h, 0.0)
-        room_down = np.maximum(q + qd * h - lower, 0.0)
-        v_up = np.minimum(v, np.sqrt(2.0 * a * room_up))
-        v_down = np.minimum(v, np.sqrt(2.0 * a * room_down))
-        high = np.where((v_up - qd - 0.5 * qdd * h) >= 0.0,
-                        (v_up - qd - 0.5 * qdd * h) / h,
-                        np.minimum(0.0, 2.0 * (v_up - qd) / h - qdd))
-        low = np.where((-v_down - qd - 0.5 * qdd * h) <= 0.0,
-                       (-v_down - qd - 0.5 * qdd * h) / h,
-                       np.maximum(0.0, 2.0 * (-v_down - qd) / h - qdd))
+        # mirrored).
+        high = np.where((v - qd - 0.5 * qdd * h) >= 0.0, (v - qd - 0.5 * qdd * h) / h,
+                        np.minimum(0.0, 2.0 * (v - qd) / h - qdd))
+        low = np.where((-v - qd - 0.5 * qdd * h) <= 0.0, (-v - qd - 0.5 * qdd * h) / h,
+                       np.maximum(0.0, 2.0 * (-v - qd) / h - qdd))
         high = np.minimum(high, a)
         low = np.maximum(low, -a)
+        # Toward a position limit: full braking once the stopping distance (with a segment's
+        # delay for the acceleration to turn) reaches the room left; the last few ticks of
+        # speed are the deadbeat law's, on the clipped target (braking there chattered).
+        room = np.where(qd > 0.0, upper - q, q - lower)
+        stopping = qd * qd / (2.0 * a) + 2.0 * np.abs(qd) * h
+        brake = (stopping >= room) & (np.abs(qd) > 2.0 * a * h)
+        u = np.where(brake, -np.sign(qd) * a, u)
+        low = np.where(brake, -a, low)
+        high = np.where(brake, a, high)
         return np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
 
     # ------------------------------------------------------------------ sampling
     def _output(self, index: int, t: float):
         if self._kinds[index] == REFERENCE:
             return self._reference(t)
-        return self._cubic(self._states[index], self._controls[index],
-                           t - self._starts[index])
+        state = self._states[index]
+        q, qd, qdd = self._cubic(state, self._controls[index], t - self._starts[index])
+        # Position limits come first: what the braking leaves past one (measured: 24 urad at
+        # 1 rad/s into a limit) is clipped where the segment started inside (or that little
+        # past it; a start far outside, the measured arm, may come back in from there).
+        inside = (state[0] >= self._lower - 1e-3) & (state[0] <= self._upper + 1e-3)
+        return np.where(inside, np.clip(q, self._lower, self._upper), q), qd, qdd
 
     @staticmethod
     def _cubic(state, jerk, tau):
@@ -425,10 +435,13 @@ class RateGuard:
             self._last_output = tuple(np.array(x) for x in result)
             if t > self._committed_s:
                 self._committed_s = t
-                if index > 8:
-                    # Segments before the one in force will not be sampled again.
-                    del self._starts[:index], self._kinds[:index]
-                    del self._states[:index], self._controls[:index]
+                if index > 16:
+                    # Segments that ended KEEP_S before this sample will not be sampled again
+                    # (a window's first point lies up to its spacing before the tick).
+                    keep = bisect.bisect_right(self._starts, t - KEEP_S) - 1
+                    if keep > 0:
+                        del self._starts[:keep], self._kinds[:keep]
+                        del self._states[:keep], self._controls[:keep]
         return result
 
     def sample_many(self, times):
