@@ -24,13 +24,18 @@ from fault_campaign import Campaign, check_output  # noqa: E402
 from ros_helpers import ros_test_env  # noqa: E402
 
 
+# Counts summed over the runs (the rest of check_output's results: the worst run's).
+SUMMED = ('guard_activations', 'guarded_samples')
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
     parser.add_argument('--chunks', type=int, default=10000)
     parser.add_argument('--per-run', type=int, default=500)
     parser.add_argument('--seed', type=int, default=0)
     args = parser.parse_args()
-    totals = {'sent': Counter(), 'phases': Counter(), 'rejects': Counter()}
+    totals = {'sent': Counter(), 'phases': Counter(), 'rejects': Counter(),
+              'guard': Counter()}
     worst, failures, runs, sent = {}, [], 0, 0
     start = time.monotonic()
     while sent < args.chunks:
@@ -48,6 +53,8 @@ def main():
             for key, value in result.items():
                 if isinstance(value, str):
                     worst.setdefault(key, Counter())[value] += 1
+                elif key in SUMMED:
+                    totals['guard'][f'{key}_limits_{"on" if limits else "off"}'] += value
                 else:
                     worst[key] = max(worst.get(key, value), value)
             totals['sent'].update(campaign.sent)
@@ -61,6 +68,7 @@ def main():
               'rejected_by_reason': dict(totals['rejects']),
               'rejected_total': sum(totals['rejects'].values()),
               'crashes': totals['rejects'].get('internal_error', 0),
+              'rate_guard': dict(totals['guard']),
               'check_failures': failures, 'worst': worst,
               'wall_s': round(time.monotonic() - start, 1)}
     print(json.dumps(report, indent=1))

@@ -17,6 +17,7 @@ from collections import Counter
 from faults_harness import (ChunkInjector, ClosedLoop, float64_array, good_actions,
                             OutputProbe, trajectory, unhurried_chain)
 from lipo_ros.conversions import seconds_to_time
+from lipo_ros.core.guard import POSITION_TOLERANCE_RAD, VELOCITY_TOLERANCE_RAD_S
 from node_harness import DT, JOINTS, run_for, TICK
 import numpy as np
 from rclpy.parameter import Parameter
@@ -29,17 +30,25 @@ LIMITS = [Parameter('position_lower_rad', value=LOWER),
           Parameter('position_upper_rad', value=UPPER),
           Parameter('velocity_limit_rad_s', value=[2.0, 2.0, 2.0]),
           Parameter('acceleration_limit_rad_s2', value=[20.0, 20.0, 20.0])]
+# (the same values as arrays below)
 SPECIAL_VALUES = (np.nan, np.inf, -np.inf, 1e308, -1e308, 5e-324, -5e-324, 1e3, -1e3, 12.6)
-# Per-tick output change bounds. Position: continuity against the commanded velocity
-# (POSITION_JUMP_RAD; the node tests measure up to 3e-5 at plan switches). Velocity and
-# acceleration: OPEN FINDING (issue 13): the first runs
-# measured velocity steps of 0.22-0.26 rad/s in one tick (86-102 rad/s^2), with the 20 rad/s^2
-# limit on as well as without limits, where a normal stream stays under 0.05
-# (faults_harness.QD_STEP_RAD_S). Until that is found and fixed the campaign asserts a bound
-# that catches jumps (0.5 rad/s, 30 rad/s^2 per tick) and reports the measured maxima.
-POSITION_JUMP_RAD = 1e-4
-QD_STEP_RAD_S = 0.5
-QDD_STEP_RAD_S2 = 30.0
+# Per-tick output bounds (issue 13): with limits configured, every 400 Hz command is within
+# them: |qd| <= V, |qdd| <= A and |qd change| <= A x tick, to LIMIT_TOLERANCE (relative:
+# rounding, and the plan between the rate guard's 400 Hz check points). The first runs of
+# this campaign measured velocity steps of 0.22-0.26 rad/s in one tick (86-102 rad/s^2) with
+# the 20 rad/s^2 limit on; the causes (test_faults_campaign.py has them) were plans whose
+# samples broke the limits (the QP's fallback without them, 535 rad/s^2 from one outlier
+# sample) and the quintic through samples at the limit (up to 1.25x between samples); the
+# interpolator's rate guard (core/guard.py) now holds the limits whatever the plan does.
+# Without limits the plan is followed at its own rates; the bounds are the rate guard's
+# continuity tolerances: position against the commanded velocity (trapezoid rule; a jump
+# breaks it by its size, fast motion does not: seed 7674, 0.0108 rad per tick at 4.33 rad/s,
+# 1e-7 off) and velocity against the commanded acceleration. Both also hold with limits.
+LIMIT_TOLERANCE = 1e-3
+POSITION_JUMP_RAD = POSITION_TOLERANCE_RAD
+VELOCITY_JUMP_RAD_S = VELOCITY_TOLERANCE_RAD_S
+VELOCITY_LIMIT_RAD_S = np.array([2.0, 2.0, 2.0])
+ACCELERATION_LIMIT_RAD_S2 = np.array([20.0, 20.0, 20.0])
 # The arm stays near the truth's range plus a ramp (max_ramp_distance_rad 3.2): a chunk of
 # 1e3 rad or of degrees that was followed would leave it.
 SANE_POSITION_RAD = 4.5
@@ -195,14 +204,21 @@ def check_output(campaign):
     steps = [float(np.max(np.abs(np.diff(x, axis=0)))) for x in (q, qd, qdd)]
     worst_tick = int(np.argmax(np.max(np.abs(np.diff(qd, axis=0)), axis=1)))
     in_phase = [p for s, p in campaign.phase_starts if s <= t[worst_tick]]
-    # Continuity of position: consecutive commands step by their mean velocity over a tick
-    # (trapezoid rule; the error is tick^3 / 12 times the jerk). A jump breaks this by its
-    # size, fast motion does not (seed 7674: 0.0108 rad per tick at 4.33 rad/s, 1e-7 off).
     position_jump = float(np.max(np.abs(np.diff(q, axis=0)
                                         - 0.5 * (qd[1:] + qd[:-1]) * TICK)))
+    velocity_jump = float(np.max(np.abs(np.diff(qd, axis=0)
+                                        - 0.5 * (qdd[1:] + qdd[:-1]) * TICK)))
     assert position_jump < POSITION_JUMP_RAD, f'position jump {position_jump:.4g} rad'
-    assert steps[1] < QD_STEP_RAD_S, f'velocity step {steps[1]:.4g} rad/s in one tick'
-    assert steps[2] < QDD_STEP_RAD_S2, f'acceleration step {steps[2]:.4g} rad/s^2 in one tick'
+    assert velocity_jump < VELOCITY_JUMP_RAD_S, f'velocity jump {velocity_jump:.4g} rad/s'
+    ratios = {}
+    if campaign.limits:
+        slack = 1.0 + LIMIT_TOLERANCE
+        ratios = {'speed': float(np.max(np.abs(qd) / VELOCITY_LIMIT_RAD_S)),
+                  'acceleration': float(np.max(np.abs(qdd) / ACCELERATION_LIMIT_RAD_S2)),
+                  'qd_step': float(np.max(np.abs(np.diff(qd, axis=0))
+                                          / (ACCELERATION_LIMIT_RAD_S2 * TICK)))}
+        for name, ratio in ratios.items():
+            assert ratio <= slack, f'{name} {ratio:.4g} x its limit'
     assert np.max(np.abs(q)) < SANE_POSITION_RAD, 'the arm went toward an absurd target'
     violations = 0
     if campaign.limits:
@@ -210,7 +226,13 @@ def check_output(campaign):
                                           | (q > np.array(UPPER) + 1e-9)))
     assert violations == 0, f'{violations} samples outside the position limits'
     return {'ticks': int(t.size), 'max_q_step_rad': steps[0], 'max_position_jump_rad':
-            position_jump, 'max_qd_step_rad_s': steps[1],
+            position_jump, 'max_velocity_jump_rad_s': velocity_jump,
+            'max_qd_step_rad_s': steps[1],
+            'max_speed_over_limit': ratios.get('speed', 0.0),
+            'max_acceleration_over_limit': ratios.get('acceleration', 0.0),
+            'max_qd_step_over_limit': ratios.get('qd_step', 0.0),
+            'guard_activations': campaign.interpolator.follower.num_guard_activations,
+            'guarded_samples': campaign.interpolator.follower.num_guarded_samples,
             'max_qdd_step_rad_s2': steps[2], 'max_period_s': float(np.max(np.diff(t))),
             'max_speed_rad_s': float(np.max(np.abs(qd))),
             'max_acceleration_rad_s2': float(np.max(np.abs(qdd))),

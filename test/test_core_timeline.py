@@ -329,7 +329,7 @@ def test_velocity_and_acceleration_limits_inside_the_qp():
         assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
 
 
-def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
+def test_infeasible_rate_limits_are_held_by_tracking_the_box_only_answer():
     config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05, solver_time_limit_s=1.0)
     timeline = Timeline(config)
     timeline.reset(0.0, np.zeros(3))
@@ -339,8 +339,12 @@ def test_infeasible_rate_limits_fall_back_to_the_box_only_problem():
     line = np.outer(np.arange(50) * DT, [0.1, -0.1, 0.05])
     outcome = timeline.on_chunk(0.1, validate_chunk(line, 0.0, config))
     assert outcome.smooth.status == 'solved_without_rate_limits'
-    deviation = np.abs(outcome.plan.steps[:outcome.plan.motion_steps] - outcome.q_ref)
-    assert np.all(deviation <= outcome.eps_bound + BOUND_ATOL)
+    # The limits come first (issue 13): the plan tracks the box-only answer within them (at
+    # BYPASS_VELOCITY_MARGIN), lagging the chunk; before, it followed the chunk at 0.1 rad/s.
+    steps = outcome.plan.steps[outcome.delay_steps:outcome.plan.motion_steps]
+    assert np.max(np.abs(np.diff(steps, axis=0))) / DT <= 0.05 * (1 + 1e-9)
+    np.testing.assert_allclose(outcome.plan.steps[:outcome.plan.motion_steps],
+                               outcome.q_ref + outcome.eps, atol=1e-12)
 
 
 def test_retuning_the_latency_estimate_keeps_what_was_measured():

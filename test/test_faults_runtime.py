@@ -324,11 +324,13 @@ def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visi
     assert_within_eps(outcomes)
 
 
-def test_velocity_limits_the_stream_cannot_meet_are_dropped_visibly(ros_env):
-    # A limit the stream cannot meet within eps: the QP is infeasible, the box-only problem is
-    # solved instead (eps bounds and position limits hold), and that is counted and shown.
+def test_velocity_limits_the_stream_cannot_meet_are_held_visibly(ros_env):
+    # A limit the stream cannot meet within eps: the QP is infeasible; the plan tracks the
+    # box-only answer within the limits (issue 13: it used to be followed without them), and
+    # that is counted and shown. The eps bounds give way there, the limits do not.
+    limit = 0.3
     receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
-        ros_env, extra=(Parameter('velocity_limit_rad_s', value=[0.3]),),
+        ros_env, extra=(Parameter('velocity_limit_rad_s', value=[limit]),),
         policy_kwargs=kw(infer=Biased(bias=0.005)))
     probe = OutputProbe(interpolator)
     outcomes = record_outcomes(smoother)
@@ -338,12 +340,20 @@ def test_velocity_limits_the_stream_cannot_meet_are_dropped_visibly(ros_env):
     dropped = [o for o in outcomes if o.smooth.status == RATE_LIMITS_DROPPED]
     assert dropped and smoother.rate_limit_fallbacks == len(dropped)
     assert smoother.qp_fallbacks == 0
-    assert logs.having('warning', 'velocity/acceleration limits infeasible for this chunk')
+    assert logs.having('warning', 'velocity/acceleration limits infeasible for this chunk: '
+                       'tracked within them')
     flagged = [s for s in diagnostics.of(': smoother') if s[2] == WARN
-               and 'without the infeasible rate limits' in s[3]]
+               and 'tracked within the infeasible rate limits' in s[3]]
     assert flagged and int(flagged[-1][4]['rate_limit_fallbacks']) >= 1
-    assert_continuous(recorder, probe)
-    assert_within_eps(outcomes)
+    # (No acceleration limit: the tracked plan turns its velocity within a step, 3.2 rad/s^2
+    # per tick at 400 Hz, which the default 3.0 of a smoothed stream does not allow.)
+    assert_continuous(recorder, probe, qdd_step=10.0)
+    for outcome in dropped:
+        steps = outcome.plan.steps[outcome.delay_steps:outcome.plan.motion_steps]
+        assert np.max(np.abs(np.diff(steps, axis=0))) / DT <= limit * (1 + 1e-9)
+    _, q, qd, _ = probe.arrays()
+    assert np.max(np.abs(qd)) <= limit * (1 + 1e-6)
+    assert interpolator.follower.num_guard_activations == 0
 
 
 # ------------------------------------------------------------------------ runtime re-tuning

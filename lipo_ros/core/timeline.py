@@ -49,6 +49,16 @@ SWITCH_SUPPORT_STEPS = 1
 # often several times slower than the rest; its window cannot be known ahead.
 STARTUP_PREPARED_DELAYS = 6
 
+# SmoothResult.status of a QP whose rate limits were infeasible (qp.py): the plan is then
+# tracked within them (_track_within_rate_limits).
+RATE_LIMITS_DROPPED = 'solved_without_rate_limits'
+# The QP holds the rate limits on the 30 Hz samples at these fractions of them: the 400 Hz
+# quintic through samples at a limit overshoots it between them (fault campaign, issue 13:
+# up to 1.25x the acceleration limit and 1.005x the velocity limit on 'solved' plans with
+# every sample difference within them), and the interpolator's rate guard would take over.
+QP_VELOCITY_MARGIN = 0.9
+QP_ACCELERATION_MARGIN = 0.75
+
 # Bypass tracks the raw chunk with at most these fractions of the limits on its samples. Its
 # acceleration switches in one step (bang-bang), and the 400 Hz quintic spline through such
 # samples overshoots their second differences by up to 2.43x and their first differences by
@@ -290,6 +300,18 @@ class Timeline:
         lower, upper = self._config.position_limits()
         if lower is not None:
             q_ref[delay + 1:] = np.clip(q_ref[delay + 1:], lower, upper)
+        return self._track_within_rate_limits(history, q_ref, delay)
+
+    def _track_within_rate_limits(self, history: np.ndarray, q_ref: np.ndarray,
+                                  delay: int) -> np.ndarray:
+        """
+        Return q_ref after its frozen steps 0..delay tracked within the rate limits.
+
+        A rate limiter that brakes in time (it never asks for more than the acceleration
+        limit to stop at the target), on BYPASS_*_MARGIN of the limits (the 400 Hz spline
+        through its bang-bang samples overshoots their differences). Without rate limits
+        q_ref itself.
+        """
         config = self._config
         if config.velocity_limit_rad_s is None and config.acceleration_limit_rad_s2 is None:
             return q_ref
@@ -639,6 +661,13 @@ class Timeline:
             smooth, eps = self._smooth(history, q_ref, delay, eps_bound, lower, upper)
         positions = q_ref + eps
         positions[:delay + 1] = q_past[:delay + 1]
+        if smooth is not None and smooth.status == RATE_LIMITS_DROPPED:
+            # No eps within the box meets the rate limits (a chunk faster than them, or an
+            # outlier sample: one 0.3 rad off gave 535 rad/s^2 at 400 Hz with 20 configured,
+            # issue 13): the limits come first, the plan tracks the smoothed chunk within
+            # them (lagging it where it is faster; its eps bounds may not hold there).
+            positions = self._track_within_rate_limits(history, positions, delay)
+            eps = positions - q_ref
 
         samples = np.vstack([history, positions,
                              self._stop_tail(positions)])
@@ -672,9 +701,10 @@ class Timeline:
         else:
             dt = config.action_period_s
             step = (None if config.velocity_limit_rad_s is None
-                    else config.array('velocity_limit_rad_s')[mask] * dt)
+                    else QP_VELOCITY_MARGIN * config.array('velocity_limit_rad_s')[mask] * dt)
             second = (None if config.acceleration_limit_rad_s2 is None
-                      else config.array('acceleration_limit_rad_s2')[mask] * dt * dt)
+                      else QP_ACCELERATION_MARGIN
+                      * config.array('acceleration_limit_rad_s2')[mask] * dt * dt)
             result = self._smoother.solve_rate_limited(x_ref, free_from, eps_lower, eps_upper,
                                                        step, second)
         if every_joint:

@@ -459,11 +459,13 @@ class Smoother(Node):
                 self.qp_time_limited += 1
             elif smooth.status == RATE_LIMITS_DROPPED:
                 # The defined fallback when the velocity/acceleration limits make the QP
-                # infeasible: eps bounds and position limits hold, the rate limits do not.
+                # infeasible: the plan tracks the box-only answer within the rate limits
+                # (core/timeline.py); position limits hold, eps bounds may not there.
                 self.rate_limit_fallbacks += 1
                 self.get_logger().warning(
-                    'velocity/acceleration limits infeasible for this chunk: smoothed without '
-                    'them (eps bounds and position limits still hold)', throttle_duration_sec=2.0)
+                    'velocity/acceleration limits infeasible for this chunk: tracked within '
+                    'them instead (the plan lags the chunk there; eps bounds may not hold)',
+                    throttle_duration_sec=2.0)
             free = outcome.eps_bound > 0
             if np.any(free):
                 ratios = np.abs(outcome.eps[free]) / outcome.eps_bound[free]
@@ -760,7 +762,8 @@ class Smoother(Node):
             level, message = DiagnosticStatus.WARN, f'{new_fallbacks} QP fallbacks'
         elif new_rate_fallbacks:
             level, message = DiagnosticStatus.WARN, (
-                f'{new_rate_fallbacks} chunks smoothed without the infeasible rate limits')
+                f'{new_rate_fallbacks} chunks tracked within the infeasible rate limits '
+                '(not smoothed without them)')
         elif new_rejects:
             level, message = DiagnosticStatus.WARN, f'{new_rejects} chunks rejected'
         elif self.kinematics_status.startswith('error'):
