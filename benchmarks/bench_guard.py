@@ -21,13 +21,12 @@ import os
 import sys
 import time
 
-import numpy as np
-
 REPO = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..')
 sys.path.insert(0, REPO)
 
 from lipo_ros.core import guard as guard_module  # noqa: E402
 from lipo_ros.core.follower import PlanFollower  # noqa: E402
+import numpy as np  # noqa: E402
 
 DT = 1.0 / 30.0
 TICK = 1.0 / 400.0
@@ -134,12 +133,10 @@ def run(name, law, jerk=4000.0):
     follower = PlanFollower(JOINTS, guard_period_s=TICK, velocity_limits=VELOCITY,
                             acceleration_limits=ACCELERATION)
     if law == 'ruckig':
-        old = follower._rate_guard
         follower._rate_guard = RuckigGuard(
             JOINTS, TICK, follower._reference, follower._reference_many,
             velocity_limit_rad_s=VELOCITY, acceleration_limit_rad_s2=ACCELERATION,
             jerk_rad_s3=jerk)
-        del old
     plain = PlanFollower(JOINTS)
     for f in (follower, plain):
         f.reset(0.0, plan[0])

@@ -20,7 +20,7 @@ def guarded(**kwargs):
 
 
 def smooth_plan(t0, steps=100, scale=1.0, phase=0.0):
-    """A plan from rest that is well within VELOCITY / ACCELERATION (about 0.5 / 0.7)."""
+    """Return a plan from rest well within VELOCITY / ACCELERATION (about 0.5 / 0.7)."""
     t = DT * np.arange(steps)[:, None]
     return scale * np.array([0.3, -0.2, 0.25]) * (1.0 - np.cos(1.5 * t + phase))
 
@@ -207,7 +207,7 @@ def test_any_plans_switches_and_resets_give_samples_within_the_limits(plans, see
     # with windows sent ahead: every sample within the limits and continuous; after a final
     # valid plan, the output is that plan's, bit for bit.
     rng = np.random.default_rng(seed)
-    kwargs = dict(lower_limits=LOWER, upper_limits=UPPER) if limits else {}
+    kwargs = {'lower_limits': LOWER, 'upper_limits': UPPER} if limits else {}
     follower = guarded(**kwargs)
     follower.reset(0.0, np.zeros(3))
     t = 0.0

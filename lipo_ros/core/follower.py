@@ -121,7 +121,7 @@ class PlanFollower:
         self._resplit_guard()
 
     def _resplit_guard(self) -> None:
-        """The reference or the limits changed now: re-decide the guard after the last sample."""
+        """Re-decide the rate guard after the last sample (the reference or limits changed)."""
         guard = self._rate_guard
         if guard is not None and guard.started and guard.last_output() is not None:
             guard.split(guard.committed_s + 1e-6)
@@ -341,7 +341,7 @@ class PlanFollower:
         return q, qd, qdd
 
     def _reference(self, t: float):
-        """The rate guard's reference: the spline at t, clipped to the limits (no fade)."""
+        """Return the rate guard's reference: the spline at t, clipped to the limits (no fade)."""
         q, qd, qdd = self._active_spline(t).evaluate(t)
         if not self._clamps:
             return q, qd, qdd

@@ -17,32 +17,58 @@ start and the reference at its end:
   change within acceleration x duration, the position and velocity changes consistent with
   the trapezoid rule to ``POSITION_TOLERANCE_RAD`` / ``VELOCITY_TOLERANCE_RAD_S``, and with an
   acceleration limit and position limits, still able to stop before a limit);
-- guarding: otherwise, a constant acceleration from the output's state at the segment's start
-  (``track``): a two-step deadbeat law on the error to the reference (with the reference's
-  own velocity change as feed-forward) where that is within the limits, else the braking curve
-  (error velocity toward sqrt(2 x BRAKING_FRACTION x a x |error|)), clipped to the
-  acceleration limit and to what keeps the velocity within its limit over the segment. So
-  |qdd| <= a, |qd| <= v (for a start inside the limits) and q is exactly the integral of qd:
-  continuity holds by construction, between any two sample times.
-- back to the reference when the output is within ``RETURN_POSITION_RAD`` and
-  ``RETURN_VELOCITY_FRACTION`` x a x period of it and the next step of the reference is valid.
+- guarding: otherwise, from the output's state at the segment's start, the acceleration goes
+  linearly to the value ``track`` chooses (q cubic, qdd continuous): a two-step deadbeat law
+  on the error to the reference (with the reference's own velocity change as feed-forward)
+  where that is within reach, else the braking curve (error velocity toward
+  sqrt(2 x BRAKING_FRACTION x a x |error|)), clipped to the acceleration limit, to what keeps
+  the velocity within its limit inside the segment, and braking at a in time before a
+  position limit. So |qdd| <= a, |qd| <= v (for a start inside the limits) and q is the
+  integral of qd: continuity holds by construction, between any two sample times;
+- back to the reference when the output is within ``RETURN_POSITION_RAD``,
+  ``RETURN_VELOCITY_FRACTION`` x a x period and ``RETURN_ACCELERATION_FRACTION`` x a of it
+  and the reference's next step is valid.
 
 Decisions depend only on the reference and the cuts, never on when or in which order the
 caller samples: a window of points sent ahead (``sample_many``, ``sample(commit=False)``) holds
-exactly what the ticks will sample later, unless a plan switch changes the reference after its
-switch time (like the switch itself: what lies before it stays). Inactive runs are checked
-``CHECK_BLOCK`` grid points at a time (one vectorised evaluation), so a tick on a valid plan
-costs a comparison and the reference's own evaluation.
+exactly what the ticks sample later (test_guard), unless a plan switch changes the reference
+after its switch time (like the switch itself: what lies before it stays; the sub-segment
+before a switch keeps its decision). Inactive runs are checked ``CHECK_BLOCK`` grid points at
+a time (one vectorised evaluation), so a tick on a valid plan costs a comparison and the
+reference's own evaluation.
 
-With no acceleration limit configured, ``default_acceleration_rad_s2`` bounds the acceleration
-(DEFAULT_ACCELERATION_RAD_S2 for the interpolator's smoothed joints; pass-through joints none);
-with no velocity limit, velocity is not bounded (a valid chunk is followed at its own speed),
-and position and velocity continuity are checked all the same.
+With no acceleration limit configured, a valid plan is followed at its own acceleration and
+only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
+what the guarding law then uses to catch up after a discontinuity. With no velocity limit,
+velocity is not bounded (a valid chunk is followed at its own speed).
 
-Ruckig (a jerk-limited, time-optimal online trajectory generator, ``pip install ruckig``) was
-measured side by side as the guarding law (benchmarks/bench_guard.py: the same scenarios, its
-trajectory re-planned at every cut toward the reference's state there, 7 joints, 2 rad/s,
-20 rad/s^2, jerk 4000 rad/s^3): see the numbers under DECISION below.
+DECISION, own law vs ruckig (benchmarks/bench_guard.py, 7 joints, 2 rad/s, 20 rad/s^2, one
+run on the loaded 2-core machine, ratios side by side): ruckig 0.19.4 (``pip install
+ruckig``, installed into the shared venv for this measurement only), re-planned at every cut
+from the output's state to the reference's at the segment's end (``Synchronization.No``) in
+the same schedule:
+
+=================  ===================================  ===================================
+scenario           own law                              ruckig, jerk 4000 / 16000 rad/s^3
+=================  ===================================  ===================================
+outlier 0.3 rad    back on the plan after 325 ms,       not back after 2.4 s (chasing the
+                   lag max 288 mrad, RMS 84             moving reference: each time-optimal
+                                                        plan ends after its cut); 16-17
+                                                        target states refused
+plan 4x too fast   back after 185 ms, lag max 15 mrad   not back after 3.0 s, lag max 82-87
+reset at 1 rad/s   back after 120 ms, lag max 2.7 mrad  back after 48-53 ms, lag 2.6-3.3
+0.05 rad step      back after 323 ms, lag RMS 16 mrad   back after 93-95 ms, lag RMS 30
+qdd step per tick  33.6 rad/s^2 (linear ramp, <= 2a)    10 (jerk 4000) / 35-40 (16000)
+CPU per guarded    157-351 us                           51-102 us
+CPU unguarded      5-10 us (the same schedule: the reference and a comparison)
+=================  ===================================  ===================================
+
+The own law is kept: it returns to the plan in every scenario (ruckig does not on a moving
+reference without a predicted target), needs no dependency, and holds the limits by
+construction; ruckig's advantages (a real jerk limit, 2-3x less CPU while guarding, faster
+return after steps) matter only while a fault lasts, which the unguarded cost (identical)
+does not. CPU while guarding is high for numpy on 7-element vectors but well inside a
+2.5 ms tick.
 """
 
 import bisect
@@ -223,7 +249,7 @@ class RateGuard:
 
     def split(self, t: float) -> None:
         """
-        The reference changes from time t on (a plan switch): re-decide what follows t.
+        Re-decide what follows t: the reference changes from there on (a plan switch).
 
         What was decided before t stays (the caller never sampled past its switch time).
         """
@@ -309,7 +335,7 @@ class RateGuard:
             self._on_activation(self._end_s)
 
     def _on_activation(self, t: float) -> None:
-        """Hook for the owner (a log line); called once per activation."""
+        """Tell the owner (a hook: a log line); called once per activation."""
 
     def _decide_guarding(self) -> None:
         """Decide one segment from a state that is not (or no longer) the reference."""
