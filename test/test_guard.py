@@ -29,7 +29,8 @@ def assert_within_limits(times, q, qd, qdd, velocity=VELOCITY, acceleration=ACCE
                          tolerance=1e-9):
     """Assert the samples stay within the limits and continuous between consecutive times."""
     h = np.diff(times)[:, None]
-    assert np.all(np.abs(qd) <= velocity * (1 + tolerance))
+    speed = np.max(np.abs(qd) / velocity)
+    assert speed <= 1 + tolerance, f'speed {speed} x the limit'
     assert np.all(np.abs(qdd) <= acceleration * (1 + tolerance))
     assert np.all(np.abs(np.diff(qd, axis=0)) <= acceleration * h * (1 + tolerance) + 1e-12)
     residual = np.diff(q, axis=0) - 0.5 * (qd[1:] + qd[:-1]) * h

@@ -118,14 +118,17 @@ def _vector(value, num_joints: int, name: str) -> np.ndarray:
 
 
 def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, upper=None,
-                  braking=None) -> np.ndarray:
+                  braking=None, period_s=0.0) -> np.ndarray:
     """
     Tell for each pair of states whether going from ``start`` to ``end`` is a valid step.
 
     ``start`` and ``end`` are (q, qd, qdd) tuples of (K, J) arrays, ``duration_s`` (K,) or a
     float; ``velocity`` / ``acceleration`` (J,) limits (inf: none). ``braking`` (J,) (with
     finite ``lower`` / ``upper``): the state at ``end`` must be able to stop before a limit
-    with that deceleration. Returns a (K,) bool array.
+    with that deceleration. ``period_s``: the state at ``end`` keeps room for half a period
+    of its acceleration toward the velocity limit (what the next segment may add before its
+    acceleration turns: the guarding law's invariant, and a plan peaking between two cuts).
+    Returns a (K,) bool array.
     """
     q0, qd0, qdd0 = start
     q1, qd1, qdd1 = end
@@ -134,7 +137,8 @@ def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, up
     ok = np.abs(q1 - q0 - 0.5 * (qd0 + qd1) * h) <= POSITION_TOLERANCE_RAD
     ok &= np.abs(dv - 0.5 * (qdd0 + qdd1) * h) <= VELOCITY_TOLERANCE_RAD_S
     slack = 1.0 + LIMIT_TOLERANCE
-    ok &= np.abs(qd1) <= velocity * slack
+    ok &= np.abs(qd1) + np.maximum(qdd1 * np.sign(qd1), 0.0) * (0.5 * period_s) <= (
+        velocity * slack)
     ok &= np.abs(qdd1) <= acceleration * slack
     ok &= np.abs(dv) <= acceleration * h * slack + 1e-12
     if braking is not None and lower is not None:
@@ -307,15 +311,20 @@ class RateGuard:
     def _decide_reference_run(self, t: float) -> None:
         """From _end_s on the output is the reference: extend the run while it is valid."""
         b = self._end_s
-        ends = []
-        cut = b
-        count = max(CHECK_BLOCK, int(math.ceil((t - b) / self._period_s)) + 2)
-        for _ in range(count):
-            cut = self._next_cut(cut)
-            ends.append(cut)
-            if self._cuts and abs(cut - self._cuts[0]) <= _SAME_TIME_S:
-                break                    # a plan switch: the reference after it is not known
-        ends = np.array(ends)
+        period = self._period_s
+        count = max(CHECK_BLOCK, int(math.ceil((t - b) / period)) + 2)
+        # The next grid points (as _next_cut gives them), up to the first plan switch.
+        first = math.floor(b / period + _SAME_TIME_S / period) + 1
+        ends = period * np.arange(first, first + count)
+        cuts = self._cuts
+        while cuts and cuts[0] <= b + _SAME_TIME_S:
+            cuts.pop(0)
+        if cuts and cuts[0] < ends[-1] + _SAME_TIME_S:
+            index = int(np.searchsorted(ends, cuts[0] - _SAME_TIME_S))
+            if index < count and abs(ends[index] - cuts[0]) <= _SAME_TIME_S:
+                ends = ends[:index + 1]      # the switch is on a grid point: one cut
+            else:
+                ends = np.append(ends[:index], cuts[0])
         q, qd, qdd = self._reference_many(ends)
         start = self._end_state
         q0 = np.vstack([start[0][None], q[:-1]])
@@ -323,7 +332,8 @@ class RateGuard:
         qdd0 = np.vstack([start[2][None], qdd[:-1]])
         durations = np.diff(np.concatenate([[b], ends]))
         valid = step_is_valid((q0, qd0, qdd0), (q, qd, qdd), durations, self._velocity,
-                              self._acceleration, self._lower, self._upper, self._braking)
+                              self._acceleration, self._lower, self._upper, self._braking,
+                              self._period_s)
         bad = int(np.argmin(valid)) if not valid.all() else valid.size
         if bad > 0:
             self._append(b, REFERENCE)
@@ -353,7 +363,7 @@ class RateGuard:
             reference_start = (rq[None], rqd[None], rqdd[None])
             if step_is_valid(reference_start, (eq[None], eqd[None], eqdd[None]), h,
                              self._velocity, self._acceleration, self._lower, self._upper,
-                             self._braking)[0]:
+                             self._braking, self._period_s)[0]:
                 # Back on the plan: this segment is the reference's (decided here, so the
                 # run that follows starts from a checked step).
                 self._append(b, REFERENCE)
@@ -458,10 +468,10 @@ class RateGuard:
         if commit:
             guarded = self._kinds[index] == GUARDING
             self.guarded_samples += guarded
-            self._last_output = tuple(np.array(x) for x in result)
+            self._last_output = result
             if t > self._committed_s:
                 self._committed_s = t
-                if index > 16:
+                if index > 64:
                     # Segments that ended KEEP_S before this sample will not be sampled again
                     # (a window's first point lies up to its spacing before the tick).
                     keep = bisect.bisect_right(self._starts, t - KEEP_S) - 1
