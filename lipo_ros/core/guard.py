@@ -63,6 +63,13 @@ CPU per guarded    157-351 us                           51-102 us
 CPU unguarded      5-10 us (the same schedule: the reference and a comparison)
 =================  ===================================  ===================================
 
+Cost on a valid plan (7 joints, one follower.sample per tick, side by side in one process on
+the loaded 2-core machine, 3 x 3000 ticks): p50 5.4-5.8 us against 4.4 us without the guard;
+every CHECK_BLOCK-th tick checks the next block (one reference_many of 16 times and
+step_is_valid: 0.2-0.55 ms there under that load), so the mean is 35-55 us against 13-16 us
+and p99 155-230 us. Checking a new plan's blocks when its switch is prepared, off the 400 Hz
+thread, would take that out of the loop (not done yet).
+
 The own law is kept: it returns to the plan in every scenario (ruckig does not on a moving
 reference without a predicted target), needs no dependency, and holds the limits by
 construction; ruckig's advantages (a real jerk limit, 2-3x less CPU while guarding, faster
