@@ -320,6 +320,7 @@ class Interpolator(Node):
         with self._follower_lock:
             self.follower.set_limits(*config.position_limits())
             self.follower.set_rate_limits(*self._rate_limits(config))
+            self._grid_first = None     # the window's points ahead are decided again
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         try:
