@@ -15,7 +15,7 @@ from faults_harness import (assert_continuous, assert_within_eps, ChunkInjector,
                             output_steps, OutputProbe, RequestRecorder, run_until, trajectory,
                             unhurried_chain)
 from lipo_ros.core.qp import HISTORY_STEPS
-from lipo_ros.core.timeline import STATE_MOVING, STATE_WAITING
+from lipo_ros.core.timeline import QP_VELOCITY_MARGIN, STATE_MOVING, STATE_WAITING
 from lipo_ros.nodes.smoother import METRIC_NAMES, RATE_LIMITS_DROPPED
 from node_harness import (Biased, chain, DT, JOINTS, kw, MetricsRecorder, record_outcomes,
                           run_for, START_S, TICK)
@@ -295,7 +295,9 @@ def joint_speeds_on_free_rows(outcome):
 
 
 def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visibly(ros_env):
-    limit = 0.44  # the stream peaks near 0.45 rad/s: the limit bites but eps can absorb it
+    # The stream peaks near 0.45 rad/s; the QP holds QP_VELOCITY_MARGIN (0.9) of the limit,
+    # 0.432: it bites, but eps can absorb it (at 0.44, 0.396 in the QP, it cannot).
+    limit = 0.48
     receiver, smoother, interpolator, policy, clock, recorder = unhurried_chain(
         ros_env, extra=(Parameter('velocity_limit_rad_s', value=[limit]),),
         policy_kwargs=kw(infer=Biased(bias=0.005)))
@@ -306,15 +308,18 @@ def test_velocity_limits_hold_inside_the_qp_and_infeasible_ones_are_dropped_visi
 
     limited = list(outcomes)
     assert {o.smooth.status for o in limited} == {'solved'}
+    qp_limit = QP_VELOCITY_MARGIN * limit
     for outcome in limited:
-        assert np.max(joint_speeds_on_free_rows(outcome)) <= limit * (1.0 + 1e-6)
-    # It bit: the references asked for more than the limit somewhere.
+        assert np.max(joint_speeds_on_free_rows(outcome)) <= qp_limit * (1.0 + 1e-6)
+    # It bit: the references asked for more than the QP's limit somewhere.
     reference_speed = max(float(np.max(np.abs(np.diff(o.q_ref[o.delay_steps:], axis=0)))) / DT
                           for o in limited)
-    assert reference_speed > limit + 0.005
-    # And it holds at the 400 Hz output too, up to what the spline adds between samples.
+    assert reference_speed > qp_limit + 0.005
+    # And it holds at the 400 Hz output too (the margin covers what the spline adds between
+    # samples), without the rate guard.
     _, _, qd, _ = probe.arrays()
-    assert np.max(np.abs(qd)) <= limit * 1.01
+    assert np.max(np.abs(qd)) <= limit
+    assert interpolator.follower.num_guard_activations == 0
 
     # The limits are read-only at runtime: nobody on the domain can loosen (or remove) them.
     result, = smoother.set_parameters([Parameter('velocity_limit_rad_s', value=[100.0])])
