@@ -51,16 +51,16 @@ the same schedule:
 =================  ===================================  ===================================
 scenario           own law                              ruckig, jerk 4000 / 16000 rad/s^3
 =================  ===================================  ===================================
-outlier 0.3 rad    back on the plan after 325 ms,       not back after 2.4 s (chasing the
-                   lag max 288 mrad, RMS 84             moving reference: each time-optimal
+outlier 0.3 rad    back on the plan after 353 ms,       not back after 2.4 s (chasing the
+                   lag max 286 mrad, RMS 81             moving reference: each time-optimal
                                                         plan ends after its cut); 16-17
                                                         target states refused
-plan 4x too fast   back after 185 ms, lag max 15 mrad   not back after 3.0 s, lag max 82-87
-reset at 1 rad/s   back after 120 ms, lag max 2.7 mrad  back after 48-53 ms, lag 2.6-3.3
-0.05 rad step      back after 323 ms, lag RMS 16 mrad   back after 93-95 ms, lag RMS 30
+plan 4x too fast   back after 328 ms, lag max 15 mrad   not back after 3.0 s, lag max 82-87
+reset at 1 rad/s   back after 115 ms, lag max 2.7 mrad  back after 48-53 ms, lag 2.6-3.3
+0.05 rad step      back after 235 ms, lag RMS 19 mrad   back after 93-95 ms, lag RMS 30
 qdd step per tick  33.6 rad/s^2 (linear ramp, <= 2a)    10 (jerk 4000) / 35-40 (16000)
-CPU per guarded    157-351 us                           51-102 us
-CPU unguarded      5-10 us (the same schedule: the reference and a comparison)
+CPU per guarded    144-351 us (three runs)              45-102 us
+CPU unguarded      2.6-10 us (the same schedule: the reference and a comparison)
 =================  ===================================  ===================================
 
 Cost on a valid plan (7 joints, one follower.sample per tick, side by side in one process on
@@ -99,6 +99,8 @@ RETURN_VELOCITY_FRACTION = 0.01
 RETURN_ACCELERATION_FRACTION = 0.1
 # The braking curve uses this fraction of the acceleration: the rest follows the reference.
 BRAKING_FRACTION = 0.5
+# The braking curve's linear part near the target: its time constant in segments.
+SETTLING_PERIODS = 4.0
 # Inactive runs are checked this many grid points at a time.
 CHECK_BLOCK = 16
 # With no acceleration limit configured, the guarding law (only while it guards) catches up at
@@ -410,17 +412,25 @@ class RateGuard:
         deadbeat = feed - (error + 1.5 * error_rate * h + 2.0 * d) / (h * h)
         following = np.abs(error_rate + (deadbeat - feed) * h) / h
         linear = (np.abs(deadbeat) <= a) & (following <= a)
-        wanted = -np.sign(error) * np.sqrt(2.0 * BRAKING_FRACTION * a * np.abs(error))
-        braking = feed + (wanted - error_rate) / h
+        # Near the target the curve turns linear (time constant SETTLING_PERIODS x h) and the
+        # velocity error is closed over two segments: with the acceleration's one-segment
+        # ramp the plain curve and a one-step velocity loop chattered around a target at rest
+        # (+-30 rad/s^2, 0.2 mrad off, for seconds).
+        wanted = -np.sign(error) * np.minimum(
+            np.sqrt(2.0 * BRAKING_FRACTION * a * np.abs(error)),
+            np.abs(error) / (SETTLING_PERIODS * h))
+        braking = feed + (wanted - error_rate) / (2.0 * h)
         mean = np.clip(np.where(linear, deadbeat, braking), -a, a)
         # The end acceleration that gives that mean over the segment.
         u = np.clip(2.0 * mean - qdd, -a, a)
         # Velocity within its limit inside the segment: the end state keeps room for its own
-        # acceleration to come back to 0 within a segment (qd + max(qdd, 0) h / 2 <= v, and
-        # mirrored).
-        high = np.where((v - qd - 0.5 * qdd * h) >= 0.0, (v - qd - 0.5 * qdd * h) / h,
+        # acceleration to come back to 0 within the next segment, at most a period long
+        # (qd + max(qdd, 0) period / 2 <= v, and mirrored; with this segment's length a
+        # short segment before a switch let the next one pass the limit by 0.05 %).
+        reach = 0.5 * (h + self._period_s)
+        high = np.where((v - qd - 0.5 * qdd * h) >= 0.0, (v - qd - 0.5 * qdd * h) / reach,
                         np.minimum(0.0, 2.0 * (v - qd) / h - qdd))
-        low = np.where((-v - qd - 0.5 * qdd * h) <= 0.0, (-v - qd - 0.5 * qdd * h) / h,
+        low = np.where((-v - qd - 0.5 * qdd * h) <= 0.0, (-v - qd - 0.5 * qdd * h) / reach,
                        np.maximum(0.0, 2.0 * (-v - qd) / h - qdd))
         high = np.minimum(high, a)
         low = np.maximum(low, -a)
