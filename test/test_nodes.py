@@ -9,6 +9,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from domain_coordinator import domain_id as reserved_domain
 from lipo_ros.conversions import plan_from_joint_trajectory, seconds_to_time
+from lipo_ros.core.follower import JOIN_SMOOTH_KNOTS
 from lipo_ros.core.spline import QuinticSpline
 from lipo_ros.nodes.bringup import make_chain
 from lipo_ros.nodes.simulation import PolicyStandIn
@@ -69,7 +70,7 @@ def test_output_equals_the_core_plan_spline(ros_env):
         return result
 
     interpolator.follower.sample = sample
-    run_for(ros_env, clock, 2.0)
+    run_for(ros_env, clock, 2.5)
     spin_pending(ros_env.executor)
     assert len(recorder.plans) >= 3
     # Every message carries exactly what the spline gave at the tick's clock time (the
@@ -81,10 +82,10 @@ def test_output_equals_the_core_plan_spline(ros_env):
         np.testing.assert_array_equal(qdd, sqdd)
     checked = 0
     for t, (q, qd, qdd) in sampled:
-        # Once past the switch segment, the output is exactly the quintic spline of the plan
-        # the smoother published last.
+        # Once past the switch's join (its segment and the knots of least jerk after it),
+        # the output is exactly the quintic spline of the plan the smoother published last.
         published = [p for p in recorder.plans if p[0] <= t - TICK]
-        if not published or t - published[-1][0] < 2 * DT:
+        if not published or t - published[-1][0] < (JOIN_SMOOTH_KNOTS + 2) * DT:
             continue
         plan_time, (start_s, dt, positions) = published[-1]
         if t < start_s + dt:
