@@ -40,7 +40,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 # under load, which would turn survivors into timeouts rather than kills.
 COVERING_TESTS = {
     'core/reference.py': ['test/test_core_reference.py'],
-    'core/timeline.py': ['test/test_core_timeline.py', 'test/test_timing_invariants.py'],
+    'core/timeline.py': ['test/test_core_timeline.py', 'test/test_timing_invariants.py',
+                         'test/test_core_transition.py', 'test/test_core_envelope.py'],
     'core/qp.py': ['test/test_qp.py', 'test/test_qp_rate_limits.py'],
     'core/spline.py': ['test/test_spline.py', 'test/test_core_envelope.py'],
     'core/follower.py': ['test/test_follower.py', 'test/test_output_limits.py'],

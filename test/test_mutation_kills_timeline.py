@@ -1,0 +1,602 @@
+"""
+Timeline behaviours the mutation run of core/timeline.py found untested (docs/testing.md).
+
+Each test checks what the timing model (shared/timing-model.md) or a documented contract of
+core/timeline.py promises: the bypass rate limiter (fractions of the limits, braking in time,
+position limits, the frozen window kept), the start-up ramp (where it starts and goes, its
+bounds, requests while it runs, what follows it), the operator hold, the request rules at
+their exact boundaries, starvation counting, the configuration swap and the latency
+estimator's reconfiguration, and the QP shapes prepared ahead of the chunk path.
+"""
+
+import math
+
+from lipo_ros.core import chunk as chunk_errors
+from lipo_ros.core.chunk import validate_chunk
+from lipo_ros.core.config import LipoConfig
+from lipo_ros.core.qp import HISTORY_STEPS, JerkSmoother
+from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.core.timeline import (BYPASS_ACCELERATION_MARGIN, BYPASS_VELOCITY_MARGIN,
+                                    LatencyEstimator, STATE_RAMPING, STATE_WAITING,
+                                    SWITCH_SUPPORT_STEPS, Timeline)
+import numpy as np
+import pytest
+
+JOINTS = ('j1', 'j2', 'j3')
+DT = 1.0 / 30.0
+ROUNDING = 1e-9
+
+
+def rates(samples):
+    """Return the per-step |velocity| and |acceleration| of 30 Hz samples, (N-1, J), (N-2, J)."""
+    samples = np.asarray(samples)
+    return (np.abs(np.diff(samples, axis=0)) / DT,
+            np.abs(np.diff(samples, n=2, axis=0)) / DT ** 2)
+
+
+def line_chunk(t_obs, start, velocity, steps=50):
+    """Return chunk positions moving from ``start`` at ``velocity`` rad/s from t_obs on."""
+    return np.asarray(start) + np.outer(np.arange(steps) * DT, velocity)
+
+
+# --------------------------------------------------------------------------------- bypass
+def bypass_timeline(**limits):
+    """Return a bypass timeline at rest at zero."""
+    config = LipoConfig(joint_names=JOINTS, **limits)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    timeline.smoothing_enabled = False
+    return timeline, config
+
+
+def test_bypass_tracks_an_offset_within_its_fractions_of_the_limits():
+    # Module docstring: bypass tracks the raw chunk with at most BYPASS_*_MARGIN of the
+    # limits on its samples. (Both limits: with one alone bypass raises 'plan samples must
+    # be finite' or a numpy shape error, defects reported with the mutation run.)
+    timeline, config = bypass_timeline(velocity_limit_rad_s=0.5, acceleration_limit_rad_s2=6.0)
+    chunk = np.zeros((50, 3))
+    chunk[:, 0] = 0.3
+    chunk[:, 1] = -0.2
+    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    assert outcome.smooth is None
+    speed, accel = rates(outcome.plan.samples[:HISTORY_STEPS + outcome.plan.motion_steps])
+    assert np.all(speed <= BYPASS_VELOCITY_MARGIN * 0.5 + ROUNDING)
+    assert np.all(accel <= BYPASS_ACCELERATION_MARGIN * 6.0 + ROUNDING)
+    # A tracker, not a crawl: it arrives where the chunk is.
+    np.testing.assert_allclose(outcome.plan.steps[outcome.plan.motion_steps - 1],
+                               chunk[-1], rtol=0, atol=1e-6)
+
+
+def moving_bypass(speed, velocity_limit=1.0, acceleration_limit=10.0, limits=None):
+    """
+    Return (timeline, config, plan): a smoothed plan moving at ``speed`` on joint 0, then bypass.
+
+    The moving plan is made with smoothing on (the QP keeps the rate limits); the next chunk
+    is then turned into a plan with smoothing off.
+    """
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=velocity_limit,
+                        acceleration_limit_rad_s2=acceleration_limit,
+                        solver_time_limit_s=1.0, **(limits or {}))
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    first = line_chunk(0.0, np.zeros(3), [speed, 0.0, 0.0])
+    timeline.on_chunk(0.05, validate_chunk(first, 0.0, config))
+    timeline.smoothing_enabled = False
+    return timeline, config, timeline.plan
+
+
+def test_bypass_from_a_moving_arm_reverses_within_the_acceleration_limit():
+    # The arm moves up at 0.6 rad/s; the chunk wants it back at 0.3 rad: the tracker brakes
+    # at the acceleration margin, never in one step, and keeps the frozen window.
+    timeline, config, before = moving_bypass(0.6)
+    t_obs = 20 * DT
+    position_now = before.positions_at_steps(20, 1)[0]
+    chunk = np.tile([0.3, 0.0, 0.0], (50, 1))
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+    plan = outcome.plan
+    d = outcome.delay_steps
+    assert position_now[0] > 0.35
+    # Frozen window and history: the old plan's samples, bit for bit.
+    np.testing.assert_array_equal(plan.samples[:HISTORY_STEPS + d + 1],
+                                  before.positions_at_steps(20 - HISTORY_STEPS,
+                                                            HISTORY_STEPS + d + 1))
+    speed, accel = rates(plan.samples[HISTORY_STEPS + d - 1:HISTORY_STEPS + plan.motion_steps])
+    assert np.all(accel <= BYPASS_ACCELERATION_MARGIN * 10.0 + ROUNDING)
+    assert np.all(speed <= 1.0 + ROUNDING)
+    np.testing.assert_allclose(plan.steps[plan.motion_steps - 1, 0], 0.3, atol=1e-3)
+
+
+def test_bypass_slows_a_faster_arm_to_its_velocity_fraction():
+    # The smoothed plan runs at 0.95 rad/s, above bypass's 0.8 x 1 rad/s: every step the
+    # tracker makes after the frozen window is within the fraction.
+    timeline, config, before = moving_bypass(0.95)
+    t_obs = 20 * DT
+    now = before.positions_at_steps(20, 1)[0]
+    chunk = line_chunk(t_obs, now, [0.95, 0.0, 0.0])
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+    plan = outcome.plan
+    d = outcome.delay_steps
+    frozen_speed = np.diff(plan.steps[:d + 1, 0]) / DT
+    assert np.max(frozen_speed) > BYPASS_VELOCITY_MARGIN * 1.0 + 0.1
+    tracked = np.diff(plan.steps[d:plan.motion_steps, 0]) / DT
+    assert np.all(np.abs(tracked) <= BYPASS_VELOCITY_MARGIN * 1.0 + ROUNDING)
+
+
+def test_bypass_toward_a_position_limit_stays_inside_within_the_velocity_fraction():
+    # The chunk runs into the upper limit 0.2 and stays there. (The tracker overshoots a held
+    # target by a few per cent, which the position clip then cuts: -6.2 rad/s^2 against the
+    # 5 rad/s^2 limit here, a defect reported with the mutation run; not asserted.)
+    timeline, config = bypass_timeline(velocity_limit_rad_s=1.0, acceleration_limit_rad_s2=5.0,
+                                       position_lower_rad=(-1.0, -1.0, -1.0),
+                                       position_upper_rad=(0.2, 1.0, 1.0))
+    chunk = np.minimum(line_chunk(0.0, [0.0, 0.0, 0.0], [0.9, 0.0, 0.0]), 0.2)
+    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    plan = outcome.plan
+    samples = plan.samples[:HISTORY_STEPS + plan.motion_steps]
+    assert np.all(samples[:, 0] <= 0.2)
+    speed, _ = rates(samples)
+    assert np.all(speed <= BYPASS_VELOCITY_MARGIN * 1.0 + ROUNDING)
+    np.testing.assert_allclose(plan.steps[plan.motion_steps - 1, 0], 0.2, atol=1e-6)
+
+
+# ------------------------------------------------------------------- QP shapes set up ahead
+class RecordingSmoother(JerkSmoother):
+    """A JerkSmoother that records every solve whose OSQP problem was not set up before it."""
+
+    def __init__(self, **settings):
+        super().__init__(**settings)
+        self.solves = 0
+        self.unprepared = []
+
+    def solve(self, x_ref, free_from, eps_lower, eps_upper):
+        key = (x_ref.shape[0], int(free_from), x_ref.shape[1])
+        self._record(key)
+        return super().solve(x_ref, free_from, eps_lower, eps_upper)
+
+    def solve_rate_limited(self, x_ref, free_from, eps_lower, eps_upper, max_step_change=None,
+                           max_second_difference=None):
+        orders = tuple(order for order, limit in ((1, max_step_change),
+                                                  (2, max_second_difference))
+                       if limit is not None)
+        self._record(('rate', x_ref.shape[0], int(free_from), x_ref.shape[1], orders))
+        return super().solve_rate_limited(x_ref, free_from, eps_lower, eps_upper,
+                                          max_step_change, max_second_difference)
+
+    def _record(self, key):
+        self.solves += 1
+        if key not in self._problems:
+            self.unprepared.append(key)
+
+
+def stream(config, latency_s, phase_steps, chunks=6, ticks=True, smoother=None):
+    """Return the smoother after a stream of chunks at latency_s, observed off the grid."""
+    smoother = smoother or RecordingSmoother(time_limit_s=1.0)
+    timeline = Timeline(config, smoother)
+    timeline.reset(0.0, np.zeros(config.num_joints))
+    t_obs = phase_steps * DT
+    arrivals = []
+    for _ in range(chunks):
+        arrivals.append((t_obs + latency_s, t_obs))
+        t_obs += config.execution_horizon_steps * DT
+    t = 0.0
+    for arrival, obs in arrivals:
+        while ticks and t + DT <= arrival:
+            t += DT
+            timeline.tick(t)
+        positions = line_chunk(obs, np.zeros(config.num_joints),
+                               [0.1, -0.05, 0.02][:config.num_joints])
+        timeline.on_chunk(arrival, validate_chunk(positions, obs, config))
+    return smoother
+
+
+@pytest.mark.parametrize('latency_steps', [12.0, 12.6, 14.3])
+@pytest.mark.parametrize('phase_steps', [0.0, 0.5])
+@pytest.mark.parametrize('limits', [{}, {'velocity_limit_rad_s': 2.0,
+                                         'acceleration_limit_rad_s2': 40.0}])
+def test_every_chunk_finds_its_qp_set_up_before_it_arrives(latency_steps, phase_steps, limits):
+    # _prepare_next_shapes: a set-up inside on_chunk costs about the whole time budget, so
+    # the ticks before a chunk set up every delay its latency can give (on and off the grid,
+    # one step either side). Windows of 13-16 steps: past the ones reset() prepares (5-10).
+    config = LipoConfig(joint_names=JOINTS, initial_latency_s=latency_steps * DT, **limits)
+    smoother = stream(config, latency_steps * DT, phase_steps)
+    assert smoother.solves >= 6
+    assert smoother.unprepared == []
+
+
+@pytest.mark.parametrize('phase_steps', [0.0, 0.5])
+def test_the_first_chunk_after_reset_finds_its_qp_set_up_without_a_tick(phase_steps):
+    # _prepare_solver: reset() sets up the shapes of the first chunks (delay_steps and the
+    # next ones, on and off the grid), for a chunk that comes before the first tick.
+    for latency_steps in (1.0, 4.2, 7.5):
+        config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=2.0,
+                            acceleration_limit_rad_s2=40.0)
+        smoother = stream(config, latency_steps * DT, phase_steps, chunks=1, ticks=False)
+        assert smoother.solves == 1
+        assert smoother.unprepared == []
+    # Only the smoothed joints are in the QP: a pass-through joint's shape is not needed.
+    config = LipoConfig(joint_names=JOINTS, passthrough_joints=('j3',))
+    smoother = stream(config, 2.0 * DT, phase_steps, chunks=1, ticks=False)
+    assert (smoother.solves, smoother.unprepared) == (1, [])
+    config = config.replace(initial_latency_s=13.0 * DT)
+    smoother = stream(config, 13.0 * DT, phase_steps, chunks=3)
+    assert smoother.unprepared == []
+
+
+# ---------------------------------------------------------------------- start-up ramp
+def resting_timeline(config, q, t_rest=2.0):
+    """Return a timeline that has held ``q`` since 0 and was ticked until t_rest."""
+    timeline = Timeline(config)
+    timeline.reset(0.0, q)
+    for t in np.arange(0.0, t_rest, DT):
+        timeline.tick(t)
+    return timeline
+
+
+def test_a_ramp_goes_to_the_chunks_first_action_within_its_bounds():
+    # _startup_ramp: at rest, a chunk far from the arm is reached by a rate-bounded ramp to
+    # its first action, from where the arm is (not from zero).
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=1.0,
+                        acceleration_limit_rad_s2=2.0,
+                        startup_max_velocity_rad_s=1.0, startup_max_acceleration_rad_s2=2.0)
+    start = np.array([1.0, -0.8, 0.3])
+    timeline = resting_timeline(config, start)
+    chunk = line_chunk(0.0, start + np.array([-0.7, 0.9, 0.0]), [0.2, 0.1, -0.1])
+    t_obs = 1.9
+    outcome = timeline.on_chunk(2.0, validate_chunk(chunk, t_obs, config))
+    assert outcome.ramp
+    plan = outcome.plan
+    np.testing.assert_array_equal(plan.samples[:HISTORY_STEPS + 1],
+                                  np.tile(start, (HISTORY_STEPS + 1, 1)))
+    np.testing.assert_allclose(plan.final_position, chunk[0], rtol=0, atol=1e-12)
+    velocity, acceleration = timeline.ramp_limits()
+    speed, accel = rates(plan.samples)
+    assert np.all(speed <= velocity + ROUNDING) and np.all(accel <= acceleration + ROUNDING)
+    spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
+                                           plan.samples)
+    _, qd, qdd = spline.evaluate_many(np.arange(spline.start_time_s, spline.end_time_s,
+                                                1.0 / 400.0))
+    assert np.all(np.abs(qd) <= velocity + ROUNDING)
+    assert np.all(np.abs(qdd) <= acceleration + ROUNDING)
+    # A ramp, not a crawl: one bound is nearly used.
+    assert max(np.max(np.abs(qd) / velocity), np.max(np.abs(qdd) / acceleration)) > 0.8
+    # It ends at rest: the last samples are the target (zero velocity and acceleration).
+    np.testing.assert_array_equal(plan.samples[-3:], np.tile(plan.final_position, (3, 1)))
+    # What the outcome reports describes the plan: no frozen window or blend beyond its
+    # first step, no perturbation, the ramp is the reference, the chunk on the grid is kept.
+    assert (outcome.delay_steps, outcome.blend_end_steps) == (0, 0)
+    assert outcome.latency_s == pytest.approx(2.0 - t_obs, abs=1e-12)
+    np.testing.assert_array_equal(outcome.q_new, chunk)
+    np.testing.assert_array_equal(outcome.q_ref, plan.steps[:plan.motion_steps])
+    np.testing.assert_array_equal(outcome.eps, np.zeros_like(outcome.q_ref))
+    np.testing.assert_array_equal(outcome.eps_bound, np.zeros_like(outcome.q_ref))
+    assert outcome.smooth is None and outcome.max_abs_eps.shape == (3,)
+
+
+def test_a_ramp_starts_after_what_is_committed_and_never_changes_it():
+    # A stop came to rest just now; the chunk (observed 0.3 s ago) is far away. The ramp
+    # starts at the first knot the interpolator may still change (not at the observation,
+    # which is in the past) and equals the stopped plan before it, history included.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    first = line_chunk(0.0, np.zeros(3), [0.3, -0.2, 0.1])
+    timeline.on_chunk(0.05, validate_chunk(first, 0.0, config))
+    stopped = timeline.hold(0.5)
+    timeline.resume(stopped.rest_time_s - 0.35)
+    arrival = stopped.rest_time_s
+    t_obs = arrival - 0.3
+    far = np.tile(stopped.final_position + np.array([0.8, 0.0, -0.6]), (50, 1))
+    outcome = timeline.on_chunk(arrival, validate_chunk(far, t_obs, config))
+    assert outcome.ramp
+    ramp = outcome.plan
+    horizon = config.commit_lookahead_s + config.command_lead_s
+    assert ramp.start_time_s >= arrival + horizon - ROUNDING
+    assert ramp.start_time_s < arrival + horizon + DT
+    shift = int(round((ramp.start_time_s - stopped.start_time_s) / DT))
+    np.testing.assert_array_equal(
+        ramp.samples[:HISTORY_STEPS + 1],
+        stopped.positions_at_steps(shift - HISTORY_STEPS, HISTORY_STEPS + 1))
+
+
+def test_a_ramp_is_rejected_for_its_distance_and_duration_from_where_the_arm_is():
+    config = LipoConfig(joint_names=JOINTS, max_ramp_distance_rad=1.0, max_ramp_duration_s=3.0)
+    # 1.2 rad from the arm at 1.0 (0.2 rad from zero): too far.
+    timeline = resting_timeline(config, np.array([1.0, 0.0, 0.0]))
+    with pytest.raises(chunk_errors.RampTooFarError):
+        timeline.on_chunk(2.0, validate_chunk(np.tile([-0.2, 0.0, 0.0], (50, 1)), 1.95,
+                                              config))
+    # 0.9 rad from the arm at -0.5: within the distance, but 0.9 rad at 0.5 rad/s and
+    # 1 rad/s^2 takes 3.75 s, longer than the 3 s allowed.
+    timeline = resting_timeline(config, np.array([-0.5, 0.0, 0.0]))
+    with pytest.raises(chunk_errors.RampTooLongError):
+        timeline.on_chunk(2.0, validate_chunk(np.tile([0.4, 0.0, 0.0], (50, 1)), 1.95, config))
+    # 0.6 rad from the arm at 0.5 (1.1 rad from -0.5): accepted, bounded by the ramp limits.
+    timeline = resting_timeline(config, np.array([0.5, 0.0, 0.0]))
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.tile([1.1, 0.0, 0.0], (50, 1)), 1.95,
+                                                    config))
+    assert outcome.ramp
+    velocity, acceleration = timeline.ramp_limits()
+    speed, accel = rates(outcome.plan.samples)
+    assert np.all(speed <= velocity + ROUNDING) and np.all(accel <= acceleration + ROUNDING)
+    assert np.max(speed[:, 0]) > 0.8 * velocity[0] or np.max(accel[:, 0]) > 0.8 * acceleration[0]
+
+
+def test_short_ramps_keep_the_ramp_limits():
+    # _ramp_steps: ceil(duration / dt) + 1 samples; shorter ramps exceed the bounds.
+    config = LipoConfig(joint_names=JOINTS, startup_max_velocity_rad_s=3.0,
+                        startup_max_acceleration_rad_s2=30.0, max_chunk_jump_rad=0.1)
+    velocity, acceleration = Timeline(config).ramp_limits()
+    for distance in (0.12, 0.2, 0.3):
+        timeline = resting_timeline(config, np.zeros(3))
+        outcome = timeline.on_chunk(2.0, validate_chunk(np.tile([distance, 0, 0], (50, 1)),
+                                                        1.95, config))
+        assert outcome.ramp
+        plan = outcome.plan
+        spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
+                                               plan.samples)
+        _, qd, qdd = spline.evaluate_many(np.arange(spline.start_time_s, spline.end_time_s,
+                                                    1.0 / 400.0))
+        assert np.all(np.abs(qd) <= velocity + ROUNDING)
+        assert np.all(np.abs(qdd) <= acceleration + ROUNDING)
+
+
+def test_a_start_just_outside_a_limit_ramps_inside_in_four_samples():
+    # reset(): a q outside the limits ramps inside; the shortest ramp is four samples.
+    config = LipoConfig(joint_names=JOINTS, position_lower_rad=(-1.0, -1.0, -1.0),
+                        position_upper_rad=(1.0, 1.0, 1.0))
+    timeline = Timeline(config)
+    plan = timeline.reset(0.0, np.array([1.0005, 0.0, 0.0]))
+    assert plan.source == 'ramp'
+    assert plan.steps[0, 0] == 1.0005
+    np.testing.assert_allclose(plan.steps[3], [1.0, 0.0, 0.0], rtol=0, atol=1e-15)
+    assert np.all(plan.steps[1:3, 0] > 1.0)
+
+
+def test_requests_while_ramping_leave_the_latency_and_margin_before_the_ramp_ends():
+    # tick(): while ramping, the next chunk is asked for when the ramp's end is within the
+    # latency estimate plus the margin, so it arrives before the ramp is over.
+    config = LipoConfig(joint_names=JOINTS, initial_latency_s=0.2, request_margin_s=0.05)
+    timeline = resting_timeline(config, np.zeros(3))
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.tile([0.8, 0, 0], (50, 1)), 1.95,
+                                                    config))
+    assert outcome.ramp
+    end = outcome.plan.motion_end_time_s
+    lead = timeline.latency.estimate_s + config.request_margin_s
+    tick_s = 1.0 / 400.0
+    ticks = 2.0 + tick_s * np.arange(int((end - 2.0) / tick_s) + 10)
+    requests = []
+    for t in ticks:
+        result = timeline.tick(float(t))
+        if result.request_chunk:
+            requests.append(float(t))
+        elif t < end:
+            assert result.state == STATE_RAMPING
+    assert requests
+    assert end - requests[0] <= lead + 1e-12
+    assert end - (requests[0] - tick_s) > lead
+    # A chunk answering it continues the ramp: accepted, the frozen part from the ramp.
+    t_obs = requests[0]
+    chunk = np.tile([0.8, 0.0, 0.0], (50, 1))
+    after = timeline.on_chunk(t_obs + 0.2, validate_chunk(chunk, t_obs, config))
+    assert not after.ramp
+    # ... and an older observation than the ramp's chunk is out of order.
+    with pytest.raises(chunk_errors.OutOfOrderChunkError):
+        timeline.on_chunk(t_obs + 0.25, validate_chunk(chunk, 1.9, config))
+
+
+def test_after_a_ramp_the_next_chunk_is_accepted_and_the_latency_counted():
+    config = LipoConfig(joint_names=JOINTS, initial_latency_s=0.3)
+    timeline = resting_timeline(config, np.zeros(3))
+    timeline.latency.add(5.0)       # the cold start, left out of the estimate
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.tile([0.8, 0, 0], (50, 1)), 1.9,
+                                                    config))
+    assert outcome.ramp
+    assert timeline.latency.num_samples == 1
+    assert timeline.latency.estimate_s == pytest.approx(0.1)
+    # A chunk observed at the ramp's start is not stale (the ramp moved the origin there)...
+    ramp = outcome.plan
+    t_obs = ramp.start_time_s + DT
+    chunk = ramp.positions_at_steps(1, 50)
+    with pytest.raises(chunk_errors.StaleChunkError):
+        timeline.on_chunk(t_obs + 0.1, validate_chunk(chunk, ramp.start_time_s - 2 * DT,
+                                                      config))
+    after = timeline.on_chunk(t_obs + 0.1, validate_chunk(chunk, t_obs, config))
+    assert not after.ramp
+    shift = int(round((after.plan.start_time_s - ramp.start_time_s) / DT))
+    d = after.delay_steps
+    np.testing.assert_array_equal(after.plan.samples[:HISTORY_STEPS + d + 1],
+                                  ramp.positions_at_steps(shift - HISTORY_STEPS,
+                                                          HISTORY_STEPS + d + 1))
+
+
+# ------------------------------------------------------------------------- operator hold
+def moving_line(config, velocity=(0.6, -0.3, 0.2)):
+    """Return a timeline following a straight line from zero (no ramp)."""
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    outcome = timeline.on_chunk(0.05, validate_chunk(line_chunk(0.0, np.zeros(3), velocity),
+                                                     0.0, config))
+    assert not outcome.ramp
+    return timeline
+
+
+def test_a_hold_stops_right_after_what_is_committed():
+    # hold(t): the samples the interpolator may have used (the first knot at or after
+    # t + the commit horizon, and the support step after it) are kept; the stop starts there.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config)
+    before = timeline.plan
+    t = 1.0 + 0.3 * DT
+    held = timeline.hold(t)
+    horizon = config.commit_lookahead_s + config.command_lead_s
+    knot = math.ceil((t + horizon - before.start_time_s) / DT - 1e-9)
+    kept = HISTORY_STEPS + knot + SWITCH_SUPPORT_STEPS + 1
+    np.testing.assert_array_equal(held.samples[:kept], before.samples[:kept])
+    assert np.all(held.samples[kept + 1] != before.samples[kept + 1])
+    assert held.motion_steps == knot + SWITCH_SUPPORT_STEPS + 1
+
+
+def test_a_hold_near_a_position_limit_stops_inside_it():
+    config = LipoConfig(joint_names=JOINTS, position_lower_rad=(-1.0, -1.0, -1.0),
+                        position_upper_rad=(0.62, 1.0, 1.0))
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    chunk = np.minimum(line_chunk(0.0, np.zeros(3), (0.6, -0.3, 0.2)), 0.62)
+    timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    plan = timeline.plan
+    t = 0.6 / 0.6 - 4 * DT         # 4 steps before joint 0 reaches 0.6 rad
+    assert plan.positions_at_steps(int(t / DT), 1)[0, 0] < 0.6
+    held = timeline.hold(t)
+    assert np.all(held.samples[:, 0] <= 0.62)
+    assert held.final_position[0] <= 0.62
+
+
+def test_resume_accepts_chunks_from_the_resume_time_on():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config)
+    timeline.hold(1.0)
+    timeline.resume(1.5)
+    assert not timeline.holding
+    with pytest.raises(chunk_errors.StaleChunkError):
+        timeline.on_chunk(1.6, validate_chunk(np.tile(timeline.plan.final_position, (50, 1)),
+                                              1.5 - 1.5 * DT, config))
+    position = timeline.plan.final_position
+    outcome = timeline.on_chunk(1.6, validate_chunk(np.tile(position, (50, 1)), 1.5, config))
+    assert not outcome.ramp
+
+
+# ------------------------------------------------------------------------ tick and requests
+def test_the_step_at_grid_times_is_that_grid_step():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config)
+    plan = timeline.plan
+    for k in (0, 1, 7, 30, 49):
+        t = plan.start_time_s + k * DT
+        assert timeline.tick(t).step == k
+        assert timeline.tick(t + 0.5 * DT).step == k
+
+
+def test_starvation_starts_after_the_last_chunk_sample_and_is_counted_each_time():
+    config = LipoConfig(joint_names=JOINTS, execution_horizon_steps=50)
+    timeline = moving_line(config)
+    plan = timeline.plan
+    end = plan.motion_end_time_s
+    assert not timeline.tick(end).starvation_started
+    assert timeline.tick(end + 1e-6).starvation_started
+    assert not timeline.tick(end + DT).starvation_started
+    assert timeline.starvation_events == 1
+    # A second chunk plan that runs out is a second event.
+    t_obs = end + 0.5
+    position = plan.final_position
+    timeline.on_chunk(t_obs + 0.05, validate_chunk(np.tile(position, (50, 1)), t_obs, config))
+    later = timeline.plan.motion_end_time_s + 1e-6
+    assert timeline.tick(later).starvation_started
+    assert timeline.starvation_events == 2
+
+
+def test_the_closed_loop_request_comes_exactly_one_execution_horizon_after_the_observation():
+    # Binary-exact times (dt = 1/32 s) so that the tick at the horizon is exactly on it.
+    config = LipoConfig(joint_names=JOINTS, action_period_s=1.0 / 32.0,
+                        execution_horizon_steps=10, request_timeout_s=0.01)
+    dt = config.action_period_s
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    t_obs = 0.5
+    timeline.on_chunk(t_obs + 0.0625, validate_chunk(np.zeros((50, 3)), t_obs, config))
+    assert not timeline.tick(t_obs + 10 * dt - 1.0 / 1024.0).request_chunk
+    assert timeline.tick(t_obs + 10 * dt).request_chunk
+
+
+@pytest.mark.parametrize('margin_s', [0.05, 0.2])
+def test_the_lead_request_leaves_latency_blend_and_margin_before_the_chunk_part_ends(margin_s):
+    # Without the closed-loop rate (execution horizon = H) the next chunk is asked for when
+    # the chunk part ends within L_est + b dt + margin (timing model), not later.
+    config = LipoConfig(joint_names=JOINTS, execution_horizon_steps=50, request_margin_s=margin_s)
+    timeline = moving_line(config)
+    end = timeline.plan.motion_end_time_s
+    lead = (timeline.latency.estimate_s + config.blend_end_steps * DT + margin_s)
+    tick_s = 1.0 / 400.0
+    first = None
+    t = 0.1
+    while t < end:
+        if timeline.tick(t).request_chunk:
+            first = t
+            break
+        t += tick_s
+    assert first is not None
+    assert end - first <= lead + 1e-12
+    assert end - (first - tick_s) > lead
+
+
+# --------------------------------------------------------------- configuration and latency
+def test_set_config_rejects_new_joint_names_and_uses_the_new_values():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config)
+    with pytest.raises(ValueError, match='joint_names cannot change at runtime'):
+        timeline.set_config(LipoConfig(joint_names=('a', 'b', 'c')))
+    longer = config.replace(delay_steps=9, blend_end_steps=14)
+    timeline.set_config(longer)
+    assert timeline.config is longer
+    t_obs = 0.5
+    position = timeline.plan.positions_at_steps(15, 1)[0]
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(np.tile(position, (50, 1)),
+                                                             t_obs, longer))
+    assert (outcome.delay_steps, outcome.blend_end_steps) == (9, 14)
+
+
+def test_set_config_retunes_the_latency_estimate_only_when_its_settings_change():
+    config = LipoConfig(joint_names=JOINTS, latency_window=20, latency_percentile=90.0)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    for latency_s in (9.0, 0.1, 0.2, 0.3, 0.4, 0.5):
+        timeline.latency.add(latency_s)
+    estimator = timeline.latency
+    timeline.set_config(config.replace(max_chunk_jump_rad=0.4))
+    assert timeline.latency is estimator                  # unrelated change: kept as is
+    timeline.set_config(config.replace(latency_window=3, latency_percentile=1.0))
+    # Keeps the newest three measured latencies and estimates with the new percentile.
+    assert timeline.latency.num_samples == 3
+    assert timeline.latency.estimate_s == pytest.approx(np.percentile([0.3, 0.4, 0.5], 1.0))
+    timeline.latency.add(0.6)
+    assert timeline.latency.num_samples == 3
+    assert timeline.latency.estimate_s == pytest.approx(np.percentile([0.4, 0.5, 0.6], 1.0))
+    # A new initial latency is what it plans with before any measurement.
+    fresh = Timeline(config)
+    fresh.reset(0.0, np.zeros(3))
+    fresh.set_config(config.replace(initial_latency_s=0.25))
+    assert fresh.latency.estimate_s == 0.25
+
+
+def test_a_reconfigured_estimator_still_leaves_out_the_cold_start_only_once():
+    estimator = LatencyEstimator(initial_s=0.1, window=4, percentile=100.0)
+    estimator.add(3.0)                                    # the cold start
+    reconfigured = estimator.reconfigured(initial_s=0.2, window=2, percentile=100.0)
+    assert reconfigured.estimate_s == 0.2
+    reconfigured.add(0.3)
+    assert reconfigured.num_samples == 1 and reconfigured.estimate_s == 0.3
+    for latency_s in (0.5, 0.4):
+        reconfigured.add(latency_s)
+    assert reconfigured.num_samples == 2 and reconfigured.estimate_s == 0.5
+    assert reconfigured.last_s == 0.4
+
+
+def test_states_at_the_boundaries_of_a_plan():
+    # state_at: waiting from reset on and from the rest time on, moving up to and including
+    # the last chunk sample, stopping after it and throughout a stop plan.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.state_at(0.0) == STATE_WAITING
+    assert timeline.state_at(DT) == STATE_WAITING
+    timeline = moving_line(config)
+    plan = timeline.plan
+    assert timeline.state_at(plan.motion_end_time_s) == 'moving'
+    assert timeline.state_at(plan.motion_end_time_s + 1e-6) == 'stopping'
+    assert timeline.state_at(plan.rest_time_s - 1e-6) == 'stopping'
+    assert timeline.state_at(plan.rest_time_s) == STATE_WAITING
+    # A stop plan (operator hold, then resumed at once) is stopping until it rests, even
+    # before its last motion sample.
+    stop = timeline.hold(0.5)
+    timeline.resume(0.5 + 1e-3)
+    assert stop.motion_end_time_s > 0.5 + 1e-3
+    assert timeline.state_at(0.5 + 1e-3) == 'stopping'
