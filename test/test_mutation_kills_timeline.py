@@ -79,7 +79,7 @@ def moving_bypass(speed, velocity_limit=1.0, acceleration_limit=10.0, limits=Non
                         solver_time_limit_s=1.0, **(limits or {}))
     timeline = Timeline(config)
     timeline.reset(0.0, np.zeros(3))
-    first = line_chunk(0.0, np.zeros(3), [speed, 0.0, 0.0])
+    first = line_chunk(0.0, np.zeros(3), [speed, -speed, 0.0])
     timeline.on_chunk(0.05, validate_chunk(first, 0.0, config))
     timeline.smoothing_enabled = False
     return timeline, config, timeline.plan
@@ -91,11 +91,11 @@ def test_bypass_from_a_moving_arm_reverses_within_the_acceleration_limit():
     timeline, config, before = moving_bypass(0.6)
     t_obs = 20 * DT
     position_now = before.positions_at_steps(20, 1)[0]
-    chunk = np.tile([0.3, 0.0, 0.0], (50, 1))
+    chunk = np.tile([0.3, -0.3, 0.0], (50, 1))      # joint 1 (moving down) the mirror image
     outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
     plan = outcome.plan
     d = outcome.delay_steps
-    assert position_now[0] > 0.35
+    assert position_now[0] > 0.35 and position_now[1] < -0.35
     # Frozen window and history: the old plan's samples, bit for bit.
     np.testing.assert_array_equal(plan.samples[:HISTORY_STEPS + d + 1],
                                   before.positions_at_steps(20 - HISTORY_STEPS,
@@ -103,23 +103,25 @@ def test_bypass_from_a_moving_arm_reverses_within_the_acceleration_limit():
     speed, accel = rates(plan.samples[HISTORY_STEPS + d - 1:HISTORY_STEPS + plan.motion_steps])
     assert np.all(accel <= BYPASS_ACCELERATION_MARGIN * 10.0 + ROUNDING)
     assert np.all(speed <= 1.0 + ROUNDING)
-    np.testing.assert_allclose(plan.steps[plan.motion_steps - 1, 0], 0.3, atol=1e-3)
+    np.testing.assert_allclose(plan.steps[plan.motion_steps - 1, :2], [0.3, -0.3], atol=1e-3)
 
 
 def test_bypass_slows_a_faster_arm_to_its_velocity_fraction():
     # The smoothed plan runs at 0.95 rad/s, above bypass's 0.8 x 1 rad/s: every step the
     # tracker makes after the frozen window is within the fraction.
+    # Joint 0 up, joint 1 down.
     timeline, config, before = moving_bypass(0.95)
     t_obs = 20 * DT
     now = before.positions_at_steps(20, 1)[0]
-    chunk = line_chunk(t_obs, now, [0.95, 0.0, 0.0])
+    chunk = line_chunk(t_obs, now, [0.95, -0.95, 0.0])
     outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
     plan = outcome.plan
     d = outcome.delay_steps
-    frozen_speed = np.diff(plan.steps[:d + 1, 0]) / DT
-    assert np.max(frozen_speed) > BYPASS_VELOCITY_MARGIN * 1.0 + 0.1
-    tracked = np.diff(plan.steps[d:plan.motion_steps, 0]) / DT
+    frozen_speed = np.diff(plan.steps[:d + 1, :2], axis=0) / DT
+    assert np.max(frozen_speed[:, 0]) > BYPASS_VELOCITY_MARGIN * 1.0 + 0.1
+    tracked = np.diff(plan.steps[d:plan.motion_steps, :2], axis=0) / DT
     assert np.all(np.abs(tracked) <= BYPASS_VELOCITY_MARGIN * 1.0 + ROUNDING)
+    assert np.min(tracked[:, 1]) < -0.5
 
 
 def test_bypass_toward_a_position_limit_stays_inside_within_the_velocity_fraction():
@@ -169,22 +171,27 @@ class RecordingSmoother(JerkSmoother):
 
 
 def stream(config, latency_s, phase_steps, chunks=6, ticks=True, smoother=None):
-    """Return the smoother after a stream of chunks at latency_s, observed off the grid."""
+    """
+    Return the smoother after a stream of chunks at latency_s, observed off the grid.
+
+    ``latency_s`` is one latency for every chunk or a list of one per chunk.
+    """
     smoother = smoother or RecordingSmoother(time_limit_s=1.0)
     timeline = Timeline(config, smoother)
     timeline.reset(0.0, np.zeros(config.num_joints))
     t_obs = phase_steps * DT
     arrivals = []
-    for _ in range(chunks):
-        arrivals.append((t_obs + latency_s, t_obs))
+    latencies = latency_s if isinstance(latency_s, list) else [latency_s] * chunks
+    for latency in latencies:
+        arrivals.append((t_obs + latency, t_obs))
         t_obs += config.execution_horizon_steps * DT
     t = 0.0
     for arrival, obs in arrivals:
         while ticks and t + DT <= arrival:
             t += DT
             timeline.tick(t)
-        positions = line_chunk(obs, np.zeros(config.num_joints),
-                               [0.1, -0.05, 0.02][:config.num_joints])
+        velocity = np.array([0.1, -0.05, 0.02][:config.num_joints])
+        positions = line_chunk(obs, velocity * obs, velocity, steps=config.chunk_length_steps)
         timeline.on_chunk(arrival, validate_chunk(positions, obs, config))
     return smoother
 
@@ -200,6 +207,25 @@ def test_every_chunk_finds_its_qp_set_up_before_it_arrives(latency_steps, phase_
     config = LipoConfig(joint_names=JOINTS, initial_latency_s=latency_steps * DT, **limits)
     smoother = stream(config, latency_steps * DT, phase_steps)
     assert smoother.solves >= 6
+    assert smoother.unprepared == []
+
+
+def test_a_chunk_up_to_a_step_faster_than_measured_finds_its_qp_set_up():
+    # "One step either side for jitter and the grid phase": after chunks at 13 steps, one at
+    # 12.1 steps observed half a step off the grid needs the window one below the measured.
+    config = LipoConfig(joint_names=JOINTS, initial_latency_s=13.0 * DT)
+    smoother = stream(config, [13.0 * DT] * 4 + [12.1 * DT], 0.5)
+    assert smoother.solves == 5
+    assert smoother.unprepared == []
+
+
+def test_the_longest_window_a_chunk_can_hold_is_set_up_too():
+    # A 20-step chunk holds a window of 15 steps with the shortest blend (3) and the last two
+    # steps; at 13.5 steps of latency on the grid that is the window it gets.
+    config = LipoConfig(joint_names=JOINTS, chunk_length_steps=20, execution_horizon_steps=8,
+                        initial_latency_s=13.5 * DT)
+    smoother = stream(config, 13.5 * DT, 0.0, chunks=1)
+    assert smoother.solves == 1
     assert smoother.unprepared == []
 
 
@@ -410,12 +436,12 @@ def test_after_a_ramp_the_next_chunk_is_accepted_and_the_latency_counted():
 
 
 # ------------------------------------------------------------------------- operator hold
-def moving_line(config, velocity=(0.6, -0.3, 0.2)):
-    """Return a timeline following a straight line from zero (no ramp)."""
+def moving_line(config, velocity=(0.6, -0.3, 0.2), t_obs=0.0):
+    """Return a timeline following a straight line from zero from t_obs on (no ramp)."""
     timeline = Timeline(config)
     timeline.reset(0.0, np.zeros(3))
-    outcome = timeline.on_chunk(0.05, validate_chunk(line_chunk(0.0, np.zeros(3), velocity),
-                                                     0.0, config))
+    chunk = line_chunk(t_obs, np.zeros(3), velocity)
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
     assert not outcome.ramp
     return timeline
 
@@ -424,8 +450,9 @@ def test_a_hold_stops_right_after_what_is_committed():
     # hold(t): the samples the interpolator may have used (the first knot at or after
     # t + the commit horizon, and the support step after it) are kept; the stop starts there.
     config = LipoConfig(joint_names=JOINTS)
-    timeline = moving_line(config)
+    timeline = moving_line(config, t_obs=12 * DT)
     before = timeline.plan
+    assert before.start_time_s == pytest.approx(12 * DT)
     t = 1.0 + 0.3 * DT
     held = timeline.hold(t)
     horizon = config.commit_lookahead_s + config.command_lead_s
@@ -532,7 +559,7 @@ def test_the_lead_request_leaves_latency_blend_and_margin_before_the_chunk_part_
 def test_set_config_rejects_new_joint_names_and_uses_the_new_values():
     config = LipoConfig(joint_names=JOINTS)
     timeline = moving_line(config)
-    with pytest.raises(ValueError, match='joint_names cannot change at runtime'):
+    with pytest.raises(ValueError, match='^joint_names cannot change at runtime$'):
         timeline.set_config(LipoConfig(joint_names=('a', 'b', 'c')))
     longer = config.replace(delay_steps=9, blend_end_steps=14)
     timeline.set_config(longer)
@@ -600,3 +627,17 @@ def test_states_at_the_boundaries_of_a_plan():
     timeline.resume(0.5 + 1e-3)
     assert stop.motion_end_time_s > 0.5 + 1e-3
     assert timeline.state_at(0.5 + 1e-3) == 'stopping'
+
+
+def test_a_chunk_observed_before_a_ramps_chunk_is_out_of_order():
+    # The ramp's chunk was stamped 20 ms in the future (within max_future_stamp_s); a later
+    # arrival observed before it, though not older than the ramp's start, is out of order.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = resting_timeline(config, np.zeros(3))
+    far = np.tile([0.8, 0.0, 0.0], (50, 1))
+    outcome = timeline.on_chunk(2.0, validate_chunk(far, 2.02, config))
+    assert outcome.ramp
+    assert outcome.plan.start_time_s - DT <= 2.01
+    near = np.zeros((50, 3))
+    with pytest.raises(chunk_errors.OutOfOrderChunkError):
+        timeline.on_chunk(2.05, validate_chunk(near, 2.01, config))
