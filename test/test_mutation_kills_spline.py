@@ -25,17 +25,22 @@ def _away_from_limit(limit, direction, room=0.01, slope=3.0):
     return limit + direction * room * steps
 
 
-def _leading_spline(lead_steps, gap_s=DT):
+def _leading_spline(lead_steps, gap_s=DT, sides=('upper', 'lower')):
     """
     Return (spline, positions, lower, upper, t): a from_state start ``lead_steps`` before knot 3.
 
     Joint 0 rests on its upper limit and its plan steps down, joint 1 the mirror image at its
-    lower limit, joint 2 moves the same way far from its limits.
+    lower limit, joint 2 moves the same way far from its limits. A side not in ``sides`` has
+    its joint moved away from that limit (to the middle of a wide range).
     """
     positions = np.stack([_away_from_limit(1.0, -1.0), _away_from_limit(-1.0, 1.0),
                           _away_from_limit(0.0, -1.0)], axis=1)
     lower = np.array([-2.0, -1.0, -5.0])
     upper = np.array([1.0, 2.0, 5.0])
+    if 'upper' not in sides:
+        upper[0] = 4.0
+    if 'lower' not in sides:
+        lower[1] = -4.0
     t = 3 * DT - lead_steps * DT
     spline = QuinticSpline.from_state(t, positions[0], np.zeros(3), np.zeros(3), 0.0, DT,
                                       positions, min_first_gap_s=gap_s, lower=lower,
@@ -43,9 +48,11 @@ def _leading_spline(lead_steps, gap_s=DT):
     return spline, positions, lower, upper, t
 
 
+@pytest.mark.parametrize('sides', [('upper', 'lower'), ('upper',), ('lower',)])
 @pytest.mark.parametrize('lead_steps', [1.5, 1.9, 1.99])
-def test_a_long_leading_segment_from_rest_on_a_limit_stays_inside(lead_steps):
-    spline, positions, lower, upper, t = _leading_spline(lead_steps)
+def test_a_long_leading_segment_from_rest_on_a_limit_stays_inside(lead_steps, sides):
+    # Each side alone too: the segment is checked against both limits.
+    spline, positions, lower, upper, t = _leading_spline(lead_steps, sides=sides)
     first_knot_s = 3 * DT
     assert spline.end_time_s == pytest.approx((len(positions) - 1) * DT)
     times = np.linspace(t, first_knot_s + DT, 2001)
