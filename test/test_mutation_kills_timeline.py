@@ -641,3 +641,95 @@ def test_a_chunk_observed_before_a_ramps_chunk_is_out_of_order():
     near = np.zeros((50, 3))
     with pytest.raises(chunk_errors.OutOfOrderChunkError):
         timeline.on_chunk(2.05, validate_chunk(near, 2.01, config))
+
+
+# ------------------------------------------------------------------ limits of stops, blends
+@pytest.mark.parametrize('limits', [
+    {},
+    {'velocity_limit_rad_s': (1.0, 2.0, 3.0)},
+    {'acceleration_limit_rad_s2': (4.0, 5.0, 6.0)},
+    {'velocity_limit_rad_s': 2.5, 'acceleration_limit_rad_s2': 7.0},
+])
+def test_stop_and_transition_limits_are_the_configured_ones(limits):
+    # stop_limits(): the configured rate limits, DEFAULT_STOP_ACCELERATION_RAD_S2 without an
+    # acceleration limit (inf for pass-through joints then), no velocity bound without one.
+    # transition_limits(): transition_max_* capped by the configured limits, inf for
+    # pass-through joints where no limit is configured.
+    from lipo_ros.core.plan import DEFAULT_STOP_ACCELERATION_RAD_S2
+    config = LipoConfig(joint_names=JOINTS, passthrough_joints=('j3',),
+                        transition_max_velocity_rad_s=2.2,
+                        transition_max_acceleration_rad_s2=5.5, **limits)
+    timeline = Timeline(config)
+    stop = timeline.stop_limits()
+    assert stop.dt_s == DT
+    velocity = limits.get('velocity_limit_rad_s')
+    acceleration = limits.get('acceleration_limit_rad_s2')
+    if velocity is None:
+        assert stop.velocity_rad_s is None
+    else:
+        np.testing.assert_array_equal(stop.velocity_rad_s, np.broadcast_to(velocity, 3))
+    if acceleration is None:
+        np.testing.assert_array_equal(stop.acceleration_rad_s2,
+                                      [DEFAULT_STOP_ACCELERATION_RAD_S2] * 2 + [np.inf])
+    else:
+        np.testing.assert_array_equal(stop.acceleration_rad_s2,
+                                      np.broadcast_to(acceleration, 3))
+    transition_v, transition_a = timeline.transition_limits()
+    expected_v = (np.array([2.2, 2.2, np.inf]) if velocity is None
+                  else np.minimum(2.2, np.broadcast_to(velocity, 3)))
+    expected_a = (np.array([5.5, 5.5, np.inf]) if acceleration is None
+                  else np.minimum(5.5, np.broadcast_to(acceleration, 3)))
+    np.testing.assert_array_equal(transition_v, expected_v)
+    np.testing.assert_array_equal(transition_a, expected_a)
+
+
+def test_the_qp_gets_the_configured_time_budget():
+    config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=0.02, qp_max_rounds=3)
+    timeline = Timeline(config)
+    assert (timeline._smoother.time_limit_s, timeline._smoother.max_rounds) == (0.02, 3)
+    timeline.set_config(config.replace(solver_time_limit_s=0.5))
+    assert timeline._smoother.time_limit_s == 0.5
+
+
+def _offset_chunk(offset_rad):
+    """Return (timeline, config, chunk, t_obs): a slowly moving plan, a chunk offset from it."""
+    config = LipoConfig(joint_names=JOINTS, transition_max_velocity_rad_s=0.5,
+                        transition_max_acceleration_rad_s2=50.0)
+    timeline = moving_line(config, velocity=(0.05, 0.0, 0.0))
+    t_obs = 10 * DT
+    chunk = timeline.plan.positions_at_steps(10, 50) + np.array([offset_rad, 0.0, 0.0])
+    return timeline, config, chunk, t_obs
+
+
+def test_a_gap_whose_blend_fills_the_chunk_exactly_is_accepted_one_step_more_is_not():
+    # _transition_blend_end: the zone is the minimum-jerk duration over the gap in steps,
+    # and it may reach the last usable step (num_steps - 2), not beyond.
+    timeline, config, chunk, t_obs = _offset_chunk(0.0)
+    delay = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config)).delay_steps
+    usable_zone = 50 - 2 - delay
+    velocity, _ = timeline.transition_limits()
+    from lipo_ros.core.plan import MIN_JERK_PEAK_VELOCITY, RATE_MARGIN
+    for zone, accepted in ((usable_zone, True), (usable_zone + 1, False)):
+        gap = (zone - 0.5) * DT * RATE_MARGIN * velocity[0] / MIN_JERK_PEAK_VELOCITY
+        timeline, config, chunk, t_obs = _offset_chunk(gap)
+        if accepted:
+            outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+            assert outcome.delay_steps == delay
+            assert outcome.blend_end_steps == delay + zone == 48
+        else:
+            with pytest.raises(chunk_errors.ChunkJumpError, match='transition limits'):
+                timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+
+
+def test_an_acceleration_limit_alone_goes_into_the_qp():
+    config = LipoConfig(joint_names=JOINTS, acceleration_limit_rad_s2=4.0,
+                        solver_time_limit_s=1.0, eps_path_rad=0.01)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    chunk = np.zeros((50, 3))
+    chunk[:, 0] = 0.02 * np.sin(2 * np.pi * 3.0 * np.arange(50) * DT)
+    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    assert outcome.smooth.status == 'solved'
+    d = outcome.delay_steps
+    _, accel = rates(outcome.plan.steps[d:outcome.plan.motion_steps])
+    assert np.all(accel <= 4.0 * (1 + 1e-6))
