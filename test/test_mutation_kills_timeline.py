@@ -733,3 +733,95 @@ def test_an_acceleration_limit_alone_goes_into_the_qp():
     d = outcome.delay_steps
     _, accel = rates(outcome.plan.steps[d:outcome.plan.motion_steps])
     assert np.all(accel <= 4.0 * (1 + 1e-6))
+
+
+# ------------------------------------------------------------ window, blend, rejects, grid
+@pytest.mark.parametrize('latency_steps', [3.0, 8.5, 10.5, 11.5, 12.5, 13.5, 14.5])
+def test_the_blend_keeps_its_length_until_the_chunk_cannot_hold_it(latency_steps):
+    # Timing model, step 3: the blend runs from d to d + (blend_end_steps - delay_steps); a
+    # chunk too short to hold that gets a shorter one, down to min_blend_steps, ending at the
+    # last usable step (H - 2); shorter than that is a stale chunk.
+    config = LipoConfig(joint_names=JOINTS, chunk_length_steps=20, execution_horizon_steps=8,
+                        initial_latency_s=latency_steps * DT)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    chunk = line_chunk(0.0, np.zeros(3), [0.05, -0.02, 0.0], steps=20)
+    arrival = latency_steps * DT
+    horizon = config.commit_lookahead_s + config.command_lead_s
+    delay = max(config.delay_steps, math.ceil((arrival + horizon) / DT - 1e-9) + 1)
+    if delay + config.min_blend_steps > 20 - 2:
+        with pytest.raises(chunk_errors.StaleChunkError, match='no usable part'):
+            timeline.on_chunk(arrival, validate_chunk(chunk, 0.0, config))
+        return
+    outcome = timeline.on_chunk(arrival, validate_chunk(chunk, 0.0, config))
+    assert outcome.delay_steps == delay
+    configured = config.blend_end_steps - config.delay_steps
+    expected = min(delay + configured, 20 - 2)
+    assert outcome.blend_end_steps == max(expected, delay + config.min_blend_steps)
+
+
+def test_rejections_name_the_reason_with_the_numbers():
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config)
+    plan = timeline.plan
+    chunk = plan.positions_at_steps(20, 50)
+    with pytest.raises(chunk_errors.FutureChunkError,
+                       match=r'^observation stamp 0\.200 s in the future \(tolerance 0\.050 s\)'):
+        timeline.on_chunk(1.0, validate_chunk(chunk, 1.2, config))
+    timeline.on_chunk(20 * DT + 0.05, validate_chunk(chunk, 20 * DT, config))
+    # The same stamp again is not newer: out of order.
+    with pytest.raises(chunk_errors.OutOfOrderChunkError,
+                       match=r'^observation 0\.6667 s is not newer than the last accepted '
+                             r'0\.6667 s$'):
+        timeline.on_chunk(20 * DT + 0.06, validate_chunk(chunk, 20 * DT, config))
+    jump = chunk + 0.6
+    with pytest.raises(chunk_errors.ChunkJumpError,
+                       match=r'^first usable action is 0\.6\d\d rad from the plan \(limit '
+                             r'0\.500 rad\)$'):
+        timeline.on_chunk(21 * DT + 0.05, validate_chunk(jump, 21 * DT, config))
+
+
+def test_the_jump_is_measured_at_the_first_usable_action_of_a_moving_arm():
+    # The gap is |chunk - plan| at the first step after the frozen window, the same step of
+    # both: 0.45 rad on two joints moving at +-1 rad/s is accepted (0.5 rad allowed).
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = moving_line(config, velocity=(1.0, -1.0, 0.0))
+    past = timeline.plan.positions_at_steps(10, 50)
+    chunk = past + np.array([0.45, 0.45, 0.0])
+    outcome = timeline.on_chunk(10 * DT + 0.05, validate_chunk(chunk, 10 * DT, config))
+    assert not outcome.ramp
+    # Two steps apart the chunk and the plan differ by 0.45 + 0.067 rad on one of the joints.
+    d = outcome.delay_steps
+    assert np.max(np.abs(chunk[d - 1] - past[d + 1])) > 0.5
+    assert np.max(np.abs(chunk[d + 1] - past[d - 1])) > 0.5
+
+
+def test_an_observation_within_the_grid_tolerance_of_a_grid_time_starts_there():
+    # GRID_TOLERANCE_S: a stamp 50 ns after a grid time counts as that grid time.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    t_obs = 6 * DT + 5e-8
+    chunk = line_chunk(t_obs, np.zeros(3), [0.1, 0.0, 0.0])
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+    assert outcome.plan.start_time_s == pytest.approx(6 * DT, abs=1e-12)
+    np.testing.assert_array_equal(outcome.q_new, chunk)
+
+
+def test_an_off_grid_chunk_is_resampled_by_its_offset_from_the_grid():
+    # Observed 0.4 steps after a grid time: the plan starts 0.6 steps later, at the next grid
+    # time, and the chunk on the grid is the motion there (cubic: exact for a quadratic).
+    config = LipoConfig(joint_names=JOINTS, eps_blend_rad=0.0, eps_path_rad=0.0)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    t_obs = 6.4 * DT
+
+    def motion(t):
+        return np.outer(t, [0.1, -0.2, 0.0]) + np.outer(t ** 2, [0.3, 0.1, 0.0])
+
+    chunk = motion(t_obs + DT * np.arange(50))
+    outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+    start = outcome.plan.start_time_s
+    assert start == pytest.approx(7 * DT, abs=1e-12)
+    times = start + DT * np.arange(outcome.q_new.shape[0])
+    np.testing.assert_allclose(outcome.q_new[1:-1], motion(times)[1:-1], rtol=0, atol=1e-9)
