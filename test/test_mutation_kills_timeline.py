@@ -482,6 +482,10 @@ def test_resume_accepts_chunks_from_the_resume_time_on():
     config = LipoConfig(joint_names=JOINTS)
     timeline = moving_line(config)
     timeline.hold(1.0)
+    with pytest.raises(chunk_errors.HoldingError,
+                       match='^operator hold is on; call resume to accept chunks$'):
+        timeline.on_chunk(1.2, validate_chunk(np.tile(timeline.plan.final_position, (50, 1)),
+                                              1.15, config))
     timeline.resume(1.5)
     assert not timeline.holding
     with pytest.raises(chunk_errors.StaleChunkError):
@@ -825,3 +829,31 @@ def test_an_off_grid_chunk_is_resampled_by_its_offset_from_the_grid():
     assert start == pytest.approx(7 * DT, abs=1e-12)
     times = start + DT * np.arange(outcome.q_new.shape[0])
     np.testing.assert_allclose(outcome.q_new[1:-1], motion(times)[1:-1], rtol=0, atol=1e-9)
+
+
+def test_a_ramp_for_a_gap_the_transition_cannot_blend_is_accounted_like_any_ramp():
+    # At rest, 0.45 rad at 0.3 rad/s cannot be blended within a 50-step chunk: it is ramped
+    # to, and the ramp's chunk counts as the last accepted (stamp, latency) like any other.
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.3)
+    timeline = resting_timeline(config, np.zeros(3))
+    timeline.latency.add(5.0)                           # the cold start, left out
+    far = np.tile([0.45, 0.0, 0.0], (50, 1))
+    outcome = timeline.on_chunk(2.0, validate_chunk(far, 2.02, config))
+    assert outcome.ramp
+    assert timeline.latency.num_samples == 1
+    assert timeline.latency.estimate_s == pytest.approx(-0.02)
+    with pytest.raises(chunk_errors.OutOfOrderChunkError):
+        timeline.on_chunk(2.05, validate_chunk(np.zeros((50, 3)), 2.01, config))
+
+
+def test_a_gap_the_transition_cannot_blend_while_moving_names_the_steps_left():
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.3)
+    timeline = moving_line(config, velocity=(0.1, 0.0, 0.0))
+    chunk = timeline.plan.positions_at_steps(10, 50) + np.array([0.45, 0.0, 0.0])
+    arrival = 10 * DT + 0.05
+    horizon = config.commit_lookahead_s + config.command_lead_s
+    delay = max(config.delay_steps, math.ceil((0.05 + horizon) / DT - 1e-9) + 1)
+    with pytest.raises(chunk_errors.ChunkJumpError,
+                       match=f'needs more than the {50 - 2 - delay} steps the chunk leaves '
+                             'after the delay window$'):
+        timeline.on_chunk(arrival, validate_chunk(chunk, 10 * DT, config))
