@@ -857,3 +857,49 @@ def test_a_gap_the_transition_cannot_blend_while_moving_names_the_steps_left():
                        match=f'needs more than the {50 - 2 - delay} steps the chunk leaves '
                              'after the delay window$'):
         timeline.on_chunk(arrival, validate_chunk(chunk, 10 * DT, config))
+
+
+def test_eps_bounds_follow_the_zones_and_pass_through_joints_get_none():
+    # Timing model, step 4: eps = 0 on the frozen window, the blend bound on (d, b'], the path
+    # bound after; a pass-through joint follows its chunk (bound 0 everywhere).
+    config = LipoConfig(joint_names=JOINTS, passthrough_joints=('j3',), eps_blend_rad=0.02,
+                        eps_path_rad=0.004)
+    timeline = moving_line(config, velocity=(0.2, -0.1, 0.05))
+    chunk = timeline.plan.positions_at_steps(10, 50) + np.array([0.01, -0.01, 0.0])
+    outcome = timeline.on_chunk(10 * DT + 0.05, validate_chunk(chunk, 10 * DT, config))
+    d, b = outcome.delay_steps, outcome.blend_end_steps
+    bound = outcome.eps_bound
+    np.testing.assert_array_equal(bound[:d + 1], 0.0)
+    np.testing.assert_array_equal(bound[d + 1:b + 1, :2], 0.02)
+    np.testing.assert_array_equal(bound[b + 1:, :2], 0.004)
+    np.testing.assert_array_equal(bound[:, 2], 0.0)
+
+
+def test_a_chunk_during_the_ramp_in_from_outside_the_limits_is_inside_after_the_window():
+    # reset() outside the limits ramps inside; a chunk arriving during that ramp blends from
+    # the ramp, and every step after the frozen window is inside the limits.
+    config = LipoConfig(joint_names=JOINTS, position_lower_rad=(-1.0, -1.0, -1.0),
+                        position_upper_rad=(1.0, 1.0, 1.0))
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.array([-1.3, 1.3, 0.0]))
+    chunk = np.tile([-0.95, 0.95, 0.0], (50, 1))
+    outcome = timeline.on_chunk(0.1, validate_chunk(chunk, 0.05, config))
+    assert not outcome.ramp
+    d = outcome.delay_steps
+    free = outcome.plan.steps[d + 1:]
+    assert np.min(outcome.plan.steps[:d + 1, 0]) < -1.0           # the ramp is still outside
+    assert np.all(free >= -1.0) and np.all(free <= 1.0)
+
+
+def test_a_task_space_tolerance_below_a_millimetre_is_enforced():
+    from lipo_ros.core.kinematics import SerialChain
+    from lipo_ros.core.task_space import TaskSpaceBound
+    from urdf_fixtures import planar_arm_urdf
+
+    bound = TaskSpaceBound(SerialChain(planar_arm_urdf(), 'world', 'tool'), list(JOINTS))
+    config = LipoConfig(joint_names=JOINTS, task_space_tolerance_mm=0.5)
+    timeline = moving_line(config, velocity=(0.2, -0.1, 0.05))
+    timeline.task_space = bound
+    chunk = timeline.plan.positions_at_steps(10, 50) + np.array([0.01, -0.01, 0.0])
+    outcome = timeline.on_chunk(10 * DT + 0.05, validate_chunk(chunk, 10 * DT, config))
+    assert np.max(bound.bound_m(outcome.q_ref, outcome.eps_bound)) <= 0.0005 * (1 + 1e-12)
