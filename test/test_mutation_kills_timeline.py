@@ -71,16 +71,23 @@ def moving_bypass(speed, velocity_limit=1.0, acceleration_limit=10.0, limits=Non
     """
     Return (timeline, config, plan): a smoothed plan moving at ``speed`` on joint 0, then bypass.
 
-    The moving plan is made with smoothing on (the QP keeps the rate limits); the next chunk
-    is then turned into a plan with smoothing off.
+    The moving plan is made with smoothing on and twice the velocity limit (a plan the QP
+    could not make within the bypass's own limits: from rest with the chunk's latency it
+    has to catch up faster than the chunk, and the QP keeps 0.9 of the limit); then the
+    configuration with ``velocity_limit`` is swapped in and the next chunk is turned into a
+    plan with smoothing off.
     """
-    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=velocity_limit,
-                        acceleration_limit_rad_s2=acceleration_limit,
-                        solver_time_limit_s=1.0, **(limits or {}))
-    timeline = Timeline(config)
+    def make_config(velocity):
+        return LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=velocity,
+                          acceleration_limit_rad_s2=acceleration_limit,
+                          solver_time_limit_s=1.0, **(limits or {}))
+
+    config = make_config(velocity_limit)
+    timeline = Timeline(make_config(2.0 * velocity_limit))
     timeline.reset(0.0, np.zeros(3))
     first = line_chunk(0.0, np.zeros(3), [speed, -speed, 0.0])
     timeline.on_chunk(0.05, validate_chunk(first, 0.0, config))
+    timeline.set_config(config)
     timeline.smoothing_enabled = False
     return timeline, config, timeline.plan
 
