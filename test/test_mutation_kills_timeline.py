@@ -132,9 +132,9 @@ def test_bypass_slows_a_faster_arm_to_its_velocity_fraction():
 
 
 def test_bypass_toward_a_position_limit_stays_inside_within_the_velocity_fraction():
-    # The chunk runs into the upper limit 0.2 and stays there. (The tracker overshoots a held
-    # target by a few per cent, which the position clip then cuts: -6.2 rad/s^2 against the
-    # 5 rad/s^2 limit here, a defect reported with the mutation run; not asserted.)
+    # The chunk runs into the upper limit 0.2 and stays there. (The tracker overshot a held
+    # target by a few per cent, which the position clip then cut: -6.2 rad/s^2 against the
+    # 5 rad/s^2 limit here, found by the mutation run; it brakes in discrete steps now.)
     timeline, config = bypass_timeline(velocity_limit_rad_s=1.0, acceleration_limit_rad_s2=5.0,
                                        position_lower_rad=(-1.0, -1.0, -1.0),
                                        position_upper_rad=(0.2, 1.0, 1.0))
@@ -143,9 +143,33 @@ def test_bypass_toward_a_position_limit_stays_inside_within_the_velocity_fractio
     plan = outcome.plan
     samples = plan.samples[:HISTORY_STEPS + plan.motion_steps]
     assert np.all(samples[:, 0] <= 0.2)
-    speed, _ = rates(samples)
+    speed, accel = rates(samples)
     assert np.all(speed <= BYPASS_VELOCITY_MARGIN * 1.0 + ROUNDING)
+    assert np.all(accel <= BYPASS_ACCELERATION_MARGIN * 5.0 + ROUNDING)
     np.testing.assert_allclose(plan.steps[plan.motion_steps - 1, 0], 0.2, atol=1e-6)
+
+
+@pytest.mark.parametrize('limits', [{'velocity_limit_rad_s': 1.0},
+                                    {'acceleration_limit_rad_s2': 5.0}])
+def test_bypass_with_one_rate_limit_holds_it(limits):
+    # With only one of the two limits the tracker raised on every chunk (sqrt(inf * 0) = NaN
+    # on a joint at its target; np.minimum.reduce of a scalar and arrays), found by the
+    # mutation run.
+    timeline, config = bypass_timeline(**limits)
+    chunk = line_chunk(0.0, [0.0, 0.0, 0.0], [0.5, -0.3, 0.0])
+    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    samples = outcome.plan.samples[:HISTORY_STEPS + outcome.plan.motion_steps]
+    assert np.all(np.isfinite(samples))
+    speed, accel = rates(samples)
+    last = outcome.plan.steps[outcome.plan.motion_steps - 1]
+    if 'velocity_limit_rad_s' in limits:
+        # Slower than the fraction: the chunk itself, to its end.
+        assert np.all(speed <= BYPASS_VELOCITY_MARGIN * 1.0 + ROUNDING)
+        np.testing.assert_allclose(last, chunk[-1], atol=1e-6)
+    else:
+        # From rest at 0.4 x 5 rad/s^2 it lags the chunk, then catches up with it.
+        assert np.all(accel <= BYPASS_ACCELERATION_MARGIN * 5.0 + ROUNDING)
+        assert np.abs(last - chunk[-1]).max() < 0.1
 
 
 # ------------------------------------------------------------------- QP shapes set up ahead

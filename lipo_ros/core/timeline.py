@@ -322,13 +322,26 @@ class Timeline:
         acceleration_limit = BYPASS_ACCELERATION_MARGIN * (
             np.inf if config.acceleration_limit_rad_s2 is None
             else config.array('acceleration_limit_rad_s2'))
+        num_joints = q_ref.shape[1]
+        velocity_limit = np.broadcast_to(velocity_limit, (num_joints,))
+        acceleration_limit = np.broadcast_to(acceleration_limit, (num_joints,))
+        braked = np.isfinite(acceleration_limit)
+        half_step = np.where(braked, 0.5 * acceleration_limit * dt, 0.0)
         x = np.vstack([history, q_ref])
         for row in range(HISTORY_STEPS + delay + 1, x.shape[0]):
             previous_velocity = (x[row - 1] - x[row - 2]) / dt
             error = x[row] - x[row - 1]
-            wanted = np.sign(error) * np.minimum.reduce([
-                np.abs(error) / dt, velocity_limit,
-                np.sqrt(2.0 * acceleration_limit * np.abs(error))])
+            distance = np.abs(error)
+            # The fastest speed that still stops at the target braking by a * dt per step:
+            # v dt + (v - a dt) dt + ... <= distance, i.e. v^2 / 2a + v dt / 2 <= distance
+            # (the continuous sqrt(2 a d) overshot a held target: 0.416 for 0.4 rad, and the
+            # position clip then stopped the joint in one step, -6.2 vs 5 rad/s^2). Without an
+            # acceleration limit any speed stops in time.
+            with np.errstate(invalid='ignore'):
+                brake = np.where(braked, np.sqrt(half_step * half_step + 2.0 * np.where(
+                    braked, acceleration_limit, 0.0) * distance) - half_step, np.inf)
+            wanted = np.sign(error) * np.minimum(np.minimum(distance / dt, velocity_limit),
+                                                 brake)
             velocity = np.clip(wanted, previous_velocity - acceleration_limit * dt,
                                previous_velocity + acceleration_limit * dt)
             x[row] = x[row - 1] + np.clip(velocity, -velocity_limit, velocity_limit) * dt
