@@ -37,35 +37,38 @@ from rosgraph_msgs.msg import Clock
 
 # Longest single wait inside the spin loops, so a predicate is re-checked often.
 _SPIN_SLICE_S = 0.05
-# Which executor the tests spin: 'single' (default) or 'events' (LIPO_TEST_EXECUTOR).
-TEST_EXECUTOR = os.environ.get('LIPO_TEST_EXECUTOR', 'single')
+# The executors the tests can spin: rclpy's EventsExecutor (the executables' default,
+# common.make_executor) and the SingleThreadedExecutor (``events_executor: false``).
+EXECUTORS = ('events', 'single')
+# Which executor the tests spin: 'events' (default) or 'single' (LIPO_TEST_EXECUTOR).
+TEST_EXECUTOR = os.environ.get('LIPO_TEST_EXECUTOR', 'events')
 # spin_pending under the EventsExecutor: it cannot say whether a callback is ready (no
 # wait_for_ready_callbacks, and a spin of 0 s runs nothing), so it runs what is ready for this
 # long of wall time.
 _EVENTS_PENDING_S = 0.005
 
 
-def make_test_executor(context):
-    """Return the executor the tests spin (TEST_EXECUTOR), bound to ``context``."""
-    if TEST_EXECUTOR == 'events':
+def make_test_executor(context, kind=None):
+    """Return the executor ``kind`` (default TEST_EXECUTOR), bound to ``context``."""
+    kind = TEST_EXECUTOR if kind is None else kind
+    if kind == 'events':
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
-    if TEST_EXECUTOR != 'single':
-        raise ValueError(f"LIPO_TEST_EXECUTOR must be 'single' or 'events', got "
-                         f'{TEST_EXECUTOR!r}')
+    if kind != 'single':
+        raise ValueError(f"LIPO_TEST_EXECUTOR must be 'single' or 'events', got {kind!r}")
     return SingleThreadedExecutor(context=context)
 
 
 class RosTestEnv:
     """A fresh rclpy Context on its own domain, one executor, and the nodes to clean up."""
 
-    def __init__(self, domain_id):
-        """Initialise a new Context on ``domain_id`` and an executor bound to it."""
+    def __init__(self, domain_id, executor=None):
+        """Initialise a new Context on ``domain_id`` and an ``executor`` kind bound to it."""
         self.domain_id = domain_id
         self.context = Context()
         # No arguments: pytest's own command line is not for rcl.
         rclpy.init(args=[], context=self.context, domain_id=domain_id)
-        self.executor = make_test_executor(self.context)
+        self.executor = make_test_executor(self.context, executor)
         self._nodes = []
 
     def create_node(self, name, **node_kwargs):
@@ -106,9 +109,11 @@ class RosTestEnv:
 
 
 @contextlib.contextmanager
-def ros_test_env():
+def ros_test_env(executor=None):
     """
     Yield a :class:`RosTestEnv` on a reserved domain; ROS_DOMAIN_ID is set meanwhile.
+
+    ``executor`` ('events' or 'single') overrides TEST_EXECUTOR for this environment.
 
     The environment variable matters for subprocesses a test starts (a node under test run
     as an executable); the in-process Context gets the domain id explicitly.
@@ -121,7 +126,7 @@ def ros_test_env():
     previous = os.environ.get('ROS_DOMAIN_ID')
     os.environ['ROS_DOMAIN_ID'] = str(domain_id)
     try:
-        env = RosTestEnv(domain_id)
+        env = RosTestEnv(domain_id, executor)
         try:
             yield env
         finally:

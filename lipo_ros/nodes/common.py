@@ -381,6 +381,55 @@ def watch_clock_jumps(node: Node, forward_s: float, on_jump: Callable):
     return handler, detector
 
 
+class SimTimeTimer:
+    """
+    A timer on the node's ROS clock (sim time) whose callback runs once per period it is due.
+
+    rclpy's EventsExecutor (Jazzy 7.1.6, timers_manager.cpp) enqueues one DispatchTimer per
+    UpdateTimers pass that finds the timer due, without looking whether a dispatch is already
+    queued, and DispatchTimer calls rcl_timer_call unconditionally; rcl_timer_call does not
+    check that the timer is due either, it moves the next call time one period on. An
+    UpdateTimers left queued by the previous dispatch plus the one of the /clock jump that
+    made the timer due then dispatch it twice: two ticks at one sim time, and the second
+    pushed the next call one period too far (the interpolator's first ticks: 100.0025,
+    100.0025, then 100.0075; a /clock faster than the executor queues more of them).
+
+    A due call leaves rcl's next call time in (now, now + period]; one made before the timer
+    was due leaves it beyond now + period. Such a call runs no callback (counted in
+    ``early_calls``) and puts the next call time back where it was (period set to the
+    remainder, reset, period restored), so the timer fires at its grid time. Under the
+    SingleThreadedExecutor no call is early: its behaviour is rcl's, unchanged.
+    """
+
+    def __init__(self, node: Node, period_s: float, callback: Callable[[object], None]):
+        """Call ``callback(now)`` (the ROS time) every ``period_s`` of the node's ROS clock."""
+        self._node = node
+        self._callback = callback
+        self.early_calls = 0
+        self.timer = node.create_timer(period_s, self._on_timer)
+        self._period_ns = self.timer.timer_period_ns
+
+    def _on_timer(self) -> None:
+        now = self._node.get_clock().now()
+        until_next_ns = self.timer.time_until_next_call()
+        if until_next_ns is not None and until_next_ns > self._period_ns:
+            self.early_calls += 1
+            if self.early_calls == 1:
+                self._node.get_logger().info(
+                    'the executor called the tick timer before it was due (rclpy '
+                    'EventsExecutor under sim time): no tick, the timer is re-armed on its '
+                    'period (diagnostics early_timer_calls counts these)')
+            self._rearm(until_next_ns - self._period_ns)
+            return
+        self._callback(now)
+
+    def _rearm(self, remaining_ns: int) -> None:
+        """Make the next call come ``remaining_ns`` from now, then every period again."""
+        self.timer.timer_period_ns = remaining_ns
+        self.timer.reset()
+        self.timer.timer_period_ns = self._period_ns
+
+
 SPIN_TIMEOUT_S = 0.1
 
 

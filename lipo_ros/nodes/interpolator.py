@@ -77,7 +77,8 @@ from lipo_ros.nodes.common import (CLOCK_STEP_BACKWARD_S, COMMAND_QOS, declare_s
                                    DIAGNOSTICS_QOS,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
-                                   spin_node_main, STOP_MARGIN_S, watch_clock_jumps)
+                                   SimTimeTimer, spin_node_main, STOP_MARGIN_S,
+                                   watch_clock_jumps)
 from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
@@ -276,6 +277,7 @@ class Interpolator(Node):
 
         self._stop = threading.Event()
         self._thread = None
+        self._sim_timer: Optional[SimTimeTimer] = None
         # On a simulated clock the tick period is a matter of sim time; the wall time between
         # ticks only measures how fast the simulation runs.
         self._periods_on_ros_clock = bool(use_sim_time)
@@ -284,6 +286,12 @@ class Interpolator(Node):
             self._thread = threading.Thread(target=self._run_loop, name='lipo_interpolator',
                                             daemon=True)
             self._thread.start()
+        elif use_sim_time:
+            # Not a plain create_timer: under sim time the EventsExecutor called it twice at
+            # one sim time and then skipped a period (common.SimTimeTimer). A lambda, so a
+            # test's replacement of _tick takes effect.
+            self._sim_timer = SimTimeTimer(self, 1.0 / self.rate_hz,
+                                           lambda now: self._tick(now))
         else:
             self.create_timer(1.0 / self.rate_hz, lambda: self._tick(self.get_clock().now()))
 
@@ -639,6 +647,8 @@ class Interpolator(Node):
                        'clock_jumps': self.clock_jumps,
                        'plans_ignored_stopping': self.plans_ignored_stopping,
                        'clamped_samples': self.follower.num_clamped_samples,
+                       'early_timer_calls': (self._sim_timer.early_calls
+                                             if self._sim_timer is not None else 0),
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
         level, message = DiagnosticStatus.OK, 'streaming'
