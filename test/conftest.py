@@ -27,5 +27,5 @@ def ros_context(ros_env):
 
 @pytest.fixture
 def executor(ros_env):
-    """Yield this test's SingleThreadedExecutor, bound to ``ros_context``."""
+    """Yield this test's EventsExecutor (SingleThreadedExecutor if LIPO_TEST_EXECUTOR=single)."""
     yield ros_env.executor

@@ -4,10 +4,11 @@ Helpers for launch-free rclpy tests: one Context per test, one executor, explici
 The team's rules for node tests:
 - every test gets a fresh ``rclpy.Context`` initialised on a ROS domain reserved with
   ``domain_coordinator.domain_id()``, so parallel test runs on one machine never cross-talk;
-- all nodes of a test are spun by one ``SingleThreadedExecutor(context=ctx)``, and the test
-  decides when callbacks run (``spin_until``, ``spin_pending``, ``spin_future``);
-  ``LIPO_TEST_EXECUTOR=events`` runs them with rclpy's EventsExecutor instead (the
-  executables' default, common.make_executor), to check the nodes under both;
+- all nodes of a test are spun by one executor bound to ctx, and the test decides when
+  callbacks run (``spin_until``, ``spin_pending``, ``spin_future``). It is rclpy's
+  EventsExecutor, the executables' default (common.make_executor);
+  ``LIPO_TEST_EXECUTOR=single`` runs the SingleThreadedExecutor instead (``events_executor:
+  false``), which .ci/run does for the node test files as a second pass;
 - time-dependent behaviour is driven with ``use_sim_time`` and :class:`SimClock`, never by
   sleeping; waits on the wall clock are upper bounds for "it never happened", not measurements.
 

@@ -502,11 +502,13 @@ def make_executor(nodes: Iterable[Node], context=None):
     time the 400 Hz ticks (a timer in the executor) came at 114-258 per second. The
     EventsExecutor (C++, one event per message) took 17.5-21.6 % with 354-398 ticks per
     second (bench_runtime inputs1k, 7 runs, each side by side; README Benchmarks). It was
-    opt-in while it was experimental in Jazzy; the node tests also run with it
-    (LIPO_TEST_EXECUTOR=events: sim-time timers, services, the SIGTERM stops, clock jumps
-    pass; at the first /clock its 400 Hz timer once fires twice at one sim time and skips a
-    period, README), so it is the default now, and ``events_executor: false`` is the way
-    back. A node without the parameter does not vote.
+    opt-in while it was experimental in Jazzy; it is the default now, the node tests spin it
+    by default (and .ci/run the node test files once more with the SingleThreadedExecutor,
+    LIPO_TEST_EXECUTOR=single), and ``events_executor: false`` is the way back. Under sim
+    time it dispatched a due timer twice when a /clock arrived while a dispatch was queued
+    (two ticks at one sim time, then a skipped period): the sim-time ticks are SimTimeTimer,
+    which skips such an early call and re-arms the timer. A node without the parameter does
+    not vote.
     """
     nodes = list(nodes)
     if any(node.has_parameter('events_executor')

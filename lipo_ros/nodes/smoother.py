@@ -23,7 +23,7 @@ from lipo_ros.nodes.common import (CHUNK_QOS, DIAGNOSTICS_QOS, ForeignInputs,
                                    JOINT_STATE_QOS, LipoParameters, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    RejectCounter, REQUEST_QOS, ROBOT_DESCRIPTION_QOS,
-                                   spin_node_main, watch_clock_jumps)
+                                   SimTimeTimer, spin_node_main, watch_clock_jumps)
 from lipo_ros.parameters import SMOOTHER_PARAMETERS
 import numpy as np
 from rclpy.node import Node
@@ -149,7 +149,15 @@ class Smoother(Node):
         self.create_service(Trigger, '~/hold', self._on_hold)
         self.create_service(Trigger, '~/resume', self._on_resume)
         self.create_service(SetBool, '~/bypass', self._on_bypass)
-        self.create_timer(config.action_period_s, lambda: self._tick(self.get_clock().now()))
+        # Under sim time not a plain create_timer: the EventsExecutor called it twice at one
+        # sim time and then skipped a period (common.SimTimeTimer).
+        self._sim_timer: Optional[SimTimeTimer] = None
+        if self.get_parameter('use_sim_time').value:
+            self._sim_timer = SimTimeTimer(self, config.action_period_s,
+                                           lambda now: self._tick(now))
+        else:
+            self.create_timer(config.action_period_s,
+                              lambda: self._tick(self.get_clock().now()))
         self._diagnostics_timer = self.create_timer(value('diagnostics_period_s'),
                                                     self._publish_diagnostics)
         # Shutdown (SIGINT / SIGTERM): the rest time of the stop tail run before exiting.
@@ -717,6 +725,8 @@ class Smoother(Node):
             'path_deviation_rad_last': self.path_deviation_rad,
             'path_tolerance_violations': self.path_tolerance_violations,
             'clock_jumps': self.clock_jumps,
+            'early_timer_calls': (self._sim_timer.early_calls
+                                  if self._sim_timer is not None else 0),
             'reanchors': self.reanchors,
             'bypass': not self.timeline.smoothing_enabled,
             'urdf_limits': self.urdf_limits_status,
