@@ -406,6 +406,7 @@ class SimTimeTimer:
         self._node = node
         self._callback = callback
         self.early_calls = 0
+        self._rearmed = False
         self.timer = node.create_timer(period_s, self._on_timer)
         self._period_ns = self.timer.timer_period_ns
 
@@ -419,8 +420,14 @@ class SimTimeTimer:
                     'the executor called the tick timer before it was due (rclpy '
                     'EventsExecutor under sim time): no tick, the timer is re-armed on its '
                     'period (diagnostics early_timer_calls counts these)')
-            self._rearm(until_next_ns - self._period_ns)
+            # One re-arm per tick: each reset queues another pass over the timers, and a
+            # re-arm per early call multiplied the early calls (1, 2, 5, 8, 15, 22, 37 in a
+            # test that stepped /clock without spinning in between).
+            if not self._rearmed:
+                self._rearmed = True
+                self._rearm(until_next_ns - self._period_ns)
             return
+        self._rearmed = False
         self._callback(now)
 
     def _rearm(self, remaining_ns: int) -> None:
