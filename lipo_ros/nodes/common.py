@@ -381,6 +381,62 @@ def watch_clock_jumps(node: Node, forward_s: float, on_jump: Callable):
     return handler, detector
 
 
+class SimTimeTimer:
+    """
+    A timer on the node's ROS clock (sim time) whose callback runs once per period it is due.
+
+    rclpy's EventsExecutor (Jazzy 7.1.6, timers_manager.cpp) enqueues one DispatchTimer per
+    UpdateTimers pass that finds the timer due, without looking whether a dispatch is already
+    queued, and DispatchTimer calls rcl_timer_call unconditionally; rcl_timer_call does not
+    check that the timer is due either, it moves the next call time one period on. An
+    UpdateTimers left queued by the previous dispatch plus the one of the /clock jump that
+    made the timer due then dispatch it twice: two ticks at one sim time, and the second
+    pushed the next call one period too far (the interpolator's first ticks: 100.0025,
+    100.0025, then 100.0075; a /clock faster than the executor queues more of them).
+
+    A due call leaves rcl's next call time in (now, now + period]; one made before the timer
+    was due leaves it beyond now + period. Such a call runs no callback (counted in
+    ``early_calls``) and puts the next call time back where it was (period set to the
+    remainder, reset, period restored), so the timer fires at its grid time. Under the
+    SingleThreadedExecutor no call is early: its behaviour is rcl's, unchanged.
+    """
+
+    def __init__(self, node: Node, period_s: float, callback: Callable[[object], None]):
+        """Call ``callback(now)`` (the ROS time) every ``period_s`` of the node's ROS clock."""
+        self._node = node
+        self._callback = callback
+        self.early_calls = 0
+        self._rearmed = False
+        self.timer = node.create_timer(period_s, self._on_timer)
+        self._period_ns = self.timer.timer_period_ns
+
+    def _on_timer(self) -> None:
+        now = self._node.get_clock().now()
+        until_next_ns = self.timer.time_until_next_call()
+        if until_next_ns is not None and until_next_ns > self._period_ns:
+            self.early_calls += 1
+            if self.early_calls == 1:
+                self._node.get_logger().info(
+                    'the executor called the tick timer before it was due (rclpy '
+                    'EventsExecutor under sim time): no tick, the timer is re-armed on its '
+                    'period (diagnostics early_timer_calls counts these)')
+            # One re-arm per tick: each reset queues another pass over the timers, and a
+            # re-arm per early call multiplied the early calls (1, 2, 5, 8, 15, 22, 37 in a
+            # test that stepped /clock without spinning in between).
+            if not self._rearmed:
+                self._rearmed = True
+                self._rearm(until_next_ns - self._period_ns)
+            return
+        self._rearmed = False
+        self._callback(now)
+
+    def _rearm(self, remaining_ns: int) -> None:
+        """Make the next call come ``remaining_ns`` from now, then every period again."""
+        self.timer.timer_period_ns = remaining_ns
+        self.timer.reset()
+        self.timer.timer_period_ns = self._period_ns
+
+
 SPIN_TIMEOUT_S = 0.1
 
 
@@ -453,11 +509,13 @@ def make_executor(nodes: Iterable[Node], context=None):
     time the 400 Hz ticks (a timer in the executor) came at 114-258 per second. The
     EventsExecutor (C++, one event per message) took 17.5-21.6 % with 354-398 ticks per
     second (bench_runtime inputs1k, 7 runs, each side by side; README Benchmarks). It was
-    opt-in while it was experimental in Jazzy; the node tests also run with it
-    (LIPO_TEST_EXECUTOR=events: sim-time timers, services, the SIGTERM stops, clock jumps
-    pass; at the first /clock its 400 Hz timer once fires twice at one sim time and skips a
-    period, README), so it is the default now, and ``events_executor: false`` is the way
-    back. A node without the parameter does not vote.
+    opt-in while it was experimental in Jazzy; it is the default now, the node tests spin it
+    by default (and .ci/run the node test files once more with the SingleThreadedExecutor,
+    LIPO_TEST_EXECUTOR=single), and ``events_executor: false`` is the way back. Under sim
+    time it dispatched a due timer twice when a /clock arrived while a dispatch was queued
+    (two ticks at one sim time, then a skipped period): the sim-time ticks are SimTimeTimer,
+    which skips such an early call and re-arms the timer. A node without the parameter does
+    not vote.
     """
     nodes = list(nodes)
     if any(node.has_parameter('events_executor')
