@@ -27,5 +27,5 @@ def ros_context(ros_env):
 
 @pytest.fixture
 def executor(ros_env):
-    """Yield this test's EventsExecutor (SingleThreadedExecutor if LIPO_TEST_EXECUTOR=single)."""
+    """Yield this test's SingleThreadedExecutor (EventsExecutor if LIPO_TEST_EXECUTOR=events)."""
     yield ros_env.executor

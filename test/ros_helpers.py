@@ -5,10 +5,10 @@ The team's rules for node tests:
 - every test gets a fresh ``rclpy.Context`` initialised on a ROS domain reserved with
   ``domain_coordinator.domain_id()``, so parallel test runs on one machine never cross-talk;
 - all nodes of a test are spun by one executor bound to ctx, and the test decides when
-  callbacks run (``spin_until``, ``spin_pending``, ``spin_future``). It is rclpy's
-  EventsExecutor, the executables' default (common.make_executor);
-  ``LIPO_TEST_EXECUTOR=single`` runs the SingleThreadedExecutor instead (``events_executor:
-  false``), which .ci/run does for the node test files as a second pass;
+  callbacks run (``spin_until``, ``spin_pending``, ``spin_future``). It is the
+  SingleThreadedExecutor unless ``LIPO_TEST_EXECUTOR=events`` asks for rclpy's
+  EventsExecutor, the executables' default (common.make_executor); .ci/run runs
+  test_nodes.py with it as a second pass;
 - time-dependent behaviour is driven with ``use_sim_time`` and :class:`SimClock`, never by
   sleeping; waits on the wall clock are upper bounds for "it never happened", not measurements.
 
@@ -41,8 +41,11 @@ _SPIN_SLICE_S = 0.05
 # The executors the tests can spin: rclpy's EventsExecutor (the executables' default,
 # common.make_executor) and the SingleThreadedExecutor (``events_executor: false``).
 EXECUTORS = ('events', 'single')
-# Which executor the tests spin: 'events' (default) or 'single' (LIPO_TEST_EXECUTOR).
-TEST_EXECUTOR = os.environ.get('LIPO_TEST_EXECUTOR', 'events')
+# Which executor the tests spin: 'single' (default) or 'events' (LIPO_TEST_EXECUTOR). The
+# node test files run with both; the suite defaults to the SingleThreadedExecutor because
+# spin_pending has to spin the EventsExecutor for a fixed time (2-4x slower files), and
+# .ci/run runs test_nodes.py with the EventsExecutor, the executables' default, once more.
+TEST_EXECUTOR = os.environ.get('LIPO_TEST_EXECUTOR', 'single')
 # spin_pending under the EventsExecutor: it cannot say whether a callback is ready (no
 # wait_for_ready_callbacks, and a spin of 0 s runs nothing), so it runs what is ready for this
 # long of wall time.

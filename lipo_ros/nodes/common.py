@@ -509,9 +509,9 @@ def make_executor(nodes: Iterable[Node], context=None):
     time the 400 Hz ticks (a timer in the executor) came at 114-258 per second. The
     EventsExecutor (C++, one event per message) took 17.5-21.6 % with 354-398 ticks per
     second (bench_runtime inputs1k, 7 runs, each side by side; README Benchmarks). It was
-    opt-in while it was experimental in Jazzy; it is the default now, the node tests spin it
-    by default (and .ci/run the node test files once more with the SingleThreadedExecutor,
-    LIPO_TEST_EXECUTOR=single), and ``events_executor: false`` is the way back. Under sim
+    opt-in while it was experimental in Jazzy; it is the default now (the node test files
+    run with either, LIPO_TEST_EXECUTOR=events|single; .ci/run runs test_nodes.py with both),
+    and ``events_executor: false`` is the way back. Under sim
     time it dispatched a due timer twice when a /clock arrived while a dispatch was queued
     (two ticks at one sim time, then a skipped period): the sim-time ticks are SimTimeTimer,
     which skips such an early call and re-arms the timer. A node without the parameter does
