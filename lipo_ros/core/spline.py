@@ -370,6 +370,14 @@ def _plan_knot_derivatives(positions: np.ndarray, dt: float,
                            ) -> tuple[np.ndarray, np.ndarray]:
     """Return the knot (v, a) of a plan: shape-preserving, then limited, then shaped again."""
     velocities, accelerations = five_point_knot_derivatives(positions, dt)
+    return _shaped_and_limited(positions, velocities, accelerations, dt, limits)
+
+
+def _shaped_and_limited(positions: np.ndarray, velocities: np.ndarray,
+                        accelerations: np.ndarray, dt: float,
+                        limits: tuple[np.ndarray, np.ndarray] | None
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """Return knot (v, a) shaped on steps, then limited, then shaped again."""
     velocities, accelerations, shaped = shape_preserving_knot_derivatives(
         positions, velocities, accelerations, dt)
     if limits is None:
@@ -605,17 +613,7 @@ def _join_knot_derivatives(positions: np.ndarray, velocities: np.ndarray,
             velocities[free], accelerations[free] = limit_knot_derivatives(
                 positions[free], velocities[free], accelerations[free], dt, *limits)
         return velocities, accelerations
-    velocities, accelerations, shaped = shape_preserving_knot_derivatives(
-        positions, velocities, accelerations, dt)
-    if limits is None:
-        return velocities, accelerations
-    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, dt,
-                                                  *limits)
-    if limited_v is velocities and limited_a is accelerations:
-        return velocities, accelerations
-    velocities, accelerations, _ = shape_preserving_knot_derivatives(
-        positions, limited_v, limited_a, dt, shaped)
-    return velocities, accelerations
+    return _shaped_and_limited(positions, velocities, accelerations, dt, limits)
 
 
 def quintic_hermite_coefficients(duration_s, p0, v0, a0, p1, v1, a1) -> np.ndarray:
