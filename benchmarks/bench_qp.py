@@ -40,8 +40,10 @@ instance to instance, so that background load affects all solvers alike. Times a
 of one call from Python (``time.perf_counter``), including each method's own data preparation.
 On the limits-on row every solver solves each instance ``RATE_TIMING_REPEATS`` times in a row:
 "p99" is over the first calls (as elsewhere), "p99 best" over each instance's fastest call.
-On a shared machine the first is mostly the other processes' preemptions (a 4 ms time slice
-landing in a 1 ms solve), the second the method's own worst case (with warm caches).
+On a shared machine the first includes other processes' preemptions (a 4 ms time slice
+landing in a 1 ms solve); the second has warm caches and, for OSQP, starts from the instance's
+own last answer, so it is a floor, not what a chunk pays (on an idle machine the first-call
+p99 was still 5-7 ms against 1.4-1.6 ms, 2026-12-18).
 """
 
 import argparse
@@ -593,7 +595,8 @@ def print_table(results, machine):
         print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
               'violation 0 (dropped: limits dropped as infeasible; p99 feas: over the '
               f'instances piqp finds feasible; p99 best: each instance solved '
-              f'{RATE_TIMING_REPEATS}x in a row, the fastest, i.e. without preemptions)')
+              f'{RATE_TIMING_REPEATS}x in a row, the fastest; a repeat also starts from the '
+              'last answer, so only the first solve is what a chunk pays)')
 
 
 def main(argv=None):
