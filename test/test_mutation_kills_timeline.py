@@ -934,3 +934,23 @@ def test_a_task_space_tolerance_below_a_millimetre_is_enforced():
     chunk = timeline.plan.positions_at_steps(10, 50) + np.array([0.01, -0.01, 0.0])
     outcome = timeline.on_chunk(10 * DT + 0.05, validate_chunk(chunk, 10 * DT, config))
     assert np.max(bound.bound_m(outcome.q_ref, outcome.eps_bound)) <= 0.0005 * (1 + 1e-12)
+
+
+@pytest.mark.parametrize('acceleration_limit', [5.0, 10.0, 20.0])
+def test_bypass_into_a_position_limit_brakes_within_the_acceleration_fraction(
+        acceleration_limit):
+    # Stopping distances of the tracker's braking are exact for every speed, not only at whole
+    # multiples of a dt: v^2 / 2a + v dt / 2 overshot a held target by up to a dt^2 / 8, and the
+    # position clip then stopped the joint at 1.125x the fraction (found by review).
+    worst = 0.0
+    for upper in np.linspace(0.05, 0.6, 23):
+        timeline, config = bypass_timeline(velocity_limit_rad_s=2.0,
+                                           acceleration_limit_rad_s2=acceleration_limit,
+                                           position_lower_rad=(-1.0, -1.0, -1.0),
+                                           position_upper_rad=(float(upper), 1.0, 1.0))
+        chunk = np.minimum(line_chunk(0.0, [0.0, 0.0, 0.0], [1.5, 0.0, 0.0], steps=60), upper)
+        samples = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config)).plan.samples
+        assert samples[:, 0].max() <= upper
+        worst = max(worst, float(rates(samples[:, :1])[1].max()))
+    assert worst <= BYPASS_ACCELERATION_MARGIN * acceleration_limit * (1 + 1e-9)
+    assert worst >= 0.9 * BYPASS_ACCELERATION_MARGIN * acceleration_limit   # it does brake

@@ -160,6 +160,26 @@ def _smoother_for(config: LipoConfig) -> JerkSmoother:
                         max_rounds=config.qp_max_rounds)
 
 
+def _discrete_braking_speed(distance: np.ndarray, acceleration: np.ndarray,
+                            dt: float) -> np.ndarray:
+    """
+    Return the fastest speed v that still stops within ``distance`` braking by a dt per step.
+
+    The steps then move v dt, (v - a dt) dt, ... while positive: with n = floor(v / (a dt))
+    that is dt ((n + 1) v - a dt n (n + 1) / 2), linear in v for each n, so the largest v is
+    exact. (The continuous sqrt(2 a d) overshot a held target: 0.416 for 0.4 rad, and the
+    position clip then stopped the joint in one step, -6.2 vs 5 rad/s^2; v^2 / 2a + v dt / 2
+    still overshot by up to a dt^2 / 8 between multiples of a dt, found by review.)
+    """
+    step = acceleration * dt
+    n = np.floor(0.5 * (np.sqrt(1.0 + 8.0 * distance / (step * dt)) - 1.0))
+    # Float rounding of the square root may put n one too high: the distance at v = n a dt
+    # (a dt^2 n (n + 1) / 2) must not exceed the room.
+    n = np.where(0.5 * step * dt * n * (n + 1.0) > distance, n - 1.0, n)
+    speed = (distance / dt + 0.5 * step * n * (n + 1.0)) / (n + 1.0)
+    return np.minimum(speed, (n + 1.0) * step)
+
+
 class Timeline:
     """Holds the executing plan and turns chunks into new plans (see module docstring)."""
 
@@ -326,20 +346,13 @@ class Timeline:
         velocity_limit = np.broadcast_to(velocity_limit, (num_joints,))
         acceleration_limit = np.broadcast_to(acceleration_limit, (num_joints,))
         braked = np.isfinite(acceleration_limit)
-        half_step = np.where(braked, 0.5 * acceleration_limit * dt, 0.0)
         x = np.vstack([history, q_ref])
         for row in range(HISTORY_STEPS + delay + 1, x.shape[0]):
             previous_velocity = (x[row - 1] - x[row - 2]) / dt
             error = x[row] - x[row - 1]
             distance = np.abs(error)
-            # The fastest speed that still stops at the target braking by a * dt per step:
-            # v dt + (v - a dt) dt + ... <= distance, i.e. v^2 / 2a + v dt / 2 <= distance
-            # (the continuous sqrt(2 a d) overshot a held target: 0.416 for 0.4 rad, and the
-            # position clip then stopped the joint in one step, -6.2 vs 5 rad/s^2). Without an
-            # acceleration limit any speed stops in time.
-            with np.errstate(invalid='ignore'):
-                brake = np.where(braked, np.sqrt(half_step * half_step + 2.0 * np.where(
-                    braked, acceleration_limit, 0.0) * distance) - half_step, np.inf)
+            brake = np.where(braked, _discrete_braking_speed(
+                distance, np.where(braked, acceleration_limit, 1.0), dt), np.inf)
             wanted = np.sign(error) * np.minimum(np.minimum(distance / dt, velocity_limit),
                                                  brake)
             velocity = np.clip(wanted, previous_velocity - acceleration_limit * dt,
