@@ -17,7 +17,8 @@ from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.qp import HISTORY_STEPS, JerkSmoother
 from lipo_ros.core.spline import QuinticSpline
 from lipo_ros.core.timeline import (BYPASS_ACCELERATION_MARGIN, BYPASS_VELOCITY_MARGIN,
-                                    LatencyEstimator, STATE_RAMPING, STATE_WAITING,
+                                    LatencyEstimator, QP_ACCELERATION_MARGIN, STATE_RAMPING,
+                                    STATE_WAITING,
                                     SWITCH_SUPPORT_STEPS, Timeline)
 import numpy as np
 import pytest
@@ -954,3 +955,21 @@ def test_bypass_into_a_position_limit_brakes_within_the_acceleration_fraction(
         worst = max(worst, float(rates(samples[:, :1])[1].max()))
     assert worst <= BYPASS_ACCELERATION_MARGIN * acceleration_limit * (1 + 1e-9)
     assert worst >= 0.9 * BYPASS_ACCELERATION_MARGIN * acceleration_limit   # it does brake
+
+
+def test_an_acceleration_limit_alone_binds_in_the_qp_at_its_margin():
+    # A 0.02 rad, 3 Hz motion (6.5 rad/s^2 on its samples) with only a 4 rad/s^2 limit: the QP
+    # brings it to its margin of the limit within eps_path 0.01 and no further (the mutation
+    # run had no case where this limit alone binds, so its units could be wrong unnoticed).
+    config = LipoConfig(joint_names=JOINTS, acceleration_limit_rad_s2=4.0, eps_path_rad=0.01,
+                        solver_time_limit_s=1.0)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    chunk = np.zeros((50, 3))
+    chunk[:, 0] = 0.02 * np.sin(2.0 * np.pi * 3.0 * np.arange(50) * DT)
+    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    assert outcome.smooth.status == 'solved'
+    _, accel = rates(outcome.plan.samples[:, :1])
+    bound = QP_ACCELERATION_MARGIN * 4.0
+    assert accel.max() <= bound * (1 + 1e-6)
+    assert accel.max() >= 0.95 * bound
