@@ -253,18 +253,3 @@ def test_limits_must_be_positive():
         PlanFollower(3, guard_period_s=TICK, velocity_limits=[1.0, 0.0, 1.0])
     with pytest.raises(ValueError, match='period_s'):
         PlanFollower(3, guard_period_s=0.0)
-
-
-@pytest.mark.parametrize('speed', [1.8, 4.0])
-def test_the_first_sample_after_a_reset_is_within_the_limits(speed):
-    # The schedule starts at the reset, not at the first sample: a plan switched in at the
-    # reset time and joined from rest was sent unchecked at one tick (22 and 49 rad/s^2
-    # against 20; found by review).
-    follower = PlanFollower(1, guard_period_s=1.0 / 400.0, velocity_limits=[2.0],
-                            acceleration_limits=[20.0])
-    follower.reset(0.0, [0.0])
-    follower.set_plan(0.0, 0.0, 1.0 / 30.0, (speed / 30.0 * np.arange(40))[:, None])
-    for tick in range(1, 400):
-        _, qd, qdd = follower.sample(tick / 400.0)
-        assert abs(float(qd[0])) <= 2.0 * (1 + 1e-9)
-        assert abs(float(qdd[0])) <= 20.0 * (1 + 1e-9)

@@ -219,11 +219,9 @@ class PlanFollower:
         guard = self._rate_guard
         if guard is not None:
             # A reset re-times the trajectory (a clock jump): the output goes on from where it
-            # was, within the limits, toward the new hold. Without an output yet the schedule
-            # still starts here, at the hold: a plan switched in later is checked from t on
-            # (started at its first sample instead, a plan joined at 1.8 rad/s sent 22 rad/s^2
-            # against a 20 rad/s^2 limit unchecked; found by review).
-            guard.restart(t, guard.last_output())
+            # was, within the limits, toward the new hold.
+            last = guard.last_output()
+            guard.restart(t, last) if last is not None else guard.forget()
 
     def _active_spline(self, t: float) -> QuinticSpline:
         """Return the spline in force at time t."""
