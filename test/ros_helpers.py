@@ -17,6 +17,8 @@ Jazzy's ``rclpy.init()`` is not a context manager: :func:`ros_test_env` pairs in
 
 import contextlib
 import os
+import subprocess
+import sys
 import time
 
 from domain_coordinator import domain_id as reserve_domain_id
@@ -208,6 +210,42 @@ def spin_future(executor, future, timeout_s):
     executor.spin_until_future_complete(future, timeout_sec=timeout_s)
     assert future.done(), f'future not done after {timeout_s} s'
     return future.result()
+
+
+@contextlib.contextmanager
+def child_process(code, *args):
+    """
+    Run ``python -c code args`` in a child on this test's domain, localhost only; kill at exit.
+
+    The test's ``ros_env`` exported ROS_DOMAIN_ID, so the child joins that domain. Its stdout
+    and stderr are text pipes; whatever the test does, the child does not outlive it.
+    """
+    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    process = subprocess.Popen([sys.executable, '-c', code, *args], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
+                               env=environment)
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+
+
+def signal_and_wait_for_exit(executor, process, number, timeout_s=10.0):
+    """
+    Send signal ``number`` to ``process``; spin until it exits and 0.2 s more.
+
+    Spinning on meanwhile receives what the child streams while it stops (the last messages
+    are in flight after it exited). Return (stderr, seconds from the signal to the exit).
+    """
+    process.send_signal(number)
+    signalled = time.monotonic()
+    spin_until(executor, lambda: process.poll() is not None, timeout_s)
+    exited_after_s = time.monotonic() - signalled
+    spin_until(executor, lambda: False, 0.2)
+    _, err = process.communicate(timeout=timeout_s)
+    return err, exited_after_s
 
 
 class SimClock:

@@ -8,10 +8,7 @@ status 0 once the stream is at rest. Run like test_signals.py: the executable's 
 (spin_node_main) in a child process, the plans and the command recorder in this one.
 """
 
-import os
 import signal
-import subprocess
-import sys
 import time
 
 from lipo_ros.conversions import PlanEncoder
@@ -20,6 +17,8 @@ from lipo_ros.nodes.common import PLAN_QOS
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
+from ros_helpers import child_process
+from ros_helpers import signal_and_wait_for_exit
 from ros_helpers import spin_until, wait_for_matched
 from trajectory_msgs.msg import JointTrajectory
 
@@ -52,7 +51,6 @@ def _plan_bytes(start_s, seconds):
 
 @pytest.mark.parametrize('number', [signal.SIGTERM, signal.SIGINT], ids=['SIGTERM', 'SIGINT'])
 def test_interpolator_alone_stops_smoothly_on_a_signal(ros_env, number):
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     node = ros_env.create_node('split_smoother_stand_in')
     commands = []     # (receipt monotonic s, positions, velocities, accelerations)
     subscription = node.create_subscription(
@@ -61,10 +59,7 @@ def test_interpolator_alone_stops_smoothly_on_a_signal(ros_env, number):
                                      np.array(msg.points[0].velocities),
                                      np.array(msg.points[0].accelerations))), 1000)
     plans = node.create_publisher(JointTrajectory, '/lipo/plan', PLAN_QOS)
-    process = subprocess.Popen([sys.executable, '-c', INTERPOLATOR_CHILD],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               stdin=subprocess.DEVNULL, env=environment)
-    try:
+    with child_process(INTERPOLATOR_CHILD) as process:
         assert wait_for_matched(ros_env.executor, subscription, 20.0)
         assert wait_for_matched(ros_env.executor, plans, 20.0)
         now_s = node.get_clock().now().nanoseconds * 1e-9
@@ -72,19 +67,11 @@ def test_interpolator_alone_stops_smoothly_on_a_signal(ros_env, number):
         assert spin_until(ros_env.executor, lambda: len(commands) > 400
                           and np.max(np.abs(commands[-1][2])) > 0.1, 30.0), len(commands)
         before = len(commands)
-        process.send_signal(number)
-        signalled = time.monotonic()
-        spin_until(ros_env.executor, lambda: process.poll() is not None, 10.0)
-        exited = time.monotonic()
-        spin_until(ros_env.executor, lambda: False, 0.2)   # the last commands in flight
-        _, err = process.communicate(timeout=10)
-    finally:
-        if process.poll() is None:
-            process.kill()
+        err, exited_after_s = signal_and_wait_for_exit(ros_env.executor, process, number)
     assert process.returncode == 0, err
     assert 'Traceback' not in err, err
     # Well inside launch's 5 s between SIGINT and SIGTERM (the tail is 0.5 s at 30 Hz).
-    assert exited - signalled < 3.0
+    assert exited_after_s < 3.0
     stop = commands[before - 1:]
     q = np.array([c[1] for c in stop])
     qd = np.array([c[2] for c in stop])

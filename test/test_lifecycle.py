@@ -7,10 +7,7 @@ state off the commanded trajectory while moving is a WARN. Clock jumps (sim rese
 step) restart the plan at the measured state, so chunks are accepted again at once.
 """
 
-import os
 import signal
-import subprocess
-import sys
 
 from diagnostic_msgs.msg import DiagnosticStatus
 from lipo_ros.nodes.common import ClockStepDetector, stop_motion_smoothly
@@ -18,6 +15,8 @@ from node_harness import chain, JOINTS, run_for, START_S, TICK, truth
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
+from ros_helpers import child_process
+from ros_helpers import signal_and_wait_for_exit
 from ros_helpers import spin_until, wait_for_matched
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -81,27 +80,17 @@ spin_node_main(make, args=[])
 
 
 def test_sigterm_mid_motion_streams_the_stop_then_exits_cleanly(ros_env):
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     listener = ros_env.create_node('command_listener')
     commands = []
     subscription = listener.create_subscription(
         JointTrajectory, '/arm_controller/joint_trajectory',
         lambda msg: commands.append(np.array(msg.points[0].velocities)), 100)
-    process = subprocess.Popen([sys.executable, '-c', CHAIN_CHILD], stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL,
-                               env=environment)
-    try:
+    with child_process(CHAIN_CHILD) as process:
         assert wait_for_matched(ros_env.executor, subscription, 20.0)
         # Moving: the policy's sine has been followed for a while.
         assert spin_until(ros_env.executor, lambda: len(commands) > 400
                           and np.max(np.abs(commands[-1])) > 0.1, 30.0), len(commands)
-        process.send_signal(signal.SIGTERM)
-        spin_until(ros_env.executor, lambda: process.poll() is not None, 10.0)
-        spin_until(ros_env.executor, lambda: False, 0.2)   # the last commands in flight
-        _, err = process.communicate(timeout=10)
-    finally:
-        if process.poll() is None:
-            process.kill()
+        err, _ = signal_and_wait_for_exit(ros_env.executor, process, signal.SIGTERM)
     assert process.returncode == 0, err
     assert 'Traceback' not in err, err
     # The stream ended at rest, not mid-motion (before: JTC held the last moving point).

@@ -6,13 +6,13 @@ cleanup runs (Ctrl-C twice, or launch escalating SIGINT to SIGTERM): an immediat
 128 + the signal number and one line on stderr, never a traceback.
 """
 
+import contextlib
 import os
 import signal
-import subprocess
-import sys
 import time
 
 import pytest
+from ros_helpers import child_process
 
 CHILD = r"""
 import sys, time
@@ -41,23 +41,21 @@ spin_node_main(make, args=[])
 """
 
 
-def _start(cleanup_s, ros_env, executor='single'):
+@contextlib.contextmanager
+def _started(cleanup_s, ros_env, executor='single'):
     # ros_env reserved a domain and exported ROS_DOMAIN_ID: the child joins that one.
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    assert environment['ROS_DOMAIN_ID'] == str(ros_env.domain_id)
-    process = subprocess.Popen([sys.executable, '-c', CHILD, str(cleanup_s), executor],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               stdin=subprocess.DEVNULL, env=environment)
-    assert process.stdout.readline().strip() == 'spinning', process.stderr.read()
-    return process
+    assert os.environ['ROS_DOMAIN_ID'] == str(ros_env.domain_id)
+    with child_process(CHILD, str(cleanup_s), executor) as process:
+        assert process.stdout.readline().strip() == 'spinning', process.stderr.read()
+        yield process
 
 
 @pytest.mark.parametrize('executor', ['single', 'events'])
 @pytest.mark.parametrize('first', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_one_signal_ends_cleanly_after_the_cleanup(first, ros_env, executor):
-    process = _start(0.2, ros_env, executor)
-    process.send_signal(first)
-    out, err = process.communicate(timeout=10)
+    with _started(0.2, ros_env, executor) as process:
+        process.send_signal(first)
+        out, err = process.communicate(timeout=10)
     assert process.returncode == 0, err
     assert 'cleanup finished' in out
     assert 'Traceback' not in err, err
@@ -65,13 +63,13 @@ def test_one_signal_ends_cleanly_after_the_cleanup(first, ros_env, executor):
 
 @pytest.mark.parametrize('second', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_second_signal_during_the_cleanup_exits_at_once_without_traceback(second, ros_env):
-    process = _start(5.0, ros_env)
-    process.send_signal(signal.SIGINT)
-    while process.stdout.readline().strip() != 'cleanup started':
-        pass
-    started = time.monotonic()
-    process.send_signal(second)
-    out, err = process.communicate(timeout=10)
+    with _started(5.0, ros_env) as process:
+        process.send_signal(signal.SIGINT)
+        while process.stdout.readline().strip() != 'cleanup started':
+            pass
+        started = time.monotonic()
+        process.send_signal(second)
+        out, err = process.communicate(timeout=10)
     assert time.monotonic() - started < 2.0, 'waited for the cleanup'
     assert process.returncode == 128 + second, err
     assert f'second signal ({second.name})' in err
