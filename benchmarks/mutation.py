@@ -21,6 +21,15 @@ mix their results). The mutants directory is deleted before every run unless ``-
 given: mutmut does not re-copy files that already exist there, so a kept copy can test against
 stale sources after a ``git pull``.
 
+``--refresh`` is the incremental run after a change: it deletes every copied file of the
+mutants directory but keeps mutmut's verdicts (the module's ``.meta`` file and
+``mutmut-stats.json``). mutmut then copies today's sources and tests again, regenerates the
+module's mutants, keeps the verdict of every mutant whose function is unchanged (it compares a
+hash per function), and re-runs the mutants of changed functions plus the survivors of the
+functions that new tests reach. A new ``test_mutation_kills_<module>.py`` changes the test
+selection, and mutmut then resets every verdict (a full run): put kill tests of a module that
+has no such file yet into its existing test files.
+
 The score is (killed + timed out) / (all mutants); a mutant that no selected test reaches
 ("no tests") counts as a survivor. Scores, run times and the equivalent mutants are recorded
 in docs/testing.md.
@@ -78,6 +87,21 @@ def covering_tests(module: str) -> list:
 def mutants_dir_for(module: str) -> Path:
     """Return the mutants directory of ``module`` (relative to the repository root)."""
     return Path('mutants') / module.replace('/', '.').removesuffix('.py')
+
+
+def remove_copies_keep_verdicts(module: str) -> None:
+    """Delete the copied files of ``module``'s mutants directory but not mutmut's verdicts."""
+    directory = mutants_dir_for(module)
+    kept = {directory / 'mutmut-stats.json',
+            directory / 'lipo_ros' / (module + '.meta')}
+    for path in sorted(directory.rglob('*'), reverse=True):
+        if path in kept:
+            continue
+        if path.is_dir():
+            if not any(path.iterdir()):
+                path.rmdir()
+        else:
+            path.unlink()
 
 
 def configure_mutmut(module: str) -> None:
@@ -161,6 +185,9 @@ def main(argv=None) -> int:
     parser.add_argument('--diffs', action='store_true', help="print each survivor's diff")
     parser.add_argument('--keep', action='store_true',
                         help="reuse the module's mutants directory (mutmut's cache)")
+    parser.add_argument('--refresh', action='store_true',
+                        help="keep mutmut's verdicts but copy today's sources and tests: an "
+                             'incremental run after a change (see the module docstring)')
     parser.add_argument('--mutants', nargs='+', default=(), metavar='NAME',
                         help='run only these mutants (names as printed, globs allowed): a '
                              'quick re-check of the survivors; the score then counts only them')
@@ -178,7 +205,9 @@ def main(argv=None) -> int:
     configure_mutmut(args.module)
     elapsed_s = None
     if not args.report:
-        if not args.keep:
+        if args.refresh:
+            remove_copies_keep_verdicts(args.module)
+        elif not args.keep:
             shutil.rmtree(mutants_dir_for(args.module), ignore_errors=True)
         start = time.monotonic()
         status = run_mutmut(args.max_children, args.mutants)
