@@ -69,6 +69,13 @@ COVERING_TESTS = {
     'conversions.py': ['test/test_conversions.py'],
 }
 
+# Directories a module's tests read besides setup.cfg's ``also_copy`` (test_qp.py loads
+# benchmarks/bench_qp.py's instance families). Per module, so that the other modules'
+# configuration, and with it their cached verdicts, stays as it was.
+EXTRA_COPIES = {
+    'core/qp.py': ['benchmarks'],
+}
+
 # Files of mutation-killing tests are picked up for their module automatically.
 EXTRA_TESTS_PATTERN = 'test/test_mutation_kills_{stem}.py'
 
@@ -119,6 +126,8 @@ def configure_mutmut(module: str) -> None:
         read = read_setup_cfg()
 
         def value(key, default):
+            if key == 'also_copy':
+                return list(read(key, default)) + EXTRA_COPIES.get(module, [])
             return overrides[key] if key in overrides else read(key, default)
         return value
 
