@@ -1,8 +1,10 @@
 """The rate guard (core/guard.py): whatever the plan does, the samples stay within the limits."""
 
+import math
+
 from hypothesis import given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.core.guard import POSITION_TOLERANCE_RAD
+from lipo_ros.core.guard import POSITION_TOLERANCE_RAD, START_PERIODS
 import numpy as np
 import pytest
 
@@ -253,3 +255,139 @@ def test_limits_must_be_positive():
         PlanFollower(3, guard_period_s=TICK, velocity_limits=[1.0, 0.0, 1.0])
     with pytest.raises(ValueError, match='period_s'):
         PlanFollower(3, guard_period_s=0.0)
+
+
+def outside_start_follower(start):
+    """Return a 1-joint guarded follower (upper limit 1.0) at rest at start, and its output."""
+    follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                            acceleration_limits=[20.0], lower_limits=[-1.0],
+                            upper_limits=[1.0])
+    follower.reset(0.0, [start])
+    follower.set_plan(0.0, 0.0, DT, np.full((3, 1), start))
+    return follower, [follower.sample(TICK * k) for k in range(1, 5)]
+
+
+@pytest.mark.parametrize('start', [1.3, 1.3013, 1.3027, 1.3041, 1.0015, 1.0008])
+def test_an_output_outside_a_limit_comes_back_in_continuously_and_is_then_kept_inside(start):
+    # The measured arm beyond the upper limit (1.0), then a plan that returns inside faster
+    # than 2 rad/s allow, later turns outward again beyond the limit. The guard's position
+    # clip applied only where a segment started within 1 mm of the limit: a segment start
+    # 0.1-1 mm outside stepped the output onto the limit in one tick (residual up to 1e-3
+    # rad; found by review). The starts shift where the 5 mm ticks land by a quarter tick.
+    follower, rows = outside_start_follower(start)
+    back = np.concatenate([np.linspace(start, 0.8, 4), np.full(14, 0.8),
+                           np.linspace(0.8, 1.2, 4), np.full(12, 1.2)])
+    follower.set_plan(4 * TICK, 4 * TICK, DT, back[:, None])
+    times = TICK * np.arange(1, 700)
+    rows += [follower.sample(t) for t in times[4:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
+    assert follower.num_guarded_samples > 0
+    assert_within_limits(times, q, qd, qdd, velocity=np.array([2.0]),
+                         acceleration=np.array([20.0]))
+    assert np.max(q) <= start
+    inside = int(np.argmax(q[:, 0] <= 1.0))
+    assert 0 < inside < 200
+    # Once inside it stays inside, also while the plan goes beyond the limit (clipped there).
+    assert np.max(q[inside:]) <= 1.0
+    assert np.max(q[-100:]) == 1.0 and np.all(qd[-100:] == 0.0)
+
+
+def test_a_limit_tightened_below_the_output_brings_it_back_inside_continuously():
+    # The output holds 0.9995 rad; the upper limit is tightened to 0.998 at runtime: the output
+    # (now 1.5 mm outside) comes back within the rate limits, no step onto the limit.
+    follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                            acceleration_limits=[20.0], lower_limits=[-1.0],
+                            upper_limits=[1.0])
+    follower.reset(0.0, [0.9995])
+    follower.set_plan(0.0, 0.0, DT, np.full((3, 1), 0.9995))
+    times = TICK * np.arange(1, 400)
+    rows = [follower.sample(t) for t in times[:10]]
+    follower.set_limits([-1.0], [0.998])
+    rows += [follower.sample(t) for t in times[10:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert_within_limits(times, q, qd, qdd, velocity=np.array([2.0]),
+                         acceleration=np.array([20.0]))
+    assert np.max(q) <= 0.9995 and np.max(q[-100:]) <= 0.998
+    assert follower.num_guarded_samples > 0
+
+
+@pytest.mark.parametrize('speed', [1.8, 4.0])
+def test_the_first_sample_after_a_reset_without_output_is_checked(speed):
+    # A reset before any output (start-up), then a plan joined from rest at the reset time:
+    # the guard's schedule began at the first sample, so that sample was the plan's, unchecked
+    # (22 and 49 rad/s^2 against 20; found by review). Now it begins at the reset (the hold):
+    # the first sample is continuous from it and within the limits.
+    follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                            acceleration_limits=[20.0])
+    follower.reset(0.0, [0.0])
+    follower.set_plan(0.0, 0.0, DT, (speed * DT * np.arange(40))[:, None])
+    times = TICK * np.arange(0, 400)
+    rows = [(np.zeros(1), np.zeros(1), np.zeros(1))]        # the hold at the reset
+    rows += [follower.sample(t) for t in times[1:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert_within_limits(times, q, qd, qdd, velocity=np.array([2.0]),
+                         acceleration=np.array([20.0]))
+    assert follower.num_guarded_samples > 0
+
+
+def test_a_reset_far_from_the_first_sample_begins_the_schedule_just_before_that_sample():
+    # test_parameters resets the follower at t = 0 while the 400 Hz loop samples at wall time
+    # (1.8e9 s): a schedule begun at the reset decided 7e11 grid segments (MemoryError in the
+    # tick). It begins START_PERIODS before the first sample, and that sample is checked: a
+    # plan joined from rest there at 4 rad/s is followed within the limits.
+    first_s = 1.8e9 + TICK
+    follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                            acceleration_limits=[20.0], lower_limits=[-1.0],
+                            upper_limits=[1.0])
+    follower.reset(0.0, [0.0])
+    follower.set_plan(1.8e9, 1.8e9, DT, (4.0 * DT * np.arange(40))[:, None] - 0.5)
+    times = first_s + TICK * np.arange(400)
+    rows = [follower.sample(times[0])]
+    guard = follower._rate_guard
+    assert guard._starts[0] == pytest.approx(first_s - START_PERIODS * TICK, abs=1e-6)
+    assert len(guard._starts) < 20
+    # A sample far before the schedule (the test's own thread at t = 0.5) is the plan's.
+    np.testing.assert_array_equal(follower.sample(0.5)[0], [0.0])
+    rows += [follower.sample(t) for t in times[1:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert np.all(np.abs(qdd) <= 20.0) and np.all(np.abs(qd) <= 2.0)
+    assert np.max(np.abs(q[0])) < 1e-3                       # from the hold at 0
+    # The sample times are rounded to 2.4e-7 s there: checked on the nominal ticks, to 1e-4.
+    assert_within_limits(TICK * np.arange(400), q, qd, qdd, velocity=np.array([2.0]),
+                         acceleration=np.array([20.0]), tolerance=1e-4)
+
+
+@pytest.mark.parametrize('origin_ticks', [0, 40_000, 720_000_000_000])
+def test_at_the_rejoin_a_point_one_ulp_from_a_tick_holds_the_ticks_value(origin_ticks):
+    # The guard rejoins the plan exactly at a grid time. A window point sent ahead at that
+    # instant but computed another way (one ulp off) fell into the guarded segment before the
+    # rejoin: 1.5-3e-4 rad/s and up to 0.2 rad/s^2 from what the tick sent (found by review,
+    # 2.4e-4 rad/s). A time within rounding of a segment start is that start now. Origins:
+    # 0, 100 s (sim time) and 1.8e9 s (wall time, ulp 2.4e-7 s).
+    rng = np.random.default_rng(origin_ticks % 997)
+    t0 = origin_ticks * TICK
+    rejoins = guarded_ticks = 0
+    for _ in range(3):
+        plan = smooth_plan(0.0)
+        plan[int(rng.integers(8, 20)), int(rng.integers(3))] += rng.uniform(-0.3, 0.3)
+        follower = guarded()
+        follower.reset(t0, np.zeros(3))
+        follower.set_plan(t0, t0, DT, plan)
+        was_active = False
+        for k in range(origin_ticks + 1, origin_ticks + 600):
+            t = k * TICK
+            ahead = [follower.sample_ahead(x) for x in
+                     (math.nextafter(t, -math.inf), math.nextafter(t, math.inf))]
+            window = follower.sample_many(np.array([math.nextafter(t, -math.inf), t]))
+            value = follower.sample(t)
+            rejoined = was_active and not follower.rate_guard_active
+            rejoins += rejoined
+            guarded_ticks += follower.rate_guard_active
+            if rejoined or follower.rate_guard_active:
+                # (Every guarded tick is a segment start: the same holds there.)
+                for point in ahead + [tuple(x[0] for x in window)]:
+                    for got, expected in zip(point, value):
+                        np.testing.assert_array_equal(got, expected)
+            was_active = follower.rate_guard_active
+    assert rejoins >= 3 and guarded_ticks > 100

@@ -168,16 +168,27 @@ class PlanFollower:
         """Change the rate guard's limits (from the next unsampled time on); needs a guard."""
         if self._rate_guard is None:
             raise RuntimeError('this follower has no rate guard (guard_period_s)')
+        resplit = self._output_before_change()
         self._rate_guard.set_limits(velocity_limits, acceleration_limits,
                                     default_acceleration, self._lower_limits,
                                     self._upper_limits)
-        self._resplit_guard()
+        self._resplit_guard(resplit)
 
-    def _resplit_guard(self) -> None:
+    def _output_before_change(self):
+        """Return (t, output) where the rate guard re-decides after a change, or None."""
+        guard = getattr(self, '_rate_guard', None)
+        if guard is None or not guard.started or guard.last_output() is None:
+            return None
+        t = guard.committed_s + 1e-6
+        return t, guard.sample(t, commit=False)
+
+    def _resplit_guard(self, resplit) -> None:
         """Re-decide the rate guard after the last sample (the reference or limits changed)."""
-        guard = self._rate_guard
-        if guard is not None and guard.started and guard.last_output() is not None:
-            guard.split(guard.committed_s + 1e-6)
+        if resplit is not None:
+            # From the output there, under the old limits: new position limits change the
+            # reference before that time too (tightened under the output, it moved the
+            # output onto the limit in one tick).
+            self._rate_guard.split(*resplit)
 
     def set_limits(self, lower_limits=None, upper_limits=None) -> None:
         """Set (or clear, with None) the position clamp; the spline is kept."""
@@ -185,13 +196,14 @@ class PlanFollower:
         upper = self._limit_vector(upper_limits, 'upper_limits', np.inf)
         if np.any(lower > upper):
             raise ValueError('lower_limits must be <= upper_limits for every joint')
+        resplit = self._output_before_change()
         self._lower_limits, self._upper_limits = lower, upper
         self._clamps = lower_limits is not None or upper_limits is not None
         guard = getattr(self, '_rate_guard', None)
         if guard is not None:
             guard.set_limits(guard.velocity_limits, guard.configured_acceleration,
                              guard.default_acceleration, lower, upper)
-            self._resplit_guard()
+            self._resplit_guard(resplit)
 
     def _limit_vector(self, limits, name: str, default: float) -> np.ndarray:
         """Return limits as a (J,) float array (NaN not allowed, inf allowed) or raise."""
@@ -219,9 +231,12 @@ class PlanFollower:
         guard = self._rate_guard
         if guard is not None:
             # A reset re-times the trajectory (a clock jump): the output goes on from where it
-            # was, within the limits, toward the new hold.
-            last = guard.last_output()
-            guard.restart(t, last) if last is not None else guard.forget()
+            # was, within the limits, toward the new hold. Without an output yet the schedule
+            # still starts at the reset (the hold), so the first sample is checked: begun at
+            # that sample instead, a plan joined from rest was sent at 22 rad/s^2 against a
+            # 20 rad/s^2 limit (review). The guard begins at most START_PERIODS before the
+            # first sample (a reset at t = 0 sampled at wall time 1.8e9 s: 7e11 segments).
+            guard.restart(t, guard.last_output())
 
     def _active_spline(self, t: float) -> QuinticSpline:
         """Return the spline in force at time t."""

@@ -37,6 +37,32 @@ before a switch keeps its decision). Inactive runs are checked ``CHECK_BLOCK`` g
 a time (one vectorised evaluation), so a tick on a valid plan costs a comparison and the
 reference's own evaluation.
 
+Review fixes (2026-12-18), each with a test in test_guard that failed before:
+
+- Position clip carried from segment to segment. A guarded joint's output is clipped to its
+  position limits once its chain of guarded segments was inside them at a segment start (what
+  the braking leaves past a limit, measured 24 urad at 1 rad/s, is clipped; it stays clipped
+  while the plan goes beyond the limit); a joint whose chain starts outside (the measured arm,
+  a limit tightened at runtime, the follower's envelope) comes back in unclipped. Each
+  segment stores its clip bounds, so a later limit change does not alter what was decided.
+  Before, the clip applied where a segment started within 1 mm of the limit: a segment start
+  0.1-1 mm outside stepped the output onto the limit in one tick (residual up to 1.5e-3 rad).
+  A limit change re-decides from the output under the old limits (``split(t, state)``), not
+  from the new reference there (that moved the output onto a tightened limit in one tick).
+- Schedule start after a restart: at the restart time (a follower reset; without an output
+  yet from the reference there, the hold), but at most ``START_PERIODS`` (8, 20 ms at 400 Hz:
+  more than a window's first point lies before its tick) before the first sample and never
+  after it. Started at the first sample, that sample was unchecked (a plan joined from rest
+  sent 22 rad/s^2 against 20); started at the reset time alone, a reset at t = 0 sampled at
+  wall time 1.8e9 s decided 7e11 segments (MemoryError in the tick).
+- Same instant, same value: a time within ``_same_time`` (1 ns, or 4 ulps of t at wall-clock
+  times) of a segment start is that start (guarded segments evaluate their start state, a
+  rejoined reference run the reference at its start; inactive runs are one entry, so valid
+  plans are untouched). A window point one ulp before a rejoin tick fell into the guarded
+  segment before it: 1.5-3e-4 rad/s and up to 0.2 rad/s^2 from what the tick sent. The
+  decisions are made up to that tolerance past the time sampled, so a window never reads a
+  segment that a later tick decides differently.
+
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
 what the guarding law then uses to catch up after a discontinuity. With no velocity limit,
@@ -111,8 +137,16 @@ DEFAULT_ACCELERATION_RAD_S2 = 50.0
 KEEP_S = 0.5
 # Cuts closer than this are one cut (float rounding of grid times).
 _SAME_TIME_S = 1e-9
+# A schedule starts at most this many periods before the first time sampled after a restart
+# (a reset far from the first sample: decided from there, its segments cost without end).
+START_PERIODS = 8
 
 REFERENCE, GUARDING = 0, 1
+
+
+def _same_time(t: float) -> float:
+    """Return how close to t a time is the same instant: _SAME_TIME_S or a few ulps of t."""
+    return max(_SAME_TIME_S, 4.0 * math.ulp(t))
 
 
 def _vector(value, num_joints: int, name: str) -> np.ndarray:
@@ -218,8 +252,13 @@ class RateGuard:
         self._kinds: list = []
         self._states: list = []
         self._controls: list = []
+        # For GUARDING segments: (J,) bool, where the output is clipped to the position
+        # limits; _end_clip is the same carried to the next segment (None: from the state).
+        self._clips: list = []
+        self._end_clip = None
         self._end_s = None
         self._end_state = None
+        self._restart_request = None   # (t, state) of a restart not sampled yet
         self._cuts: list = []          # plan switch times after _end_s, sorted
         self._committed_s = -math.inf
         self._last_output = None
@@ -230,16 +269,25 @@ class RateGuard:
         Start a new schedule at time t (a reset: the reference's times changed).
 
         ``state`` (q, qd, qdd): where the output is (it continues from there within the
-        limits); None: from the reference at t.
+        limits); None: from the reference at t. The schedule begins at the first sample: at
+        t, but at most ``START_PERIODS`` before that sample and never after it.
         """
         self._clear()
-        t = float(t)
+        state = None if state is None else tuple(np.array(x, dtype=float) for x in state)
+        self._restart_request = (float(t), state)
+
+    def _begin(self, first_s: float) -> None:
+        """Begin the schedule requested by ``restart`` (or at first_s) for a first sample."""
+        t, state = self._restart_request or (first_s, None)
+        self._restart_request = None
+        t = min(max(t, first_s - START_PERIODS * self._period_s), first_s)
         self._end_s = t
+        self._end_clip = None
         if state is None:
             self._end_state = tuple(np.array(x, dtype=float) for x in self._reference(t))
             self._pending_kind = REFERENCE
         else:
-            self._end_state = tuple(np.array(x, dtype=float) for x in state)
+            self._end_state = state
             self._pending_kind = GUARDING
 
     def forget(self) -> None:
@@ -253,65 +301,87 @@ class RateGuard:
 
     @property
     def started(self) -> bool:
-        """Whether ``restart`` gave the guard a time."""
-        return self._end_s is not None
+        """Whether ``restart`` (or a sample) gave the guard a time."""
+        return self._end_s is not None or self._restart_request is not None
 
     def last_output(self):
         """Return the last committed (q, qd, qdd), or None."""
         return self._last_output
 
-    def split(self, t: float) -> None:
+    def split(self, t: float, state=None) -> None:
         """
         Re-decide what follows t: the reference changes from there on (a plan switch).
 
         What was decided before t stays (the caller never sampled past its switch time).
+        ``state``: the output at t before the change (``sample(t, commit=False)``), for a
+        change that also alters the reference before t (new position limits): the output
+        goes on from there, not from the new reference (a limit tightened under the output
+        moved it onto the limit in one tick).
         """
         t = float(t)
         if self._end_s is None:
+            if self._restart_request is not None:
+                bisect.insort(self._cuts, t)     # begun later: cuts before its start drop
             return
-        if t >= self._end_s - _SAME_TIME_S:
+        given = state
+        if t >= self._end_s - _same_time(t) and given is None:
             bisect.insort(self._cuts, t)
             return
+        if t >= self._end_s - _same_time(t):
+            # Not decided that far yet: decide up to t under the old reference first.
+            self._decide_until(t)
         index = max(bisect.bisect_right(self._starts, t) - 1, 0)
         kind = self._kinds[index]
-        if self._starts[index] >= t - _SAME_TIME_S:
+        if self._starts[index] >= t - _same_time(t):
             # The cut is this segment's start: decide it again from its start state.
             state = (self._states[index] if kind == GUARDING
                      else tuple(np.array(x) for x in self._reference(self._starts[index])))
+            clip = self._clips[index][0] if kind == GUARDING else None
             t = self._starts[index]
-            del self._starts[index:], self._kinds[index:]
-            del self._states[index:], self._controls[index:]
+            self._truncate(index)
             self._pending_kind = kind
         else:
             state = self._output(index, t)
-            del self._starts[index + 1:], self._kinds[index + 1:]
-            del self._states[index + 1:], self._controls[index + 1:]
+            # The clipped output: its regime follows from where it is (under new limits, a
+            # joint now outside them comes back in from there).
+            clip = None
+            self._truncate(index + 1)
             self._pending_kind = kind
             if kind == REFERENCE:
                 state = tuple(np.array(x) for x in self._reference(t))
-        self._end_s, self._end_state = t, state
-        self._cuts = [c for c in self._cuts if c > t + _SAME_TIME_S]
+        if given is not None:
+            state, clip = tuple(np.array(x, dtype=float) for x in given), None
+            self._pending_kind = GUARDING        # back on the reference at once if equal
+        self._end_s, self._end_state, self._end_clip = t, state, clip
+        self._cuts = [c for c in self._cuts if c > t + _same_time(t)]
+
+    def _truncate(self, index: int) -> None:
+        """Drop the decided segments from ``index`` on."""
+        del self._starts[index:], self._kinds[index:]
+        del self._states[index:], self._controls[index:], self._clips[index:]
 
     def _next_cut(self, b: float) -> float:
-        grid = (math.floor(b / self._period_s + _SAME_TIME_S / self._period_s) + 1) * (
+        same = _same_time(b)
+        grid = (math.floor(b / self._period_s + same / self._period_s) + 1) * (
             self._period_s)
-        while self._cuts and self._cuts[0] <= b + _SAME_TIME_S:
+        while self._cuts and self._cuts[0] <= b + same:
             self._cuts.pop(0)
-        if self._cuts and self._cuts[0] < grid - _SAME_TIME_S:
+        if self._cuts and self._cuts[0] < grid - same:
             return self._cuts[0]
         return grid
 
-    def _append(self, start, kind, state=None, control=None) -> None:
+    def _append(self, start, kind, state=None, control=None, clip=None) -> None:
         if kind == REFERENCE and self._kinds and self._kinds[-1] == REFERENCE:
             return                       # one entry per run of reference segments
         self._starts.append(start)
         self._kinds.append(kind)
         self._states.append(state)
         self._controls.append(control)
+        self._clips.append(clip)
 
     def _decide_until(self, t: float) -> None:
         """Decide segments until the one containing t is decided."""
-        while self._end_s <= t + _SAME_TIME_S:
+        while self._end_s <= t + _same_time(t):
             if self._pending_kind == REFERENCE:
                 self._decide_reference_run(t)
             else:
@@ -322,15 +392,16 @@ class RateGuard:
         b = self._end_s
         period = self._period_s
         count = max(CHECK_BLOCK, int(math.ceil((t - b) / period)) + 2)
+        same = _same_time(b)
         # The next grid points (as _next_cut gives them), up to the first plan switch.
-        first = math.floor(b / period + _SAME_TIME_S / period) + 1
+        first = math.floor(b / period + same / period) + 1
         ends = period * np.arange(first, first + count)
         cuts = self._cuts
-        while cuts and cuts[0] <= b + _SAME_TIME_S:
+        while cuts and cuts[0] <= b + same:
             cuts.pop(0)
-        if cuts and cuts[0] < ends[-1] + _SAME_TIME_S:
-            index = int(np.searchsorted(ends, cuts[0] - _SAME_TIME_S))
-            if index < count and abs(ends[index] - cuts[0]) <= _SAME_TIME_S:
+        if cuts and cuts[0] < ends[-1] + same:
+            index = int(np.searchsorted(ends, cuts[0] - same))
+            if index < count and abs(ends[index] - cuts[0]) <= same:
                 ends = ends[:index + 1]      # the switch is on a grid point: one cut
             else:
                 ends = np.append(ends[:index], cuts[0])
@@ -348,6 +419,7 @@ class RateGuard:
             self._append(b, REFERENCE)
             self._end_s = float(ends[bad - 1])
             self._end_state = (q[bad - 1].copy(), qd[bad - 1].copy(), qdd[bad - 1].copy())
+            self._end_clip = None
         if bad < valid.size:
             self._pending_kind = GUARDING
             self.activations += 1
@@ -377,12 +449,23 @@ class RateGuard:
                 # run that follows starts from a checked step).
                 self._append(b, REFERENCE)
                 self._end_s, self._end_state = e, (eq, eqd, eqdd)
+                self._end_clip = None
                 self._pending_kind = REFERENCE
                 return
         u = self.track(state, (rq, rqd, rqdd), (eq, eqd, eqdd), h)
-        self._append(b, GUARDING, state, (u - state[2]) / h)
+        # Position clip: what the braking leaves past a limit (measured: 24 urad at 1 rad/s
+        # into one) is clipped, on joints whose chain of guarded segments was inside the
+        # limits at a segment start; one that starts outside (the measured arm, a limit
+        # tightened at runtime) comes back in unclipped, and is clipped from the first
+        # segment start it reaches inside on. A band instead (clip where the start was within
+        # 1 mm of the limit) stepped the output onto the limit by up to 1.8 mm in one tick.
+        inside = (state[0] >= self._lower) & (state[0] <= self._upper)
+        clip = inside if self._end_clip is None else (self._end_clip | inside)
+        bounds = (clip, np.where(clip, self._lower, -np.inf), np.where(clip, self._upper, np.inf))
+        self._append(b, GUARDING, state, (u - state[2]) / h, bounds)
         self._end_s = e
         self._end_state = self._cubic(state, (u - state[2]) / h, h)
+        self._end_clip = clip
 
     def track(self, state, reference_start, reference_end, h: float) -> np.ndarray:
         """
@@ -447,15 +530,19 @@ class RateGuard:
 
     # ------------------------------------------------------------------ sampling
     def _output(self, index: int, t: float):
+        start = self._starts[index]
+        # A time within rounding of a segment's start is its start (see _index): a window
+        # point and a tick at the same instant, computed two ways, get the same value. (Not
+        # the first entry's: a valid plan's one reference run is sampled as it is.)
+        snap = index > 0 and t - start <= _same_time(t)
         if self._kinds[index] == REFERENCE:
-            return self._reference(t)
+            return self._reference(start if snap else t)
         state = self._states[index]
-        q, qd, qdd = self._cubic(state, self._controls[index], t - self._starts[index])
-        # Position limits come first: what the braking leaves past one (measured: 24 urad at
-        # 1 rad/s into a limit) is clipped where the segment started inside (or that little
-        # past it; a start far outside, the measured arm, may come back in from there).
-        inside = (state[0] >= self._lower - 1e-3) & (state[0] <= self._upper + 1e-3)
-        return np.where(inside, np.clip(q, self._lower, self._upper), q), qd, qdd
+        # Before the schedule's start (a sample before a restart): its start state.
+        tau = 0.0 if snap or t < start else t - start
+        q, qd, qdd = self._cubic(state, self._controls[index], tau)
+        _, lower, upper = self._clips[index]
+        return np.clip(q, lower, upper), qd, qdd
 
     @staticmethod
     def _cubic(state, jerk, tau):
@@ -465,6 +552,8 @@ class RateGuard:
                 qd + tau * (qdd + 0.5 * tau * jerk), qdd + tau * jerk)
 
     def _index(self, t: float) -> int:
+        # A time within rounding before a cut belongs to the segment after it.
+        t = t + _same_time(t)
         if t >= self._starts[-1]:
             return len(self._starts) - 1
         return max(bisect.bisect_right(self._starts, t) - 1, 0)
@@ -478,7 +567,7 @@ class RateGuard:
         """
         t = float(t)
         if self._end_s is None:
-            self.restart(t)
+            self._begin(t)
         self._decide_until(t)
         index = self._index(t)
         result = self._output(index, t)
@@ -494,17 +583,19 @@ class RateGuard:
                     keep = bisect.bisect_right(self._starts, t - KEEP_S) - 1
                     if keep > 0:
                         del self._starts[:keep], self._kinds[:keep]
-                        del self._states[:keep], self._controls[:keep]
+                        del self._states[:keep], self._controls[:keep], self._clips[:keep]
         return result
 
     def sample_many(self, times):
         """Return the guarded (q, qd, qdd) at each of the (K,) times as (K, J) arrays."""
         times = np.asarray(times, dtype=float).reshape(-1)
+        earliest = float(times.min())
         if self._end_s is None:
-            self.restart(float(times.min()))
+            self._begin(earliest)
         self._decide_until(float(times.max()))
-        first, last = self._index(float(times.min())), self._index(float(times.max()))
-        if first == last and self._kinds[first] == REFERENCE:
+        first, last = self._index(earliest), self._index(float(times.max()))
+        if (first == last and self._kinds[first] == REFERENCE
+                and (first == 0 or earliest - self._starts[first] > _same_time(earliest))):
             return self._reference_many(times)
         q = np.empty((times.size, self._num_joints))
         qd = np.empty_like(q)
