@@ -105,3 +105,33 @@ def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env
         clock.advance(step_s)
         spin_pending(ros_env.executor)
     assert calls == [START_NS + k * TICK_NS for k in range(4)]
+
+
+@pytest.mark.xfail(strict=True, reason='open defect: SimTimeTimer re-arms once per tick')
+def test_a_second_early_call_in_one_tick_also_keeps_the_grid(ros_env):
+    # Review suspicion (code reading), confirmed: SimTimeTimer re-arms once per tick, but every
+    # early rcl_timer_call moves the next call one period on, so a second early dispatch in
+    # the same tick leaves the timer a period late (here 4.0 ms to the next call instead of
+    # 1.5). It happens under the EventsExecutor: in test_interpolator_lead 140 of its 212
+    # early calls were second ones in a tick (rcl's next call 5-7.5 ms away at the tick
+    # time). A re-arm per early call keeps the grid but each reset is followed by another
+    # early call there (7122 early calls instead of 212): not fixed yet.
+    node = ros_env.create_sim_time_node('early_calls')
+    calls = []
+    timer = SimTimeTimer(node, TICK_NS * 1e-9, lambda now: calls.append(now.nanoseconds))
+    clock = SimClock(ros_env, start_s=START_NS * 1e-9, followers=[node])
+    spin_pending(ros_env.executor)
+    assert calls == [START_NS]
+    clock.advance(0.001)
+    spin_pending(ros_env.executor)
+    for count in (1, 2, 3):
+        timer.timer.handle.call_timer()                 # an early dispatch
+        timer.timer.callback()
+        assert timer.early_calls == count
+        assert timer.timer.time_until_next_call() == 1_500_000, count
+        assert timer.timer.timer_period_ns == TICK_NS
+    assert calls == [START_NS]
+    for step_s in (0.0015, 0.0025, 0.0025):
+        clock.advance(step_s)
+        spin_pending(ros_env.executor)
+    assert calls == [START_NS + k * TICK_NS for k in range(4)]
