@@ -79,11 +79,9 @@ def test_one_tick_per_period_with_a_1khz_clock(executor):
         assert all(0 <= late < 1_000_000 for late in late_ns), late_ns
 
 
-def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env):
-    # What the EventsExecutor does: rcl_timer_call on a timer not due yet (here 1 ms after a
-    # tick), which moves its next call a period too far. SimTimeTimer skips that call and
-    # puts the next call back on its due time.
-    node = ros_env.create_sim_time_node('early_call')
+def _timer_1ms_after_a_tick(ros_env, name):
+    """Return (SimTimeTimer, its calls, SimClock): it ticked at START_NS, /clock is 1 ms on."""
+    node = ros_env.create_sim_time_node(name)
     calls = []
     timer = SimTimeTimer(node, TICK_NS * 1e-9, lambda now: calls.append(now.nanoseconds))
     clock = SimClock(ros_env, start_s=START_NS * 1e-9, followers=[node])
@@ -91,6 +89,14 @@ def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env
     assert calls == [START_NS]
     clock.advance(0.001)
     spin_pending(ros_env.executor)
+    return timer, calls, clock
+
+
+def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env):
+    # What the EventsExecutor does: rcl_timer_call on a timer not due yet (here 1 ms after a
+    # tick), which moves its next call a period too far. SimTimeTimer skips that call and
+    # puts the next call back on its due time.
+    timer, calls, clock = _timer_1ms_after_a_tick(ros_env, 'early_call')
     timer.timer.handle.call_timer()                     # the early dispatch
     assert timer.timer.time_until_next_call() == TICK_NS + 1_500_000
     timer.timer.callback()
@@ -116,14 +122,7 @@ def test_a_second_early_call_in_one_tick_also_keeps_the_grid(ros_env):
     # early calls were second ones in a tick (rcl's next call 5-7.5 ms away at the tick
     # time). A re-arm per early call keeps the grid but each reset is followed by another
     # early call there (7122 early calls instead of 212): not fixed yet.
-    node = ros_env.create_sim_time_node('early_calls')
-    calls = []
-    timer = SimTimeTimer(node, TICK_NS * 1e-9, lambda now: calls.append(now.nanoseconds))
-    clock = SimClock(ros_env, start_s=START_NS * 1e-9, followers=[node])
-    spin_pending(ros_env.executor)
-    assert calls == [START_NS]
-    clock.advance(0.001)
-    spin_pending(ros_env.executor)
+    timer, calls, clock = _timer_1ms_after_a_tick(ros_env, 'early_calls')
     for count in (1, 2, 3):
         timer.timer.handle.call_timer()                 # an early dispatch
         timer.timer.callback()
