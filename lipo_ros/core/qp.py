@@ -231,6 +231,11 @@ REPAIR_MARGIN_RAD = 1e-10
 # Rounding allowance of the cheap infeasibility tests (in favour of "feasible").
 UNREACHABLE_TOLERANCE_RAD = 1e-12
 
+# OSQP's linear-algebra backend, named: without it every osqp.OSQP() first tries to import the
+# CUDA and MKL backends (two failed imports, a file-system search each: 0.8-0.9 ms of a 2 ms
+# set-up here), and the method is measured on this one (QDLDL; the Ctrl-C flag below is its).
+OSQP_ALGEBRA = 'builtin'
+
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
 
@@ -316,38 +321,91 @@ def jerk_objective(x: np.ndarray) -> float:
     return float(jerk @ jerk)
 
 
-class _ShapeProblem:
-    """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
+def _kron_identity_csc(matrix: np.ndarray, num_joints: int) -> sparse.csc_matrix:
+    """
+    Return ``kron(matrix, I_J)`` as a CSC matrix, built from the nonzeros of the small matrix.
 
-    def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict,
-                 constraints=None):
+    Row ``r * J + j`` and column ``c * J + j`` hold ``matrix[r, c]``: the sample-major variable
+    order. scipy's kron/vstack/diags chain gave the same matrices (test_qp) but took 2-9 ms of
+    a 3-11 ms set-up in Python (module docstring); this takes tens of microseconds.
+    """
+    num_rows, num_columns = matrix.shape
+    columns, rows = np.nonzero(matrix.T)         # column-major: by column, then by row
+    values = matrix[rows, columns]
+    per_column = np.bincount(columns, minlength=num_columns)
+    # Column c * J + j holds column c's entries, at rows r * J + j, in the same order.
+    order = np.argsort(np.repeat(columns * num_joints, num_joints)
+                       + np.tile(np.arange(num_joints), values.size), kind='stable')
+    joint = np.tile(np.arange(num_joints), values.size)[order]
+    entry = np.repeat(np.arange(values.size), num_joints)[order]
+    indptr = np.zeros(num_columns * num_joints + 1, dtype=np.int64)
+    np.cumsum(np.repeat(per_column, num_joints), out=indptr[1:])
+    return sparse.csc_matrix((values[entry], rows[entry] * num_joints + joint, indptr),
+                             shape=(num_rows * num_joints, num_columns * num_joints))
+
+
+def _difference_rows(num_free: int, order: int) -> np.ndarray:
+    """Return the (n, n) free-column block of the order-th differences that touch a free row."""
+    # Row i is the difference ending at free sample i; its first coefficients reach back into
+    # the frozen rows (their part goes into OSQP's bounds, not into this matrix).
+    stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
+    block = np.zeros((num_free, num_free))
+    for lag in range(order + 1):
+        coefficient = stencil[order - lag]
+        index = np.arange(lag, num_free)
+        block[index, index - lag] = coefficient
+    return block
+
+
+class _ShapeMatrices:
+    """The fixed matrices of one (rows, free_from, joints) shape, shared by its problems."""
+
+    def __init__(self, num_rows: int, free_from: int, num_joints: int):
         num_free = num_rows - free_from
-        # The third-difference rows that touch a free sample, and their free columns: L is
-        # n x n, unit lower triangular.
-        stencil_rows = sparse.diags(_STENCIL, [0, 1, 2, 3], shape=(num_free, num_free + 3))
-        jerk_rows = sparse.hstack([sparse.csr_matrix((num_free, free_from - 3)), stencil_rows],
-                                  format='csr')
-        free_block = jerk_rows[:, free_from:].tocsc()
+        # The third-difference rows that touch a free sample (row k: rows free_from - 3 + k ..
+        # free_from + k of x), and their free columns: L is n x n, unit lower triangular.
+        jerk_rows = np.zeros((num_free, num_rows))
+        index = np.arange(num_free)
+        for lag, coefficient in enumerate(_STENCIL):
+            jerk_rows[index, free_from - 3 + index + lag] = coefficient
+        free_block = jerk_rows[:, free_from:]
         # data_map @ x_ref stacks the linear term L^T r (n, J) on the reference jerk r (n, J).
-        data_map = sparse.vstack([free_block.T @ jerk_rows, jerk_rows], format='csr')
+        data_map = np.vstack([free_block.T @ jerk_rows, jerk_rows])
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
-        self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
+        self.data_map = (data_map if data_map.shape[0] * num_rows <= 20000
+                         else sparse.csr_matrix(data_map))
         self.num_free = num_free
         # H, for the certificate; sparse (7 diagonals) on large shapes, where a dense product
         # would start BLAS threads (a few ms on a loaded machine).
-        free_hessian = (free_block.T @ free_block).tocsr()
-        self.free_hessian = free_hessian.toarray() if num_free <= 64 else free_hessian
+        hessian = free_block.T @ free_block
+        self.free_hessian = hessian if num_free <= 64 else sparse.csr_matrix(hessian)
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
-        # row-major (n, J) arrays as they are: no transposes per solve.
-        hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
-        size = num_free * num_joints
+        # row-major (n, J) arrays as they are: no transposes per solve. OSQP takes the upper
+        # triangle, and kron with I_J keeps a triangle a triangle.
+        self.hessian_upper = _kron_identity_csc(np.triu(hessian), num_joints)
+        self.num_joints = num_joints
+
+    def constraints(self, orders) -> sparse.csc_matrix:
+        """Return OSQP's A: the box (identity), then the differences of each order."""
+        blocks = [np.eye(self.num_free)]
+        blocks.extend(_difference_rows(self.num_free, order) for order in orders)
+        return _kron_identity_csc(np.vstack(blocks), self.num_joints)
+
+
+class _ShapeProblem:
+    """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
+
+    def __init__(self, matrices: _ShapeMatrices, settings: dict, orders=()):
+        self.data_map = matrices.data_map
+        self.num_free = matrices.num_free
+        self.free_hessian = matrices.free_hessian
+        size = matrices.num_free * matrices.num_joints
         self.zeros = np.zeros(size)
-        self.solver = osqp.OSQP()
+        self.solver = osqp.OSQP(algebra=OSQP_ALGEBRA)
         self.rho = settings.get('rho')
-        if constraints is None:
-            constraints = sparse.identity(size, format='csc')
+        constraints = matrices.constraints(orders)
         count = constraints.shape[0]
-        self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size), constraints,
+        self.solver.setup(matrices.hessian_upper, np.zeros(size), constraints,
                           -np.ones(count), np.ones(count), **settings)
         self.dual_zeros = self.zeros if count == size else np.zeros(count)
         # The extension's solver under OSQP's Python wrapper, for the per-chunk calls: the
@@ -501,6 +559,7 @@ class JerkSmoother:
         _check_settings(settings)
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
+        self._shape_matrices: 'OrderedDict[tuple, _ShapeMatrices]' = OrderedDict()
 
     def prepare(self, num_rows: int, free_from: int, num_joints: int,
                 rate_limit_orders=()) -> None:
@@ -760,25 +819,29 @@ class JerkSmoother:
         key = ('rate', num_rows, free_from, num_joints, orders)
         problem = self._problems.get(key)
         if problem is None:
-            num_free = num_rows - free_from
-            blocks = [sparse.identity(num_free * num_joints, format='csr')]
-            for order in orders:
-                # The differences of rows free_from - order .. that touch a free sample: the
-                # first ones cross the seam with the frozen rows.
-                stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
-                rows = sparse.diags(list(stencil), list(range(order + 1)),
-                                    shape=(num_free, num_free + order)).tocsc()[:, order:]
-                blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
             settings = dict(self._settings)
             settings.update(RATE_LIMITED_OSQP_SETTINGS)
-            problem = _ShapeProblem(num_rows, free_from, num_joints, settings,
-                                    constraints=sparse.vstack(blocks, format='csc'))
+            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
+                                    orders)
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)
         return problem
+
+    def _matrices(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeMatrices:
+        """Return the fixed matrices of a shape (built once for its box and rate problems)."""
+        key = (num_rows, free_from, num_joints)
+        matrices = self._shape_matrices.get(key)
+        if matrices is None:
+            matrices = _ShapeMatrices(num_rows, free_from, num_joints)
+            self._shape_matrices[key] = matrices
+            if len(self._shape_matrices) > MAX_CACHED_SHAPES:
+                self._shape_matrices.popitem(last=False)
+        else:
+            self._shape_matrices.move_to_end(key)
+        return matrices
 
     def _time_left(self, start: float, fraction: float) -> bool:
         """Tell whether less than ``fraction`` of the time budget has been used."""
@@ -789,7 +852,8 @@ class JerkSmoother:
         key = (num_rows, free_from, num_joints)
         problem = self._problems.get(key)
         if problem is None:
-            problem = _ShapeProblem(num_rows, free_from, num_joints, self._settings)
+            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
+                                    self._settings)
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
@@ -958,7 +1022,7 @@ def _rho_for(stiffness: float) -> float:
 
 def _check_settings(settings: dict) -> None:
     """Raise ValueError now, not at the first solve, for an unknown or invalid OSQP setting."""
-    probe = osqp.OSQP()
+    probe = osqp.OSQP(algebra=OSQP_ALGEBRA)
     try:
         probe.setup(sparse.csc_matrix(np.ones((1, 1))), np.zeros(1),
                     sparse.csc_matrix(np.ones((1, 1))), -np.ones(1), np.ones(1), **settings)
