@@ -38,12 +38,28 @@ times the limits had to be dropped, and the largest limit excess of any answer t
 Timing is interleaved: every instance is solved by every solver, in an order that rotates from
 instance to instance, so that background load affects all solvers alike. Times are wall times
 of one call from Python (``time.perf_counter``), including each method's own data preparation.
-On the limits-on row every solver solves each instance ``RATE_TIMING_REPEATS`` times in a row:
-"p99" is over the first calls (as elsewhere), "p99 best" over each instance's fastest call.
-On a shared machine the first includes other processes' preemptions (a 4 ms time slice
-landing in a 1 ms solve); the second has warm caches and, for OSQP, starts from the instance's
-own last answer, so it is a floor, not what a chunk pays (on an idle machine the first-call
-p99 was still 5-7 ms against 1.4-1.6 ms, 2026-12-18).
+On the limits-on row the package's problems are set up for every shape first, as a node's
+``Timeline`` does (at ``reset`` and in ``tick``, outside the chunk path), and each instance is
+solved three ways:
+
+* ``stream`` (the "median" / "p99" columns, the ones the targets apply to): what every chunk of
+  a running stream pays. The smoother has solved the other instances before (its OSQP
+  workspaces, factorisations and rho carried over; the iterate is reset to zero for every
+  problem, the solver's design), and piqp and the other smoother ran since, as other work runs
+  between two chunks. The same instance is then solved ``RATE_TIMING_REPEATS`` - 1 more times
+  in a row: "p99 best" is over each instance's fastest call, a floor with warm caches (and,
+  for OSQP, its own last rho), not what a chunk pays.
+* ``start-up``: the first call of a new smoother with every shape prepared (the first chunk
+  after ``Timeline.reset``, or after a change of the solver settings or of which limits are
+  on, once the next tick has set the new problems up). Its answer is compared with the
+  stream's: they must be equal.
+* ``unprepared``: the first call of a new smoother with nothing set up, so the OSQP set-up of
+  the box and the rate-limited problem runs inside the call: what a chunk pays whose delay
+  window the node did not prepare (a latency outside the predicted range). Before 2026-12-18
+  the benchmark's own warm-up left some shapes like that, and those set-ups were the
+  first-call p99 (5-7 ms).
+
+``--limits-only`` runs that row alone.
 """
 
 import argparse
@@ -397,52 +413,94 @@ def rate_limited_instances(rng, num_instances):
     return instances
 
 
+def _shape(instance):
+    return (instance[0].shape[0], instance[1], instance[0].shape[1])
+
+
+def _prepared(smoother_class, shapes):
+    """Return a smoother with every shape set up as ``Timeline`` does (box and rate problems)."""
+    smoother = smoother_class(time_limit_s=SOLVER_TIME_LIMIT_S)
+    for shape in shapes:
+        smoother.prepare(*shape, rate_limit_orders=(1, 2))
+    return smoother
+
+
+def _timed(function, *args):
+    start = time.perf_counter()
+    value = function(*args)
+    return time.perf_counter() - start, value
+
+
 def run_rate_limited(instances, compare_class=None):
-    """Solve with the limits by the package (default budget) and by piqp, interleaved."""
-    smoothers = {'lipo_ros': JerkSmoother(time_limit_s=SOLVER_TIME_LIMIT_S)}
+    """
+    Solve with the limits by the package (default budget) and by piqp, interleaved.
+
+    Three kinds of call per instance and package solver (see the module docstring): ``stream``
+    (prepared problems that have solved other instances: every chunk of a stream after the
+    first), ``start-up`` (a new smoother with every shape prepared: the first chunk after
+    ``Timeline.reset`` or after a change of the solver settings) and ``unprepared`` (a new
+    smoother without any set-up: a delay window the node did not prepare, set up inside the
+    call).
+    """
+    classes = {'lipo_ros': JerkSmoother}
     if compare_class is not None:
-        smoothers['compare'] = compare_class(time_limit_s=SOLVER_TIME_LIMIT_S)
-    exact = {}
-    names = list(smoothers) + ['exact']
-    for instance in instances:    # set-up and first calls are not measured
-        key = (instance[0].shape[0], instance[1], instance[0].shape[1])
-        if key not in exact:
-            exact[key] = ExactRateSolver(*key)
-            exact[key].solve(*instance)
+        classes['compare'] = compare_class
+    shapes = sorted({_shape(instance) for instance in instances})
+    # As a node: every shape is set up before the first chunk (Timeline.reset and tick), then
+    # one call per shape so that the code paths are warm (neither is measured).
+    smoothers = {name: _prepared(cls, shapes) for name, cls in classes.items()}
+    exact = {shape: ExactRateSolver(*shape) for shape in shapes}
+    unwarmed = set(shapes)
+    for instance in instances:
+        if _shape(instance) in unwarmed:
+            unwarmed.remove(_shape(instance))
+            exact[_shape(instance)].solve(*instance)
             for smoother in smoothers.values():
                 smoother.solve_rate_limited(*instance)
+    names = list(smoothers) + ['exact']
     records = {name: [] for name in names}
     for index, instance in enumerate(instances):
-        key = (instance[0].shape[0], instance[1], instance[0].shape[1])
         order = names[index % len(names):] + names[:index % len(names)]
         for name in order:
-            elapsed = []
-            for _ in range(RATE_TIMING_REPEATS):    # the same answer every time (cold starts)
-                start = time.perf_counter()
-                if name == 'exact':
-                    eps, status = exact[key].solve(*instance), 'solved'
-                else:
-                    result = smoothers[name].solve_rate_limited(*instance)
-                    eps, status = result.eps, result.status
-                elapsed.append(time.perf_counter() - start)
-            if eps is None:
-                eps, status = np.zeros_like(instance[0]), 'infeasible'
-            records[name].append((elapsed[0], status, eps, min(elapsed)))
+            if name == 'exact':
+                elapsed = [_timed(exact[_shape(instance)].solve, *instance)
+                           for _ in range(RATE_TIMING_REPEATS)]
+                eps = elapsed[0][1]
+                records[name].append({
+                    'stream': elapsed[0][0], 'best': min(time for time, _ in elapsed),
+                    'status': 'infeasible' if eps is None else 'solved',
+                    'eps': np.zeros_like(instance[0]) if eps is None else eps})
+                continue
+            elapsed = [_timed(smoothers[name].solve_rate_limited, *instance)
+                       for _ in range(RATE_TIMING_REPEATS)]
+            result = elapsed[0][1]
+            fresh = _prepared(classes[name], shapes)
+            startup, startup_result = _timed(fresh.solve_rate_limited, *instance)
+            unprepared, _ = _timed(classes[name](time_limit_s=SOLVER_TIME_LIMIT_S)
+                                   .solve_rate_limited, *instance)
+            records[name].append({
+                'stream': elapsed[0][0], 'best': min(time for time, _ in elapsed),
+                'status': result.status, 'eps': result.eps, 'startup': startup,
+                'unprepared': unprepared,
+                # Every solve starts from zero: a prepared problem that solved others gives
+                # the answer of a new one.
+                'startup_differs': not np.array_equal(startup_result.eps, result.eps)})
     stats = {}
-    feasible = [status == 'solved' for _, status, _, _ in records['exact']]
-    optimum = np.array([jerk_objective(instance[0] + eps) for instance, (_, _, eps, _)
-                        in zip(instances, records['exact'])])
+    feasible = [record['status'] == 'solved' for record in records['exact']]
+    optimum = np.array([jerk_objective(instance[0] + record['eps'])
+                        for instance, record in zip(instances, records['exact'])])
     for name in names:
-        t_ms = 1e3 * np.array([elapsed for elapsed, _, _, _ in records[name]])
-        best_ms = 1e3 * np.array([best for _, _, _, best in records[name]])
-        statuses = [status for _, status, _, _ in records[name]]
+        def ms(kind):
+            return 1e3 * np.array([record[kind] for record in records[name]])
+        t_ms, best_ms = ms('stream'), ms('best')
+        statuses = [record['status'] for record in records[name]]
         gaps, excess = [], [0.0]
-        rows = zip(instances, feasible, optimum, records[name])
-        for instance, ok, best, (_, status, eps, _) in rows:
-            if status == 'solved':
-                excess.append(rate_limit_excess(instance[0] + eps, instance[1], *instance[4:]))
+        for instance, ok, best, record in zip(instances, feasible, optimum, records[name]):
+            if record['status'] == 'solved':
+                excess.append(rate_limit_excess(instance[0] + record['eps'], instance[1],
+                                                *instance[4:]))
                 if ok:
-                    gaps.append((jerk_objective(instance[0] + eps) - best) / best)
+                    gaps.append((jerk_objective(instance[0] + record['eps']) - best) / best)
         feasible_ms = t_ms[np.array(feasible)]
         stats[name] = {
             'median_ms': float(np.median(t_ms)), 'p99_ms': float(np.percentile(t_ms, 99)),
@@ -457,11 +515,18 @@ def run_rate_limited(instances, compare_class=None):
             'median_gap': float(np.median(gaps)) if gaps else float('nan'),
             'max_gap': float(np.max(gaps)) if gaps else float('nan'),
             'max_limit_excess_rad': float(max(excess)),
-            'max_violation_rad': float(max(violation(eps, *instance[1:4]) for instance,
-                                           (_, _, eps, _) in zip(instances, records[name]))),
+            'max_violation_rad': float(max(violation(record['eps'], *instance[1:4])
+                                           for instance, record
+                                           in zip(instances, records[name]))),
             'references_over_a_limit': sum(rate_limit_excess(instance[0], instance[1],
                                                              *instance[4:]) > 0.0
                                            for instance in instances)}
+        if name != 'exact':
+            for kind in ('startup', 'unprepared'):
+                stats[name][f'median_{kind}_ms'] = float(np.median(ms(kind)))
+                stats[name][f'p99_{kind}_ms'] = float(np.percentile(ms(kind), 99))
+            stats[name]['startup_answers_differing'] = sum(
+                record['startup_differs'] for record in records[name])
     return stats
 
 
@@ -592,11 +657,25 @@ def print_table(results, machine):
             if missed:
                 line += '  MISSED: ' + ', '.join(missed)
             print(line)
-        print(f"targets: p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, "
-              'violation 0 (dropped: limits dropped as infeasible; p99 feas: over the '
-              f'instances piqp finds feasible; p99 best: each instance solved '
-              f'{RATE_TIMING_REPEATS}x in a row, the fastest; a repeat also starts from the '
-              'last answer, so only the first solve is what a chunk pays)')
+        print('targets, on the stream calls (median / p99 ms: every chunk after the first): '
+              f"p99 <= {RATE_TARGETS['p99_ms']} ms, fallbacks 0, limit excess 0, violation 0. "
+              'dropped: limits dropped as infeasible; p99 feas: over the instances piqp finds '
+              f'feasible; p99 best: each instance solved {RATE_TIMING_REPEATS}x in a row, the '
+              'fastest (a floor)')
+        header = (f"{'solver':>9} {'start-up median / p99 ms':>25} "
+                  f"{'unprepared median / p99 ms':>27} {'answers != stream':>18}")
+        print(header)
+        print('-' * len(header))
+        for name, row in stats.items():
+            if 'p99_startup_ms' not in row:
+                continue
+            print(f"{name:>9} {row['median_startup_ms']:>12.3f} / {row['p99_startup_ms']:>9.3f} "
+                  f"{row['median_unprepared_ms']:>14.3f} / {row['p99_unprepared_ms']:>9.3f} "
+                  f"{row['startup_answers_differing']:>18d}")
+        print('start-up: the first call of a new smoother with every shape prepared (the first '
+              'chunk after a reset or a solver-settings change); unprepared: a new smoother '
+              'without set-up (a delay window the node did not prepare: OSQP set-up inside '
+              'the call)')
 
 
 def main(argv=None):
@@ -606,6 +685,8 @@ def main(argv=None):
     parser.add_argument('--out', type=Path, help='write the numbers to this JSON file')
     parser.add_argument('--instances', type=int, help='instances per size (default 300, quick 20)')
     parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--limits-only', action='store_true',
+                        help='only the limits-on row (side-by-side runs of the rate-limited QP)')
     parser.add_argument('--compare-with', type=Path,
                         help="another core/qp.py whose JerkSmoother defaults become 'compare'")
     args = parser.parse_args(argv)
@@ -614,20 +695,26 @@ def main(argv=None):
     compare_class = None if args.compare_with is None else load_smoother_class(args.compare_with)
     machine = machine_description()
     results = {}
+    if args.limits_only:
+        sizes = []
     for chunk_steps, num_joints in sizes:
         instances = random_instances(chunk_steps, num_joints, num_instances, args.seed)
         results['%dx%d' % (chunk_steps, num_joints)] = run_instances(instances, compare_class)
     rng = np.random.default_rng(args.seed + 1)
     for family in TRANSITION_FAMILIES:
+        # Drawn with --limits-only too, so that the limits-on row gets the same instances.
         instances = [transition_instance(rng, family, *TARGET_SIZE)
                      for _ in range(num_instances)]
-        results[family] = run_instances(instances, compare_class)
+        if not args.limits_only:
+            results[family] = run_instances(instances, compare_class)
     try:
-        instances = closed_loop_instances(1 if args.quick else 5, 20.0)
+        instances = [] if args.limits_only else closed_loop_instances(1 if args.quick else 5,
+                                                                      20.0)
     except Exception as error:  # the offline tools are optional for this benchmark
         print(f'closed-loop scenario skipped: {error!r}')
     else:
-        results[CLOSED_LOOP] = run_instances(instances, compare_class)
+        if instances:
+            results[CLOSED_LOOP] = run_instances(instances, compare_class)
     results[RATE_LIMITED] = run_rate_limited(rate_limited_instances(rng, num_instances),
                                              compare_class)
     machine['load_average_after'] = machine_description()['load_average_1_5_15_min']

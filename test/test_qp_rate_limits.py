@@ -264,3 +264,150 @@ def test_a_seam_no_sample_can_follow_is_recognised_before_any_round():
     assert result.status == 'solved_without_rate_limits'
     assert result.iterations == box.iterations
     np.testing.assert_array_equal(result.eps, box.eps)
+
+
+def _scipy_matrices(num_rows, free_from, num_joints, orders):
+    """Return the set-up's matrices as scipy's kron/vstack/diags built them before."""
+    from scipy import sparse
+
+    num_free = num_rows - free_from
+    stencil_rows = sparse.diags(qp._STENCIL, [0, 1, 2, 3], shape=(num_free, num_free + 3))
+    jerk_rows = sparse.hstack([sparse.csr_matrix((num_free, free_from - 3)), stencil_rows],
+                              format='csr')
+    free_block = jerk_rows[:, free_from:].tocsc()
+    data_map = sparse.vstack([free_block.T @ jerk_rows, jerk_rows], format='csr')
+    hessian = sparse.triu(sparse.kron(free_block.T @ free_block, sparse.identity(num_joints),
+                                      format='csc'), format='csc')
+    blocks = [sparse.identity(num_free * num_joints, format='csr')]
+    for order in orders:
+        stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
+        rows = sparse.diags(list(stencil), list(range(order + 1)),
+                            shape=(num_free, num_free + order)).tocsc()[:, order:]
+        blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
+    return (data_map.toarray(), (free_block.T @ free_block).toarray(), hessian,
+            sparse.vstack(blocks, format='csc'))
+
+
+def _assert_same_csc(actual, expected):
+    # The same structure, not only the same values: OSQP's ordering and factorisation, and so
+    # its iterates, follow the stored pattern.
+    expected = expected.tocsc()
+    assert actual.format == 'csc' and actual.shape == expected.shape
+    np.testing.assert_array_equal(actual.indptr, expected.indptr)
+    np.testing.assert_array_equal(actual.indices, expected.indices)
+    np.testing.assert_array_equal(actual.data, expected.data)
+
+
+@pytest.mark.parametrize('shape', [(53, 9, 7), (53, 13, 7), (52, 10, 6), (203, 12, 7),
+                                   (6, 5, 1), (4, 3, 2), (53, 52, 3)])
+def test_the_set_up_matrices_are_scipys_bit_for_bit(shape):
+    # The set-up builds them from numpy (2-9 ms less per shape); anything else would change
+    # every iterate the method was measured with. 203 x 7 takes the sparse branches.
+    from scipy import sparse
+
+    matrices = qp._ShapeMatrices(*shape)
+    for orders in ((), (1,), (2,), (1, 2)):
+        data_map, free_hessian, hessian, constraints = _scipy_matrices(*shape, orders)
+        actual_map = matrices.data_map
+        if sparse.issparse(actual_map):
+            assert shape[0] == 203
+            actual_map = actual_map.toarray()
+        np.testing.assert_array_equal(actual_map, data_map)
+        actual_hessian = matrices.free_hessian
+        if sparse.issparse(actual_hessian):
+            actual_hessian = actual_hessian.toarray()
+        np.testing.assert_array_equal(actual_hessian, free_hessian)
+        _assert_same_csc(matrices.hessian_upper, hessian)
+        _assert_same_csc(matrices.constraints(orders), constraints)
+
+
+def test_a_shapes_box_and_rate_problems_share_one_set_of_matrices():
+    smoother = JerkSmoother()
+    smoother.prepare(53, 10, 7, rate_limit_orders=(1, 2))
+    smoother.prepare(53, 10, 7, rate_limit_orders=(1,))
+    box = smoother._problem(53, 10, 7)
+    for orders in ((1, 2), (1,)):
+        rate = smoother._rate_problem(53, 10, 7, orders)
+        assert rate is not box
+        assert rate.data_map is box.data_map and rate.free_hessian is box.free_hessian
+    assert len(smoother._shape_matrices) == 1
+
+
+def test_set_up_asks_for_no_other_osqp_backend(monkeypatch):
+    # Without the algebra named, every osqp.OSQP() tried to import the CUDA and MKL backends
+    # first (two failed imports, 0.8-0.9 ms of a 2 ms set-up).
+    import osqp.interface
+
+    tried = []
+    real_import = osqp.interface.importlib.import_module
+
+    def recording_import(name, *args, **kwargs):
+        tried.append(name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(osqp.interface.importlib, 'import_module', recording_import)
+    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother.prepare(53, 10, 7, rate_limit_orders=(1, 2))
+    assert len(smoother._problems) == 2
+    assert tried and set(tried) == {'osqp.ext_builtin'}
+
+
+def test_a_prepared_problem_gives_the_answer_of_a_new_one_whatever_it_solved_before():
+    # The rate-limited problem is set up and factorised once per shape and limit orders, then
+    # only its vectors (and rho) change: every instance, after any others, gets the answer a
+    # new smoother gives it, bit for bit (no time limit, so that the set-up inside the new
+    # smoother's first solve cannot cut it short).
+    rng = np.random.default_rng(20241331)
+    instances = bench_qp.rate_limited_instances(rng, 24)
+    # Other limit values on some: the vectors change, the problem stays.
+    for index in range(0, len(instances), 3):
+        x_ref, free_from, lower, upper, step, second = instances[index]
+        instances[index] = (x_ref, free_from, lower, upper, 0.7 * step, 1.3 * second)
+    kept = JerkSmoother()
+    statuses = set()
+    for instance in instances:
+        cached = kept.solve_rate_limited(*instance)
+        fresh = JerkSmoother().solve_rate_limited(*instance)
+        assert (cached.status, cached.iterations) == (fresh.status, fresh.iterations)
+        np.testing.assert_array_equal(cached.eps, fresh.eps)
+        statuses.add(cached.status)
+    assert statuses == {'solved', 'solved_without_rate_limits'}
+
+
+def test_new_limit_values_reuse_the_problem_and_other_limit_orders_set_one_up(monkeypatch):
+    # Limit values are OSQP bounds (vectors); which limits are on is the constraint matrix.
+    rng = np.random.default_rng(20241332)
+    instances = [instance for instance in bench_qp.rate_limited_instances(rng, 40)
+                 if (instance[0].shape[0], instance[1]) == (53, 10)][:3]
+    assert len(instances) == 3
+    smoother = JerkSmoother()     # no time limit: answers comparable bit for bit
+    smoother.prepare(53, 10, 7, rate_limit_orders=(1, 2))
+    setups = []
+    real_setup = qp.osqp.OSQP.setup
+
+    def counting_setup(self, *args, **kwargs):
+        setups.append(args[2].shape[0] // args[2].shape[1])    # constraint blocks
+        return real_setup(self, *args, **kwargs)
+
+    monkeypatch.setattr(qp.osqp.OSQP, 'setup', counting_setup)
+    x_ref, free_from, lower, upper, step, second = instances[0]
+    for factor in (1.0, 0.5, 2.0):
+        smoother.solve_rate_limited(x_ref, free_from, lower, upper, factor * step,
+                                    factor * second)
+    assert setups == []
+    # A limit switched off (or on) is another problem: set up once, then kept.
+    kept_setups = []
+    for instance in instances:
+        x_ref, free_from, lower, upper, step, second = instance
+        before = len(setups)
+        only_velocity = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step)
+        both = smoother.solve_rate_limited(*instance)
+        kept_setups.append(setups[before:])
+        for result, limits in ((only_velocity, (step, None)), (both, (step, second))):
+            reference = JerkSmoother().solve_rate_limited(x_ref, free_from, lower, upper,
+                                                          *limits)
+            assert (result.status, result.iterations) == (reference.status,
+                                                          reference.iterations)
+            np.testing.assert_array_equal(result.eps, reference.eps)
+    assert kept_setups == [[2], [], []]
+    assert ('rate', 53, 10, 7, (1,)) in smoother._problems
