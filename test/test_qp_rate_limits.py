@@ -199,7 +199,9 @@ def test_limits_nothing_can_meet_cost_no_round_on_the_rate_limited_problem():
 def test_at_most_one_round_on_the_rate_limited_problem():
     # After a failed repair, a second and third round (and a repair each) saved 1 QP in 600
     # (measured: its limits held instead of being dropped) and made the limits-on row's
-    # slowest solves (136-170 iterations, 2.5-3 ms): one round, then the repair.
+    # slowest solves (136-170 iterations, 2.5-3 ms): one round, then the repair. Rescue rounds
+    # run only where the answer that meets the limits stays far from the iterate (5 QPs in
+    # 1800, see the thin-corridor tests below); none of these needs one.
     rng = np.random.default_rng(5)
     smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
     box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
@@ -411,3 +413,62 @@ def test_new_limit_values_reuse_the_problem_and_other_limit_orders_set_one_up(mo
             np.testing.assert_array_equal(result.eps, reference.eps)
     assert kept_setups == [[2], [], []]
     assert ('rate', 53, 10, 7, (1,)) in smoother._problems
+
+
+def _thin_corridor_instance():
+    """Return bench_qp's limits-on instance 25 of seed 0, whose iterate cannot be repaired."""
+    rng = np.random.default_rng(1)      # bench_qp --seed 0 draws the limits-on row after ...
+    for family in bench_qp.TRANSITION_FAMILIES:    # ... 300 instances of each family
+        for _ in range(300):
+            bench_qp.transition_instance(rng, family, *bench_qp.TARGET_SIZE)
+    return bench_qp.rate_limited_instances(rng, 26)[25]
+
+
+@pytest.mark.parametrize('pulls, rescue_rounds, worst_ratio, rounds', [
+    (qp.RATE_RESCUE_PULLS, qp.RATE_RESCUE_ROUNDS, 1.01, 4),    # the default: within 1 %
+    ((), qp.RATE_RESCUE_ROUNDS, 1.01, 4),                      # rescue rounds alone
+    (qp.RATE_RESCUE_PULLS, 0, 1.1, 1),                         # pulled repairs alone: 6 %
+])
+def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
+        monkeypatch, pulls, rescue_rounds, worst_ratio, rounds):
+    # Issue 13 item 3 (gap <= 1 %): the optimum rides on the box and on the limits on
+    # consecutive samples, so the greedy repair of OSQP's iterate (0.09 % above the optimum,
+    # 0.25 mrad over a limit) finds no way through; the repaired reference, which was the
+    # answer, keeps 5.3x the optimal jerk.
+    x_ref, free_from, lower, upper, step, second = instance = _thin_corridor_instance()
+    shape = (x_ref.shape[0], free_from, x_ref.shape[1])
+    optimum = jerk_objective(x_ref + bench_qp.ExactRateSolver(*shape).solve(*instance))
+    limits = {1: step, 2: second}
+    reference = qp._repair_rate_limits(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
+                                       lower[free_from:], upper[free_from:], limits)
+    assert jerk_objective(x_ref + reference) > 5.0 * optimum
+    monkeypatch.setattr(qp, 'RATE_RESCUE_PULLS', pulls)
+    monkeypatch.setattr(qp, 'RATE_RESCUE_ROUNDS', rescue_rounds)
+    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
+    assert result.status == 'solved'
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+    assert result.objective == jerk_objective(x_ref + result.eps)
+    assert optimum <= result.objective <= worst_ratio * optimum
+    # Rescue rounds until the answer is close to the iterate (here three), not all four.
+    assert result.iterations == rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+
+
+def test_pulled_repairs_keep_an_answer_that_is_already_close():
+    x_ref, free_from, lower, upper, step, second = _thin_corridor_instance()
+    limits = {1: step, 2: second}
+    eps = qp._repair_rate_limits(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
+                                 lower[free_from:], upper[free_from:], limits)
+    objective = jerk_objective(x_ref + eps)
+    # The answer itself as the iterate: close, returned as it is.
+    same, same_objective, close = qp._pulled_repair(
+        x_ref, free_from, eps[free_from:], eps, objective, lower[free_from:],
+        upper[free_from:], limits)
+    assert close and same is eps and same_objective == objective
+    # An iterate far from it (the mirror image): pulled, repaired, and taken only if better.
+    far = -eps[free_from:]
+    pulled, pulled_objective, close = qp._pulled_repair(
+        x_ref, free_from, far, eps, objective, lower[free_from:], upper[free_from:], limits)
+    assert pulled_objective <= objective
+    assert pulled_objective == jerk_objective(x_ref + pulled)
+    assert limit_excess(x_ref + pulled, free_from, step, second) <= 0.0

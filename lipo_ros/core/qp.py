@@ -223,8 +223,16 @@ RATE_LIMITED_OSQP_SETTINGS = {}
 RATE_LIMITED_ROUNDS = 1        # before the first repair
 RATE_LIMITED_MAX_ROUNDS = 1    # more rounds after a failed repair rescued 1 QP in 600 (docstring)
 RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
-# A repair that adds more than this (relative) to the iterate's jerk asks for another round.
+# A repair that adds more than this (relative) to the iterate's jerk asks for another round
+# (with RATE_LIMITED_MAX_ROUNDS 1: for the pulled repairs).
 RATE_REPAIR_TOLERANCE = 0.01
+# Where the iterate's repair fails or costs more, the iterate pulled toward the best answer
+# that meets the limits (the repaired reference, or that costly repair) by 1 - pull is
+# repaired, nearest first (module docstring).
+RATE_RESCUE_PULLS = (0.999, 0.99, 0.9)
+# Further rounds, only while the best answer that meets the limits is not close to the iterate
+# after the pulled repairs (and the budget allows; module docstring).
+RATE_RESCUE_ROUNDS = 4
 RATE_LIMIT_MARGIN = 0.0
 # The repair keeps this far inside every rate limit, so rounding cannot cross it.
 REPAIR_MARGIN_RAD = 1e-10
@@ -742,6 +750,8 @@ class JerkSmoother:
         half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
         iterations = 0
         eps = None
+        best_objective = math.inf
+        reference_repaired = False
         # No repair can succeed where a relaxation of the problem has no solution: then the
         # box-only problem at once, without a round on this one (see the module docstring).
         unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
@@ -765,8 +775,7 @@ class JerkSmoother:
                               / reference_jerk.size) * scale))
                 problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
                              np.concatenate(highs))
-                best_objective = math.inf
-                for round_index in range(RATE_LIMITED_MAX_ROUNDS):
+                for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
                     status, round_iterations, x = problem.iterate()
                     iterations += round_iterations
@@ -778,7 +787,7 @@ class JerkSmoother:
                     if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
                         # The limits hold exactly only after the repair. It is kept when it
                         # costs little jerk over the iterate (itself about optimal, a little
-                        # outside the limits); otherwise the next iterate is nearer to them.
+                        # outside the limits); otherwise pulled repairs, then the next iterate.
                         iterate = x.reshape(num_free, num_joints) * half_width
                         repaired = _repair_rate_limits(x_ref, free_from, iterate, lower_free,
                                                        upper_free, limits)
@@ -786,10 +795,22 @@ class JerkSmoother:
                             objective = jerk_objective(x_ref + repaired)
                             if objective < best_objective:
                                 eps, best_objective = repaired, objective
-                            projected = np.zeros_like(x_ref)
-                            projected[free_from:] = np.clip(iterate, lower_free, upper_free)
-                            if objective <= (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(
-                                    x_ref + projected):
+                        if eps is None and not reference_repaired:
+                            # The reference itself, repaired: the anchor of the pulled repairs.
+                            reference_repaired = True
+                            eps = _repair_rate_limits(x_ref, free_from, np.zeros_like(iterate),
+                                                      lower_free, upper_free, limits)
+                            if eps is not None:
+                                best_objective = jerk_objective(x_ref + eps)
+                        if eps is None:
+                            # Nothing meets the limits to pull toward: no rescue rounds.
+                            if round_index + 1 >= RATE_LIMITED_MAX_ROUNDS:
+                                break
+                        else:
+                            eps, best_objective, close = _pulled_repair(
+                                x_ref, free_from, iterate, eps, best_objective, lower_free,
+                                upper_free, limits)
+                            if close:
                                 break
                         if not accepted:
                             break
@@ -798,7 +819,7 @@ class JerkSmoother:
                         break
             except Exception:  # as in solve(): nothing may escape into a control loop
                 eps = None
-        if eps is None and not unreachable:
+        if eps is None and not unreachable and not reference_repaired:
             # The reference itself, repaired, when the QP gave nothing usable.
             eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
                                       lower_free, upper_free, limits)
@@ -1011,6 +1032,37 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
     if _rate_excess_rows(x_ref + eps, free_from, limits, limits).any():
         return None
     return eps
+
+
+def _pulled_repair(x_ref, free_from, iterate, eps, objective, lower_free, upper_free, limits):
+    """
+    Return (eps, its jerk, close): the least jerky of ``eps`` and repairs pulled toward it.
+
+    ``eps`` (N, J, jerk ``objective``) meets the box and the limits. ``close`` tells whether
+    it is at most ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate (the iterate is
+    about optimal and a little outside the limits). When it is not (the iterate's own repair
+    failed or cost much), the iterate pulled toward ``eps`` by ``1 - pull`` is repaired for
+    each of ``RATE_RESCUE_PULLS``: the feasible set is convex, so the pulled point breaks the
+    limits by at most ``pull`` times the iterate's excess, and the greedy repair gets room
+    where the iterate rides on a limit and the box at once (module docstring). The first
+    repair that succeeds (the nearest to the iterate) competes with ``eps``.
+    """
+    projected = np.clip(iterate, lower_free, upper_free)
+    positions = x_ref.copy()
+    positions[free_from:] += projected
+    target = (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(positions)
+    if objective <= target:
+        return eps, objective, True
+    anchor = eps[free_from:]
+    for pull in RATE_RESCUE_PULLS:
+        candidate = _repair_rate_limits(x_ref, free_from, anchor + pull * (projected - anchor),
+                                        lower_free, upper_free, limits)
+        if candidate is not None:
+            candidate_objective = jerk_objective(x_ref + candidate)
+            if candidate_objective < objective:
+                eps, objective = candidate, candidate_objective
+            break
+    return eps, objective, objective <= target
 
 
 def _rho_for(stiffness: float) -> float:
