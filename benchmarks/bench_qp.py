@@ -49,6 +49,9 @@ solved three ways:
   between two chunks. The same instance is then solved ``RATE_TIMING_REPEATS`` - 1 more times
   in a row: "p99 best" is over each instance's fastest call, a floor with warm caches (and,
   for OSQP, its own last rho), not what a chunk pays.
+  The stream calls are also timed in this thread's CPU time ("stream CPU"): on a loaded machine
+  the wall-time p99 is mostly other processes' time slices (piqp's too), the CPU time is the
+  solver's own work.
 * ``start-up``: the first call of a new smoother with every shape prepared (the first chunk
   after ``Timeline.reset``, or after a change of the solver settings or of which limits are
   on, once the next tick has set the new problems up). Its answer is compared with the
@@ -431,6 +434,13 @@ def _timed(function, *args):
     return time.perf_counter() - start, value
 
 
+def _timed_cpu(function, *args):
+    """Return (wall time, this thread's CPU time, value) of one call."""
+    start, start_cpu = time.perf_counter(), time.thread_time()
+    value = function(*args)
+    return time.perf_counter() - start, time.thread_time() - start_cpu, value
+
+
 def run_rate_limited(instances, compare_class=None):
     """
     Solve with the limits by the package (default budget) and by piqp, interleaved.
@@ -471,9 +481,11 @@ def run_rate_limited(instances, compare_class=None):
                     'status': 'infeasible' if eps is None else 'solved',
                     'eps': np.zeros_like(instance[0]) if eps is None else eps})
                 continue
-            elapsed = [_timed(smoothers[name].solve_rate_limited, *instance)
-                       for _ in range(RATE_TIMING_REPEATS)]
-            result = elapsed[0][1]
+            stream, stream_cpu, result = _timed_cpu(smoothers[name].solve_rate_limited,
+                                                    *instance)
+            elapsed = [(stream, result)] + [
+                _timed(smoothers[name].solve_rate_limited, *instance)
+                for _ in range(RATE_TIMING_REPEATS - 1)]
             fresh = _prepared(classes[name], shapes)
             startup, startup_result = _timed(fresh.solve_rate_limited, *instance)
             unprepared, _ = _timed(classes[name](time_limit_s=SOLVER_TIME_LIMIT_S)
@@ -481,6 +493,7 @@ def run_rate_limited(instances, compare_class=None):
             records[name].append({
                 'stream': elapsed[0][0], 'best': min(time for time, _ in elapsed),
                 'status': result.status, 'eps': result.eps, 'startup': startup,
+                'stream_cpu': stream_cpu,
                 'unprepared': unprepared,
                 # Every solve starts from zero: a prepared problem that solved others gives
                 # the answer of a new one.
@@ -522,6 +535,8 @@ def run_rate_limited(instances, compare_class=None):
                                                              *instance[4:]) > 0.0
                                            for instance in instances)}
         if name != 'exact':
+            stats[name]['p99_cpu_ms'] = float(np.percentile(ms('stream_cpu'), 99))
+            stats[name]['median_cpu_ms'] = float(np.median(ms('stream_cpu')))
             for kind in ('startup', 'unprepared'):
                 stats[name][f'median_{kind}_ms'] = float(np.median(ms(kind)))
                 stats[name][f'p99_{kind}_ms'] = float(np.percentile(ms(kind), 99))
@@ -662,20 +677,23 @@ def print_table(results, machine):
               'dropped: limits dropped as infeasible; p99 feas: over the instances piqp finds '
               f'feasible; p99 best: each instance solved {RATE_TIMING_REPEATS}x in a row, the '
               'fastest (a floor)')
-        header = (f"{'solver':>9} {'start-up median / p99 ms':>25} "
-                  f"{'unprepared median / p99 ms':>27} {'answers != stream':>18}")
+        header = (f"{'solver':>9} {'stream CPU median / p99 ms':>27} "
+                  f"{'start-up median / p99 ms':>25} {'unprepared median / p99 ms':>27} "
+                  f"{'answers != stream':>18}")
         print(header)
         print('-' * len(header))
         for name, row in stats.items():
             if 'p99_startup_ms' not in row:
                 continue
-            print(f"{name:>9} {row['median_startup_ms']:>12.3f} / {row['p99_startup_ms']:>9.3f} "
+            print(f"{name:>9} {row['median_cpu_ms']:>14.3f} / {row['p99_cpu_ms']:>9.3f} "
+                  f"{row['median_startup_ms']:>12.3f} / {row['p99_startup_ms']:>9.3f} "
                   f"{row['median_unprepared_ms']:>14.3f} / {row['p99_unprepared_ms']:>9.3f} "
                   f"{row['startup_answers_differing']:>18d}")
-        print('start-up: the first call of a new smoother with every shape prepared (the first '
-              'chunk after a reset or a solver-settings change); unprepared: a new smoother '
-              'without set-up (a delay window the node did not prepare: OSQP set-up inside '
-              'the call)')
+        print('stream CPU: the stream calls in this thread\'s CPU time (without the time slices '
+              'of other processes that land in a call); start-up: the first call of a new '
+              'smoother with every shape prepared (the first chunk after a reset or a '
+              'solver-settings change); unprepared: a new smoother without set-up (a delay '
+              'window the node did not prepare: OSQP set-up inside the call)')
 
 
 def main(argv=None):
