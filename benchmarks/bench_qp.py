@@ -689,7 +689,7 @@ def print_table(results, machine):
                   f"{row['median_startup_ms']:>12.3f} / {row['p99_startup_ms']:>9.3f} "
                   f"{row['median_unprepared_ms']:>14.3f} / {row['p99_unprepared_ms']:>9.3f} "
                   f"{row['startup_answers_differing']:>18d}")
-        print('stream CPU: the stream calls in this thread\'s CPU time (without the time slices '
+        print('stream CPU: the stream calls in the thread CPU time (without the time slices '
               'of other processes that land in a call); start-up: the first call of a new '
               'smoother with every shape prepared (the first chunk after a reset or a '
               'solver-settings change); unprepared: a new smoother without set-up (a delay '

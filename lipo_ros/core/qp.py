@@ -150,6 +150,58 @@ limit somewhere, by a little), at the default 20 ms budget:
   7.59 / 8.54 / 7.48, median 0.90 / 0.94 / 0.86 against 0.83 / 0.87 / 0.79 ms (the relaxations
   cost 40-100 us on every QP); first solves p99 9.7 / 9.6 / 9.0 against 13.4 / 12.1 / 12.9 ms.
 
+* First solves (issue 13 item 3, 2026-12-18; load average about 1 unless said: one core taken
+  by a mutation run at nice 15). bench_qp's limits-on "first call" p99 of 5.1-7.3 ms was the
+  benchmark's own OSQP set-ups: its warm-up solved one instance per shape, which sets up only
+  the rate-limited problem (or only the box one, when the relaxations reject the instance), so
+  the other was set up inside a timed call, 5 times in 300 calls, and those were the 5 largest
+  first-call times (4.1-7.9 ms), i.e. the p99. A node sets up both for every delay it can pose
+  outside the chunk path (``Timeline.reset`` and ``tick`` call ``prepare``). Without those
+  set-ups the first calls had p99 1.58 ms (median 0.98; best of 3 1.35). A stream call then
+  costs an OSQP round 0.45-0.51 ms, the relaxations 0.10-0.12, the repair 0.08-0.10, the rho
+  refactorisation 0.03-0.04, validation 0.05, the rest of the Python ~0.15 ms; the first call
+  of a new smoother with every shape prepared, median 1.15 against 0.99 ms (60 calls; cold
+  caches, no garbage collection in them). bench_qp now prepares as a node does and reports
+  stream, start-up and unprepared calls (its docstring).
+* The set-up itself, for a delay window the node did not predict (a set-up inside the chunk)
+  and for ``prepare`` in the tick: 3.2 ms (box) and 5.8 ms (rate-limited) median, up to 7.9 /
+  10.9 ms, of which OSQP's own work (scaling, ordering, factorisation) was 1.0-1.5 ms; the rest
+  was scipy's kron / vstack / diags / triu chain (2-9 ms of Python) and ``osqp.OSQP()`` trying
+  the CUDA and MKL backends before the builtin one (two failed imports, 0.8-0.9 ms). Now the
+  matrices are built from numpy (``_kron_identity_csc``: the same CSC matrices bit for bit,
+  test_qp_rate_limits), once per shape for its box and rate-limited problems
+  (``_ShapeMatrices``), and the builtin algebra is named: 1.27 / 1.22 ms median (max 1.8 /
+  2.3) side by side with 3.19 / 5.79 (load average 2). The rate-limited problem was already
+  built and factorised once per (rows, free_from, joints, limit orders): limit values are
+  OSQP bounds (vectors), so a change of them costs nothing, and switching a limit on or off
+  sets up another problem once (tests).
+* Not tried for lack of time: warm starts on the rate-limited path (the box path's measurement
+  above argues against one from the previous chunk).
+* Thin corridors, the gap target (<= 1 %): on 1200 limits-on QPs (bench_qp seeds 0-3, 300
+  each) the iterate's repair failed on 13 that the relaxations pass; on 11 the reference's
+  repair fails too, so their limits are dropped (more rounds would rescue 3 of them; not
+  taken, see below), and 2 took the repaired reference, which keeps 5.1-5.3x the optimal
+  jerk: gaps of 411 % and 429 %, the worst by far on 1800 QPs (seeds 0-5; next 0.8 %). The
+  feasible set is convex and the repaired reference is in it, so the iterate pulled toward it
+  by 1 - pull breaks the limits by at most pull times the iterate's excess: piqp's optimum so
+  pulled and repaired left 0.01-0.02 / 0.1-0.2 / 4.7-5.8 % at pull 0.999 / 0.99 / 0.9 on the
+  two; OSQP's iterate (0.25 mrad over a limit) went through only at 0.9 on one (6.0 %) and at
+  0.5 on the other (104 %). So: where the best answer that meets the limits is more than
+  ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate, ``_pulled_repair`` (pulls
+  ``RATE_RESCUE_PULLS``, nearest first, ~0.1 ms each), and only if that stays far, up to
+  ``RATE_RESCUE_ROUNDS`` more rounds, each repaired and pulled again, within the budget. Of the
+  1800 QPs 5 took rescue rounds (2-5 rounds, 1.9-8.9 ms at load average 4: fewer than 1 %, so
+  not in the p99), worst gap 4.6 % (the 411 % one) and 0.8 % next; rounds alone also bring the
+  429 % one to 0.04 % (3 rounds), pulls alone to 6 %. Without an answer that meets the limits
+  (nothing to pull toward) there are no rescue rounds: those are about 1 % of the QPs, so
+  rounds for them would be the p99.
+* Side by side with the code before these three changes, bench_qp ``--limits-only`` (300 QPs,
+  three runs, load average 1.9-2.7 from two mutation runs): stream median 0.93-1.27 against
+  0.95-1.31 ms, stream p99 in thread CPU time 1.53-1.93 against 1.35-1.91 (in wall time
+  3.9-10.8 against 5.0-7.9: other processes' slices; piqp's 6.0-13.1), start-up median
+  1.01-1.51 against 1.09-1.56, unprepared median 2.2-3.2 against 5.9-8.8 ms, fallbacks 0,
+  limit excess 0, max gap 0.42-0.80 % against 0.51-429 %.
+
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
 that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
@@ -730,9 +782,11 @@ class JerkSmoother:
         dt**2) on every difference that touches a free row, including the first ones, which
         reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
         do the bounds on eps: OSQP's near-feasible answer (the box path's settings, one round of
-        34 iterations) goes through ``_repair_rate_limits`` and is checked (see the module
-        docstring). ValueError for a limit that is negative or not finite. If no repair is found
-        (the reference or the frozen samples break the limits by more than the box can fix;
+        34 iterations) goes through ``_repair_rate_limits`` and is checked; where that repair
+        fails or costs much, repairs of the iterate pulled toward the best answer that meets
+        the limits, and rescue rounds (``_pulled_repair``; see the module docstring).
+        ValueError for a limit that is negative or not finite. If no repair is found (the
+        reference or the frozen samples break the limits by more than the box can fix;
         ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
         problem is solved instead and the status says ``solved_without_rate_limits``: the
         bounds on eps still hold, the rate limits do not.
