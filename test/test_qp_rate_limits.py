@@ -472,3 +472,30 @@ def test_pulled_repairs_keep_an_answer_that_is_already_close():
     assert pulled_objective <= objective
     assert pulled_objective == jerk_objective(x_ref + pulled)
     assert limit_excess(x_ref + pulled, free_from, step, second) <= 0.0
+
+
+def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
+    # Each rescue round starts only if one like the last fits in the budget: with the budget
+    # gone at once the thin corridor keeps its first round and the pulled repair (6 %).
+    instance = _thin_corridor_instance()
+    monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))
+    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
+    assert result.status == 'solved'
+    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert limit_excess(instance[0] + result.eps, instance[1], *instance[4:]) <= 0.0
+
+
+def test_set_up_matrices_are_kept_for_the_most_recent_shapes():
+    smoother = JerkSmoother()
+    delays = range(qp.MAX_CACHED_SHAPES + 1)
+    for delay in delays:
+        smoother.prepare(53, HISTORY_STEPS + 1 + delay, 2)
+    first = smoother._matrices(53, HISTORY_STEPS + 1 + delays[-1], 2)
+    assert len(smoother._shape_matrices) == qp.MAX_CACHED_SHAPES
+    assert (53, HISTORY_STEPS + 1, 2) not in smoother._shape_matrices    # the oldest went
+    # A look-up makes a shape the most recent: the next new one evicts another.
+    smoother._matrices(53, HISTORY_STEPS + 2, 2)
+    smoother.prepare(53, 50, 2)
+    assert (53, HISTORY_STEPS + 2, 2) in smoother._shape_matrices
+    assert (53, HISTORY_STEPS + 3, 2) not in smoother._shape_matrices
+    assert smoother._matrices(53, HISTORY_STEPS + 1 + delays[-1], 2) is first
