@@ -150,6 +150,58 @@ limit somewhere, by a little), at the default 20 ms budget:
   7.59 / 8.54 / 7.48, median 0.90 / 0.94 / 0.86 against 0.83 / 0.87 / 0.79 ms (the relaxations
   cost 40-100 us on every QP); first solves p99 9.7 / 9.6 / 9.0 against 13.4 / 12.1 / 12.9 ms.
 
+* First solves (issue 13 item 3, 2026-12-18; load average about 1 unless said: one core taken
+  by a mutation run at nice 15). bench_qp's limits-on "first call" p99 of 5.1-7.3 ms was the
+  benchmark's own OSQP set-ups: its warm-up solved one instance per shape, which sets up only
+  the rate-limited problem (or only the box one, when the relaxations reject the instance), so
+  the other was set up inside a timed call, 5 times in 300 calls, and those were the 5 largest
+  first-call times (4.1-7.9 ms), i.e. the p99. A node sets up both for every delay it can pose
+  outside the chunk path (``Timeline.reset`` and ``tick`` call ``prepare``). Without those
+  set-ups the first calls had p99 1.58 ms (median 0.98; best of 3 1.35). A stream call then
+  costs an OSQP round 0.45-0.51 ms, the relaxations 0.10-0.12, the repair 0.08-0.10, the rho
+  refactorisation 0.03-0.04, validation 0.05, the rest of the Python ~0.15 ms; the first call
+  of a new smoother with every shape prepared, median 1.15 against 0.99 ms (60 calls; cold
+  caches, no garbage collection in them). bench_qp now prepares as a node does and reports
+  stream, start-up and unprepared calls (its docstring).
+* The set-up itself, for a delay window the node did not predict (a set-up inside the chunk)
+  and for ``prepare`` in the tick: 3.2 ms (box) and 5.8 ms (rate-limited) median, up to 7.9 /
+  10.9 ms, of which OSQP's own work (scaling, ordering, factorisation) was 1.0-1.5 ms; the rest
+  was scipy's kron / vstack / diags / triu chain (2-9 ms of Python) and ``osqp.OSQP()`` trying
+  the CUDA and MKL backends before the builtin one (two failed imports, 0.8-0.9 ms). Now the
+  matrices are built from numpy (``_kron_identity_csc``: the same CSC matrices bit for bit,
+  test_qp_rate_limits), once per shape for its box and rate-limited problems
+  (``_ShapeMatrices``), and the builtin algebra is named: 1.27 / 1.22 ms median (max 1.8 /
+  2.3) side by side with 3.19 / 5.79 (load average 2). The rate-limited problem was already
+  built and factorised once per (rows, free_from, joints, limit orders): limit values are
+  OSQP bounds (vectors), so a change of them costs nothing, and switching a limit on or off
+  sets up another problem once (tests).
+* Not tried for lack of time: warm starts on the rate-limited path (the box path's measurement
+  above argues against one from the previous chunk).
+* Thin corridors, the gap target (<= 1 %): on 1200 limits-on QPs (bench_qp seeds 0-3, 300
+  each) the iterate's repair failed on 13 that the relaxations pass; on 11 the reference's
+  repair fails too, so their limits are dropped (more rounds would rescue 3 of them; not
+  taken, see below), and 2 took the repaired reference, which keeps 5.1-5.3x the optimal
+  jerk: gaps of 411 % and 429 %, the worst by far on 1800 QPs (seeds 0-5; next 0.8 %). The
+  feasible set is convex and the repaired reference is in it, so the iterate pulled toward it
+  by 1 - pull breaks the limits by at most pull times the iterate's excess: piqp's optimum so
+  pulled and repaired left 0.01-0.02 / 0.1-0.2 / 4.7-5.8 % at pull 0.999 / 0.99 / 0.9 on the
+  two; OSQP's iterate (0.25 mrad over a limit) went through only at 0.9 on one (6.0 %) and at
+  0.5 on the other (104 %). So: where the best answer that meets the limits is more than
+  ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate, ``_pulled_repair`` (pulls
+  ``RATE_RESCUE_PULLS``, nearest first, ~0.1 ms each), and only if that stays far, up to
+  ``RATE_RESCUE_ROUNDS`` more rounds, each repaired and pulled again, within the budget. Of the
+  1800 QPs 5 took rescue rounds (2-5 rounds, 1.9-8.9 ms at load average 4: fewer than 1 %, so
+  not in the p99), worst gap 4.6 % (the 411 % one) and 0.8 % next; rounds alone also bring the
+  429 % one to 0.04 % (3 rounds), pulls alone to 6 %. Without an answer that meets the limits
+  (nothing to pull toward) there are no rescue rounds: those are about 1 % of the QPs, so
+  rounds for them would be the p99.
+* Side by side with the code before these three changes, bench_qp ``--limits-only`` (300 QPs,
+  three runs, load average 1.9-2.7 from two mutation runs): stream median 0.93-1.27 against
+  0.95-1.31 ms, stream p99 in thread CPU time 1.53-1.93 against 1.35-1.91 (in wall time
+  3.9-10.8 against 5.0-7.9: other processes' slices; piqp's 6.0-13.1), start-up median
+  1.01-1.51 against 1.09-1.56, unprepared median 2.2-3.2 against 5.9-8.8 ms, fallbacks 0,
+  limit excess 0, max gap 0.42-0.80 % against 0.51-429 %.
+
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
 that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
@@ -223,13 +275,26 @@ RATE_LIMITED_OSQP_SETTINGS = {}
 RATE_LIMITED_ROUNDS = 1        # before the first repair
 RATE_LIMITED_MAX_ROUNDS = 1    # more rounds after a failed repair rescued 1 QP in 600 (docstring)
 RATE_LIMITED_RHO_FACTOR = 2.0  # times the box path's rho fit
-# A repair that adds more than this (relative) to the iterate's jerk asks for another round.
+# A repair that adds more than this (relative) to the iterate's jerk asks for another round
+# (with RATE_LIMITED_MAX_ROUNDS 1: for the pulled repairs).
 RATE_REPAIR_TOLERANCE = 0.01
+# Where the iterate's repair fails or costs more, the iterate pulled toward the best answer
+# that meets the limits (the repaired reference, or that costly repair) by 1 - pull is
+# repaired, nearest first (module docstring).
+RATE_RESCUE_PULLS = (0.999, 0.99, 0.9)
+# Further rounds, only while the best answer that meets the limits is not close to the iterate
+# after the pulled repairs (and the budget allows; module docstring).
+RATE_RESCUE_ROUNDS = 4
 RATE_LIMIT_MARGIN = 0.0
 # The repair keeps this far inside every rate limit, so rounding cannot cross it.
 REPAIR_MARGIN_RAD = 1e-10
 # Rounding allowance of the cheap infeasibility tests (in favour of "feasible").
 UNREACHABLE_TOLERANCE_RAD = 1e-12
+
+# OSQP's linear-algebra backend, named: without it every osqp.OSQP() first tries to import the
+# CUDA and MKL backends (two failed imports, a file-system search each: 0.8-0.9 ms of a 2 ms
+# set-up here), and the method is measured on this one (QDLDL; the Ctrl-C flag below is its).
+OSQP_ALGEBRA = 'builtin'
 
 # Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
 MAX_CACHED_SHAPES = 32
@@ -316,38 +381,91 @@ def jerk_objective(x: np.ndarray) -> float:
     return float(jerk @ jerk)
 
 
-class _ShapeProblem:
-    """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
+def _kron_identity_csc(matrix: np.ndarray, num_joints: int) -> sparse.csc_matrix:
+    """
+    Return ``kron(matrix, I_J)`` as a CSC matrix, built from the nonzeros of the small matrix.
 
-    def __init__(self, num_rows: int, free_from: int, num_joints: int, settings: dict,
-                 constraints=None):
+    Row ``r * J + j`` and column ``c * J + j`` hold ``matrix[r, c]``: the sample-major variable
+    order. scipy's kron/vstack/diags chain gave the same matrices (test_qp) but took 2-9 ms of
+    a 3-11 ms set-up in Python (module docstring); this takes tens of microseconds.
+    """
+    num_rows, num_columns = matrix.shape
+    columns, rows = np.nonzero(matrix.T)         # column-major: by column, then by row
+    values = matrix[rows, columns]
+    per_column = np.bincount(columns, minlength=num_columns)
+    # Column c * J + j holds column c's entries, at rows r * J + j, in the same order.
+    order = np.argsort(np.repeat(columns * num_joints, num_joints)
+                       + np.tile(np.arange(num_joints), values.size), kind='stable')
+    joint = np.tile(np.arange(num_joints), values.size)[order]
+    entry = np.repeat(np.arange(values.size), num_joints)[order]
+    indptr = np.zeros(num_columns * num_joints + 1, dtype=np.int64)
+    np.cumsum(np.repeat(per_column, num_joints), out=indptr[1:])
+    return sparse.csc_matrix((values[entry], rows[entry] * num_joints + joint, indptr),
+                             shape=(num_rows * num_joints, num_columns * num_joints))
+
+
+def _difference_rows(num_free: int, order: int) -> np.ndarray:
+    """Return the (n, n) free-column block of the order-th differences that touch a free row."""
+    # Row i is the difference ending at free sample i; its first coefficients reach back into
+    # the frozen rows (their part goes into OSQP's bounds, not into this matrix).
+    stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
+    block = np.zeros((num_free, num_free))
+    for lag in range(order + 1):
+        coefficient = stencil[order - lag]
+        index = np.arange(lag, num_free)
+        block[index, index - lag] = coefficient
+    return block
+
+
+class _ShapeMatrices:
+    """The fixed matrices of one (rows, free_from, joints) shape, shared by its problems."""
+
+    def __init__(self, num_rows: int, free_from: int, num_joints: int):
         num_free = num_rows - free_from
-        # The third-difference rows that touch a free sample, and their free columns: L is
-        # n x n, unit lower triangular.
-        stencil_rows = sparse.diags(_STENCIL, [0, 1, 2, 3], shape=(num_free, num_free + 3))
-        jerk_rows = sparse.hstack([sparse.csr_matrix((num_free, free_from - 3)), stencil_rows],
-                                  format='csr')
-        free_block = jerk_rows[:, free_from:].tocsc()
+        # The third-difference rows that touch a free sample (row k: rows free_from - 3 + k ..
+        # free_from + k of x), and their free columns: L is n x n, unit lower triangular.
+        jerk_rows = np.zeros((num_free, num_rows))
+        index = np.arange(num_free)
+        for lag, coefficient in enumerate(_STENCIL):
+            jerk_rows[index, free_from - 3 + index + lag] = coefficient
+        free_block = jerk_rows[:, free_from:]
         # data_map @ x_ref stacks the linear term L^T r (n, J) on the reference jerk r (n, J).
-        data_map = sparse.vstack([free_block.T @ jerk_rows, jerk_rows], format='csr')
+        data_map = np.vstack([free_block.T @ jerk_rows, jerk_rows])
         # Dense is faster for small matrices, sparse (7 entries a row) for large ones.
-        self.data_map = data_map.toarray() if data_map.shape[0] * num_rows <= 20000 else data_map
+        self.data_map = (data_map if data_map.shape[0] * num_rows <= 20000
+                         else sparse.csr_matrix(data_map))
         self.num_free = num_free
         # H, for the certificate; sparse (7 diagonals) on large shapes, where a dense product
         # would start BLAS threads (a few ms on a loaded machine).
-        free_hessian = (free_block.T @ free_block).tocsr()
-        self.free_hessian = free_hessian.toarray() if num_free <= 64 else free_hessian
+        hessian = free_block.T @ free_block
+        self.free_hessian = hessian if num_free <= 64 else sparse.csr_matrix(hessian)
         # Variables in sample-major order (index i * J + j), so that OSQP's vectors are the
-        # row-major (n, J) arrays as they are: no transposes per solve.
-        hessian = sparse.kron(free_block.T @ free_block, sparse.identity(num_joints), format='csc')
-        size = num_free * num_joints
+        # row-major (n, J) arrays as they are: no transposes per solve. OSQP takes the upper
+        # triangle, and kron with I_J keeps a triangle a triangle.
+        self.hessian_upper = _kron_identity_csc(np.triu(hessian), num_joints)
+        self.num_joints = num_joints
+
+    def constraints(self, orders) -> sparse.csc_matrix:
+        """Return OSQP's A: the box (identity), then the differences of each order."""
+        blocks = [np.eye(self.num_free)]
+        blocks.extend(_difference_rows(self.num_free, order) for order in orders)
+        return _kron_identity_csc(np.vstack(blocks), self.num_joints)
+
+
+class _ShapeProblem:
+    """One OSQP workspace for a (rows, free_from, joints) shape, plus its fixed matrices."""
+
+    def __init__(self, matrices: _ShapeMatrices, settings: dict, orders=()):
+        self.data_map = matrices.data_map
+        self.num_free = matrices.num_free
+        self.free_hessian = matrices.free_hessian
+        size = matrices.num_free * matrices.num_joints
         self.zeros = np.zeros(size)
-        self.solver = osqp.OSQP()
+        self.solver = osqp.OSQP(algebra=OSQP_ALGEBRA)
         self.rho = settings.get('rho')
-        if constraints is None:
-            constraints = sparse.identity(size, format='csc')
+        constraints = matrices.constraints(orders)
         count = constraints.shape[0]
-        self.solver.setup(sparse.triu(hessian, format='csc'), np.zeros(size), constraints,
+        self.solver.setup(matrices.hessian_upper, np.zeros(size), constraints,
                           -np.ones(count), np.ones(count), **settings)
         self.dual_zeros = self.zeros if count == size else np.zeros(count)
         # The extension's solver under OSQP's Python wrapper, for the per-chunk calls: the
@@ -501,6 +619,7 @@ class JerkSmoother:
         _check_settings(settings)
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
+        self._shape_matrices: 'OrderedDict[tuple, _ShapeMatrices]' = OrderedDict()
 
     def prepare(self, num_rows: int, free_from: int, num_joints: int,
                 rate_limit_orders=()) -> None:
@@ -663,9 +782,11 @@ class JerkSmoother:
         dt**2) on every difference that touches a free row, including the first ones, which
         reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
         do the bounds on eps: OSQP's near-feasible answer (the box path's settings, one round of
-        34 iterations) goes through ``_repair_rate_limits`` and is checked (see the module
-        docstring). ValueError for a limit that is negative or not finite. If no repair is found
-        (the reference or the frozen samples break the limits by more than the box can fix;
+        34 iterations) goes through ``_repair_rate_limits`` and is checked; where that repair
+        fails or costs much, repairs of the iterate pulled toward the best answer that meets
+        the limits, and rescue rounds (``_pulled_repair``; see the module docstring).
+        ValueError for a limit that is negative or not finite. If no repair is found (the
+        reference or the frozen samples break the limits by more than the box can fix;
         ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
         problem is solved instead and the status says ``solved_without_rate_limits``: the
         bounds on eps still hold, the rate limits do not.
@@ -683,6 +804,8 @@ class JerkSmoother:
         half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
         iterations = 0
         eps = None
+        best_objective = math.inf
+        reference_repaired = False
         # No repair can succeed where a relaxation of the problem has no solution: then the
         # box-only problem at once, without a round on this one (see the module docstring).
         unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
@@ -706,8 +829,7 @@ class JerkSmoother:
                               / reference_jerk.size) * scale))
                 problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
                              np.concatenate(highs))
-                best_objective = math.inf
-                for round_index in range(RATE_LIMITED_MAX_ROUNDS):
+                for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
                     status, round_iterations, x = problem.iterate()
                     iterations += round_iterations
@@ -719,7 +841,7 @@ class JerkSmoother:
                     if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
                         # The limits hold exactly only after the repair. It is kept when it
                         # costs little jerk over the iterate (itself about optimal, a little
-                        # outside the limits); otherwise the next iterate is nearer to them.
+                        # outside the limits); otherwise pulled repairs, then the next iterate.
                         iterate = x.reshape(num_free, num_joints) * half_width
                         repaired = _repair_rate_limits(x_ref, free_from, iterate, lower_free,
                                                        upper_free, limits)
@@ -727,10 +849,22 @@ class JerkSmoother:
                             objective = jerk_objective(x_ref + repaired)
                             if objective < best_objective:
                                 eps, best_objective = repaired, objective
-                            projected = np.zeros_like(x_ref)
-                            projected[free_from:] = np.clip(iterate, lower_free, upper_free)
-                            if objective <= (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(
-                                    x_ref + projected):
+                        if eps is None and not reference_repaired:
+                            # The reference itself, repaired: the anchor of the pulled repairs.
+                            reference_repaired = True
+                            eps = _repair_rate_limits(x_ref, free_from, np.zeros_like(iterate),
+                                                      lower_free, upper_free, limits)
+                            if eps is not None:
+                                best_objective = jerk_objective(x_ref + eps)
+                        if eps is None:
+                            # Nothing meets the limits to pull toward: no rescue rounds.
+                            if round_index + 1 >= RATE_LIMITED_MAX_ROUNDS:
+                                break
+                        else:
+                            eps, best_objective, close = _pulled_repair(
+                                x_ref, free_from, iterate, eps, best_objective, lower_free,
+                                upper_free, limits)
+                            if close:
                                 break
                         if not accepted:
                             break
@@ -739,7 +873,7 @@ class JerkSmoother:
                         break
             except Exception:  # as in solve(): nothing may escape into a control loop
                 eps = None
-        if eps is None and not unreachable:
+        if eps is None and not unreachable and not reference_repaired:
             # The reference itself, repaired, when the QP gave nothing usable.
             eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
                                       lower_free, upper_free, limits)
@@ -760,25 +894,29 @@ class JerkSmoother:
         key = ('rate', num_rows, free_from, num_joints, orders)
         problem = self._problems.get(key)
         if problem is None:
-            num_free = num_rows - free_from
-            blocks = [sparse.identity(num_free * num_joints, format='csr')]
-            for order in orders:
-                # The differences of rows free_from - order .. that touch a free sample: the
-                # first ones cross the seam with the frozen rows.
-                stencil = np.diff(np.eye(order + 1), n=order, axis=0)[0]
-                rows = sparse.diags(list(stencil), list(range(order + 1)),
-                                    shape=(num_free, num_free + order)).tocsc()[:, order:]
-                blocks.append(sparse.kron(rows, sparse.identity(num_joints), format='csr'))
             settings = dict(self._settings)
             settings.update(RATE_LIMITED_OSQP_SETTINGS)
-            problem = _ShapeProblem(num_rows, free_from, num_joints, settings,
-                                    constraints=sparse.vstack(blocks, format='csc'))
+            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
+                                    orders)
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)
         return problem
+
+    def _matrices(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeMatrices:
+        """Return the fixed matrices of a shape (built once for its box and rate problems)."""
+        key = (num_rows, free_from, num_joints)
+        matrices = self._shape_matrices.get(key)
+        if matrices is None:
+            matrices = _ShapeMatrices(num_rows, free_from, num_joints)
+            self._shape_matrices[key] = matrices
+            if len(self._shape_matrices) > MAX_CACHED_SHAPES:
+                self._shape_matrices.popitem(last=False)
+        else:
+            self._shape_matrices.move_to_end(key)
+        return matrices
 
     def _time_left(self, start: float, fraction: float) -> bool:
         """Tell whether less than ``fraction`` of the time budget has been used."""
@@ -789,7 +927,8 @@ class JerkSmoother:
         key = (num_rows, free_from, num_joints)
         problem = self._problems.get(key)
         if problem is None:
-            problem = _ShapeProblem(num_rows, free_from, num_joints, self._settings)
+            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
+                                    self._settings)
             self._problems[key] = problem
             if len(self._problems) > MAX_CACHED_SHAPES:
                 self._problems.popitem(last=False)
@@ -949,6 +1088,37 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
     return eps
 
 
+def _pulled_repair(x_ref, free_from, iterate, eps, objective, lower_free, upper_free, limits):
+    """
+    Return (eps, its jerk, close): the least jerky of ``eps`` and repairs pulled toward it.
+
+    ``eps`` (N, J, jerk ``objective``) meets the box and the limits. ``close`` tells whether
+    it is at most ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate (the iterate is
+    about optimal and a little outside the limits). When it is not (the iterate's own repair
+    failed or cost much), the iterate pulled toward ``eps`` by ``1 - pull`` is repaired for
+    each of ``RATE_RESCUE_PULLS``: the feasible set is convex, so the pulled point breaks the
+    limits by at most ``pull`` times the iterate's excess, and the greedy repair gets room
+    where the iterate rides on a limit and the box at once (module docstring). The first
+    repair that succeeds (the nearest to the iterate) competes with ``eps``.
+    """
+    projected = np.clip(iterate, lower_free, upper_free)
+    positions = x_ref.copy()
+    positions[free_from:] += projected
+    target = (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(positions)
+    if objective <= target:
+        return eps, objective, True
+    anchor = eps[free_from:]
+    for pull in RATE_RESCUE_PULLS:
+        candidate = _repair_rate_limits(x_ref, free_from, anchor + pull * (projected - anchor),
+                                        lower_free, upper_free, limits)
+        if candidate is not None:
+            candidate_objective = jerk_objective(x_ref + candidate)
+            if candidate_objective < objective:
+                eps, objective = candidate, candidate_objective
+            break
+    return eps, objective, objective <= target
+
+
 def _rho_for(stiffness: float) -> float:
     """Return OSQP's rho for a problem whose reference jerk is ``stiffness`` box widths."""
     raw = RHO_GAIN * max(stiffness, 1e-12) ** RHO_POWER
@@ -958,7 +1128,7 @@ def _rho_for(stiffness: float) -> float:
 
 def _check_settings(settings: dict) -> None:
     """Raise ValueError now, not at the first solve, for an unknown or invalid OSQP setting."""
-    probe = osqp.OSQP()
+    probe = osqp.OSQP(algebra=OSQP_ALGEBRA)
     try:
         probe.setup(sparse.csc_matrix(np.ones((1, 1))), np.zeros(1),
                     sparse.csc_matrix(np.ones((1, 1))), -np.ones(1), np.ones(1), **settings)
