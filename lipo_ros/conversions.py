@@ -19,6 +19,7 @@ from lipo_ros.core.spline import knot_derivatives
 from lipo_ros.sim.jtc import JtcPoint, JtcTrajectory
 import numpy as np
 from rclpy.serialization import deserialize_message
+from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -508,6 +509,23 @@ def plan_from_joint_trajectory(msg: Union[JointTrajectory, bytes],
     if not np.all(np.isfinite(positions)):
         raise ChunkShapeError('plan has non-finite positions')
     return arrays.stamp_s + float(times[0]), dt, positions
+
+
+def clock_nanoseconds(data: bytes) -> int:
+    """
+    Return the time of a serialized rosgraph_msgs/Clock in integer nanoseconds.
+
+    The chain's /clock subscription is raw (nodes/common.ClockTimeSource): a simulator sends
+    1000 a second, and rclpy's conversion of each to a Clock and a Time object, then to an
+    rclpy Time, was most of the Python work per message. Little-endian CDR is read in place
+    (the stamp right after the encapsulation header); anything else is left to rclpy.
+    """
+    if data[:2] == CDR_LITTLE_ENDIAN_HEADER[:2] and len(data) >= 12:
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+    else:
+        stamp = deserialize_message(bytes(data), Clock).clock
+        sec, nanosec = stamp.sec, stamp.nanosec
+    return sec * NANOSECONDS + nanosec
 
 
 class CommandEncoder:

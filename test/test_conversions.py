@@ -10,9 +10,11 @@ not compared: rclpy leaves them uninitialised.
 import struct
 
 from builtin_interfaces.msg import Duration
+from hypothesis import given, settings, strategies as st
 from lipo_ros import conversions
 from lipo_ros.conversions import (chunk_from_joint_trajectory, chunk_to_joint_trajectory,
-                                  chunk_to_serialized_trajectory, CommandEncoder,
+                                  chunk_to_serialized_trajectory, clock_nanoseconds,
+                                  CommandEncoder,
                                   plan_from_joint_trajectory, PlanEncoder, seconds_to_duration,
                                   seconds_to_time, trajectory_arrays)
 from lipo_ros.core.chunk import Chunk, ChunkError, ChunkShapeError
@@ -21,6 +23,7 @@ from lipo_ros.core.spline import knot_derivatives
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
+from rosgraph_msgs.msg import Clock
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 
@@ -270,3 +273,18 @@ def test_a_zero_length_frame_id_decodes_as_rclpy_reads_it(monkeypatch, width):
         reference.header.stamp.sec, reference.header.stamp.nanosec)
     assert np.array_equal(from_bytes.positions, from_message.positions)
     assert np.array_equal(from_bytes.times_from_start_s, from_message.times_from_start_s)
+
+
+@settings(max_examples=200, deadline=None)
+@given(sec=st.integers(-2**31, 2**31 - 1), nanosec=st.integers(0, 10**9 - 1))
+def test_clock_bytes_give_the_messages_time_in_nanoseconds(sec, nanosec):
+    # The chain's /clock subscription is raw: the stamp is read from the bytes in place.
+    msg = Clock()
+    msg.clock.sec, msg.clock.nanosec = sec, nanosec
+    data = serialize_message(msg)
+    assert data[:2] == conversions.CDR_LITTLE_ENDIAN_HEADER[:2]
+    assert clock_nanoseconds(data) == sec * 10**9 + nanosec
+    # Big-endian CDR (not read in place) goes through rclpy, with the same result.
+    big_endian = b'\x00\x00\x00\x00' + struct.pack('>iI', sec, nanosec)
+    assert deserialize_message(big_endian, Clock).clock.sec == sec
+    assert clock_nanoseconds(big_endian) == sec * 10**9 + nanosec

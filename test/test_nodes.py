@@ -351,6 +351,23 @@ def test_the_one_process_chain_takes_clock_with_one_subscription(ros_env):
     assert len(recorder.commands) >= 0.9 * 0.5 * 400
 
 
+def test_the_chains_clock_is_taken_raw_and_keeps_the_time_source_contract(ros_env):
+    # rclpy's TimeSource converted every /clock to message objects and an rclpy Time on the
+    # executor thread (1 kHz from a simulator); the chain's reads the stamp from the bytes.
+    from rclpy.clock import ROSClock
+    receiver, smoother, interpolator, policy, clock, recorder = chain(ros_env)
+    subscription, = [s for s in smoother.subscriptions if s.topic_name == '/clock']
+    assert subscription.raw
+    run_for(ros_env, clock, 0.1)
+    # As rclpy's: a clock attached later starts at the last /clock time, then follows.
+    later = ROSClock()
+    smoother._time_source.attach_clock(later)
+    assert later.now().nanoseconds == clock.now.nanoseconds
+    clock.advance(0.0125)
+    for node_clock in (later, receiver.get_clock(), interpolator.get_clock()):
+        assert node_clock.now().nanoseconds == clock.now.nanoseconds
+
+
 def test_joint_states_are_kept_raw_and_decoded_only_on_demand(ros_env):
     # At 1 kHz (joint_state_broadcaster at the controller rate) converting every message cost
     # most of a core; the smoother needs a state only at start-up (or when asked).
@@ -365,6 +382,27 @@ def test_joint_states_are_kept_raw_and_decoded_only_on_demand(ros_env):
     assert ros_env.spin_until(
         lambda: list(smoother.latest_joint_state().position) == later, 5.0)
     assert list(smoother.latest_joint_state().name) == JOINTS
+
+
+@pytest.mark.parametrize('kind', ['single', 'events'])
+def test_spin_for_runs_many_callbacks_in_one_call(ros_env, kind):
+    # spin_node_main spins in slices (spin_for): spin_once returned to Python after every
+    # callback, 2000-2400 times a second at a simulator's 1 kHz /clock and joint states.
+    from lipo_ros.nodes.common import spin_for
+    from ros_helpers import make_test_executor
+    executor = make_test_executor(ros_env.context, kind)
+    node = rclpy.create_node('spin_for_probe', context=ros_env.context)
+    calls = []
+    node.create_timer(0.001, lambda: calls.append(time.monotonic()))
+    executor.add_node(node)
+    try:
+        spin_for(executor, 0.2)
+        assert len(calls) > 1
+        spin_for(executor, 0.0)   # nothing to run for: returns at once
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        executor.shutdown()
 
 
 @pytest.mark.parametrize('events', [False, True])

@@ -12,7 +12,7 @@ from typing import List
 from lipo_ros.conversions import seconds_to_duration, seconds_to_time, time_to_seconds
 from lipo_ros.core.qp import HISTORY_STEPS
 from lipo_ros.nodes.chunk_receiver import ChunkReceiver
-from lipo_ros.nodes.common import spin_node_main
+from lipo_ros.nodes.common import spin_node_main, use_clock_time_source
 from lipo_ros.nodes.interpolator import Interpolator
 from lipo_ros.nodes.smoother import make_prioritised_smoother, Smoother
 from lipo_ros.parameters import LIPO_PARAMETERS
@@ -60,16 +60,18 @@ def share_time_source(nodes: List[Node], owner: Node) -> None:
     93 % at Gazebo's 1 kHz, issue 15). The other nodes' time sources are detached (their
     /clock subscriptions destroyed) and their clocks attached to the owner's, which then sets
     every clock on each message; timers and clock jump callbacks of every node still run on
-    their own clock. Only for nodes whose use_sim_time equals the owner's (the same params
-    file): a node configured otherwise keeps its own time source. rclpy has no public
-    accessor for a node's TimeSource, hence Node._time_source.
+    their own clock. The owner's is a common.ClockTimeSource, which takes /clock as raw
+    bytes. Only for nodes whose use_sim_time equals the owner's (the same params file): a
+    node configured otherwise keeps its own time source. rclpy has no public accessor for a
+    node's TimeSource, hence Node._time_source.
     """
     sim_time = owner.get_parameter('use_sim_time').value
+    source = use_clock_time_source(owner)
     for node in nodes:
         if node is owner or node.get_parameter('use_sim_time').value != sim_time:
             continue
         node._time_source.detach_node()
-        owner._time_source.attach_clock(node.get_clock())
+        source.attach_clock(node.get_clock())
 
 
 # The default node names are this prefix and one suffix per node (lipo_smoother, ...).

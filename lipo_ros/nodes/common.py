@@ -11,6 +11,7 @@ import traceback
 from typing import Callable, Dict, Iterable, List, Optional
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from lipo_ros.conversions import clock_nanoseconds
 from lipo_ros.parameters import (BOOL, config_from_values, DOUBLE, DOUBLE_ARRAY, INT,
                                  LIPO_PARAMETERS, NODE_PARAMETERS, ParameterSpec, STRING,
                                  STRING_ARRAY)
@@ -19,6 +20,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 import rclpy
 from rclpy.clock import JumpThreshold
+from rclpy.clock_type import ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
@@ -29,6 +31,10 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, qos_profile_sensor_data,
                        QoSProfile, ReliabilityPolicy)
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future
+from rclpy.time import Time
+from rclpy.time_source import CLOCK_TOPIC, TimeSource
+from rosgraph_msgs.msg import Clock
 
 # Chunks are rare and large: reliable so none is lost on the wire, and only the newest few
 # are worth queueing (a backlog of old chunks would only be rejected as stale).
@@ -437,7 +443,76 @@ class SimTimeTimer:
         self.timer.timer_period_ns = self._period_ns
 
 
+class ClockTimeSource(TimeSource):
+    """
+    rclpy's TimeSource with /clock taken as raw bytes: one subscription sets many clocks.
+
+    The one-process chain's three clocks follow one /clock subscription (bringup
+    share_time_source). rclpy's own converts every message to a Clock and a Time message
+    object, then to an rclpy Time, before it sets each clock through its Python wrapper;
+    at a simulator's 1 kHz that Python work ran on the executor thread for every message.
+    Here the stamp is read from the bytes (conversions.clock_nanoseconds), one rclpy Time
+    is made and the clocks' handles are set directly. The rest is rclpy's: the QoS (best
+    effort, depth 1), use_sim_time switching the subscription on and off, the last time
+    given to a clock attached later.
+    """
+
+    _handles: tuple = ()
+
+    def _subscribe_to_clock_topic(self) -> None:
+        if self._clock_sub is None:
+            node = self._get_node()
+            if node is not None:
+                self._clock_sub = node.create_subscription(
+                    Clock, CLOCK_TOPIC, self._on_clock_bytes,
+                    QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT), raw=True)
+
+    def attach_clock(self, clock) -> None:
+        """Attach a ROS clock (as rclpy's) and keep its handle for the per-message set."""
+        super().attach_clock(clock)
+        self._handles = tuple(c.handle for c in self._associated_clocks)
+
+    def _on_clock_bytes(self, data: bytes) -> None:
+        time = Time(nanoseconds=clock_nanoseconds(data), clock_type=ClockType.ROS_TIME)
+        self._last_time_set = time
+        point = time._time_handle
+        for handle in self._handles:
+            # What ROSClock.set_ros_time_override does after its type check.
+            with handle:
+                handle.set_ros_time_override(point)
+
+
+def use_clock_time_source(node: Node) -> ClockTimeSource:
+    """
+    Replace ``node``'s rclpy TimeSource by a ClockTimeSource driving the same clock.
+
+    rclpy has no public accessor for a node's TimeSource, hence Node._time_source. The old
+    one's /clock subscription and its use_sim_time callback go with it.
+    """
+    old = node._time_source
+    old.detach_node()
+    node.remove_on_set_parameters_callback(old._on_parameter_event)
+    source = ClockTimeSource(node=node)
+    source.attach_clock(node.get_clock())
+    node._time_source = source
+    return source
+
+
 SPIN_TIMEOUT_S = 0.1
+
+
+def spin_for(executor, seconds: float) -> None:
+    """
+    Run ``executor``'s callbacks for ``seconds`` of wall time, in one call into it.
+
+    spin_once returns after every callback: with a simulator's /clock and joint states at
+    1 kHz the loop around it ran 2000-2400 times a second, each time rclpy.ok(), a clock
+    read and the way back into the executor. spin_until_future_complete with a future that
+    never completes stays in the executor until the timeout (rclpy's EventsExecutor: in C++,
+    the GIL released while it waits); the same wait for the SingleThreadedExecutor.
+    """
+    if seconds > 0.0:
+        executor.spin_until_future_complete(Future(), timeout_sec=seconds)
 
 
 def freeze_startup_objects() -> None:
@@ -470,7 +545,7 @@ class StopRequest:
     to be. Inside rclpy's pybind11 take (converting a message to Python) it surfaces as
     ``RuntimeError: Unable to convert call argument`` while rclpy's own handler, which shuts
     the context down from a thread of its own, has not run yet: about one Ctrl-C in ten here
-    ended in a traceback and exit status 1. A flag is read only between spin_once calls.
+    ended in a traceback and exit status 1. A flag is read only between spins.
     spin_node_main starts rclpy without its own handlers (SignalHandlerOptions.NO): they shut
     the context down at once, and the smooth stop after the first signal needs it.
     """
@@ -580,10 +655,10 @@ def spin_node_main(node_factory: Callable[..., Node], args=None) -> None:
         for node in nodes:
             executor.add_node(node)
         freeze_startup_objects()
-        # Not executor.spin(): the loop must look at the stop flag, and a bounded wait does so
-        # at least every SPIN_TIMEOUT_S (nothing wakes the wait set on a signal).
+        # Not executor.spin(): the loop must look at the stop flag, and a bounded spin does so
+        # at least every SPIN_TIMEOUT_S (nothing wakes the executor on a signal).
         while rclpy.ok() and not stop.requested:
-            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+            spin_for(executor, SPIN_TIMEOUT_S)
         if rclpy.ok():
             stop_motion_smoothly(nodes, lambda: executor.spin_once(timeout_sec=0.01))
     except (KeyboardInterrupt, ExternalShutdownException):
