@@ -25,10 +25,17 @@ Scenarios, each ``--seconds`` long:
             joint_state_broadcaster at a 1 kHz controller rate); the chain runs on
             use_sim_time, so the 400 Hz ticks are a timer in the executor. Opt-in
             (--scenarios stream,inputs1k --layouts one); targets against the stream row:
-            executor CPU <= 25 %, chunk -> plan p99 within 1.2x
+            executor CPU <= 25 %, chunk -> plan p99 within 1.2x, and the 400 Hz period kept as
+            far as sim time allows: a tick runs at the first /clock at or after its due time,
+            so its periods are whole /clock periods (2 and 3 ms at 1 kHz) and cannot equal the
+            stream row's. Kept means: ticks per sim second within 0.5 % of 400 (the rate
+            target), and period p99 on the steady clock within one /clock period of the stream
+            row's p99 (the executor adds no delay beyond the clock's granularity). The
+            period on the ROS clock is reported too.
 
 Reported per scenario and layout: executor thread CPU, interpolator achieved rate, period
-p50/p99/max (on the ROS clock in sim time), ticks with
+p50/p99/max (on the ROS clock in sim time; on the steady clock as well), ticks per second of
+the ROS clock (sim seconds in sim time), ticks with
 a gap > 5 ms (and > 3 ms), CPU per tick (thread time); chunk -> plan published (receiver
 callback entry to the return of the smoother's plan publish(), in the smoother's process),
 its stages (decode + validation, timeline incl. QP, plan message, publish), and chunk -> plan
@@ -83,12 +90,14 @@ def motion(t):
     return 0.4 * np.sin(1.2 * t + phase)
 
 
-def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False):
+def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False,
+               measure_from=None, measure_until=None, out_path=None):
     """
     Child process: publish the arm's joint state and answer chunk requests.
 
     ``publish_clock``: also publish /clock (the wall time, as a simulator running in real
-    time) at ``input_rate_hz``, the rate of the joint states too.
+    time) at ``input_rate_hz``, the rate of the joint states too. ``out_path``: write the
+    rate reached between ``measure_from`` and ``measure_until`` (monotonic) there.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -110,9 +119,12 @@ def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False):
     state = JointState(name=JOINTS)
     clock = Clock()
     published = [0]
+    in_window = [0]
 
     def publish_state():
         published[0] += 1
+        if measure_from is not None and measure_from <= time.monotonic() < measure_until:
+            in_window[0] += 1
         now_ns = time.time_ns()
         if clock_publisher is not None:
             clock.clock.sec, clock.clock.nanosec = divmod(now_ns, 10**9)
@@ -133,6 +145,10 @@ def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False):
     if publish_clock or input_rate_hz > 100:   # can this process keep the rate it was given?
         print(f'input publisher: {published[0] / (time.monotonic() - started):.0f} Hz '
               f'of {input_rate_hz:.0f} Hz', flush=True)
+    if out_path:
+        with open(out_path, 'w', encoding='utf-8') as stream:
+            json.dump({'input_rate_reached_hz': in_window[0] / (measure_until - measure_from)},
+                      stream)
     for node in [state_node] + ([policy] if policy else []):
         node.destroy_node()
     rclpy.try_shutdown()
@@ -172,6 +188,32 @@ def percentile_ms(values, q):
     return float(np.percentile(values, q) * 1e3) if len(values) else None
 
 
+def steady_tick_statistics(window):
+    """
+    Return the interpolator's TickStatistics that also keeps each tick's steady-clock time.
+
+    Under sim time the node records its periods on the ROS clock (/clock); the steady ones
+    say how late the executor ran the ticks in real time. ``behind_clock``: under sim time,
+    the system time at each tick minus its ROS time: the benchmark's /clock carries the
+    system time at its publication, so that is how long after the simulator's clock the tick
+    ran (transport + the executor's delay).
+    """
+    from lipo_ros.nodes.interpolator import TickStatistics
+
+    class SteadyTickStatistics(TickStatistics):
+        def __init__(self):
+            super().__init__(window=window)
+            self.steady = []
+            self.behind_clock = []
+
+        def record(self, wall_s, cpu_s):
+            super().record(wall_s, cpu_s)
+            self.steady.append(time.monotonic())
+            self.behind_clock.append(time.time() - wall_s)
+
+    return SteadyTickStatistics()
+
+
 def tick_summary(statistics):
     """Return an interpolator's TickStatistics summary plus the benchmark's extra numbers."""
     # One snapshot of the periods for every period number: the 400 Hz loop keeps recording
@@ -189,6 +231,16 @@ def tick_summary(statistics):
     stats['period_p999_ms'] = percentile_ms(periods, 99.9)
     stats['gaps_over_3ms'] = int(np.sum(periods > 0.003))
     stats['rate_error_percent'] = abs(stats.get('rate_hz', 0.0) - 400.0) / 400.0 * 100.0
+    steady = np.diff(np.array(getattr(statistics, 'steady', [])))
+    if steady.size:
+        stats.update({'steady_period_p50_ms': percentile_ms(steady, 50),
+                      'steady_period_p99_ms': percentile_ms(steady, 99),
+                      'steady_period_max_ms': float(np.max(steady) * 1e3),
+                      'steady_gaps_over_5ms': int(np.sum(steady > 0.005))})
+    behind = np.array(getattr(statistics, 'behind_clock', []))
+    if behind.size and np.all(np.abs(behind) < 1.0):   # sim time (wall time: monotonic)
+        stats.update({'behind_clock_p50_ms': percentile_ms(behind, 50),
+                      'behind_clock_p99_ms': percentile_ms(behind, 99)})
     return stats
 
 
@@ -280,9 +332,11 @@ def tick_cost_alone(ticks=4000, block=200):
 
 
 def wait_until(executor, monotonic_s):
-    """Spin ``executor`` until the monotonic clock reaches ``monotonic_s``."""
+    """Spin ``executor`` until the monotonic clock reaches ``monotonic_s`` (as spin_node_main)."""
+    from lipo_ros.nodes.common import spin_for, SPIN_TIMEOUT_S
+
     while time.monotonic() < monotonic_s:
-        executor.spin_once(timeout_sec=min(0.01, max(0.0, monotonic_s - time.monotonic())))
+        spin_for(executor, min(SPIN_TIMEOUT_S, monotonic_s - time.monotonic()))
 
 
 def plan_receipt_recorder(interpolator):
@@ -309,8 +363,9 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     import rclpy
     from rclpy.parameter import Parameter
 
-    from lipo_ros.nodes.common import freeze_startup_objects, make_executor, SPIN_TIMEOUT_S
-    from lipo_ros.nodes.interpolator import Interpolator, TickStatistics
+    from lipo_ros.nodes.common import (freeze_startup_objects, make_executor, spin_for,
+                                       SPIN_TIMEOUT_S)
+    from lipo_ros.nodes.interpolator import Interpolator
 
     rclpy.init()
     interpolator = Interpolator(parameter_overrides=[Parameter('joint_names', value=JOINTS)]
@@ -323,13 +378,13 @@ def run_interpolator(measure_from, measure_until, out_path, plain_executor=False
     freeze_startup_objects()   # as spin_node_main does
     deadline = measure_from
     while time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
-    interpolator.statistics = TickStatistics(window=int((measure_until - measure_from) * 480)
-                                             + 1000)
+        spin_for(executor, min(SPIN_TIMEOUT_S, deadline - time.monotonic()))
+    interpolator.statistics = steady_tick_statistics(
+        int((measure_until - measure_from) * 480) + 1000)
     cpu_start = time.process_time()
     receipts.clear()
     while time.monotonic() < measure_until:   # spun like spin_node_main
-        executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
+        spin_for(executor, min(SPIN_TIMEOUT_S, measure_until - time.monotonic()))
     stats = tick_summary(interpolator.statistics)
     stats['process_cpu_percent'] = ((time.process_time() - cpu_start)
                                     / (measure_until - measure_from) * 100.0)
@@ -550,9 +605,13 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
 
     measure_from = time.monotonic() + STARTUP_S + WARMUP_S
     measure_until = measure_from + seconds
+    rate_path = tempfile.mktemp(prefix='lipo_bench_inputs_', suffix='.json')
     children = [subprocess.Popen([sys.executable, __file__, '--role', 'policy',
                                   '--latency', str(latency_s),
-                                  '--input-rate', str(input_rate_hz)]
+                                  '--input-rate', str(input_rate_hz),
+                                  '--measure-from', repr(measure_from),
+                                  '--measure-until', repr(measure_until),
+                                  '--interpolator-out', rate_path]
                                  + (['--publish-clock'] if sim_time else [])
                                  + ['--seconds', str(measure_until + 1.0 - time.monotonic())])]
     reference_path = tempfile.mktemp(prefix='lipo_bench_reference_', suffix='.json')
@@ -577,8 +636,8 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         # Warm-up: joint state, first chunks, discovery. Then measure from a clean slate.
         wait_until(executor, measure_from)
         if interpolator is not None:
-            from lipo_ros.nodes.interpolator import TickStatistics
-            interpolator.statistics = TickStatistics(window=int(seconds * 480) + 1000)
+            interpolator.statistics = steady_tick_statistics(int(seconds * 480) + 1000)
+            ros_start_ns = interpolator.get_clock().now().nanoseconds
         probe.clear()
         receipts.clear()
         accepted_before = smoother.accepted
@@ -591,8 +650,12 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
         steal_ms_per_s = (steal_seconds() - steal_start) / seconds * 1e3
         accepted = smoother.accepted - accepted_before
         if interpolator is not None:
+            ros_s = (interpolator.get_clock().now().nanoseconds - ros_start_ns) * 1e-9
             stats = tick_summary(interpolator.statistics)
             stats['process_cpu_percent'] = cpu_percent
+            stats['ros_seconds'] = ros_s
+            stats['ticks_per_ros_s'] = (len(interpolator.statistics.steady) / ros_s
+                                        if ros_s > 0 else None)
         else:
             # The interpolator process writes its numbers when its window ends.
             while children[-1].poll() is None:
@@ -604,6 +667,10 @@ def run_scenario(name, layout, seconds, latency_s, horizon_steps, qp_max_rounds=
             stats['smoother_process_cpu_percent'] = cpu_percent
             receipts = stats.pop('plan_receipts')
         stats.update(probe.summary(receipts))
+        children[0].wait(timeout=30)
+        with open(rate_path, encoding='utf-8') as stream:
+            stats.update(json.load(stream))
+        os.unlink(rate_path)
         children[1].wait(timeout=30)
         with open(reference_path, encoding='utf-8') as stream:
             stats['reference_loop'] = json.load(stream)
@@ -782,6 +849,42 @@ def print_window_cost(results):
         print(f"  {point['scenario']:<8} {point['layout']:<11} " + '   '.join(cells))
 
 
+def input_rate_checks(row, quiet):
+    """
+    Return issue 15's targets for an inputs1k row against its layout's stream row.
+
+    (text, met) pairs: executor CPU <= 25 %; chunk -> plan p99 <= 1.2x the stream row's;
+    the 400 Hz period as far as sim time allows it (module docstring): ticks per sim second
+    within 0.5 % of 400, and period p99 on the steady clock <= the stream row's + one /clock
+    period. ``quiet`` None: the CPU target only.
+    """
+    checks = [(f"executor CPU {row['executor_cpu_percent']:.1f} % <= 25 %",
+               row['executor_cpu_percent'] <= 25.0)]
+    if quiet is None:
+        return checks
+    if row['chunk_to_plan_p99_ms'] and quiet['chunk_to_plan_p99_ms']:
+        ratio = row['chunk_to_plan_p99_ms'] / quiet['chunk_to_plan_p99_ms']
+        checks.append((f"chunk -> plan p99 {row['chunk_to_plan_p99_ms']:.3f} ms = {ratio:.2f}x "
+                       f"the stream row ({quiet['chunk_to_plan_p99_ms']:.3f} ms) <= 1.2x",
+                       ratio <= 1.2))
+    ticks = row.get('ticks_per_ros_s')
+    if ticks is not None:
+        error = abs(ticks - 400.0) / 400.0 * 100.0
+        checks.append((f'ticks per sim second {ticks:.1f} within 0.5 % of 400 ({error:.2f} %; '
+                       f"/clock reached {row.get('input_rate_reached_hz', float('nan')):.0f} "
+                       f"of {row['input_rate_hz']:.0f} Hz)", error <= 0.5))
+    steady, reference = row.get('steady_period_p99_ms'), quiet.get('period_p99_ms')
+    if steady is not None and reference is not None:
+        limit = reference + 1e3 / row['input_rate_hz']
+        checks.append((f'period p99 {steady:.3f} ms on the steady clock <= the stream row '
+                       f'p99 {reference:.3f} ms + one /clock period = {limit:.3f} ms (on the ROS '
+                       f"clock {row.get('period_p99_ms', float('nan')):.3f} ms; ticks ran "
+                       f"{row.get('behind_clock_p50_ms', float('nan')):.2f} / "
+                       f"{row.get('behind_clock_p99_ms', float('nan')):.2f} ms p50 / p99 after "
+                       'the /clock stamp)', steady <= limit))
+    return checks
+
+
 def print_input_rate_checks(results):
     """Compare each inputs1k row with the stream row of its layout (issue 15's targets)."""
     quiet = {r['layout']: r for r in results if r['scenario'] == 'stream'}
@@ -790,16 +893,8 @@ def print_input_rate_checks(results):
             continue
         print(f"\ninputs1k / {r['layout']}: /clock and /joint_states at "
               f"{r['input_rate_hz']:.0f} Hz, executor CPU {r['executor_cpu_percent']:.1f} %")
-        met = r['executor_cpu_percent'] <= 25.0
-        print(f"  {'met   ' if met else 'MISSED'} executor CPU "
-              f"{r['executor_cpu_percent']:.1f} % <= 25 %")
-        reference = quiet.get(r['layout'])
-        if reference is None or not reference['chunk_to_plan_p99_ms']:
-            continue
-        ratio = r['chunk_to_plan_p99_ms'] / reference['chunk_to_plan_p99_ms']
-        print(f"  {'met   ' if ratio <= 1.2 else 'MISSED'} chunk -> plan p99 "
-              f"{r['chunk_to_plan_p99_ms']:.3f} ms = {ratio:.2f}x the stream row "
-              f"({reference['chunk_to_plan_p99_ms']:.3f} ms) <= 1.2x")
+        for text, met in input_rate_checks(r, quiet.get(r['layout'])):
+            print(f"  {'met   ' if met else 'MISSED'} {text}")
 
 
 def main(argv=None):
@@ -840,7 +935,8 @@ def main(argv=None):
     args = parser.parse_args(argv)
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.role == 'policy':
-        run_policy(args.latency, args.seconds, args.input_rate, args.publish_clock)
+        run_policy(args.latency, args.seconds, args.input_rate, args.publish_clock,
+                   args.measure_from, args.measure_until, args.interpolator_out)
         return 0
     if args.role == 'interpolator':
         run_interpolator(args.measure_from, args.measure_until, args.interpolator_out,
