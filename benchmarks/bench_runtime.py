@@ -97,7 +97,11 @@ def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False,
 
     ``publish_clock``: also publish /clock (the wall time, as a simulator running in real
     time) at ``input_rate_hz``, the rate of the joint states too. ``out_path``: write the
-    rate reached between ``measure_from`` and ``measure_until`` (monotonic) there.
+    joint-state rate reached between ``measure_from`` and ``measure_until`` (monotonic)
+    there. Above 100 Hz /clock and the joint states each come from a thread of their own on
+    absolute deadlines at SCHED_FIFO INPUT_PRIORITY, as a simulator's clock does: from this
+    process's executor timer they reached 860-970 of 1000 Hz on the loaded machine, and the
+    400 Hz ticks, which follow /clock, inherited its gaps.
     """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -121,27 +125,63 @@ def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False,
     published = [0]
     in_window = [0]
 
+    def publish_clock_message():
+        now_ns = time.time_ns()
+        clock.clock.sec, clock.clock.nanosec = divmod(now_ns, 10**9)
+        clock_publisher.publish(clock)
+
     def publish_state():
         published[0] += 1
         if measure_from is not None and measure_from <= time.monotonic() < measure_until:
             in_window[0] += 1
         now_ns = time.time_ns()
-        if clock_publisher is not None:
-            clock.clock.sec, clock.clock.nanosec = divmod(now_ns, 10**9)
-            clock_publisher.publish(clock)
         state.header.stamp.sec, state.header.stamp.nanosec = divmod(now_ns, 10**9)
         state.position = motion(now_ns * 1e-9).tolist()
         publisher.publish(state)
 
-    state_node.create_timer(1.0 / input_rate_hz, publish_state)
+    def publish_both():
+        if clock_publisher is not None:
+            publish_clock_message()
+        publish_state()
+
+    inputs_threads = []
+    if input_rate_hz > 100:
+        import threading
+
+        from lipo_ros.realtime import set_fifo_priority, sleep_until_next_tick
+
+        sys.setswitchinterval(0.00005)   # the policy's callbacks must not hold the GIL 5 ms
+        period = 1.0 / input_rate_hz
+
+        def publish_inputs(publish, phase_s):
+            set_fifo_priority(INPUT_PRIORITY)
+            deadline = started + phase_s
+            while deadline < started + duration_s:
+                deadline = sleep_until_next_tick(deadline, period)
+                publish()
+
+        # Two sources, as in a simulation (the simulator's clock, ros2_control's
+        # joint_state_broadcaster), not in step: half a period apart, so each message wakes
+        # the chain's executor on its own (the case that costs it most).
+        inputs_threads.append(threading.Thread(target=publish_inputs, daemon=True,
+                                               args=(publish_state, 0.0)))
+        if clock_publisher is not None:
+            inputs_threads.append(threading.Thread(target=publish_inputs, daemon=True,
+                                                   args=(publish_clock_message, 0.5 * period)))
+    else:
+        state_node.create_timer(1.0 / input_rate_hz, publish_both)
     executor = SingleThreadedExecutor()
     executor.add_node(state_node)
     if policy is not None:
         executor.add_node(policy)
     started = time.monotonic()
     deadline = started + duration_s
+    for thread in inputs_threads:
+        thread.start()
     while time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.01)
+    for thread in inputs_threads:
+        thread.join()
     if publish_clock or input_rate_hz > 100:   # can this process keep the rate it was given?
         print(f'input publisher: {published[0] / (time.monotonic() - started):.0f} Hz '
               f'of {input_rate_hz:.0f} Hz', flush=True)
@@ -155,6 +195,9 @@ def run_policy(latency_s, duration_s, input_rate_hz=20.0, publish_clock=False,
 
 
 WARMUP_S = 3.0
+# SCHED_FIFO priority of the high-rate input publisher: below the 400 Hz loop's and the
+# reference loop's 50, above the chain's executor (20).
+INPUT_PRIORITY = 30
 IDLE_BEFORE_CHUNK_S = 0.05   # path_floor's idle variant (see there)
 STAGES = ('decode', 'handover', 'timeline', 'qp', 'encode', 'publish', 'other')
 STARTUP_S = 2.0   # a child process needs about 1 s to import rclpy and the nodes
@@ -871,7 +914,7 @@ def input_rate_checks(row, quiet):
     if ticks is not None:
         error = abs(ticks - 400.0) / 400.0 * 100.0
         checks.append((f'ticks per sim second {ticks:.1f} within 0.5 % of 400 ({error:.2f} %; '
-                       f"/clock reached {row.get('input_rate_reached_hz', float('nan')):.0f} "
+                       f"inputs reached {row.get('input_rate_reached_hz', float('nan')):.0f} "
                        f"of {row['input_rate_hz']:.0f} Hz)", error <= 0.5))
     steady, reference = row.get('steady_period_p99_ms'), quiet.get('period_p99_ms')
     if steady is not None and reference is not None:

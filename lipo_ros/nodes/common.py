@@ -454,7 +454,9 @@ class ClockTimeSource(TimeSource):
     Here the stamp is read from the bytes (conversions.clock_nanoseconds), one rclpy Time
     is made and the clocks' handles are set directly. The rest is rclpy's: the QoS (best
     effort, depth 1), use_sim_time switching the subscription on and off, the last time
-    given to a clock attached later.
+    given to a clock attached later. With spin_for (below): executor thread CPU 16.2-19.9 %
+    instead of 21.2-31.2 % with /clock and joint states at 1 kHz (bench_runtime inputs1k, four
+    runs side by side, README Benchmarks).
     """
 
     _handles: tuple = ()
