@@ -109,3 +109,46 @@ def test_a_large_clock_step_is_a_clock_jump(ros_env):
     assert node.clock_jumps == 1          # the existing reset path: hold the last command
     assert np.max(np.abs(dq)) < 0.001     # before the smoother's new plan: no jump either
     assert node.time_base.offset_s - ROS_MINUS_STEADY_S == pytest.approx(1.5, abs=1e-6)
+
+
+@pytest.mark.parametrize('rate_hz, lead_s', [(400.0, 0.0025), (100.0, 0.015), (200.0, 0.0085),
+                                             (400.0, 0.0)])
+def test_a_clock_jump_holds_the_last_command_without_a_step_at_any_point_lead(
+        ros_env, rate_hz, lead_s):
+    # The last command was the trajectory at the previous tick + the point lead; the follower
+    # was reset at the new tick's time, so the guard placed it (lead - period) too early and
+    # the first command after the jump moved a lead's worth of motion in one period (review:
+    # 8.9 mm at 100 Hz with a 15 ms lead, the README's jtc_window setting; a frozen tick with
+    # no lead). Here j1 moves at 1 rad/s when the system clock steps +1.5 s.
+    period = 1.0 / rate_hz
+    node = Interpolator(context=ros_env.context, parameter_overrides=[
+        Parameter('joint_names', value=JOINTS), Parameter('realtime_thread', value=False),
+        Parameter('rate_hz', value=rate_hz), Parameter('point_time_from_start_s', value=lead_s),
+        Parameter('velocity_limit_rad_s', value=[2.0, 2.0, 2.0]),
+        Parameter('acceleration_limit_rad_s2', value=[20.0, 20.0, 20.0])])
+    ros_env.add_node(node)
+    steady = [STEADY_START_S]
+    node.steady_clock = lambda: steady[0]
+    commands = []
+    jump_tick = int(round(0.5 / period))
+    for k in range(int(round(1.0 / period))):
+        steady[0] += period
+        ros_s = steady[0] + ROS_MINUS_STEADY_S + (1.5 if k >= jump_tick else 0.0)
+        node._tick(Time(nanoseconds=int(round(ros_s * 1e9))))
+        if k == 0:
+            times = PLAN_DT * np.arange(int(60.0 / PLAN_DT))
+            positions = np.zeros((times.size, len(JOINTS)))
+            positions[:, 0] = np.where(times < 0.2, 2.5 * times ** 2, times - 0.1)   # 1 rad/s
+            node.submit_plan(ros_s - 0.1, PLAN_DT, positions, now_s=ros_s)
+        elif node.last_command is not None:
+            commands.append((node.last_command[1][0], node.last_command[2][0]))
+    assert node.clock_jumps == 1
+    q, qd = (np.array(c) for c in zip(*commands))
+    assert qd[jump_tick - 2] == pytest.approx(1.0, abs=1e-6)     # moving when the clock steps
+    # Every command moves by what its velocity says, the jump included: the trapezoid, up to
+    # what an acceleration changing by at most 2a within one period adds (h^2 2a / 12).
+    residual = np.diff(q) - 0.5 * (qd[1:] + qd[:-1]) * period
+    allowed = period ** 2 * 2 * 20.0 / 12 + 1e-6
+    assert np.max(np.abs(residual)) <= allowed, (np.argmax(np.abs(residual)), residual.min())
+    # Within the acceleration limit per tick (to the rounding of epoch-size times: 1e-4).
+    assert np.max(np.abs(np.diff(qd))) <= 20.0 * period * (1 + 1e-4)

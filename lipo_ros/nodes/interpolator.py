@@ -512,9 +512,16 @@ class Interpolator(Node):
                 return
             q = self.last_command[1]
             self.clock_jumps += 1
-            self.follower.reset(now_s, q)
+            # The last command was the trajectory at the previous tick + the point lead: on
+            # the new time line it sits one period before the next tick's sample (now + lead).
+            # Reset at now instead, the guard placed it (lead - period) too early, and the
+            # first command after the jump moved a lead's worth of motion in one period
+            # (review: 4.9 mm at 100 Hz with a 15 ms lead; a frozen tick without a lead).
+            anchor_s = now_s + self._point_lead_s - 1.0 / self.rate_hz
+            self.follower.reset(anchor_s, q)
             # A hold plan, so the stream goes on (a reset follower has no plan to sample).
-            self.follower.set_plan(now_s, now_s, 1.0 / self.rate_hz, np.repeat(q[None, :], 2, 0))
+            self.follower.set_plan(anchor_s, anchor_s, 1.0 / self.rate_hz,
+                                   np.repeat(q[None, :], 2, 0))
             self._last_sample_s = -math.inf
         self.get_logger().warning(f'clock jumped to {now_s:.3f} s: holding the last command '
                                   'until the re-anchored plan arrives')
