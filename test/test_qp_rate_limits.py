@@ -206,18 +206,22 @@ def test_at_most_one_round_on_the_rate_limited_problem():
     smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
     box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
     round_iterations = qp.DEFAULT_OSQP_SETTINGS['max_iter']
-    dropped = 0
+    dropped = box_answers = 0
     for x_ref, free_from, lower, upper, step, second in bench_qp.rate_limited_instances(
             rng, 260):
         result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
         assert not result.used_fallback
+        # The box-only problem is solved first (its answer is taken where it meets the
+        # limits): its iterations, then at most one round on the rate-limited problem.
+        box = box_only.solve(x_ref, free_from, lower, upper)
         if result.status == 'solved':
-            assert result.iterations == round_iterations
+            assert result.iterations - box.iterations in (0, round_iterations)
+            box_answers += result.iterations == box.iterations
         else:
             dropped += 1
-            box = box_only.solve(x_ref, free_from, lower, upper)
             assert result.iterations - box.iterations <= round_iterations
     assert dropped >= 40
+    assert box_answers < 260 - dropped
 
 
 def _relaxed_instances(rng, count):
@@ -411,7 +415,8 @@ def test_new_limit_values_reuse_the_problem_and_other_limit_orders_set_one_up(mo
             assert (result.status, result.iterations) == (reference.status,
                                                           reference.iterations)
             np.testing.assert_array_equal(result.eps, reference.eps)
-    assert kept_setups == [[2], [], []]
+    # Set up once (where the box-only answer meets the velocity limit, not yet).
+    assert sum(kept_setups, []) == [2]
     assert ('rate', 53, 10, 7, (1,)) in smoother._problems
 
 
@@ -450,8 +455,10 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
     assert result.objective == jerk_objective(x_ref + result.eps)
     assert optimum <= result.objective <= worst_ratio * optimum
-    # Rescue rounds until the answer is close to the iterate (here three), not all four.
-    assert result.iterations == rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    # The box-only problem first (its answer breaks the limits), then rescue rounds until the
+    # answer is close to the iterate (here three), not all four.
+    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(*instance[:4])
+    assert result.iterations - box.iterations == rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
 
 
 def test_pulled_repairs_keep_an_answer_that_is_already_close():
@@ -481,7 +488,8 @@ def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
     monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))
     result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
     assert result.status == 'solved'
-    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    # One round of the box-only problem first (the budget stops its rounds too), one of this.
+    assert result.iterations == 2 * qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert limit_excess(instance[0] + result.eps, instance[1], *instance[4:]) <= 0.0
 
 
@@ -489,13 +497,149 @@ def test_set_up_matrices_are_kept_for_the_most_recent_shapes():
     smoother = JerkSmoother()
     delays = range(qp.MAX_CACHED_SHAPES + 1)
     for delay in delays:
-        smoother.prepare(53, HISTORY_STEPS + 1 + delay, 2)
-    first = smoother._matrices(53, HISTORY_STEPS + 1 + delays[-1], 2)
+        smoother.prepare(100, HISTORY_STEPS + 1 + delay, 2)
+    first = smoother._matrices(100, HISTORY_STEPS + 1 + delays[-1], 2)
     assert len(smoother._shape_matrices) == qp.MAX_CACHED_SHAPES
-    assert (53, HISTORY_STEPS + 1, 2) not in smoother._shape_matrices    # the oldest went
+    assert (100, HISTORY_STEPS + 1, 2) not in smoother._shape_matrices    # the oldest went
     # A look-up makes a shape the most recent: the next new one evicts another.
-    smoother._matrices(53, HISTORY_STEPS + 2, 2)
-    smoother.prepare(53, 50, 2)
-    assert (53, HISTORY_STEPS + 2, 2) in smoother._shape_matrices
-    assert (53, HISTORY_STEPS + 3, 2) not in smoother._shape_matrices
-    assert smoother._matrices(53, HISTORY_STEPS + 1 + delays[-1], 2) is first
+    smoother._matrices(100, HISTORY_STEPS + 2, 2)
+    smoother.prepare(100, 90, 2)
+    assert (100, HISTORY_STEPS + 2, 2) in smoother._shape_matrices
+    assert (100, HISTORY_STEPS + 3, 2) not in smoother._shape_matrices
+    assert smoother._matrices(100, HISTORY_STEPS + 1 + delays[-1], 2) is first
+
+
+@pytest.mark.parametrize('family', ['gripper step', 'ACT mix'])
+def test_rate_limits_that_do_not_bind_keep_the_gap_target(family):
+    # Review Q1 (2026-12-18): limits at 10x the example ones never bind on these transitions,
+    # so the rate-limited optimum is the box optimum. solve() reaches it within 0.32 %
+    # (certificate); the rate-limited path alone (one 34-iteration round, repaired, no
+    # certificate) left up to 2.3 % (gripper step) and 4.7 % (ACT mix). The box-only answer
+    # is now taken where it meets the limits.
+    rng = np.random.default_rng(3)
+    smoother = JerkSmoother(time_limit_s=None)
+    gaps = []
+    for _ in range(30):
+        x_ref, free_from, lower, upper = bench_qp.transition_instance(rng, family)
+        joints = x_ref.shape[1]
+        exact = bench_qp.ExactSolver(x_ref.shape[0], free_from, joints)
+        best = jerk_objective(x_ref + exact.solve(x_ref, free_from, lower, upper))
+        step = np.full(joints, 10 * 2.0 / 30.0)
+        second = np.full(joints, 10 * 20.0 / 30.0 ** 2)
+        result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
+        assert result.status == 'solved'
+        assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+        assert_box_and_frozen(result, free_from, lower, upper)
+        gaps.append((result.objective - best) / best)
+    assert max(gaps) <= qp.GAP_TARGET, f'worst gap {max(gaps):.4f}'
+
+
+def test_a_box_answer_that_meets_the_limits_is_returned_with_its_certificate():
+    rng = np.random.default_rng(4)
+    x_ref, free_from, lower, upper = bench_qp.transition_instance(rng, 'ACT mix')
+    joints = x_ref.shape[1]
+    box = JerkSmoother().solve(x_ref, free_from, lower, upper)
+    loose = JerkSmoother().solve_rate_limited(x_ref, free_from, lower, upper,
+                                              np.full(joints, 10.0), np.full(joints, 10.0))
+    np.testing.assert_array_equal(loose.eps, box.eps)
+    assert (loose.status, loose.iterations, loose.gap_bound) == ('solved', box.iterations,
+                                                                 box.gap_bound)
+    # Limits the box answer breaks: the rate-limited path after it, the limits hold.
+    broken = solved = 0
+    for x_ref, free_from, lower, upper, step, second in bench_qp.rate_limited_instances(
+            rng, 40):
+        box = JerkSmoother().solve(x_ref, free_from, lower, upper)
+        if limit_excess(x_ref + box.eps, free_from, step, second) <= 0.0:
+            continue
+        broken += 1
+        result = JerkSmoother().solve_rate_limited(x_ref, free_from, lower, upper, step,
+                                                   second)
+        if result.status == 'solved':
+            solved += 1
+            assert result.iterations > box.iterations
+            assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+        else:       # infeasible limits: the box-only answer, solved once
+            assert result.status == 'solved_without_rate_limits'
+            np.testing.assert_array_equal(result.eps, box.eps)
+    assert broken >= 10 and solved >= 3, (broken, solved)
+
+
+def _count_setups(monkeypatch):
+    setups = []
+    original = qp._ShapeProblem.__init__
+
+    def counting(self, *args, **kwargs):
+        setups.append(1)
+        original(self, *args, **kwargs)
+
+    monkeypatch.setattr(qp._ShapeProblem, '__init__', counting)
+    return setups
+
+
+def test_a_tick_preparing_more_shapes_than_the_cache_holds_does_not_set_them_up_again(
+        monkeypatch):
+    # Review Q3 (2026-12-18): a Timeline tick prepares 4 problems per delay window (two chunk
+    # lengths, box and rate-limited); from 9 delays on (36 > the old bound of 32) the LRU
+    # missed on every access of that cycle and every tick set all 36-44 problems up again
+    # (33-42 ms of CPU per tick on the smoother's executor thread).
+    smoother = JerkSmoother(time_limit_s=0.02)
+    setups = _count_setups(monkeypatch)
+
+    def tick(delays):
+        for delay in delays:
+            for steps in (50, 49):
+                smoother.prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, 7, (1, 2))
+
+    tick(range(5, 14))
+    first = len(setups)
+    tick(range(5, 14))
+    assert first == 36
+    assert len(setups) == first, f'{len(setups) - first} set-ups in the second tick'
+    # A caller that prepares more reserves room for them: 25 delays, 100 problems.
+    smoother.reserve_shapes(100 + qp.MAX_CACHED_SHAPES)
+    tick(range(5, 30))
+    first = len(setups)
+    tick(range(5, 30))
+    assert len(setups) == first
+    smoother.reserve_shapes(1)      # the bound only grows
+    tick(range(5, 30))
+    assert len(setups) == first
+
+
+def test_a_steady_timeline_tick_sets_up_nothing_after_the_first(monkeypatch):
+    # End to end (review/timeline_thrash.py): a policy slowing from 0.1 to 0.45 s latency
+    # widens the delay windows a tick prepares to 19 set-ups; before, 10 Timeline ticks then
+    # set up 34-46 problems each (up to 42 ms of CPU per tick). Now only the first of them.
+    from lipo_ros.core import timeline
+    from lipo_ros.core.config import LipoConfig
+    from lipo_ros.offline import OfflineRunner, RecordedChunk
+
+    dt = 1.0 / 30.0
+    rng = np.random.default_rng(0)
+    phase = np.arange(7) * 0.7
+    chunks = []
+    for k in range(24):
+        obs = 0.5 + k * 10 * dt
+        t = (obs + dt * np.arange(50))[:, None]
+        actions = 0.3 * np.sin(1.3 * t + phase) + rng.uniform(-0.02, 0.02, 7)
+        chunks.append(RecordedChunk(arrival_s=obs + (0.45 if k >= 8 else 0.1), obs_s=obs,
+                                    positions=actions))
+    setups = _count_setups(monkeypatch)
+    per_tick = []
+    original_tick = timeline.Timeline.tick
+
+    def counted_tick(self, t):
+        before = len(setups)
+        result = original_tick(self, t)
+        per_tick.append(len(setups) - before)
+        return result
+
+    monkeypatch.setattr(timeline.Timeline, 'tick', counted_tick)
+    config = LipoConfig(joint_names=tuple(f'j{i}' for i in range(1, 8)),
+                        solver_time_limit_s=0.02, velocity_limit_rad_s=(2.0,) * 7,
+                        acceleration_limit_rad_s2=(20.0,) * 7)
+    result = OfflineRunner(config).run_recorded(chunks)
+    assert len(result.accepted) == 24
+    busy = [count for count in per_tick if count]
+    assert len(per_tick) > 200
+    assert len(busy) == 1, busy

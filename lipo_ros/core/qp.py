@@ -296,8 +296,12 @@ UNREACHABLE_TOLERANCE_RAD = 1e-12
 # set-up here), and the method is measured on this one (QDLDL; the Ctrl-C flag below is its).
 OSQP_ALGEBRA = 'builtin'
 
-# Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
-MAX_CACHED_SHAPES = 32
+# OSQP problems (and shape matrices) kept set up at once, at least: a timeline's tick prepares
+# 4 problems per delay window it may pose (2 chunk lengths x box and rate-limited) and raises
+# the bound to what one tick prepares plus this (``JerkSmoother.reserve_shapes``), so that a
+# tick never evicts what it prepares itself (module docstring: the set-up cache). About 0.3 MB
+# per problem at 50 x 7, 0.6 MB at 100 x 8 (resident memory, measured).
+MAX_CACHED_SHAPES = 64
 
 # OSQP statuses whose iterate is used: converged, converged loosely, or the budget is spent.
 _ACCEPTED_STATUSES = frozenset({
@@ -620,6 +624,17 @@ class JerkSmoother:
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
         self._shape_matrices: 'OrderedDict[tuple, _ShapeMatrices]' = OrderedDict()
+        self._cache_capacity = MAX_CACHED_SHAPES
+
+    def reserve_shapes(self, count: int) -> None:
+        """
+        Keep at least ``count`` problems set up at once (the least recently used go beyond).
+
+        A caller that prepares N problems in a cycle reserves N (plus what it solves besides):
+        an LRU smaller than the cycle misses on every access and sets every problem up again.
+        The bound only grows; memory is used only by problems actually set up.
+        """
+        self._cache_capacity = max(self._cache_capacity, int(count))
 
     def prepare(self, num_rows: int, free_from: int, num_joints: int,
                 rate_limit_orders=()) -> None:
@@ -809,6 +824,21 @@ class JerkSmoother:
         # No repair can succeed where a relaxation of the problem has no solution: then the
         # box-only problem at once, without a round on this one (see the module docstring).
         unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
+        # The box-only optimum first: where it meets the limits it is the rate-limited optimum
+        # too (constraints it satisfies cannot change it), with the box path's certificate;
+        # the rate path's round and repair left up to 5 % there (module docstring). Where the
+        # limits are unreachable it is the answer without them.
+        box = self.solve(x_ref, free_from, lower, upper)
+        # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
+        room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
+                for order, limit in limits.items()}
+        if (not unreachable and box.status == 'solved'
+                and not _rate_excess_rows(x_ref + box.eps, free_from, limits, room).any()):
+            return SmoothResult(eps=box.eps, status='solved', used_fallback=False,
+                                solve_time_s=time.perf_counter() - start,
+                                iterations=box.iterations, objective=box.objective,
+                                gap_bound=box.gap_bound)
+        iterations = box.iterations
         if half_width > 0.0 and not unreachable:
             scale = 1.0 / half_width
             lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
@@ -880,13 +910,11 @@ class JerkSmoother:
         if eps is None:
             # No point meets the box and the limits from this start (the frozen samples or the
             # reference break them by more than the box can fix): the limits are dropped.
-            result = self.solve(x_ref, free_from, lower, upper)
-            if result.used_fallback:
-                return result
-            return SmoothResult(eps=result.eps, status='solved_without_rate_limits',
+            if box.used_fallback:
+                return box
+            return SmoothResult(eps=box.eps, status='solved_without_rate_limits',
                                 used_fallback=False, solve_time_s=time.perf_counter() - start,
-                                iterations=iterations + result.iterations,
-                                objective=result.objective)
+                                iterations=iterations, objective=box.objective)
         return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
 
     def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
@@ -899,7 +927,7 @@ class JerkSmoother:
             problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
                                     orders)
             self._problems[key] = problem
-            if len(self._problems) > MAX_CACHED_SHAPES:
+            if len(self._problems) > self._cache_capacity:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)
@@ -912,7 +940,7 @@ class JerkSmoother:
         if matrices is None:
             matrices = _ShapeMatrices(num_rows, free_from, num_joints)
             self._shape_matrices[key] = matrices
-            if len(self._shape_matrices) > MAX_CACHED_SHAPES:
+            if len(self._shape_matrices) > self._cache_capacity:
                 self._shape_matrices.popitem(last=False)
         else:
             self._shape_matrices.move_to_end(key)
@@ -930,7 +958,7 @@ class JerkSmoother:
             problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
                                     self._settings)
             self._problems[key] = problem
-            if len(self._problems) > MAX_CACHED_SHAPES:
+            if len(self._problems) > self._cache_capacity:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)

@@ -24,7 +24,7 @@ from .chunk import (Chunk, ChunkError, ChunkJumpError, FutureChunkError, Holding
 from .config import LipoConfig
 from .plan import (DEFAULT_STOP_ACCELERATION_RAD_S2, minimum_jerk_ramp, Plan, ramp_duration_s,
                    RateLimits, stop_tail)
-from .qp import HISTORY_STEPS, JerkSmoother, SmoothResult
+from .qp import HISTORY_STEPS, JerkSmoother, MAX_CACHED_SHAPES, SmoothResult
 from .reference import build_reference
 from .resample import resample_by_fraction
 from .task_space import MM_PER_M, TaskSpaceBound
@@ -552,12 +552,19 @@ class Timeline:
         highest = self._commit_step_after(max(latencies) + horizon) + 1
         delays = range(max(config.delay_steps, lowest), max(config.delay_steps, highest) + 1)
         joints = int(np.count_nonzero(config.smoothed_joint_mask))
-        for delay in delays:
-            # On the grid the chunk keeps its length; resampled onto it, it loses one step.
-            for steps in (config.chunk_length_steps, config.chunk_length_steps - 1):
-                if delay + config.min_blend_steps <= steps - 2:
-                    prepare(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1, joints,
-                            self._rate_limit_orders())
+        orders = self._rate_limit_orders()
+        # On the grid the chunk keeps its length; resampled onto it, it loses one step.
+        shapes = [(HISTORY_STEPS + steps, HISTORY_STEPS + delay + 1) for delay in delays
+                  for steps in (config.chunk_length_steps, config.chunk_length_steps - 1)
+                  if delay + config.min_blend_steps <= steps - 2]
+        reserve = getattr(self._smoother, 'reserve_shapes', None)
+        if reserve is not None:
+            # All of them must fit in the smoother's cache at once, or the LRU evicts each one
+            # before the next tick asks for it again and every tick sets all of them up
+            # (review Q3: 36-44 set-ups, 33-42 ms of CPU per tick from 9 delays on).
+            reserve(len(shapes) * (2 if orders else 1) + MAX_CACHED_SHAPES)
+        for num_rows, free_from in shapes:
+            prepare(num_rows, free_from, joints, orders)
 
     # ---------------------------------------------------------------------- operator hold
     def hold(self, t: float) -> Plan:
