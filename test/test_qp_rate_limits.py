@@ -455,10 +455,11 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
     assert result.objective == jerk_objective(x_ref + result.eps)
     assert optimum <= result.objective <= worst_ratio * optimum
-    # The box-only problem first (its answer breaks the limits), then rescue rounds until the
-    # answer is close to the iterate (here three), not all four.
+    # Box-only rounds first (until one breaks the limits), then rescue rounds until the answer
+    # is close to the iterate (here three), not all four.
     box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(*instance[:4])
-    assert result.iterations - box.iterations == rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    box_iterations = result.iterations - rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert qp.DEFAULT_OSQP_SETTINGS['max_iter'] <= box_iterations <= box.iterations
 
 
 def test_pulled_repairs_keep_an_answer_that_is_already_close():

@@ -201,6 +201,40 @@ limit somewhere, by a little), at the default 20 ms budget:
   3.9-10.8 against 5.0-7.9: other processes' slices; piqp's 6.0-13.1), start-up median
   1.01-1.51 against 1.09-1.56, unprepared median 2.2-3.2 against 5.9-8.8 ms, fallbacks 0,
   limit excess 0, max gap 0.42-0.80 % against 0.51-429 %.
+* The box-only answer first (review Q1, 2026-12-18). Limits that never bind made the answer
+  worse: at 10x the example limits (never reached) the rate path (one round, repaired, no
+  certificate) missed the 1 % target on 56 of 300 QPs (review/qp_loose_limits.py; worst 5.1 %,
+  an arm at rest, ramping or holding, gripper steps) where ``solve()`` reached 0.32 %. Now
+  ``solve_rate_limited`` runs the box path's rounds first; where its answer meets every limit
+  (with ``REPAIR_MARGIN_RAD`` to spare, the seam included) it is the rate-limited optimum too
+  (constraints the box optimum satisfies cannot change it) and is returned with its
+  certificate; an uncertified round whose answer already breaks a limit ends the box rounds
+  (more of them would be wasted: with all of them the limits-on CPU p99 was 1.89 / 1.98
+  against 1.25 / 1.45 ms, two runs), and the rate path runs as before. Where the limits are
+  unreachable the box answer is the answer without them (solved once, as before); where the
+  repair fails after a cut-short box solve, the box problem is solved again in full. That
+  repro: 0 of 300 over 1 % at x1.5 / x3 / x10, worst 0.32 % (the box path's own). Side by side
+  with main (bench_qp ``--limits-only``, 300 QPs, seeds 0 / 1 / 2, the two interleaved in each
+  run, nice 0, load average 3.6-4.2: a mutation run on one core), example limits: stream median
+  1.06 / 0.97 / 0.95 against 1.14 / 1.07 / 1.02 ms (0.90-0.93x; the box answer meets the
+  limits on many of them), CPU p99 2.11 / 2.37 / 2.07 against 1.88 / 1.93 / 1.78 ms (+0.2-0.45
+  ms: the QPs that pay a box round before the rate path; over the 2 ms target now), max gap
+  0.28 / 0.43 / 0.26 % against 0.42 / 0.51 / 0.80 %, fallbacks 0, limit excess 0, limits
+  dropped the same (78 / 77 / 85). Limits at 10x (seeds 0 / 1): median 0.95 / 0.89 against
+  1.09 / 1.04 ms, CPU p99 1.71 / 1.47 against 1.57 / 1.37 ms, max gap 0.12 / 0.12 % against
+  0.48 / 0.51 %. Not tried for lack of time: deciding from the reference whether to try the
+  box answer first (at the example limits 252-259 of 300 references break a limit, yet the box
+  answer is taken on many of them).
+* The set-up cache (review Q3, 2026-12-18). ``Timeline`` prepares, every tick, 4 problems per
+  delay window its latencies can give (two chunk lengths, box and rate-limited); with the LRU
+  bound at 32 problems, from 9 delay windows on every access of that cycle missed and every
+  tick set all 36-44 problems up again (33-42 ms of CPU per tick on the smoother's thread;
+  review/timeline_thrash.py, a policy slowing from 0.1 to 0.45 s: 10 ticks with 380 set-ups,
+  up to 42 ms). Now the bound is ``MAX_CACHED_SHAPES`` (64) and ``reserve_shapes`` raises it:
+  the timeline reserves what one tick prepares plus 64, so a tick never evicts what it
+  prepares (that run: one tick with 19 set-ups, 28 ms, then none). A problem takes about 0.3
+  MB resident at 50 x 7 and 0.6 MB at 100 x 8 (measured), so only a latency spread over many
+  delay windows costs memory, and only for the problems it actually sets up.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -667,6 +701,15 @@ class JerkSmoother:
         (shapes, NaN/inf, ``free_from`` out of range, a box that does not contain 0); a solver
         problem never raises, it returns eps = 0 with a ``fallback_<reason>`` status.
         """
+        return self._solve_box(x_ref, free_from, eps_lower, eps_upper)
+
+    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None):
+        """
+        Solve the box-only problem (``solve``); ``keep_going(eps)`` may end the rounds early.
+
+        After each uncertified round ``keep_going`` gets the best projected eps so far (N, J);
+        False stops the rounds there (the answer is then the best iterate, as at the budget).
+        """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
         free_from = int(free_from)
@@ -729,6 +772,10 @@ class JerkSmoother:
                 break
             if certificate.certified(GAP_TARGET, ABSOLUTE_GAP_FRACTION * reference_objective):
                 break
+            if keep_going is not None:
+                eps[free_from:] = certificate.best_eps
+                if not keep_going(eps):
+                    break
             # Another round only if it fits in the budget (rounds take about the same time).
             if self.time_limit_s is not None and (
                     2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
@@ -804,7 +851,9 @@ class JerkSmoother:
         reference or the frozen samples break the limits by more than the box can fix;
         ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
         problem is solved instead and the status says ``solved_without_rate_limits``: the
-        bounds on eps still hold, the rate limits do not.
+        bounds on eps still hold, the rate limits do not. The box-only problem is solved first
+        in any case: where its answer meets the limits it is the answer (with its
+        ``gap_bound``); ``iterations`` counts its rounds and the rate-limited ones.
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
@@ -828,10 +877,21 @@ class JerkSmoother:
         # too (constraints it satisfies cannot change it), with the box path's certificate;
         # the rate path's round and repair left up to 5 % there (module docstring). Where the
         # limits are unreachable it is the answer without them.
-        box = self.solve(x_ref, free_from, lower, upper)
         # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
         room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
                 for order, limit in limits.items()}
+        cut_short = []
+
+        def meets_limits(box_eps):
+            # Where an uncertified round's answer already breaks the limits, more box rounds
+            # are wasted on the rate-limited path (module docstring: CPU p99).
+            if _rate_excess_rows(x_ref + box_eps, free_from, limits, room).any():
+                cut_short.append(True)
+                return False
+            return True
+
+        box = self._solve_box(x_ref, free_from, lower, upper,
+                              None if unreachable else meets_limits)
         if (not unreachable and box.status == 'solved'
                 and not _rate_excess_rows(x_ref + box.eps, free_from, limits, room).any()):
             return SmoothResult(eps=box.eps, status='solved', used_fallback=False,
@@ -910,6 +970,11 @@ class JerkSmoother:
         if eps is None:
             # No point meets the box and the limits from this start (the frozen samples or the
             # reference break them by more than the box can fix): the limits are dropped.
+            if cut_short:
+                # The limits are dropped: the box-only answer with all its rounds.
+                iterations -= box.iterations
+                box = self.solve(x_ref, free_from, lower, upper)
+                iterations += box.iterations
             if box.used_fallback:
                 return box
             return SmoothResult(eps=box.eps, status='solved_without_rate_limits',
