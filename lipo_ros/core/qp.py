@@ -201,6 +201,40 @@ limit somewhere, by a little), at the default 20 ms budget:
   3.9-10.8 against 5.0-7.9: other processes' slices; piqp's 6.0-13.1), start-up median
   1.01-1.51 against 1.09-1.56, unprepared median 2.2-3.2 against 5.9-8.8 ms, fallbacks 0,
   limit excess 0, max gap 0.42-0.80 % against 0.51-429 %.
+* The box-only answer first (review Q1, 2026-12-18). Limits that never bind made the answer
+  worse: at 10x the example limits (never reached) the rate path (one round, repaired, no
+  certificate) missed the 1 % target on 56 of 300 QPs (review/qp_loose_limits.py; worst 5.1 %,
+  an arm at rest, ramping or holding, gripper steps) where ``solve()`` reached 0.32 %. Now
+  ``solve_rate_limited`` runs the box path's rounds first; where its answer meets every limit
+  (with ``REPAIR_MARGIN_RAD`` to spare, the seam included) it is the rate-limited optimum too
+  (constraints the box optimum satisfies cannot change it) and is returned with its
+  certificate; an uncertified round whose answer already breaks a limit ends the box rounds
+  (more of them would be wasted: with all of them the limits-on CPU p99 was 1.89 / 1.98
+  against 1.25 / 1.45 ms, two runs), and the rate path runs as before. Where the limits are
+  unreachable the box answer is the answer without them (solved once, as before); where the
+  repair fails after a cut-short box solve, the box problem is solved again in full. That
+  repro: 0 of 300 over 1 % at x1.5 / x3 / x10, worst 0.32 % (the box path's own). Side by side
+  with main (bench_qp ``--limits-only``, 300 QPs, seeds 0 / 1 / 2, the two interleaved in each
+  run, nice 0, load average 3.6-4.2: a mutation run on one core), example limits: stream median
+  1.06 / 0.97 / 0.95 against 1.14 / 1.07 / 1.02 ms (0.90-0.93x; the box answer meets the
+  limits on many of them), CPU p99 2.11 / 2.37 / 2.07 against 1.88 / 1.93 / 1.78 ms (+0.2-0.45
+  ms: the QPs that pay a box round before the rate path; over the 2 ms target now), max gap
+  0.28 / 0.43 / 0.26 % against 0.42 / 0.51 / 0.80 %, fallbacks 0, limit excess 0, limits
+  dropped the same (78 / 77 / 85). Limits at 10x (seeds 0 / 1): median 0.95 / 0.89 against
+  1.09 / 1.04 ms, CPU p99 1.71 / 1.47 against 1.57 / 1.37 ms, max gap 0.12 / 0.12 % against
+  0.48 / 0.51 %. Not tried for lack of time: deciding from the reference whether to try the
+  box answer first (at the example limits 252-259 of 300 references break a limit, yet the box
+  answer is taken on many of them).
+* The set-up cache (review Q3, 2026-12-18). ``Timeline`` prepares, every tick, 4 problems per
+  delay window its latencies can give (two chunk lengths, box and rate-limited); with the LRU
+  bound at 32 problems, from 9 delay windows on every access of that cycle missed and every
+  tick set all 36-44 problems up again (33-42 ms of CPU per tick on the smoother's thread;
+  review/timeline_thrash.py, a policy slowing from 0.1 to 0.45 s: 10 ticks with 380 set-ups,
+  up to 42 ms). Now the bound is ``MAX_CACHED_SHAPES`` (64) and ``reserve_shapes`` raises it:
+  the timeline reserves what one tick prepares plus 64, so a tick never evicts what it
+  prepares (that run: one tick with 19 set-ups, 28 ms, then none). A problem takes about 0.3
+  MB resident at 50 x 7 and 0.6 MB at 100 x 8 (measured), so only a latency spread over many
+  delay windows costs memory, and only for the problems it actually sets up.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -296,8 +330,12 @@ UNREACHABLE_TOLERANCE_RAD = 1e-12
 # set-up here), and the method is measured on this one (QDLDL; the Ctrl-C flag below is its).
 OSQP_ALGEBRA = 'builtin'
 
-# Problem shapes kept set up at once; a timeline uses one or a few (delay windows vary).
-MAX_CACHED_SHAPES = 32
+# OSQP problems (and shape matrices) kept set up at once, at least: a timeline's tick prepares
+# 4 problems per delay window it may pose (2 chunk lengths x box and rate-limited) and raises
+# the bound to what one tick prepares plus this (``JerkSmoother.reserve_shapes``), so that a
+# tick never evicts what it prepares itself (module docstring: the set-up cache). About 0.3 MB
+# per problem at 50 x 7, 0.6 MB at 100 x 8 (resident memory, measured).
+MAX_CACHED_SHAPES = 64
 
 # OSQP statuses whose iterate is used: converged, converged loosely, or the budget is spent.
 _ACCEPTED_STATUSES = frozenset({
@@ -620,6 +658,17 @@ class JerkSmoother:
         self._settings = settings
         self._problems: 'OrderedDict[tuple, _ShapeProblem]' = OrderedDict()
         self._shape_matrices: 'OrderedDict[tuple, _ShapeMatrices]' = OrderedDict()
+        self._cache_capacity = MAX_CACHED_SHAPES
+
+    def reserve_shapes(self, count: int) -> None:
+        """
+        Keep at least ``count`` problems set up at once (the least recently used go beyond).
+
+        A caller that prepares N problems in a cycle reserves N (plus what it solves besides):
+        an LRU smaller than the cycle misses on every access and sets every problem up again.
+        The bound only grows; memory is used only by problems actually set up.
+        """
+        self._cache_capacity = max(self._cache_capacity, int(count))
 
     def prepare(self, num_rows: int, free_from: int, num_joints: int,
                 rate_limit_orders=()) -> None:
@@ -651,6 +700,15 @@ class JerkSmoother:
         ``eps_lower <= eps <= eps_upper`` exactly. Raises ValueError for inconsistent input
         (shapes, NaN/inf, ``free_from`` out of range, a box that does not contain 0); a solver
         problem never raises, it returns eps = 0 with a ``fallback_<reason>`` status.
+        """
+        return self._solve_box(x_ref, free_from, eps_lower, eps_upper)
+
+    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None):
+        """
+        Solve the box-only problem (``solve``); ``keep_going(eps)`` may end the rounds early.
+
+        After each uncertified round ``keep_going`` gets the best projected eps so far (N, J);
+        False stops the rounds there (the answer is then the best iterate, as at the budget).
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
@@ -714,6 +772,10 @@ class JerkSmoother:
                 break
             if certificate.certified(GAP_TARGET, ABSOLUTE_GAP_FRACTION * reference_objective):
                 break
+            if keep_going is not None:
+                eps[free_from:] = certificate.best_eps
+                if not keep_going(eps):
+                    break
             # Another round only if it fits in the budget (rounds take about the same time).
             if self.time_limit_s is not None and (
                     2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
@@ -789,7 +851,9 @@ class JerkSmoother:
         reference or the frozen samples break the limits by more than the box can fix;
         ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
         problem is solved instead and the status says ``solved_without_rate_limits``: the
-        bounds on eps still hold, the rate limits do not.
+        bounds on eps still hold, the rate limits do not. The box-only problem is solved first
+        in any case: where its answer meets the limits it is the answer (with its
+        ``gap_bound``); ``iterations`` counts its rounds and the rate-limited ones.
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
@@ -809,6 +873,32 @@ class JerkSmoother:
         # No repair can succeed where a relaxation of the problem has no solution: then the
         # box-only problem at once, without a round on this one (see the module docstring).
         unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
+        # The box-only optimum first: where it meets the limits it is the rate-limited optimum
+        # too (constraints it satisfies cannot change it), with the box path's certificate;
+        # the rate path's round and repair left up to 5 % there (module docstring). Where the
+        # limits are unreachable it is the answer without them.
+        # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
+        room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
+                for order, limit in limits.items()}
+        cut_short = []
+
+        def meets_limits(box_eps):
+            # Where an uncertified round's answer already breaks the limits, more box rounds
+            # are wasted on the rate-limited path (module docstring: CPU p99).
+            if _rate_excess_rows(x_ref + box_eps, free_from, limits, room).any():
+                cut_short.append(True)
+                return False
+            return True
+
+        box = self._solve_box(x_ref, free_from, lower, upper,
+                              None if unreachable else meets_limits)
+        if (not unreachable and box.status == 'solved'
+                and not _rate_excess_rows(x_ref + box.eps, free_from, limits, room).any()):
+            return SmoothResult(eps=box.eps, status='solved', used_fallback=False,
+                                solve_time_s=time.perf_counter() - start,
+                                iterations=box.iterations, objective=box.objective,
+                                gap_bound=box.gap_bound)
+        iterations = box.iterations
         if half_width > 0.0 and not unreachable:
             scale = 1.0 / half_width
             lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
@@ -880,13 +970,16 @@ class JerkSmoother:
         if eps is None:
             # No point meets the box and the limits from this start (the frozen samples or the
             # reference break them by more than the box can fix): the limits are dropped.
-            result = self.solve(x_ref, free_from, lower, upper)
-            if result.used_fallback:
-                return result
-            return SmoothResult(eps=result.eps, status='solved_without_rate_limits',
+            if cut_short:
+                # The limits are dropped: the box-only answer with all its rounds.
+                iterations -= box.iterations
+                box = self.solve(x_ref, free_from, lower, upper)
+                iterations += box.iterations
+            if box.used_fallback:
+                return box
+            return SmoothResult(eps=box.eps, status='solved_without_rate_limits',
                                 used_fallback=False, solve_time_s=time.perf_counter() - start,
-                                iterations=iterations + result.iterations,
-                                objective=result.objective)
+                                iterations=iterations, objective=box.objective)
         return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
 
     def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
@@ -899,7 +992,7 @@ class JerkSmoother:
             problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
                                     orders)
             self._problems[key] = problem
-            if len(self._problems) > MAX_CACHED_SHAPES:
+            if len(self._problems) > self._cache_capacity:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)
@@ -912,7 +1005,7 @@ class JerkSmoother:
         if matrices is None:
             matrices = _ShapeMatrices(num_rows, free_from, num_joints)
             self._shape_matrices[key] = matrices
-            if len(self._shape_matrices) > MAX_CACHED_SHAPES:
+            if len(self._shape_matrices) > self._cache_capacity:
                 self._shape_matrices.popitem(last=False)
         else:
             self._shape_matrices.move_to_end(key)
@@ -930,7 +1023,7 @@ class JerkSmoother:
             problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
                                     self._settings)
             self._problems[key] = problem
-            if len(self._problems) > MAX_CACHED_SHAPES:
+            if len(self._problems) > self._cache_capacity:
                 self._problems.popitem(last=False)
         else:
             self._problems.move_to_end(key)
