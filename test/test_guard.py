@@ -181,6 +181,80 @@ def test_a_plan_beyond_a_position_limit_stops_on_it_within_the_rate_limits():
     assert np.max(q[:, 0]) > UPPER[0] - 0.01
 
 
+def test_a_plan_into_a_position_limit_is_stopped_within_the_rate_limits():
+    # A plan from 0.5 rad at 0.9 rad/s straight beyond the upper limit 1.0 (the limit-aware
+    # spline bends onto it within one plan step). The guard took over 2.8 cm before the
+    # limit, still accelerating toward it, braked one segment late and the position clip
+    # stopped the joint on the limit at 0.29 rad/s: q frozen while qd said 0.29 rad/s
+    # (trapezoid residual 6.6e-4 rad), 106 rad/s^2 in the positions' second differences
+    # against 20 (found by review). The stopping check now counts the acceleration toward
+    # the limit and the segment before braking begins.
+    follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                            acceleration_limits=[20.0], lower_limits=[-1.0], upper_limits=[1.0])
+    follower.reset(0.0, [0.5])
+    tt = DT * np.arange(120)
+    plan = 0.5 + 0.9 * np.where(tt < 0.3, tt * tt / 0.6, tt - 0.15)
+    follower.set_plan(0.0, 0.0, DT, plan[:, None])
+    rows = [follower.sample(k * TICK) for k in range(1, 1400)]
+    q = np.array([r[0][0] for r in rows])
+    qd = np.array([r[1][0] for r in rows])
+    residual = np.diff(q) - 0.5 * (qd[1:] + qd[:-1]) * TICK
+    assert np.max(q) <= 1.0
+    assert np.max(np.abs(residual)) <= POSITION_TOLERANCE_RAD
+    assert np.max(np.abs(np.diff(q, 2))) / TICK ** 2 <= 20.0 * 1.05
+
+
+@st.composite
+def limit_approaches(draw):
+    """1-3 joints, each driven at 0.1..v rad/s, accelerating toward a limit, beyond it."""
+    joints = draw(st.integers(1, 3))
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    speed = np.array([draw(st.floats(0.1, 1.0)) for _ in range(joints)]) * velocity
+    toward = np.array([draw(st.floats(0.0, 1.0)) for _ in range(joints)]) * acceleration
+    direction = np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(joints)])
+    # Time from reaching the speed to the (unlimited) plan's crossing of the limit.
+    cruise = np.array([draw(st.floats(0.0, 0.3)) for _ in range(joints)])
+    return joints, speed, toward, direction, cruise
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(limit_approaches())
+def test_plans_accelerating_into_a_position_limit_stop_on_it_within_the_rate_limits(case):
+    # Each joint ramps up to its speed at a / 2 from rest, then accelerates toward its limit
+    # at `toward` (up to the velocity limit) and goes on beyond it: every sample within the
+    # limits, continuous, never past the limit, and the positions' second differences (what
+    # a position-controlled drive sees) within the acceleration limit.
+    joints, speed, toward, direction, cruise = case
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    lower, upper = LOWER[:joints], UPPER[:joints]
+    fine = 1e-4
+    t = fine * np.arange(int(1.6 / fine))[:, None]
+    ramp = speed / (0.5 * acceleration)
+    qd = np.where(t < ramp, 0.5 * acceleration * t,
+                  np.minimum(speed + toward * (t - ramp), velocity))
+    travel = np.concatenate([np.zeros((1, joints)),
+                             np.cumsum(0.5 * (qd[1:] + qd[:-1]) * fine, axis=0)])
+    crossing = np.round((ramp + cruise) / fine).astype(int)
+    reach = travel[crossing, np.arange(joints)]
+    limit = np.where(direction > 0.0, upper, lower)
+    start = limit - direction * reach
+    plan = start + direction * travel[::int(round(DT / fine))]
+    follower = PlanFollower(joints, guard_period_s=TICK, velocity_limits=velocity,
+                            acceleration_limits=acceleration, lower_limits=lower,
+                            upper_limits=upper)
+    follower.reset(0.0, start)
+    follower.set_plan(0.0, 0.0, DT, plan)
+    times = TICK * np.arange(1, int((np.max(ramp + cruise) + 0.5) / TICK))
+    q, qd, qdd = sampled(follower, times)
+    assert_within_limits(times, q, qd, qdd, velocity=velocity, acceleration=acceleration)
+    assert np.all((q >= lower - 1e-9) & (q <= upper + 1e-9))
+    second = np.max(np.abs(np.diff(q, 2, axis=0)) / acceleration) / TICK ** 2
+    assert second <= 1.0 + 1e-6, f'second differences {second} x the acceleration limit'
+    # The joints reach their limits and stop there.
+    np.testing.assert_allclose(q[-1], limit, atol=1e-6)
+    np.testing.assert_allclose(qd[-1], 0.0, atol=1e-6)
+
+
 @st.composite
 def bad_plans(draw):
     """Plans that break the limits in every way: outliers, steps, fast moves, jumps."""

@@ -141,6 +141,15 @@ _SAME_TIME_S = 1e-9
 # (a reset far from the first sample: decided from there, its segments cost without end).
 START_PERIODS = 8
 
+# Bisection steps for the largest end acceleration that can still stop before a limit
+# (2 a / 2^16: 6e-4 rad/s^2 at 20 rad/s^2).
+BISECTIONS = 16
+
+# The guarding law's end state may need this much more room to stop than it has (the position
+# clip takes what it leaves past the limit): near rest on a limit the bound alone is
+# unstable (a 10 um, +-10 rad/s^2 limit cycle growing from rounding), the deadbeat law settles.
+STOP_ALLOWANCE_RAD = 1e-5
+
 REFERENCE, GUARDING = 0, 1
 
 
@@ -158,6 +167,55 @@ def _vector(value, num_joints: int, name: str) -> np.ndarray:
         raise ValueError(f'{name} must be {num_joints} positive numbers (inf: none), got '
                          f'{value}')
     return array
+
+
+def stopping_distance(qd, qdd, h, acceleration):
+    """
+    Bound how far toward +q a state still moves when braking starts one segment of h late.
+
+    Over that segment the acceleration goes linearly from ``qdd`` to -``acceleration`` (the
+    guard's ramp), then stays there until the velocity is 0. The first segment's travel is
+    bounded by its peak velocity (qd + qdd^2 h / 2 (qdd + a) while qdd > 0) x h, so the bound
+    grows with h (a shorter segment before a plan switch never needs more room). For -q,
+    pass (-qd, -qdd). Arrays broadcast.
+    """
+    a = acceleration
+    toward = np.maximum(qdd, 0.0)
+    peak = qd + toward * toward * h / (2.0 * (toward + a))
+    end = qd + 0.5 * (qdd - a) * h
+    return np.maximum(peak, 0.0) * h + np.maximum(end, 0.0) ** 2 / (2.0 * a)
+
+
+def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0):
+    """
+    Tell (up, down) where a state can still stop before its limits with braking one h late.
+
+    A margin of one more segment at the current speed keeps room for the last ticks, which
+    the deadbeat law closes onto the limit. ``checked``: (up, down) sides to check; None:
+    the sides the state is inside of (beyond a limit the guard brings it back in from there).
+    ``allowance``: how much further than the room the state may still need (rad).
+    """
+    up_room = upper - q
+    down_room = q - lower
+    if checked is None:
+        checked = (up_room >= 0.0, down_room >= 0.0)
+    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * h
+    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * h
+    slack = 1.0 + LIMIT_TOLERANCE
+    up_ok = ~checked[0] | (up <= up_room * slack + 1e-12 + allowance)
+    down_ok = ~checked[1] | (down <= down_room * slack + 1e-12 + allowance)
+    return up_ok, down_ok
+
+
+def _fits(q, qd, qdd, u, h, reach, a, limit) -> bool:
+    """Scalar _room_to_stop toward +q for the end of a segment ending at qdd u (see track)."""
+    end_q = q + h * (qd + h * (qdd / 3.0 + u / 6.0))
+    end_qd = qd + 0.5 * (qdd + u) * h
+    toward = max(u, 0.0)
+    peak = end_qd + toward * toward * reach / (2.0 * (toward + a))
+    stop = end_qd + 0.5 * (u - a) * reach
+    need = max(peak, 0.0) * reach + max(stop, 0.0) ** 2 / (2.0 * a) + max(end_qd, 0.0) * reach
+    return need <= (limit - end_q) * (1.0 + LIMIT_TOLERANCE) + 1e-12 + STOP_ALLOWANCE_RAD
 
 
 def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, upper=None,
@@ -185,10 +243,11 @@ def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, up
     ok &= np.abs(qdd1) <= acceleration * slack
     ok &= np.abs(dv) <= acceleration * h * slack + 1e-12
     if braking is not None and lower is not None:
-        # Stopping distance qd^2 / 2a within the room to the limit ahead (where inside).
-        room = np.where(qd1 > 0.0, upper - q1, q1 - lower)
-        stop = qd1 * qd1 / (2.0 * braking) + 2.0 * np.abs(qd1) * h
-        ok &= (room < 0.0) | (stop <= room * slack + 1e-12)
+        # The end state can still stop before a limit (where inside) if the next segment,
+        # at most a period long, turns its acceleration to braking (stopping_distance).
+        reach = np.maximum(h, period_s)
+        up_ok, down_ok = _room_to_stop(q1, qd1, qdd1, reach, braking, lower, upper)
+        ok &= up_ok & down_ok
     return np.all(ok, axis=1)
 
 
@@ -517,16 +576,32 @@ class RateGuard:
                        np.maximum(0.0, 2.0 * (-v - qd) / h - qdd))
         high = np.minimum(high, a)
         low = np.maximum(low, -a)
-        # Toward a position limit: full braking once the stopping distance (with a segment's
-        # delay for the acceleration to turn) reaches the room left; the last few ticks of
-        # speed are the deadbeat law's, on the clipped target (braking there chattered).
-        room = np.where(qd > 0.0, upper - q, q - lower)
-        stopping = qd * qd / (2.0 * a) + 2.0 * np.abs(qd) * h
-        brake = (stopping >= room) & (np.abs(qd) > 2.0 * a * h)
-        u = np.where(brake, -np.sign(qd) * a, u)
-        low = np.where(brake, -a, low)
-        high = np.where(brake, a, high)
-        return np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
+        u = np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
+        # Toward a position limit: the end state this would reach must still be able to stop
+        # (braking from the next segment on, at most a period long), as step_is_valid asks
+        # of the reference: the start state could (the invariant), so braking now always
+        # can. Where it could not, the end acceleration is bounded to the largest that still
+        # can (the room needed grows with it: bisection per joint), not set to full braking
+        # (see the module docstring). Sides the start is beyond are not checked.
+        reach = max(h, self._period_s)
+        end_q, end_qd, _ = self._cubic(state, (u - qdd) / h, h)
+        up_ok, down_ok = _room_to_stop(end_q, end_qd, u, reach, a, lower, upper,
+                                       (q <= upper, q >= lower), STOP_ALLOWANCE_RAD)
+        for j in np.flatnonzero(~(up_ok & down_ok)):
+            # Mirrored for the lower limit: the bound is then on -u.
+            sign = 1.0 if not up_ok[j] else -1.0
+            limit = float(upper[j] if sign > 0.0 else -lower[j])
+            args = (sign * float(q[j]), sign * float(qd[j]), sign * float(qdd[j]))
+            aj = float(a[j])
+            low_u, high_u = -aj, sign * float(u[j])
+            for _ in range(BISECTIONS):
+                mid = 0.5 * (low_u + high_u)
+                if _fits(*args, mid, h, reach, aj, limit):
+                    low_u = mid
+                else:
+                    high_u = mid
+            u[j] = sign * low_u
+        return u
 
     # ------------------------------------------------------------------ sampling
     def _output(self, index: int, t: float):
