@@ -2,7 +2,7 @@
 
 import math
 
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.core.guard import POSITION_TOLERANCE_RAD, START_PERIODS
 import numpy as np
@@ -219,6 +219,10 @@ def limit_approaches(draw):
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(limit_approaches())
+# Found by this test: the guard rejoined a plan whose own acceleration there was 15.028
+# rad/s^2 (limit 15, within RETURN_ACCELERATION_FRACTION of the output's), so it sent that.
+@example((2, np.array([1.0, 0.15234375]), np.array([0.0, 13.0078125]), np.array([-1.0, -1.0]),
+          np.array([0.25, 0.25])))
 def test_plans_accelerating_into_a_position_limit_stop_on_it_within_the_rate_limits(case):
     # Each joint ramps up to its speed at a / 2 from rest, then accelerates toward its limit
     # at `toward` (up to the velocity limit) and goes on beyond it: every sample within the

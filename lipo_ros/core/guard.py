@@ -63,6 +63,32 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   decisions are made up to that tolerance past the time sampled, so a window never reads a
   segment that a later tick decides differently.
 
+- Stopping before a position limit (review G1). The check was qd^2 / 2a + 2 |qd| h <= room
+  at a segment's start, with full braking once it failed: it ignored the acceleration toward
+  the limit and what the guarding law's own segment adds before braking can begin. From 0.5
+  rad at 0.9 rad/s into 1.0 (2 rad/s, 20 rad/s^2) the guard took over 2.8 cm before the
+  limit still accelerating, braked one segment late and the clip froze q while qd read 0.29
+  rad/s for 22 ticks: residual 6.6e-4 rad, 106 rad/s^2 in the positions' second
+  differences. Now the reference's end state (step_is_valid) and the guarding law's
+  (track) must be able to stop with braking one period late (``stopping_distance``: the
+  acceleration ramps to -a over that period, its travel bounded by the peak velocity, plus
+  one more period at the current speed), and track bounds the end acceleration to the
+  largest that still can (16 bisection steps per joint near a limit) instead of full
+  braking. Over the review's 18 approaches (0.3-1.9 rad/s, three starts) the worst residual
+  is 2.1e-5 rad (was 6.6e-4), second differences <= 20.0 rad/s^2 (was up to 106), at most
+  4 ticks clipped with |qd| > 0 (there |qd| < 3e-4 rad/s; was up to 32, at 0.29 rad/s).
+  Tried and dropped: the new check with full braking (a limit cycle 0.1-0.25 mm before the
+  limit, +-13 rad/s^2, for seconds); with full braking only above 2 a h as before (the
+  deadbeat law below that ran into the limit at 0.094 rad/s, residual 1.5e-4); the bound
+  applied to the last micrometres (at rest on the limit a +-10 rad/s^2 cycle growing from
+  rounding: STOP_ALLOWANCE_RAD, 10 um, is left to the deadbeat law and the clip). Cost
+  while guarding the approaches (one process per tree, alternated, loaded 2-core machine,
+  2 runs): p50 264-268 us per guarded tick against 195-202 us before; unguarded ticks
+  unchanged (only the reference's end state is checked differently, once per step).
+- Rejoin at a reference state within the limits: a rejoin checked only the reference's next
+  step, and the reference's own state at the rejoin (within RETURN_ACCELERATION_FRACTION of
+  the output's) was sent: 15.028 rad/s^2 against 15 (found by the new approach test).
+
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
 what the guarding law then uses to catch up after a discontinuity. With no velocity limit,
@@ -498,7 +524,11 @@ class RateGuard:
         a = self._tracking_acceleration
         close = (np.all(np.abs(state[0] - rq) <= RETURN_POSITION_RAD)
                  and np.all(np.abs(state[1] - rqd) <= RETURN_VELOCITY_FRACTION * a * h)
-                 and np.all(np.abs(state[2] - rqdd) <= RETURN_ACCELERATION_FRACTION * a))
+                 and np.all(np.abs(state[2] - rqdd) <= RETURN_ACCELERATION_FRACTION * a)
+                 # The reference's own state there within the limits (the step below checks
+                 # only its end): a rejoin sent a plan's 15.028 rad/s^2 against 15.
+                 and np.all(np.abs(rqd) <= self._velocity * (1.0 + LIMIT_TOLERANCE))
+                 and np.all(np.abs(rqdd) <= self._acceleration * (1.0 + LIMIT_TOLERANCE)))
         if close:
             reference_start = (rq[None], rqd[None], rqdd[None])
             if step_is_valid(reference_start, (eq[None], eqd[None], eqdd[None]), h,
