@@ -83,8 +83,9 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   applied to the last micrometres (at rest on the limit a +-10 rad/s^2 cycle growing from
   rounding: STOP_ALLOWANCE_RAD, 10 um, is left to the deadbeat law and the clip). Cost
   while guarding the approaches (one process per tree, alternated, loaded 2-core machine,
-  2 runs): p50 264-268 us per guarded tick against 195-202 us before; unguarded ticks
-  unchanged (only the reference's end state is checked differently, once per step).
+  2 runs): p50 264-268 us per guarded tick against 195-202 us before. A valid plan with
+  position limits (7 joints, 4000 ticks, 7 runs alternated): p50 10.9-31 us against
+  10.7-25, p99 281-708 us against 236-474 (the block check every CHECK_BLOCK-th tick).
 - Rejoin at a reference state within the limits: a rejoin checked only the reference's next
   step, and the reference's own state at the rejoin (within RETURN_ACCELERATION_FRACTION of
   the output's) was sent: 15.028 rad/s^2 against 15 (found by the new approach test).
