@@ -469,3 +469,27 @@ def test_at_the_rejoin_a_point_one_ulp_from_a_tick_holds_the_ticks_value(origin_
                         np.testing.assert_array_equal(got, expected)
             was_active = follower.rate_guard_active
     assert rejoins >= 3 and guarded_ticks > 100
+
+
+def test_a_window_point_sent_before_the_first_tick_after_a_reset_changes_nothing():
+    # Decisions never depend on the order of sampling. After a reset without output, a
+    # window point 0.1 s ahead sampled before the first tick began the schedule at that point
+    # minus START_PERIODS (0.08 s): the first tick (2.5 ms) then got the plan's state at
+    # 0.08 s, 0.123 rad and 1.5 rad/s from the hold in one tick (found by review). Such a
+    # schedule is provisional now: the first tick begins it again from the reset.
+    def run(window_first):
+        follower = PlanFollower(1, guard_period_s=TICK, velocity_limits=[2.0],
+                                acceleration_limits=[20.0])
+        follower.reset(0.0, [0.0])
+        follower.set_plan(0.0, 0.0, DT, (1.5 * DT * np.arange(60))[:, None])
+        if window_first:
+            follower.sample_ahead(0.1)
+            follower.sample_many(np.array([0.05, 0.15]))
+        rows = [follower.sample(k * TICK) for k in range(1, 60)]
+        return rows, follower.num_guard_activations
+
+    (got, got_activations), (expected, expected_activations) = run(True), run(False)
+    assert got_activations == expected_activations == 1
+    for row, expected_row in zip(got, expected):
+        for a, b in zip(row, expected_row):
+            np.testing.assert_array_equal(a, b)

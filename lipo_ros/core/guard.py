@@ -55,6 +55,12 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   after it. Started at the first sample, that sample was unchecked (a plan joined from rest
   sent 22 rad/s^2 against 20); started at the reset time alone, a reset at t = 0 sampled at
   wall time 1.8e9 s decided 7e11 segments (MemoryError in the tick).
+- A window before the first tick (review G3): a schedule begun by a sample sent ahead
+  (``sample(commit=False)``, ``sample_many``) before any tick is provisional; the first
+  tick begins it again from the same restart request and plan switch times (a limit change
+  in between keeps it). Begun at a window point 0.1 s ahead, it started at 0.08 s and the
+  first tick (2.5 ms) jumped 0.123 rad and 1.5 rad/s from the hold. That first window may
+  differ from what the ticks send later (it was decided from its own start).
 - Same instant, same value: a time within ``_same_time`` (1 ns, or 4 ulps of t at wall-clock
   times) of a segment start is that start (guarded segments evaluate their start state, a
   rejoined reference run the reference at its start; inactive runs are one entry, so valid
@@ -345,6 +351,9 @@ class RateGuard:
         self._end_s = None
         self._end_state = None
         self._restart_request = None   # (t, state) of a restart not sampled yet
+        # Begun by a window before any tick: (restart request, cuts, activations) to begin
+        # again from at the first tick (see _begin).
+        self._provisional = None
         self._cuts: list = []          # plan switch times after _end_s, sorted
         self._committed_s = -math.inf
         self._last_output = None
@@ -362,8 +371,17 @@ class RateGuard:
         state = None if state is None else tuple(np.array(x, dtype=float) for x in state)
         self._restart_request = (float(t), state)
 
-    def _begin(self, first_s: float) -> None:
-        """Begin the schedule requested by ``restart`` (or at first_s) for a first sample."""
+    def _begin(self, first_s: float, commit: bool = True) -> None:
+        """
+        Begin the schedule requested by ``restart`` (or at first_s) for a first sample.
+
+        Begun by a sample sent ahead (``commit`` False), it is provisional: the first tick
+        begins it again from the same request, so the ticks do not depend on whether a
+        window came first (begun at a window point 0.1 s ahead, the schedule started at
+        0.08 s and the first tick, at 2.5 ms, jumped 0.123 rad from the hold; review G3).
+        """
+        if not commit:
+            self._provisional = (self._restart_request, list(self._cuts), self.activations)
         t, state = self._restart_request or (first_s, None)
         self._restart_request = None
         t = min(max(t, first_s - START_PERIODS * self._period_s), first_s)
@@ -409,6 +427,11 @@ class RateGuard:
             if self._restart_request is not None:
                 bisect.insort(self._cuts, t)     # begun later: cuts before its start drop
             return
+        if self._provisional is not None:
+            if state is None:
+                bisect.insort(self._provisional[1], t)
+            else:
+                self._provisional = None         # a limit change: from the window's output
         given = state
         if t >= self._end_s - _same_time(t) and given is None:
             bisect.insort(self._cuts, t)
@@ -672,8 +695,13 @@ class RateGuard:
         dropped. Samples sent ahead (windows) pass False.
         """
         t = float(t)
+        if commit and self._provisional is not None:
+            request, cuts, activations = self._provisional
+            self._clear()
+            self._restart_request, self._cuts = request, cuts
+            self.activations = activations   # (the owner counted the window's already)
         if self._end_s is None:
-            self._begin(t)
+            self._begin(t, commit)
         self._decide_until(t)
         index = self._index(t)
         result = self._output(index, t)
@@ -697,7 +725,7 @@ class RateGuard:
         times = np.asarray(times, dtype=float).reshape(-1)
         earliest = float(times.min())
         if self._end_s is None:
-            self._begin(earliest)
+            self._begin(earliest, commit=False)
         self._decide_until(float(times.max()))
         first, last = self._index(earliest), self._index(float(times.max()))
         if (first == last and self._kinds[first] == REFERENCE
