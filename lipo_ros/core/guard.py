@@ -55,6 +55,12 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   after it. Started at the first sample, that sample was unchecked (a plan joined from rest
   sent 22 rad/s^2 against 20); started at the reset time alone, a reset at t = 0 sampled at
   wall time 1.8e9 s decided 7e11 segments (MemoryError in the tick).
+- A window before the first tick (review G3): a schedule begun by a sample sent ahead
+  (``sample(commit=False)``, ``sample_many``) before any tick is provisional; the first
+  tick begins it again from the same restart request and plan switch times (a limit change
+  in between keeps it). Begun at a window point 0.1 s ahead, it started at 0.08 s and the
+  first tick (2.5 ms) jumped 0.123 rad and 1.5 rad/s from the hold. That first window may
+  differ from what the ticks send later (it was decided from its own start).
 - Same instant, same value: a time within ``_same_time`` (1 ns, or 4 ulps of t at wall-clock
   times) of a segment start is that start (guarded segments evaluate their start state, a
   rejoined reference run the reference at its start; inactive runs are one entry, so valid
@@ -62,6 +68,33 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   segment before it: 1.5-3e-4 rad/s and up to 0.2 rad/s^2 from what the tick sent. The
   decisions are made up to that tolerance past the time sampled, so a window never reads a
   segment that a later tick decides differently.
+
+- Stopping before a position limit (review G1). The check was qd^2 / 2a + 2 |qd| h <= room
+  at a segment's start, with full braking once it failed: it ignored the acceleration toward
+  the limit and what the guarding law's own segment adds before braking can begin. From 0.5
+  rad at 0.9 rad/s into 1.0 (2 rad/s, 20 rad/s^2) the guard took over 2.8 cm before the
+  limit still accelerating, braked one segment late and the clip froze q while qd read 0.29
+  rad/s for 22 ticks: residual 6.6e-4 rad, 106 rad/s^2 in the positions' second
+  differences. Now the reference's end state (step_is_valid) and the guarding law's
+  (track) must be able to stop with braking one period late (``stopping_distance``: the
+  acceleration ramps to -a over that period, its travel bounded by the peak velocity, plus
+  one more period at the current speed), and track bounds the end acceleration to the
+  largest that still can (16 bisection steps per joint near a limit) instead of full
+  braking. Over the review's 18 approaches (0.3-1.9 rad/s, three starts) the worst residual
+  is 2.1e-5 rad (was 6.6e-4), second differences <= 20.0 rad/s^2 (was up to 106), at most
+  4 ticks clipped with |qd| > 0 (there |qd| < 3e-4 rad/s; was up to 32, at 0.29 rad/s).
+  Tried and dropped: the new check with full braking (a limit cycle 0.1-0.25 mm before the
+  limit, +-13 rad/s^2, for seconds); with full braking only above 2 a h as before (the
+  deadbeat law below that ran into the limit at 0.094 rad/s, residual 1.5e-4); the bound
+  applied to the last micrometres (at rest on the limit a +-10 rad/s^2 cycle growing from
+  rounding: STOP_ALLOWANCE_RAD, 10 um, is left to the deadbeat law and the clip). Cost
+  while guarding the approaches (one process per tree, alternated, loaded 2-core machine,
+  2 runs): p50 264-268 us per guarded tick against 195-202 us before. A valid plan with
+  position limits (7 joints, 4000 ticks, 7 runs alternated): p50 10.9-31 us against
+  10.7-25, p99 281-708 us against 236-474 (the block check every CHECK_BLOCK-th tick).
+- Rejoin at a reference state within the limits: a rejoin checked only the reference's next
+  step, and the reference's own state at the rejoin (within RETURN_ACCELERATION_FRACTION of
+  the output's) was sent: 15.028 rad/s^2 against 15 (found by the new approach test).
 
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
@@ -141,6 +174,15 @@ _SAME_TIME_S = 1e-9
 # (a reset far from the first sample: decided from there, its segments cost without end).
 START_PERIODS = 8
 
+# Bisection steps for the largest end acceleration that can still stop before a limit
+# (2 a / 2^16: 6e-4 rad/s^2 at 20 rad/s^2).
+BISECTIONS = 16
+
+# The guarding law's end state may need this much more room to stop than it has (the position
+# clip takes what it leaves past the limit): near rest on a limit the bound alone is
+# unstable (a 10 um, +-10 rad/s^2 limit cycle growing from rounding), the deadbeat law settles.
+STOP_ALLOWANCE_RAD = 1e-5
+
 REFERENCE, GUARDING = 0, 1
 
 
@@ -158,6 +200,55 @@ def _vector(value, num_joints: int, name: str) -> np.ndarray:
         raise ValueError(f'{name} must be {num_joints} positive numbers (inf: none), got '
                          f'{value}')
     return array
+
+
+def stopping_distance(qd, qdd, h, acceleration):
+    """
+    Bound how far toward +q a state still moves when braking starts one segment of h late.
+
+    Over that segment the acceleration goes linearly from ``qdd`` to -``acceleration`` (the
+    guard's ramp), then stays there until the velocity is 0. The first segment's travel is
+    bounded by its peak velocity (qd + qdd^2 h / 2 (qdd + a) while qdd > 0) x h, so the bound
+    grows with h (a shorter segment before a plan switch never needs more room). For -q,
+    pass (-qd, -qdd). Arrays broadcast.
+    """
+    a = acceleration
+    toward = np.maximum(qdd, 0.0)
+    peak = qd + toward * toward * h / (2.0 * (toward + a))
+    end = qd + 0.5 * (qdd - a) * h
+    return np.maximum(peak, 0.0) * h + np.maximum(end, 0.0) ** 2 / (2.0 * a)
+
+
+def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0):
+    """
+    Tell (up, down) where a state can still stop before its limits with braking one h late.
+
+    A margin of one more segment at the current speed keeps room for the last ticks, which
+    the deadbeat law closes onto the limit. ``checked``: (up, down) sides to check; None:
+    the sides the state is inside of (beyond a limit the guard brings it back in from there).
+    ``allowance``: how much further than the room the state may still need (rad).
+    """
+    up_room = upper - q
+    down_room = q - lower
+    if checked is None:
+        checked = (up_room >= 0.0, down_room >= 0.0)
+    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * h
+    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * h
+    slack = 1.0 + LIMIT_TOLERANCE
+    up_ok = ~checked[0] | (up <= up_room * slack + 1e-12 + allowance)
+    down_ok = ~checked[1] | (down <= down_room * slack + 1e-12 + allowance)
+    return up_ok, down_ok
+
+
+def _fits(q, qd, qdd, u, h, reach, a, limit) -> bool:
+    """Scalar _room_to_stop toward +q for the end of a segment ending at qdd u (see track)."""
+    end_q = q + h * (qd + h * (qdd / 3.0 + u / 6.0))
+    end_qd = qd + 0.5 * (qdd + u) * h
+    toward = max(u, 0.0)
+    peak = end_qd + toward * toward * reach / (2.0 * (toward + a))
+    stop = end_qd + 0.5 * (u - a) * reach
+    need = max(peak, 0.0) * reach + max(stop, 0.0) ** 2 / (2.0 * a) + max(end_qd, 0.0) * reach
+    return need <= (limit - end_q) * (1.0 + LIMIT_TOLERANCE) + 1e-12 + STOP_ALLOWANCE_RAD
 
 
 def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, upper=None,
@@ -185,10 +276,11 @@ def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, up
     ok &= np.abs(qdd1) <= acceleration * slack
     ok &= np.abs(dv) <= acceleration * h * slack + 1e-12
     if braking is not None and lower is not None:
-        # Stopping distance qd^2 / 2a within the room to the limit ahead (where inside).
-        room = np.where(qd1 > 0.0, upper - q1, q1 - lower)
-        stop = qd1 * qd1 / (2.0 * braking) + 2.0 * np.abs(qd1) * h
-        ok &= (room < 0.0) | (stop <= room * slack + 1e-12)
+        # The end state can still stop before a limit (where inside) if the next segment,
+        # at most a period long, turns its acceleration to braking (stopping_distance).
+        reach = np.maximum(h, period_s)
+        up_ok, down_ok = _room_to_stop(q1, qd1, qdd1, reach, braking, lower, upper)
+        ok &= up_ok & down_ok
     return np.all(ok, axis=1)
 
 
@@ -259,6 +351,9 @@ class RateGuard:
         self._end_s = None
         self._end_state = None
         self._restart_request = None   # (t, state) of a restart not sampled yet
+        # Begun by a window before any tick: (restart request, cuts, activations) to begin
+        # again from at the first tick (see _begin).
+        self._provisional = None
         self._cuts: list = []          # plan switch times after _end_s, sorted
         self._committed_s = -math.inf
         self._last_output = None
@@ -276,8 +371,17 @@ class RateGuard:
         state = None if state is None else tuple(np.array(x, dtype=float) for x in state)
         self._restart_request = (float(t), state)
 
-    def _begin(self, first_s: float) -> None:
-        """Begin the schedule requested by ``restart`` (or at first_s) for a first sample."""
+    def _begin(self, first_s: float, commit: bool = True) -> None:
+        """
+        Begin the schedule requested by ``restart`` (or at first_s) for a first sample.
+
+        Begun by a sample sent ahead (``commit`` False), it is provisional: the first tick
+        begins it again from the same request, so the ticks do not depend on whether a
+        window came first (begun at a window point 0.1 s ahead, the schedule started at
+        0.08 s and the first tick, at 2.5 ms, jumped 0.123 rad from the hold; review G3).
+        """
+        if not commit:
+            self._provisional = (self._restart_request, list(self._cuts), self.activations)
         t, state = self._restart_request or (first_s, None)
         self._restart_request = None
         t = min(max(t, first_s - START_PERIODS * self._period_s), first_s)
@@ -323,6 +427,11 @@ class RateGuard:
             if self._restart_request is not None:
                 bisect.insort(self._cuts, t)     # begun later: cuts before its start drop
             return
+        if self._provisional is not None:
+            if state is None:
+                bisect.insort(self._provisional[1], t)
+            else:
+                self._provisional = None         # a limit change: from the window's output
         given = state
         if t >= self._end_s - _same_time(t) and given is None:
             bisect.insort(self._cuts, t)
@@ -439,7 +548,11 @@ class RateGuard:
         a = self._tracking_acceleration
         close = (np.all(np.abs(state[0] - rq) <= RETURN_POSITION_RAD)
                  and np.all(np.abs(state[1] - rqd) <= RETURN_VELOCITY_FRACTION * a * h)
-                 and np.all(np.abs(state[2] - rqdd) <= RETURN_ACCELERATION_FRACTION * a))
+                 and np.all(np.abs(state[2] - rqdd) <= RETURN_ACCELERATION_FRACTION * a)
+                 # The reference's own state there within the limits (the step below checks
+                 # only its end): a rejoin sent a plan's 15.028 rad/s^2 against 15.
+                 and np.all(np.abs(rqd) <= self._velocity * (1.0 + LIMIT_TOLERANCE))
+                 and np.all(np.abs(rqdd) <= self._acceleration * (1.0 + LIMIT_TOLERANCE)))
         if close:
             reference_start = (rq[None], rqd[None], rqdd[None])
             if step_is_valid(reference_start, (eq[None], eqd[None], eqdd[None]), h,
@@ -517,16 +630,32 @@ class RateGuard:
                        np.maximum(0.0, 2.0 * (-v - qd) / h - qdd))
         high = np.minimum(high, a)
         low = np.maximum(low, -a)
-        # Toward a position limit: full braking once the stopping distance (with a segment's
-        # delay for the acceleration to turn) reaches the room left; the last few ticks of
-        # speed are the deadbeat law's, on the clipped target (braking there chattered).
-        room = np.where(qd > 0.0, upper - q, q - lower)
-        stopping = qd * qd / (2.0 * a) + 2.0 * np.abs(qd) * h
-        brake = (stopping >= room) & (np.abs(qd) > 2.0 * a * h)
-        u = np.where(brake, -np.sign(qd) * a, u)
-        low = np.where(brake, -a, low)
-        high = np.where(brake, a, high)
-        return np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
+        u = np.where(low <= high, np.clip(u, low, high), np.where(qd > 0.0, -a, a))
+        # Toward a position limit: the end state this would reach must still be able to stop
+        # (braking from the next segment on, at most a period long), as step_is_valid asks
+        # of the reference: the start state could (the invariant), so braking now always
+        # can. Where it could not, the end acceleration is bounded to the largest that still
+        # can (the room needed grows with it: bisection per joint), not set to full braking
+        # (see the module docstring). Sides the start is beyond are not checked.
+        reach = max(h, self._period_s)
+        end_q, end_qd, _ = self._cubic(state, (u - qdd) / h, h)
+        up_ok, down_ok = _room_to_stop(end_q, end_qd, u, reach, a, lower, upper,
+                                       (q <= upper, q >= lower), STOP_ALLOWANCE_RAD)
+        for j in np.flatnonzero(~(up_ok & down_ok)):
+            # Mirrored for the lower limit: the bound is then on -u.
+            sign = 1.0 if not up_ok[j] else -1.0
+            limit = float(upper[j] if sign > 0.0 else -lower[j])
+            args = (sign * float(q[j]), sign * float(qd[j]), sign * float(qdd[j]))
+            aj = float(a[j])
+            low_u, high_u = -aj, sign * float(u[j])
+            for _ in range(BISECTIONS):
+                mid = 0.5 * (low_u + high_u)
+                if _fits(*args, mid, h, reach, aj, limit):
+                    low_u = mid
+                else:
+                    high_u = mid
+            u[j] = sign * low_u
+        return u
 
     # ------------------------------------------------------------------ sampling
     def _output(self, index: int, t: float):
@@ -566,8 +695,13 @@ class RateGuard:
         dropped. Samples sent ahead (windows) pass False.
         """
         t = float(t)
+        if commit and self._provisional is not None:
+            request, cuts, activations = self._provisional
+            self._clear()
+            self._restart_request, self._cuts = request, cuts
+            self.activations = activations   # (the owner counted the window's already)
         if self._end_s is None:
-            self._begin(t)
+            self._begin(t, commit)
         self._decide_until(t)
         index = self._index(t)
         result = self._output(index, t)
@@ -591,7 +725,7 @@ class RateGuard:
         times = np.asarray(times, dtype=float).reshape(-1)
         earliest = float(times.min())
         if self._end_s is None:
-            self._begin(earliest)
+            self._begin(earliest, commit=False)
         self._decide_until(float(times.max()))
         first, last = self._index(earliest), self._index(float(times.max()))
         if (first == last and self._kinds[first] == REFERENCE
