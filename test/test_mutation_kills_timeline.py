@@ -20,6 +20,7 @@ from lipo_ros.core.timeline import (BYPASS_ACCELERATION_MARGIN, BYPASS_VELOCITY_
                                     LatencyEstimator, QP_ACCELERATION_MARGIN, STATE_RAMPING,
                                     STATE_WAITING,
                                     SWITCH_SUPPORT_STEPS, Timeline)
+from lipo_ros.core.timeline import _discrete_braking_speed
 import numpy as np
 import pytest
 
@@ -973,3 +974,29 @@ def test_an_acceleration_limit_alone_binds_in_the_qp_at_its_margin():
     bound = QP_ACCELERATION_MARGIN * 4.0
     assert accel.max() <= bound * (1 + 1e-6)
     assert accel.max() >= 0.95 * bound
+
+
+def _braking_distance(speed, acceleration, dt):
+    """Distance of the bypass tracker's discrete braking from ``speed`` (steps v dt, ...)."""
+    step = acceleration * dt
+    n = np.floor(speed / step)
+    return dt * ((n + 1.0) * speed - step * n * (n + 1.0) / 2.0)
+
+
+@pytest.mark.parametrize('dt', [1.0 / 10.0, 1.0 / 30.0, 1.0 / 50.0])
+def test_the_discrete_braking_speed_is_the_fastest_that_stops_within_the_distance(dt):
+    # From its definition, not its formula: braking by a dt per step from the speed covers at
+    # most the distance, and 1e-9 faster covers more. Also at the distances where the speed
+    # is a whole number of steps (a dt^2 n (n + 1) / 2, where the square root may round n
+    # one too high): there it is exactly n a dt.
+    rng = np.random.default_rng(20261218)
+    acceleration = rng.uniform(0.5, 50.0, 3000)
+    distance = rng.uniform(0.0, 2.0, 3000) ** 2
+    speed = _discrete_braking_speed(distance, acceleration, dt)
+    covered = _braking_distance(speed, acceleration, dt)
+    assert np.all(covered <= distance * (1 + 1e-12) + 1e-15)
+    assert np.all(_braking_distance(speed * (1 + 1e-9) + 1e-12, acceleration, dt) > distance)
+    n = np.arange(0, 400, dtype=float)
+    step = 7.5 * dt
+    exact = _discrete_braking_speed(step * dt * n * (n + 1.0) / 2.0, np.full(n.size, 7.5), dt)
+    np.testing.assert_allclose(exact, n * step, rtol=1e-12, atol=1e-15)
