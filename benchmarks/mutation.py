@@ -25,10 +25,12 @@ stale sources after a ``git pull``.
 mutants directory but keeps mutmut's verdicts (the module's ``.meta`` file and
 ``mutmut-stats.json``). mutmut then copies today's sources and tests again, regenerates the
 module's mutants, keeps the verdict of every mutant whose function is unchanged (it compares a
-hash per function), and re-runs the mutants of changed functions plus the survivors of the
-functions that new tests reach. A new ``test_mutation_kills_<module>.py`` changes the test
-selection, and mutmut then resets every verdict (a full run): put kill tests of a module that
-has no such file yet into its existing test files.
+hash per function), and re-runs the mutants of changed functions. That is incremental only
+for a change of the module's source: mutmut 3.10 counts every test of an edited test file as
+changed (a test added to test_mutation_kills_timeline.py: "72 new or changed tests") and
+resets the verdicts of every function those tests cover (1185 of 1248 timeline mutants), and a
+new ``test_mutation_kills_<module>.py`` changes the test selection, which resets all of them.
+To re-check survivors against new tests, use ``--keep --mutants NAME...`` instead.
 
 The score is (killed + timed out) / (all mutants); a mutant that no selected test reaches
 ("no tests") counts as a survivor. Scores, run times and the equivalent mutants are recorded
