@@ -16,11 +16,11 @@ from lipo_ros.core.chunk import validate_chunk
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.qp import HISTORY_STEPS, JerkSmoother
 from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.core.timeline import _discrete_braking_speed
 from lipo_ros.core.timeline import (BYPASS_ACCELERATION_MARGIN, BYPASS_VELOCITY_MARGIN,
                                     LatencyEstimator, QP_ACCELERATION_MARGIN, STATE_RAMPING,
                                     STATE_WAITING,
                                     SWITCH_SUPPORT_STEPS, Timeline)
-from lipo_ros.core.timeline import _discrete_braking_speed
 import numpy as np
 import pytest
 

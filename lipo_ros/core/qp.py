@@ -984,32 +984,29 @@ class JerkSmoother:
 
     def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
         """Set up (once per shape and limit orders) the rate-limited OSQP problem."""
-        key = ('rate', num_rows, free_from, num_joints, orders)
-        problem = self._problems.get(key)
-        if problem is None:
+        def set_up():
             settings = dict(self._settings)
             settings.update(RATE_LIMITED_OSQP_SETTINGS)
-            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
-                                    orders)
-            self._problems[key] = problem
-            if len(self._problems) > self._cache_capacity:
-                self._problems.popitem(last=False)
+            return _ShapeProblem(self._matrices(num_rows, free_from, num_joints), settings,
+                                 orders)
+        return self._cached(self._problems, ('rate', num_rows, free_from, num_joints, orders),
+                            set_up)
+
+    def _cached(self, cache, key, make):
+        """Return ``cache[key]``, made by ``make()`` if missing; least recently used go first."""
+        value = cache.get(key)
+        if value is None:
+            value = cache[key] = make()
+            if len(cache) > self._cache_capacity:
+                cache.popitem(last=False)
         else:
-            self._problems.move_to_end(key)
-        return problem
+            cache.move_to_end(key)
+        return value
 
     def _matrices(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeMatrices:
         """Return the fixed matrices of a shape (built once for its box and rate problems)."""
-        key = (num_rows, free_from, num_joints)
-        matrices = self._shape_matrices.get(key)
-        if matrices is None:
-            matrices = _ShapeMatrices(num_rows, free_from, num_joints)
-            self._shape_matrices[key] = matrices
-            if len(self._shape_matrices) > self._cache_capacity:
-                self._shape_matrices.popitem(last=False)
-        else:
-            self._shape_matrices.move_to_end(key)
-        return matrices
+        return self._cached(self._shape_matrices, (num_rows, free_from, num_joints),
+                            lambda: _ShapeMatrices(num_rows, free_from, num_joints))
 
     def _time_left(self, start: float, fraction: float) -> bool:
         """Tell whether less than ``fraction`` of the time budget has been used."""
@@ -1017,17 +1014,9 @@ class JerkSmoother:
                 or time.perf_counter() - start <= fraction * self.time_limit_s)
 
     def _problem(self, num_rows: int, free_from: int, num_joints: int) -> _ShapeProblem:
-        key = (num_rows, free_from, num_joints)
-        problem = self._problems.get(key)
-        if problem is None:
-            problem = _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
-                                    self._settings)
-            self._problems[key] = problem
-            if len(self._problems) > self._cache_capacity:
-                self._problems.popitem(last=False)
-        else:
-            self._problems.move_to_end(key)
-        return problem
+        return self._cached(self._problems, (num_rows, free_from, num_joints),
+                            lambda: _ShapeProblem(self._matrices(num_rows, free_from, num_joints),
+                                                  self._settings))
 
     @staticmethod
     def _result(start, eps, status, iterations, objective, gap_bound=math.inf) -> SmoothResult:
