@@ -493,3 +493,30 @@ def test_a_window_point_sent_before_the_first_tick_after_a_reset_changes_nothing
     for row, expected_row in zip(got, expected):
         for a, b in zip(row, expected_row):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize('first_window_s', [0.1, 0.3])
+def test_a_window_before_the_start_of_a_provisional_schedule_begins_it_again(first_window_s):
+    # Before any tick: a window at 0.1 s began the guard's schedule at 0.08 s (provisional);
+    # after a plan switch at 0.004 s a window at 0.05 s found no segment before that start
+    # and raised IndexError (review F3). Now it begins the schedule again, and the ticks are
+    # those of a run without any window, bit for bit.
+    t = DT * np.arange(100)[:, None]
+
+    def run(windows):
+        follower = PlanFollower(2, guard_period_s=TICK, velocity_limits=[2.0, 2.0],
+                                acceleration_limits=[20.0, 20.0])
+        follower.reset(0.0, np.zeros(2))
+        follower.set_plan(0.0, 0.0, DT, np.repeat(0.3 * (1 - np.cos(2 * t)), 2, 1))
+        if windows:
+            follower.sample_many(first_window_s + TICK * np.arange(10))
+        follower.set_plan(0.004, 0.0, DT, np.repeat(0.2 * (1 - np.cos(2 * t)), 2, 1))
+        early = follower.sample_many(0.05 + TICK * np.arange(10)) if windows else None
+        return early, [follower.sample(TICK * k) for k in range(1, 200)]
+
+    early, ticks = run(windows=True)
+    _, alone = run(windows=False)
+    assert all(np.all(np.isfinite(x)) for x in early)
+    for got, expected in zip(ticks, alone):
+        for a, b in zip(got, expected):
+            np.testing.assert_array_equal(a, b)

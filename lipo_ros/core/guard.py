@@ -696,10 +696,9 @@ class RateGuard:
         """
         t = float(t)
         if commit and self._provisional is not None:
-            request, cuts, activations = self._provisional
-            self._clear()
-            self._restart_request, self._cuts = request, cuts
-            self.activations = activations   # (the owner counted the window's already)
+            self._forget_provisional()
+        elif not commit:
+            self._reopen_provisional(t)
         if self._end_s is None:
             self._begin(t, commit)
         self._decide_until(t)
@@ -720,10 +719,32 @@ class RateGuard:
                         del self._states[:keep], self._controls[:keep], self._clips[:keep]
         return result
 
+    def _forget_provisional(self) -> None:
+        """Drop a provisional schedule: begin again from its restart request and cuts."""
+        request, cuts, activations = self._provisional
+        self._clear()
+        self._restart_request, self._cuts = request, list(cuts)
+        self.activations = activations   # (the owner counted the window's already)
+
+    def _reopen_provisional(self, earliest: float) -> None:
+        """
+        Begin a provisional schedule again if a window reaches before its start.
+
+        A window at 0.1 s began it at 0.08 s; after a plan switch a window at 0.05 s found
+        no segment before that start (IndexError in _index, review F3).
+        """
+        if self._provisional is None or self._end_s is None:
+            return
+        begun = self._starts[0] if self._starts else self._end_s
+        if earliest < begun - _same_time(earliest):
+            self._forget_provisional()
+            self._begin(earliest, commit=False)
+
     def sample_many(self, times):
         """Return the guarded (q, qd, qdd) at each of the (K,) times as (K, J) arrays."""
         times = np.asarray(times, dtype=float).reshape(-1)
         earliest = float(times.min())
+        self._reopen_provisional(earliest)
         if self._end_s is None:
             self._begin(earliest, commit=False)
         self._decide_until(float(times.max()))
