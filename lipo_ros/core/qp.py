@@ -415,7 +415,7 @@ def jerk_objective(x: np.ndarray) -> float:
     x = np.asarray(x, dtype=float)
     if x.shape[0] < 4:
         return 0.0
-    jerk = (x[3:] - x[:-3] + 3.0 * (x[1:-2] - x[2:-1])).ravel()
+    jerk = _third_differences(x).ravel()
     return float(jerk @ jerk)
 
 
