@@ -520,3 +520,25 @@ def test_a_window_before_the_start_of_a_provisional_schedule_begins_it_again(fir
     for got, expected in zip(ticks, alone):
         for a, b in zip(got, expected):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize('width', [0.0, 1e-9, 1e-5, 1e-4])
+@pytest.mark.parametrize('speed', [0.15, 0.3])
+def test_a_narrow_range_at_100_hz_is_reached_and_held_at_rest(width, speed):
+    # review2 F1: at a 100 Hz guard period a plan driving through a range narrower than
+    # ~0.1 mm (lower == upper: a locked joint) left the output cycling at +-a, |qd| up to
+    # 0.08 rad/s and q up to 1.2 mm outside the range, for seconds; at 400 Hz it settled.
+    tick = 0.01
+    t = DT * np.arange(200)[:, None]
+    follower = PlanFollower(1, guard_period_s=tick, velocity_limits=[2.0],
+                            acceleration_limits=[30.0], lower_limits=[0.0],
+                            upper_limits=[width])
+    follower.reset(0.0, [-0.2])
+    follower.set_plan(0.0, 0.0, DT, -0.2 + np.minimum(speed * t, 5.0))
+    rows = [follower.sample(k * tick) for k in range(1, 600)]
+    q, qd, qdd = (np.array([r[i][0] for r in rows]) for i in range(3))
+    last = slice(-200, None)        # the last 2 s
+    assert np.max(np.abs(qd[last])) <= 1e-9
+    assert np.max(np.abs(qdd[last])) <= 1e-9
+    assert -1e-6 <= q[-1] <= width + 1e-6
+    assert np.max(np.abs(qdd)) <= 30.0 * (1 + 1e-9)

@@ -182,6 +182,10 @@ BISECTIONS = 16
 # clip takes what it leaves past the limit): near rest on a limit the bound alone is
 # unstable (a 10 um, +-10 rad/s^2 limit cycle growing from rounding), the deadbeat law settles.
 STOP_ALLOWANCE_RAD = 1e-5
+# ... and at least this times a h^2 for the segment's reach h: at a 100 Hz period the
+# bounded end acceleration chattered at +-a in a range narrower than ~0.1 mm (lower = upper:
+# a locked joint; review2 F1); 0.08 a h^2 is STOP_ALLOWANCE_RAD at 400 Hz and 20 rad/s^2.
+ALLOWANCE_PER_A_H2 = 0.08
 
 REFERENCE, GUARDING = 0, 1
 
@@ -240,7 +244,7 @@ def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allow
     return up_ok, down_ok
 
 
-def _fits(q, qd, qdd, u, h, reach, a, limit) -> bool:
+def _fits(q, qd, qdd, u, h, reach, a, limit, allowance=STOP_ALLOWANCE_RAD) -> bool:
     """Scalar _room_to_stop toward +q for the end of a segment ending at qdd u (see track)."""
     end_q = q + h * (qd + h * (qdd / 3.0 + u / 6.0))
     end_qd = qd + 0.5 * (qdd + u) * h
@@ -248,7 +252,7 @@ def _fits(q, qd, qdd, u, h, reach, a, limit) -> bool:
     peak = end_qd + toward * toward * reach / (2.0 * (toward + a))
     stop = end_qd + 0.5 * (u - a) * reach
     need = max(peak, 0.0) * reach + max(stop, 0.0) ** 2 / (2.0 * a) + max(end_qd, 0.0) * reach
-    return need <= (limit - end_q) * (1.0 + LIMIT_TOLERANCE) + 1e-12 + STOP_ALLOWANCE_RAD
+    return need <= (limit - end_q) * (1.0 + LIMIT_TOLERANCE) + 1e-12 + allowance
 
 
 def step_is_valid(start, end, duration_s, velocity, acceleration, lower=None, upper=None,
@@ -638,9 +642,10 @@ class RateGuard:
         # can (the room needed grows with it: bisection per joint), not set to full braking
         # (see the module docstring). Sides the start is beyond are not checked.
         reach = max(h, self._period_s)
+        allowance = np.maximum(STOP_ALLOWANCE_RAD, ALLOWANCE_PER_A_H2 * a * reach * reach)
         end_q, end_qd, _ = self._cubic(state, (u - qdd) / h, h)
         up_ok, down_ok = _room_to_stop(end_q, end_qd, u, reach, a, lower, upper,
-                                       (q <= upper, q >= lower), STOP_ALLOWANCE_RAD)
+                                       (q <= upper, q >= lower), allowance)
         for j in np.flatnonzero(~(up_ok & down_ok)):
             # Mirrored for the lower limit: the bound is then on -u.
             sign = 1.0 if not up_ok[j] else -1.0
@@ -650,7 +655,7 @@ class RateGuard:
             low_u, high_u = -aj, sign * float(u[j])
             for _ in range(BISECTIONS):
                 mid = 0.5 * (low_u + high_u)
-                if _fits(*args, mid, h, reach, aj, limit):
+                if _fits(*args, mid, h, reach, aj, limit, float(allowance[j])):
                     low_u = mid
                 else:
                     high_u = mid
