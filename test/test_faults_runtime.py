@@ -516,6 +516,14 @@ def test_diagnostics_at_1hz_from_every_node_and_metrics_per_accepted_chunk(ros_e
     interpolator_status = diagnostics.of(': interpolator')
     for statuses in (smoother_status, receiver_status, interpolator_status):
         times = np.array([s[0] for s in statuses])
+        # A diagnostics timer that was due when sim time jumped from 0 to the first /clock
+        # fires at once, at start-up: whether it was due depends on when the node's clock
+        # was attached to the chain's one time source (bringup.share_time_source; with the
+        # raw ClockTimeSource the receiver's and interpolator's timers are, in some runs).
+        # After it, every status is one period after the last.
+        if times.size > 1 and times[1] - times[0] < 1.0 - 1e-6:
+            assert times[0] <= START_S + 2 * TICK, times
+            times = times[1:]
         assert len(times) >= 4
         np.testing.assert_allclose(np.diff(times), 1.0, atol=1e-6)
     values = smoother_status[-1][4]
