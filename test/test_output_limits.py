@@ -9,8 +9,13 @@ JOINTS = ('j1', 'j2', 'j3')
 DT = 1.0 / 30.0
 
 
-def stream_at_limits(limit_rad, count=6, latency_s=0.1, period_steps=25, seed=0):
-    """Chunks of a smooth motion plus a per-chunk bias, clipped to +-limit_rad (clean input)."""
+def biased_stream(seed=0, count=6, latency_s=0.1, period_steps=25, bias=0.03, clip_rad=None):
+    """
+    Chunks of a smooth motion, each with a fresh offset of up to ``bias`` rad per joint.
+
+    ``clip_rad``: the actions clipped to +-clip_rad (clean input at the position limits).
+    With period_steps 10 and bias 0.15 the motion reaches 2 rad/s.
+    """
     rng = np.random.default_rng(seed)
     phase = np.arange(3) * 0.7
     chunks = []
@@ -18,9 +23,10 @@ def stream_at_limits(limit_rad, count=6, latency_s=0.1, period_steps=25, seed=0)
         obs = 0.5 + k * period_steps * DT
         t = (obs + DT * np.arange(50))[:, None]
         actions = (0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)
-                   + rng.uniform(-0.03, 0.03, 3))
-        chunks.append(RecordedChunk(arrival_s=obs + latency_s, obs_s=obs,
-                                    positions=np.clip(actions, -limit_rad, limit_rad)))
+                   + rng.uniform(-bias, bias, 3))
+        if clip_rad is not None:
+            actions = np.clip(actions, -clip_rad, clip_rad)
+        chunks.append(RecordedChunk(arrival_s=obs + latency_s, obs_s=obs, positions=actions))
     return chunks
 
 
@@ -31,26 +37,12 @@ def test_chunks_clipped_to_the_limits_are_followed_without_clamping(limit_rad):
     config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0,
                         position_lower_rad=(-limit_rad,) * 3,
                         position_upper_rad=(limit_rad,) * 3)
-    result = OfflineRunner(config).run_recorded(stream_at_limits(limit_rad))
+    result = OfflineRunner(config).run_recorded(biased_stream(clip_rad=limit_rad))
     assert len(result.accepted) == 6
     assert result.num_clamped_samples == 0
     assert np.all(np.abs(result.q) <= limit_rad)
     # The plans do reach the limits (the test is about something).
     assert np.sum(np.abs(result.q) >= limit_rad - 1e-6) > 50
-
-
-def fast_biased_stream(seed, count=12, latency_s=0.1, period_steps=10, bias=0.15):
-    """Chunks of a motion that reaches 2 rad/s, each with a fresh offset of up to bias."""
-    rng = np.random.default_rng(seed)
-    phase = np.arange(3) * 0.7
-    chunks = []
-    for k in range(count):
-        obs = 0.5 + k * period_steps * DT
-        t = (obs + DT * np.arange(50))[:, None]
-        actions = (0.4 * np.sin(1.3 * t + phase) + 0.25 * np.sin(4.0 * t + 2 * phase)
-                   + rng.uniform(-bias, bias, 3))
-        chunks.append(RecordedChunk(arrival_s=obs + latency_s, obs_s=obs, positions=actions))
-    return chunks
 
 
 @pytest.mark.parametrize('seed', range(6))
@@ -66,7 +58,8 @@ def test_the_plans_themselves_hold_the_rate_limits_at_400_hz(seed):
     config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0,
                         velocity_limit_rad_s=(velocity,) * 3,
                         acceleration_limit_rad_s2=(acceleration,) * 3)
-    result = OfflineRunner(config).run_recorded(fast_biased_stream(seed))
+    stream = biased_stream(seed, count=12, period_steps=10, bias=0.15)   # up to 2 rad/s
+    result = OfflineRunner(config).run_recorded(stream)
     assert len(result.accepted) == 12
     assert np.max(np.abs(result.qd)) <= velocity
     assert np.max(np.abs(result.qdd)) <= acceleration
