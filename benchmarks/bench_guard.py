@@ -51,25 +51,12 @@ class RuckigGuard(guard_module.RateGuard):
         self.failures = 0
 
     def _decide_guarding(self):
-        b = self._end_s
-        e = self._next_cut(b)
-        h = e - b
-        state = self._end_state
-        rq, rqd, rqdd = (np.asarray(x) for x in self._reference(b))
-        eq, eqd, eqdd = (np.asarray(x) for x in self._reference(e))
-        a = self._tracking_acceleration
-        close = (np.all(np.abs(state[0] - rq) <= guard_module.RETURN_POSITION_RAD)
-                 and np.all(np.abs(state[1] - rqd)
-                            <= guard_module.RETURN_VELOCITY_FRACTION * a * h)
-                 and np.all(np.abs(state[2] - rqdd)
-                            <= guard_module.RETURN_ACCELERATION_FRACTION * a))
-        if close and guard_module.step_is_valid(
-                (rq[None], rqd[None], rqdd[None]), (eq[None], eqd[None], eqdd[None]), h,
-                self._velocity, self._acceleration)[0]:
-            self._append(b, guard_module.REFERENCE)
-            self._end_s, self._end_state = e, (eq, eqd, eqdd)
-            self._pending_kind = guard_module.REFERENCE
+        # The guard's own segment ends and rejoin decision; only the law differs.
+        b, e, h, state, reference_start, reference_end = self._segment_ends()
+        if self._rejoined(b, e, h, state, reference_start, reference_end):
             return
+        eq, eqd, eqdd = reference_end
+        a = self._tracking_acceleration
         inp = self._input
         inp.current_position = state[0].tolist()
         inp.current_velocity = np.clip(state[1], -self._velocity, self._velocity).tolist()

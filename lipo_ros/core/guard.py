@@ -541,14 +541,17 @@ class RateGuard:
     def _on_activation(self, t: float) -> None:
         """Tell the owner (a hook: a log line); called once per activation."""
 
-    def _decide_guarding(self) -> None:
-        """Decide one segment from a state that is not (or no longer) the reference."""
+    def _segment_ends(self):
+        """Return (b, e, h, state, reference at b, reference at e) of the next segment."""
         b = self._end_s
         e = self._next_cut(b)
-        h = e - b
-        state = self._end_state
-        rq, rqd, rqdd = (np.asarray(x) for x in self._reference(b))
-        eq, eqd, eqdd = (np.asarray(x) for x in self._reference(e))
+        start = tuple(np.asarray(x) for x in self._reference(b))
+        end = tuple(np.asarray(x) for x in self._reference(e))
+        return b, e, e - b, self._end_state, start, end
+
+    def _rejoined(self, b, e, h, state, reference_start, reference_end) -> bool:
+        """Make the segment the reference's if the output is back on a valid plan; tell."""
+        rq, rqd, rqdd = reference_start
         a = self._tracking_acceleration
         close = (np.all(np.abs(state[0] - rq) <= RETURN_POSITION_RAD)
                  and np.all(np.abs(state[1] - rqd) <= RETURN_VELOCITY_FRACTION * a * h)
@@ -557,19 +560,25 @@ class RateGuard:
                  # only its end): a rejoin sent a plan's 15.028 rad/s^2 against 15.
                  and np.all(np.abs(rqd) <= self._velocity * (1.0 + LIMIT_TOLERANCE))
                  and np.all(np.abs(rqdd) <= self._acceleration * (1.0 + LIMIT_TOLERANCE)))
-        if close:
-            reference_start = (rq[None], rqd[None], rqdd[None])
-            if step_is_valid(reference_start, (eq[None], eqd[None], eqdd[None]), h,
-                             self._velocity, self._acceleration, self._lower, self._upper,
-                             self._braking, self._period_s)[0]:
-                # Back on the plan: this segment is the reference's (decided here, so the
-                # run that follows starts from a checked step).
-                self._append(b, REFERENCE)
-                self._end_s, self._end_state = e, (eq, eqd, eqdd)
-                self._end_clip = None
-                self._pending_kind = REFERENCE
-                return
-        u = self.track(state, (rq, rqd, rqdd), (eq, eqd, eqdd), h)
+        if not close or not step_is_valid(
+                (rq[None], rqd[None], rqdd[None]), tuple(x[None] for x in reference_end), h,
+                self._velocity, self._acceleration, self._lower, self._upper, self._braking,
+                self._period_s)[0]:
+            return False
+        # Back on the plan: this segment is the reference's (decided here, so the run that
+        # follows starts from a checked step).
+        self._append(b, REFERENCE)
+        self._end_s, self._end_state = e, reference_end
+        self._end_clip = None
+        self._pending_kind = REFERENCE
+        return True
+
+    def _decide_guarding(self) -> None:
+        """Decide one segment from a state that is not (or no longer) the reference."""
+        b, e, h, state, reference_start, reference_end = self._segment_ends()
+        if self._rejoined(b, e, h, state, reference_start, reference_end):
+            return
+        u = self.track(state, reference_start, reference_end, h)
         # Position clip: what the braking leaves past a limit (measured: 24 urad at 1 rad/s
         # into one) is clipped, on joints whose chain of guarded segments was inside the
         # limits at a segment start; one that starts outside (the measured arm, a limit
