@@ -36,6 +36,17 @@ def rates(samples):
             np.abs(np.diff(samples, n=2, axis=0)) / DT ** 2)
 
 
+def assert_400_hz_within(plan, velocity, acceleration):
+    """Assert the plan's 400 Hz spline within the rates (to ROUNDING); return its qd, qdd."""
+    spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
+                                           plan.samples)
+    _, qd, qdd = spline.evaluate_many(np.arange(spline.start_time_s, spline.end_time_s,
+                                                1.0 / 400.0))
+    assert np.all(np.abs(qd) <= velocity + ROUNDING)
+    assert np.all(np.abs(qdd) <= acceleration + ROUNDING)
+    return qd, qdd
+
+
 def line_chunk(t_obs, start, velocity, steps=50):
     """Return chunk positions moving from ``start`` at ``velocity`` rad/s from t_obs on."""
     return np.asarray(start) + np.outer(np.arange(steps) * DT, velocity)
@@ -310,12 +321,7 @@ def test_a_ramp_goes_to_the_chunks_first_action_within_its_bounds():
     velocity, acceleration = timeline.ramp_limits()
     speed, accel = rates(plan.samples)
     assert np.all(speed <= velocity + ROUNDING) and np.all(accel <= acceleration + ROUNDING)
-    spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
-                                           plan.samples)
-    _, qd, qdd = spline.evaluate_many(np.arange(spline.start_time_s, spline.end_time_s,
-                                                1.0 / 400.0))
-    assert np.all(np.abs(qd) <= velocity + ROUNDING)
-    assert np.all(np.abs(qdd) <= acceleration + ROUNDING)
+    qd, qdd = assert_400_hz_within(plan, velocity, acceleration)
     # A ramp, not a crawl: one bound is nearly used.
     assert max(np.max(np.abs(qd) / velocity), np.max(np.abs(qdd) / acceleration)) > 0.8
     # It ends at rest: the last samples are the target (zero velocity and acceleration).
@@ -391,12 +397,7 @@ def test_short_ramps_keep_the_ramp_limits():
                                                         1.95, config))
         assert outcome.ramp
         plan = outcome.plan
-        spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
-                                               plan.samples)
-        _, qd, qdd = spline.evaluate_many(np.arange(spline.start_time_s, spline.end_time_s,
-                                                    1.0 / 400.0))
-        assert np.all(np.abs(qd) <= velocity + ROUNDING)
-        assert np.all(np.abs(qdd) <= acceleration + ROUNDING)
+        assert_400_hz_within(plan, velocity, acceleration)
 
 
 def test_a_start_just_outside_a_limit_ramps_inside_in_four_samples():
