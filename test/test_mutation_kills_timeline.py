@@ -759,14 +759,19 @@ def test_a_gap_whose_blend_fills_the_chunk_exactly_is_accepted_one_step_more_is_
                 timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
 
 
-def test_an_acceleration_limit_alone_goes_into_the_qp():
+def sine_under_an_acceleration_limit_alone():
+    """Return the outcome of a 0.02 rad, 3 Hz chunk with only a 4 rad/s^2 limit (eps 0.01)."""
     config = LipoConfig(joint_names=JOINTS, acceleration_limit_rad_s2=4.0,
                         solver_time_limit_s=1.0, eps_path_rad=0.01)
     timeline = Timeline(config)
     timeline.reset(0.0, np.zeros(3))
     chunk = np.zeros((50, 3))
     chunk[:, 0] = 0.02 * np.sin(2 * np.pi * 3.0 * np.arange(50) * DT)
-    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    return timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+
+
+def test_an_acceleration_limit_alone_goes_into_the_qp():
+    outcome = sine_under_an_acceleration_limit_alone()
     assert outcome.smooth.status == 'solved'
     d = outcome.delay_steps
     _, accel = rates(outcome.plan.steps[d:outcome.plan.motion_steps])
@@ -963,13 +968,7 @@ def test_an_acceleration_limit_alone_binds_in_the_qp_at_its_margin():
     # A 0.02 rad, 3 Hz motion (6.5 rad/s^2 on its samples) with only a 4 rad/s^2 limit: the QP
     # brings it to its margin of the limit within eps_path 0.01 and no further (the mutation
     # run had no case where this limit alone binds, so its units could be wrong unnoticed).
-    config = LipoConfig(joint_names=JOINTS, acceleration_limit_rad_s2=4.0, eps_path_rad=0.01,
-                        solver_time_limit_s=1.0)
-    timeline = Timeline(config)
-    timeline.reset(0.0, np.zeros(3))
-    chunk = np.zeros((50, 3))
-    chunk[:, 0] = 0.02 * np.sin(2.0 * np.pi * 3.0 * np.arange(50) * DT)
-    outcome = timeline.on_chunk(0.05, validate_chunk(chunk, 0.0, config))
+    outcome = sine_under_an_acceleration_limit_alone()
     assert outcome.smooth.status == 'solved'
     _, accel = rates(outcome.plan.samples[:, :1])
     bound = QP_ACCELERATION_MARGIN * 4.0
