@@ -142,6 +142,14 @@ def test_huge_finite_targets_are_not_called_non_finite():
         validate_chunk(np.full((50, 2), 1e308), 1.0, config)
 
 
+def test_the_plausibility_error_names_only_the_joints_beyond_the_bound():
+    config = LipoConfig(joint_names=('a', 'b'))
+    positions = np.zeros((50, 2))
+    positions[10] = (config.max_abs_position_rad * 2.0, config.max_abs_position_rad)
+    with pytest.raises(chunk_module.ImplausibleChunkError, match=r"on \['a'\] exceeds"):
+        validate_chunk(positions, 1.0, config)
+
+
 def test_time_from_start_within_the_tolerance_is_accepted():
     # Publishers round stamps to nanoseconds, and some to microseconds: a few microseconds
     # of unevenness (here +-2 us) or of dt error (5 us) is not a timing fault.
