@@ -223,3 +223,13 @@ def test_a_stop_after_a_step_in_the_executed_samples_does_not_grow_to_seconds():
     tail = stop_tail(history, 4, limits=limits)
     assert excess_of(history, tail, limits)[1] > 1.0
     assert len(tail) <= series_of_tail_lengths(4)[1] + 2
+
+
+def test_a_stop_no_tail_can_make_gentle_enough_is_the_longest_tail():
+    # 3 rad/s against 0.01 rad/s^2: even MAX_STOP_TAIL_STEPS (10 s) decelerates far harder,
+    # and each longer try still gains: the longest tail is returned (a stop, not nothing).
+    history = np.array([[0.0], [3.0 * DT], [6.0 * DT]])
+    limits = RateLimits(DT, None, np.array([0.01]))
+    tail = stop_tail(history, 4, limits=limits)
+    assert tail.shape == (MAX_STOP_TAIL_STEPS + 2, 1)
+    assert np.all(np.isfinite(tail)) and tail[-1, 0] == tail[-3, 0]
