@@ -239,22 +239,26 @@ def _relaxed_instances(rng, count):
 
 @pytest.mark.parametrize('orders', [(1,), (2,), (1, 2)])
 def test_the_infeasibility_relaxations_never_reject_a_feasible_problem(orders):
-    # They decide to drop the limits without a solve: only where piqp finds no solution.
+    # They decide to drop a joint's limits without a solve: only where piqp finds no solution
+    # for that joint (the joints are independent).
     rng = np.random.default_rng(20241305)
     instances = _relaxed_instances(rng, 60)
     proven = 0
     for x_ref, free_from, lower, upper, step, second in instances:
         limits = {order: limit for order, limit in ((1, step), (2, second)) if order in orders}
-        if not qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:],
-                                           upper[free_from:], limits):
-            continue
-        proven += 1
-        rows, joints = x_ref.shape
-        solver = bench_qp.ExactRateSolver(rows, free_from, joints)
+        unreachable = qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:],
+                                                  upper[free_from:], limits)
+        assert unreachable.shape == (x_ref.shape[1],)
+        rows = x_ref.shape[0]
+        solver = bench_qp.ExactRateSolver(rows, free_from, 1)
         # piqp with the other limit switched off (a huge limit) where only one is tested.
-        huge = np.full(joints, 1e3)
-        assert solver.solve(x_ref, free_from, lower, upper, limits.get(1, huge),
-                            limits.get(2, huge)) is None
+        huge = np.full(x_ref.shape[1], 1e3)
+        for joint in np.flatnonzero(unreachable):
+            proven += 1
+            column = slice(joint, joint + 1)
+            assert solver.solve(x_ref[:, column], free_from, lower[:, column],
+                                upper[:, column], limits.get(1, huge)[column],
+                                limits.get(2, huge)[column]) is None
     assert proven >= 5
 
 
@@ -263,11 +267,12 @@ def test_a_seam_no_sample_can_follow_is_recognised_before_any_round():
     x_ref, free_from, lower, upper, step, second = _seam_instance()
     x_ref = 2.0 * x_ref
     assert qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:], upper[free_from:],
-                                       {1: step, 2: second})
+                                       {1: step, 2: second}).all()
     result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
         x_ref, free_from, lower, upper, step, second)
     box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(x_ref, free_from, lower, upper)
     assert result.status == 'solved_without_rate_limits'
+    assert result.rate_limits_dropped.all()
     assert result.iterations == box.iterations
     np.testing.assert_array_equal(result.eps, box.eps)
 
@@ -449,7 +454,9 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert jerk_objective(x_ref + reference) > 5.0 * optimum
     monkeypatch.setattr(qp, 'RATE_RESCUE_PULLS', pulls)
     monkeypatch.setattr(qp, 'RATE_RESCUE_ROUNDS', rescue_rounds)
-    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
+    # No wall-time budget: the rounds, not the machine's load, decide (a loaded machine cut
+    # the 20 ms budget's fourth round here).
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(*instance)
     assert result.status == 'solved'
     assert_box_and_frozen(result, free_from, lower, upper)
     assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
@@ -465,33 +472,45 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
 def test_pulled_repairs_keep_an_answer_that_is_already_close():
     x_ref, free_from, lower, upper, step, second = _thin_corridor_instance()
     limits = {1: step, 2: second}
-    eps = qp._repair_rate_limits(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
-                                 lower[free_from:], upper[free_from:], limits)
+    every_joint = np.ones(x_ref.shape[1], dtype=bool)
+    candidates = qp._RateCandidates(x_ref, free_from, lower[free_from:], upper[free_from:],
+                                    limits)
+    assert candidates.repair(np.zeros_like(x_ref[free_from:]), every_joint).all()
+    eps = candidates.eps.copy()
     objective = jerk_objective(x_ref + eps)
-    # The answer itself as the iterate: close, returned as it is.
-    same, same_objective, close = qp._pulled_repair(
-        x_ref, free_from, eps[free_from:], eps, objective, lower[free_from:],
-        upper[free_from:], limits)
-    assert close and same is eps and same_objective == objective
+    np.testing.assert_allclose(candidates.jerk.sum(), objective, rtol=1e-12)
+    # The answer itself as the iterate: close, kept as it is.
+    assert candidates.pull(eps[free_from:], every_joint, lambda: True)
+    np.testing.assert_array_equal(candidates.eps, eps)
     # An iterate far from it (the mirror image): pulled, repaired, and taken only if better.
     far = -eps[free_from:]
-    pulled, pulled_objective, close = qp._pulled_repair(
-        x_ref, free_from, far, eps, objective, lower[free_from:], upper[free_from:], limits)
-    assert pulled_objective <= objective
-    assert pulled_objective == jerk_objective(x_ref + pulled)
+    candidates.pull(far, every_joint, lambda: True)
+    pulled = candidates.eps
+    assert jerk_objective(x_ref + pulled) <= objective
+    np.testing.assert_allclose(candidates.jerk.sum(), jerk_objective(x_ref + pulled),
+                               rtol=1e-12)
     assert limit_excess(x_ref + pulled, free_from, step, second) <= 0.0
+    # Without time left nothing is pulled (an iterate 0.9 of the way to the mirror image,
+    # whose pulled repair would be taken above).
+    candidates = qp._RateCandidates(x_ref, free_from, lower[free_from:], upper[free_from:],
+                                    limits)
+    candidates.repair(np.zeros_like(x_ref[free_from:]), every_joint)
+    candidates.pull(far, every_joint, lambda: False)
+    np.testing.assert_array_equal(candidates.eps, eps)
 
 
 def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
-    # Each rescue round starts only if one like the last fits in the budget: with the budget
-    # gone at once the thin corridor keeps its first round and the pulled repair (6 %).
+    # Each round after the first box round starts only with budget left (review Q5: OSQP's
+    # own time limit gave every round and every problem of a call the whole budget again):
+    # with the budget gone at once the thin corridor keeps its one box round, and the answer
+    # is the best repair at hand (the box answer's or the reference's), within the limits.
     instance = _thin_corridor_instance()
     monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))
     result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
     assert result.status == 'solved'
-    # One round of the box-only problem first (the budget stops its rounds too), one of this.
-    assert result.iterations == 2 * qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert limit_excess(instance[0] + result.eps, instance[1], *instance[4:]) <= 0.0
+    assert_box_and_frozen(result, *instance[1:4])
 
 
 def test_set_up_matrices_are_kept_for_the_most_recent_shapes():
@@ -559,9 +578,12 @@ def test_a_box_answer_that_meets_the_limits_is_returned_with_its_certificate():
             solved += 1
             assert result.iterations > box.iterations
             assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
-        else:       # infeasible limits: the box-only answer, solved once
+        else:       # limits infeasible on some joints: the box-only answer there
             assert result.status == 'solved_without_rate_limits'
-            np.testing.assert_array_equal(result.eps, box.eps)
+            dropped = result.rate_limits_dropped
+            np.testing.assert_array_equal(result.eps[:, dropped], box.eps[:, dropped])
+            assert limit_excess((x_ref + result.eps)[:, ~dropped], free_from, step[~dropped],
+                                second[~dropped]) <= 0.0
     assert broken >= 10 and solved >= 3, (broken, solved)
 
 

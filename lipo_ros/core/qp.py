@@ -401,8 +401,12 @@ class SmoothResult:
     iterations: int
     objective: float         # sum of squared third differences of x_ref + eps over all rows
     # Certified upper bound on (objective - optimum) / optimum; inf when none was computed
-    # (fallbacks, the rate-limited path, a round budget used up before the bound got finite).
+    # (fallbacks, a round budget used up before the bound got finite). On the rate-limited
+    # path it is measured against the box-only problem's bound (a relaxation: a valid bound).
     gap_bound: float = math.inf
+    # (J,) bool on 'solved_without_rate_limits': the joints whose rate limits do not hold
+    # (they take the box-only answer); the others' do. None on every other status.
+    rate_limits_dropped: Optional[np.ndarray] = None
 
 
 def _third_differences(x: np.ndarray) -> np.ndarray:
@@ -512,6 +516,8 @@ class _ShapeProblem:
         # when the caches are cold (a chunk comes after tens of ms of other work). Without
         # it (another OSQP 1.x layout) the wrapper is used.
         self._core = getattr(self.solver, '_solver', None)
+        self.time_limit = settings.get('time_limit', 0.0)
+        self._settings = None if self._core is None else self._core.get_settings()
 
     def load(self, q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> None:
         """Give OSQP one instance's data and restart its iteration from zero."""
@@ -533,6 +539,16 @@ class _ShapeProblem:
         info = core.info
         _pass_on_interrupt(info.status_val)
         return info.status_val, int(info.iter), core.solution.x
+
+    def set_time_limit(self, seconds: float) -> None:
+        """Set OSQP's time limit of the next solves (a setting: no refactorisation)."""
+        if seconds != self.time_limit:
+            if self._core is None:
+                self.solver.update_settings(time_limit=seconds)
+            else:
+                self._settings.time_limit = seconds
+                self._core.update_settings(self._settings)
+            self.time_limit = seconds
 
     def set_rho(self, rho: float) -> None:
         """Change OSQP's step size (a refactorisation) only when it differs from the current."""
@@ -616,6 +632,12 @@ class _GapCertificate:
         if not bound > 0.0:
             return 0.0 if objective <= bound else math.inf
         return max(objective - bound, 0.0) / bound
+
+    def merged(self, other: Optional['_GapCertificate']) -> '_GapCertificate':
+        """Return self with the better of both lower bounds per joint (the same problem)."""
+        if other is not None:
+            np.maximum(self.lower_bound, other.lower_bound, out=self.lower_bound)
+        return self
 
     def certified(self, relative_gap: float, absolute_gap: float) -> bool:
         """Tell whether the best iterate is within the gap of the optimum, for sure."""
@@ -701,23 +723,25 @@ class JerkSmoother:
         (shapes, NaN/inf, ``free_from`` out of range, a box that does not contain 0); a solver
         problem never raises, it returns eps = 0 with a ``fallback_<reason>`` status.
         """
-        return self._solve_box(x_ref, free_from, eps_lower, eps_upper)
+        return self._solve_box(x_ref, free_from, eps_lower, eps_upper)[0]
 
-    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None):
+    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None, start=None):
         """
-        Solve the box-only problem (``solve``); ``keep_going(eps)`` may end the rounds early.
+        Solve the box-only problem (``solve``): return the result and its ``_GapCertificate``.
 
         After each uncertified round ``keep_going`` gets the best projected eps so far (N, J);
         False stops the rounds there (the answer is then the best iterate, as at the budget).
+        ``start`` is when the time budget started (default: now). The certificate is None
+        where there was nothing to certify or no round ran.
         """
-        start = time.perf_counter()
+        start = time.perf_counter() if start is None else start
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
         free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
         eps = np.zeros((num_rows, num_joints))
         if num_free == 0 or num_joints == 0 or num_rows < 4:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0), None
         lower_free = lower[free_from:]
         upper_free = upper[free_from:]
         width = upper_free - lower_free
@@ -726,7 +750,7 @@ class JerkSmoother:
         # absolute tolerances the same meaning for any bound size.
         half_width = 0.5 * math.sqrt(float(joint_width_squared.sum()) / width.size)
         if half_width == 0.0:
-            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0)
+            return self._result(start, eps, 'solved', 0, jerk_objective(x_ref), 0.0), None
         scale = 1.0 / half_width
 
         try:
@@ -737,7 +761,7 @@ class JerkSmoother:
             problem.load(data[:num_free].ravel() * scale, lower_free.ravel() * scale,
                          upper_free.ravel() * scale)
         except Exception:  # OSQP raises several types; none may escape into a control loop
-            return self._fallback(start, x_ref, 'fallback_solver_error', 0)
+            return self._fallback(start, x_ref, 'fallback_solver_error', 0), None
 
         reference_objective = jerk_objective(x_ref)
         certificate = _GapCertificate(problem.free_hessian, data[:num_free], reference_objective,
@@ -749,6 +773,11 @@ class JerkSmoother:
             try:
                 if round_index > 0:
                     problem.set_rho(round_rho(round_index))
+                # The first round has OSQP's whole budget (OSQP counts from its solve, and a
+                # set-up in this call into it), later ones what is left of the call's.
+                if not self._limit_osqp_time(problem, start, round_index == 0):
+                    stop_reason = 'fallback_time_limit'
+                    break
                 status, round_iterations, x = problem.iterate()
             except Exception:  # as above
                 stop_reason = 'fallback_solver_error'
@@ -756,7 +785,7 @@ class JerkSmoother:
             iterations += round_iterations
             if status == osqp.SolverStatus.OSQP_SIGINT:
                 # The program is being stopped: no answer, whatever is at hand.
-                return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
+                return self._fallback(start, x_ref, 'fallback_interrupted', iterations), None
             time_limited = status == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
             if not (status in _ACCEPTED_STATUSES or time_limited):
                 stop_reason = 'fallback_not_converged'
@@ -783,14 +812,14 @@ class JerkSmoother:
 
         if not certificate.count:
             return self._fallback(start, x_ref, stop_reason or 'fallback_not_converged',
-                                  iterations)
+                                  iterations), None
         eps[free_from:] = certificate.best_eps
         objective = certificate.objective()
         if not objective <= reference_objective:
             if not objective <= reference_objective * (1.0 + NO_GAIN_TOLERANCE):
                 # Only an iterate far from converged is clearly jerkier than doing nothing.
                 return self._fallback(start, x_ref, stop_reason or 'fallback_no_improvement',
-                                      iterations)
+                                      iterations), certificate
             # The reference is already (nearly) optimal, e.g. when the box only lets eps move
             # the wrong way; the iterate stopped short of it. Zero is the better answer.
             eps[free_from:] = 0.0
@@ -800,11 +829,11 @@ class JerkSmoother:
             if not objective < reference_objective:
                 # The budget ran out before anything was gained: say so (counted as a
                 # fallback), rather than call the reference a solution.
-                return self._fallback(start, x_ref, stop_reason, iterations)
+                return self._fallback(start, x_ref, stop_reason, iterations), certificate
             # Used (never thrown away for the clock), and reported as cut short.
             status = TIME_LIMITED_STATUS
         return self._result(start, eps, status, iterations, objective,
-                            certificate.relative_gap_bound(objective))
+                            certificate.relative_gap_bound(objective)), certificate
 
     def _round_rho_schedule(self, reference_jerk: np.ndarray,
                             joint_width_squared: np.ndarray) -> Callable[[int], float]:
@@ -846,14 +875,19 @@ class JerkSmoother:
         do the bounds on eps: OSQP's near-feasible answer (the box path's settings, one round of
         34 iterations) goes through ``_repair_rate_limits`` and is checked; where that repair
         fails or costs much, repairs of the iterate pulled toward the best answer that meets
-        the limits, and rescue rounds (``_pulled_repair``; see the module docstring).
-        ValueError for a limit that is negative or not finite. If no repair is found (the
-        reference or the frozen samples break the limits by more than the box can fix;
-        ``_rate_limits_unreachable`` proves most such cases before the round), the box-only
-        problem is solved instead and the status says ``solved_without_rate_limits``: the
-        bounds on eps still hold, the rate limits do not. The box-only problem is solved first
-        in any case: where its answer meets the limits it is the answer (with its
-        ``gap_bound``); ``iterations`` counts its rounds and the rate-limited ones.
+        the limits, and rescue rounds (``_RateCandidates``; see the module docstring). The
+        joints are independent: each joint's answer is the least jerky of its candidates that
+        meets its limits (the iterates' repairs, the box answer and the reference repaired).
+        ValueError for a limit that is negative or not finite. A joint for which no candidate
+        meets its limits (the reference or the frozen samples break them by more than the box
+        can fix; ``_rate_limits_unreachable`` proves most such joints before the round) takes
+        the box-only answer instead: the status then says ``solved_without_rate_limits`` and
+        ``rate_limits_dropped`` names those joints; the bounds on eps still hold everywhere,
+        and the other joints keep their rate limits. The box-only problem is solved first in
+        any case: where its answer meets the limits it is the answer (with its ``gap_bound``);
+        ``iterations`` counts its rounds and the rate-limited ones. ``gap_bound`` of a
+        rate-limited answer is measured against the box-only problem's lower bound, which is a
+        lower bound for the rate-limited optimum too.
         """
         start = time.perf_counter()
         x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
@@ -866,47 +900,54 @@ class JerkSmoother:
         lower_free, upper_free = lower[free_from:], upper[free_from:]
         width = upper_free - lower_free
         half_width = 0.5 * math.sqrt(float(np.vdot(width, width)) / width.size)
-        iterations = 0
-        eps = None
-        best_objective = math.inf
-        reference_repaired = False
-        # No repair can succeed where a relaxation of the problem has no solution: then the
-        # box-only problem at once, without a round on this one (see the module docstring).
-        unreachable = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
+        # No repair can succeed on a joint where a relaxation of its problem has no solution:
+        # that joint loses its limits at once; the joints are independent, so the others keep
+        # theirs (review Q4; see the module docstring).
+        dropped = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
+        kept_limits = {order: np.where(dropped, np.inf, limit) for order, limit in limits.items()}
         # The box-only optimum first: where it meets the limits it is the rate-limited optimum
         # too (constraints it satisfies cannot change it), with the box path's certificate;
-        # the rate path's round and repair left up to 5 % there (module docstring). Where the
-        # limits are unreachable it is the answer without them.
+        # the rate path's round and repair left up to 5 % there (module docstring). Joints
+        # without limits take it as it is.
         # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
         room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
-                for order, limit in limits.items()}
+                for order, limit in kept_limits.items()}
         cut_short = []
 
         def meets_limits(box_eps):
             # Where an uncertified round's answer already breaks the limits, more box rounds
             # are wasted on the rate-limited path (module docstring: CPU p99).
-            if _rate_excess_rows(x_ref + box_eps, free_from, limits, room).any():
+            if _rate_excess_rows(x_ref + box_eps, free_from, kept_limits, room).any():
                 cut_short.append(True)
                 return False
             return True
 
-        box = self._solve_box(x_ref, free_from, lower, upper,
-                              None if unreachable else meets_limits)
-        if (not unreachable and box.status == 'solved'
-                and not _rate_excess_rows(x_ref + box.eps, free_from, limits, room).any()):
-            return SmoothResult(eps=box.eps, status='solved', used_fallback=False,
-                                solve_time_s=time.perf_counter() - start,
-                                iterations=box.iterations, objective=box.objective,
-                                gap_bound=box.gap_bound)
+        box, box_certificate = self._solve_box(x_ref, free_from, lower, upper,
+                                               None if dropped.all() else meets_limits, start)
+        box_excess = _rate_excess_rows(x_ref + box.eps, free_from, kept_limits, room).any(axis=0)
+        if dropped.all() or (box.status == 'solved' and not box_excess.any()):
+            if box.used_fallback:
+                return box
+            return self._rate_result(start, box.eps, dropped, box.iterations, box.objective,
+                                     box.gap_bound)
         iterations = box.iterations
-        if half_width > 0.0 and not unreachable:
+        kept = ~dropped
+        candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits)
+        # The box answer's joints that already meet their limits are candidates as they are.
+        if not box.used_fallback:
+            candidates.take(box.eps, kept & ~box_excess)
+        box_repaired = reference_repaired = False
+        if half_width > 0.0:
             scale = 1.0 / half_width
             lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
             for order, limit in sorted(limits.items()):
                 reference = np.diff(x_ref[free_from - order:], n=order, axis=0)
+                # Joints without limits get bounds that no point of the box reaches.
+                wide = (np.abs(reference).max(axis=0) + 1.0
+                        + 2.0 ** order * np.maximum(-lower_free, upper_free).max(axis=0))
                 # OSQP's answer is only near-feasible: a slightly tighter QP leaves the exact
                 # repair below less to do.
-                tight = limit * (1.0 - RATE_LIMIT_MARGIN)
+                tight = np.where(dropped, wide, limit * (1.0 - RATE_LIMIT_MARGIN))
                 lows.append(((-tight - reference) * scale).ravel())
                 highs.append(((tight - reference) * scale).ravel())
             try:
@@ -921,6 +962,8 @@ class JerkSmoother:
                              np.concatenate(highs))
                 for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
+                    if not self._limit_osqp_time(problem, start):
+                        break       # the budget is used up: the candidates at hand
                     status, round_iterations, x = problem.iterate()
                     iterations += round_iterations
                     if status == osqp.SolverStatus.OSQP_SIGINT:
@@ -928,59 +971,91 @@ class JerkSmoother:
                     if x is None or not math.isfinite(float(x.sum())):
                         break
                     accepted = status in _ACCEPTED_STATUSES
-                    if round_index + 1 >= RATE_LIMITED_ROUNDS or not accepted:
-                        # The limits hold exactly only after the repair. It is kept when it
-                        # costs little jerk over the iterate (itself about optimal, a little
-                        # outside the limits); otherwise pulled repairs, then the next iterate.
-                        iterate = x.reshape(num_free, num_joints) * half_width
-                        repaired = _repair_rate_limits(x_ref, free_from, iterate, lower_free,
-                                                       upper_free, limits)
-                        if repaired is not None:
-                            objective = jerk_objective(x_ref + repaired)
-                            if objective < best_objective:
-                                eps, best_objective = repaired, objective
-                        if eps is None and not reference_repaired:
-                            # The reference itself, repaired: the anchor of the pulled repairs.
-                            reference_repaired = True
-                            eps = _repair_rate_limits(x_ref, free_from, np.zeros_like(iterate),
-                                                      lower_free, upper_free, limits)
-                            if eps is not None:
-                                best_objective = jerk_objective(x_ref + eps)
-                        if eps is None:
-                            # Nothing meets the limits to pull toward: no rescue rounds.
-                            if round_index + 1 >= RATE_LIMITED_MAX_ROUNDS:
-                                break
-                        else:
-                            eps, best_objective, close = _pulled_repair(
-                                x_ref, free_from, iterate, eps, best_objective, lower_free,
-                                upper_free, limits)
-                            if close:
-                                break
-                        if not accepted:
+                    # The limits hold exactly only after the repair. It is kept when it costs
+                    # little jerk over the iterate (itself about optimal, a little outside the
+                    # limits); otherwise pulled repairs, then the next iterate.
+                    iterate = x.reshape(num_free, num_joints) * half_width
+                    candidates.repair(iterate, kept)
+                    if not box_repaired and (kept & ~candidates.found).any():
+                        # The box answer repaired, then the reference: anchors of the pulled
+                        # repairs for the joints whose iterate's repair failed.
+                        box_repaired = True
+                        if not box.used_fallback:
+                            candidates.repair(box.eps[free_from:], kept & ~candidates.found)
+                    if not reference_repaired and (kept & ~candidates.found).any():
+                        reference_repaired = True
+                        candidates.repair(np.zeros_like(iterate), kept & ~candidates.found)
+                    anchored = kept & candidates.found
+                    if not anchored.any():
+                        # Nothing meets the limits to pull toward: no rescue rounds.
+                        if round_index + 1 >= RATE_LIMITED_MAX_ROUNDS:
                             break
+                    elif candidates.pull(iterate, anchored, lambda: self._time_left(start, 1.0)):
+                        break
+                    if not accepted:
+                        break
                     if self.time_limit_s is not None and (
                             2.0 * time.perf_counter() - round_start - start > self.time_limit_s):
                         break
             except Exception:  # as in solve(): nothing may escape into a control loop
-                eps = None
-        if eps is None and not unreachable and not reference_repaired:
-            # The reference itself, repaired, when the QP gave nothing usable.
-            eps = _repair_rate_limits(x_ref, free_from, np.zeros((num_free, num_joints)),
-                                      lower_free, upper_free, limits)
-        if eps is None:
-            # No point meets the box and the limits from this start (the frozen samples or the
-            # reference break them by more than the box can fix): the limits are dropped.
-            if cut_short:
-                # The limits are dropped: the box-only answer with all its rounds.
-                iterations -= box.iterations
-                box = self.solve(x_ref, free_from, lower, upper)
-                iterations += box.iterations
-            if box.used_fallback:
-                return box
-            return SmoothResult(eps=box.eps, status='solved_without_rate_limits',
-                                used_fallback=False, solve_time_s=time.perf_counter() - start,
-                                iterations=iterations, objective=box.objective)
-        return self._result(start, eps, 'solved', iterations, jerk_objective(x_ref + eps))
+                pass            # (every candidate kept so far was checked)
+        # Where the QP gave nothing usable for a joint (or no round ran): the box answer
+        # repaired, then the reference itself.
+        if not box_repaired and not box.used_fallback and (kept & ~candidates.found).any():
+            candidates.repair(box.eps[free_from:], kept & ~candidates.found)
+        if not reference_repaired and (kept & ~candidates.found).any():
+            candidates.repair(np.zeros((num_free, num_joints)), kept & ~candidates.found)
+        dropped = dropped | (kept & ~candidates.found)
+        eps = candidates.eps
+        if dropped.any():
+            # No point meets the box and a joint's limits from this start (its frozen samples
+            # or its reference break them by more than the box can fix): that joint's limits
+            # are dropped, and it takes the box-only answer.
+            if cut_short and self._time_left(start, 1.0):
+                # The box-only answer with all its rounds (within what is left of the budget).
+                full, full_certificate = self._solve_box(x_ref, free_from, lower, upper,
+                                                         None, start)
+                if not full.used_fallback or box.used_fallback:
+                    # Its rounds replace the cut-short ones in the count (the same problem).
+                    iterations += full.iterations - box.iterations
+                    box = full
+                if full_certificate is not None:
+                    box_certificate = full_certificate.merged(box_certificate)
+            if box.used_fallback and dropped.all():
+                return self._result(start, box.eps, box.status, iterations, box.objective)
+            eps[:, dropped] = box.eps[:, dropped]
+        objective = jerk_objective(x_ref + eps)
+        gap_bound = (math.inf if box_certificate is None
+                     else box_certificate.relative_gap_bound(objective))
+        return self._rate_result(start, eps, dropped, iterations, objective, gap_bound)
+
+    def _rate_result(self, start, eps, dropped, iterations, objective, gap_bound):
+        """Return a rate-limited answer: 'solved', or without the limits of ``dropped`` (J,)."""
+        if not dropped.any():
+            return self._result(start, eps, 'solved', iterations, objective, gap_bound)
+        return SmoothResult(eps=eps, status='solved_without_rate_limits', used_fallback=False,
+                            solve_time_s=time.perf_counter() - start, iterations=iterations,
+                            objective=objective, gap_bound=gap_bound,
+                            rate_limits_dropped=dropped.copy())
+
+    def _limit_osqp_time(self, problem: '_ShapeProblem', start: float,
+                         whole: bool = False) -> bool:
+        """
+        Give OSQP what is left of the call's time budget (or all of it); False if none is left.
+
+        OSQP's own ``time_limit`` counts from each solve (and a set-up into the first), so
+        without this each round, and each problem of the call, had the whole budget again
+        (module docstring: the time budget).
+        """
+        if self.time_limit_s is None:
+            return True
+        left = self.time_limit_s
+        if not whole:
+            left -= time.perf_counter() - start
+            if left <= 0.0:
+                return False
+        problem.set_time_limit(left)
+        return True
 
     def _rate_problem(self, num_rows, free_from, num_joints, orders) -> '_ShapeProblem':
         """Set up (once per shape and limit orders) the rate-limited OSQP problem."""
@@ -1043,17 +1118,18 @@ def _validated_limits(num_joints, max_step_change, max_second_difference) -> dic
     return limits
 
 
-def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -> bool:
+def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -> np.ndarray:
     """
-    Tell whether cheap relaxations already prove that no point of the box meets the limits.
+    Return (J,) bool: where cheap relaxations already prove that no point meets the limits.
 
-    They drop constraints, so they only ever say True for a problem without a solution. Each
-    is a system of difference constraints on a path (``_pairwise_unreachable``, exact for
-    it): the samples in their box with the step limit (the last frozen sample included); the
-    velocities (first differences), each in the range the box and the step limit allow it on
-    its own, with the second-difference limit between consecutive ones (the frozen velocity
-    first); and the positions reachable from the frozen samples when the velocity after j steps
-    is within ``v_0 +- j a`` and the step limit (the box on the samples in between left out).
+    They drop constraints, so they only ever say True for a joint whose problem (the joints
+    are independent) has no solution. Each is a system of difference constraints on a path
+    (``_pairwise_unreachable``, exact for it): the samples in their box with the step limit
+    (the last frozen sample included); the velocities (first differences), each in the range
+    the box and the step limit allow it on its own, with the second-difference limit between
+    consecutive ones (the frozen velocity first); and the positions reachable from the frozen
+    samples when the velocity after j steps is within ``v_0 +- j a`` and the step limit (the
+    box on the samples in between left out).
     """
     step, second = limits.get(1), limits.get(2)
     num_joints = x_ref.shape[1]
@@ -1077,19 +1153,20 @@ def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -
     # Reachable from the frozen samples: the velocity j steps on is within v_0 +- j a.
     growth = np.arange(1.0, low.shape[0])[:, None] * second
     tolerance = UNREACHABLE_TOLERANCE_RAD
-    if ((position_low[1:] - last
-         > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance).any()
-            or (position_high[1:] - last
-                < np.maximum(velocity - growth, -speed).cumsum(axis=0) - tolerance).any()):
-        return True
+    unreachable = ((position_low[1:] - last
+                    > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance).any(axis=0)
+                   | (position_high[1:] - last
+                      < np.maximum(velocity - growth, -speed).cumsum(axis=0)
+                      - tolerance).any(axis=0))
     if step is None:
-        return _pairwise_unreachable(velocity_low, velocity_high, second)
-    return _pairwise_unreachable(low, high, np.concatenate([step, second]))
+        return unreachable | _pairwise_unreachable(velocity_low, velocity_high, second)
+    pairwise = _pairwise_unreachable(low, high, np.concatenate([step, second]))
+    return unreachable | pairwise[:num_joints] | pairwise[num_joints:]
 
 
-def _pairwise_unreachable(low, high, step) -> bool:
+def _pairwise_unreachable(low, high, step) -> np.ndarray:
     """
-    Tell whether no sequence with low <= y_k <= high (rows) and |y_k - y_(k-1)| <= step exists.
+    Tell per column whether no sequence with low <= y_k <= high, |y_k - y_(k-1)| <= step exists.
 
     A system of difference constraints on a path: feasible exactly when ``low_k - high_i <= (k
     - i) step`` and ``low_i - high_k <= (k - i) step`` for all i < k (running extremes). An
@@ -1098,10 +1175,9 @@ def _pairwise_unreachable(low, high, step) -> bool:
     tolerance = UNREACHABLE_TOLERANCE_RAD
     reach = np.arange(float(low.shape[0]))[:, None] * step
     lowest_high = np.minimum.accumulate(high - reach, axis=0)
-    if (low - reach > lowest_high + tolerance).any():
-        return True
     highest_low = np.maximum.accumulate(low + reach, axis=0)
-    return bool((high + reach < highest_low - tolerance).any())
+    return ((low - reach > lowest_high + tolerance).any(axis=0)
+            | (high + reach < highest_low - tolerance).any(axis=0))
 
 
 def _rate_excess_rows(positions, free_from, limits, room):
@@ -1115,90 +1191,150 @@ def _rate_excess_rows(positions, free_from, limits, room):
 
 
 def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limits):
-    """
-    Return eps (N, J) near ``eps_free`` that meets the box and the limits exactly, or None.
+    """Return ``_repair_joints``' eps where every joint meets its limits, else None."""
+    eps, ok = _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits)
+    return eps if ok.all() else None
 
-    From the first difference that breaks a limit, each sample is clamped into the interval
-    that the box, the step limit from the previous sample and the second-difference limit from
-    the two before allow (joint by joint: they are independent); samples that already fit are left
-    as they are, so the sweep ends two unchanged rows after the last violation. The limits are
-    met with a margin of ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross
-    them; the result is checked as the tests check it. None when some interval is empty
-    (greedy clamping found no way through).
+
+def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, joints=None):
     """
-    num_rows = x_ref.shape[0]
+    Return (eps (N, J) near ``eps_free``, ok (J,)): ok where eps meets the box and the limits.
+
+    From the first difference that breaks a limit, each sample of a joint in ``joints`` (a
+    (J,) mask; default all) is clamped into the interval that the box, the step limit from
+    the previous sample and the second-difference limit from the two before allow (joint by
+    joint: they are independent); samples that already fit are left as they are, so the sweep
+    ends two unchanged rows after the last violation. The limits are met with a margin of
+    ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross them; the result is
+    checked as the tests check it. A joint where some interval is empty (greedy clamping found
+    no way through) keeps ``eps_free`` projected onto the box, and its ok is False.
+    """
     eps = np.zeros_like(x_ref)
     eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
     room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
     over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
+    repaired = over.any(axis=0)
+    if joints is not None:
+        repaired &= joints
     step, second = room.get(1), room.get(2)
-    for joint in np.flatnonzero(over.any(axis=0)):
+    failed = np.zeros(x_ref.shape[1], dtype=bool)
+    for joint in np.flatnonzero(repaired):
         # One joint at a time in Python floats: a few tens of rows, where numpy's per-call
         # cost on 7-element rows made a repair 0.1-0.45 ms.
-        rows = np.flatnonzero(over[:, joint])
-        x = (x_ref[:, joint] + eps[:, joint]).tolist()
-        low_box = (x_ref[free_from:, joint] + lower_free[:, joint]).tolist()
-        high_box = (x_ref[free_from:, joint] + upper_free[:, joint]).tolist()
-        joint_step = None if step is None else float(step[joint])
-        joint_second = None if second is None else float(second[joint])
-        last_violation = int(rows[-1])
-        unchanged = 0
-        for row in range(int(rows[0]), num_rows):
-            if row > last_violation and unchanged >= 2:
-                break
-            low = low_box[row - free_from]
-            high = high_box[row - free_from]
-            if joint_step is not None:
-                previous = x[row - 1]
-                low = max(low, previous - joint_step)
-                high = min(high, previous + joint_step)
-            if joint_second is not None:
-                predicted = 2.0 * x[row - 1] - x[row - 2]
-                low = max(low, predicted - joint_second)
-                high = min(high, predicted + joint_second)
-            if low > high:
-                return None
-            value = x[row]
-            clamped = low if value < low else (high if value > high else value)
-            unchanged = unchanged + 1 if clamped == value else 0
-            x[row] = clamped
-        eps[free_from:, joint] = np.minimum(np.maximum(
-            np.array(x[free_from:]) - x_ref[free_from:, joint], lower_free[:, joint]),
-            upper_free[:, joint])
-    if _rate_excess_rows(x_ref + eps, free_from, limits, limits).any():
-        return None
-    return eps
+        failed[joint] = not _repair_joint(x_ref, free_from, eps, joint,
+                                          np.flatnonzero(over[:, joint]), lower_free,
+                                          upper_free,
+                                          None if step is None else float(step[joint]),
+                                          None if second is None else float(second[joint]))
+    ok = ~failed & ~_rate_excess_rows(x_ref + eps, free_from, limits, limits).any(axis=0)
+    return eps, ok
 
 
-def _pulled_repair(x_ref, free_from, iterate, eps, objective, lower_free, upper_free, limits):
+def _repair_joint(x_ref, free_from, eps, joint, rows, lower_free, upper_free, joint_step,
+                  joint_second) -> bool:
     """
-    Return (eps, its jerk, close): the least jerky of ``eps`` and repairs pulled toward it.
+    Clamp one joint of eps in place from its excess ``rows`` on (``_repair_joints``).
 
-    ``eps`` (N, J, jerk ``objective``) meets the box and the limits. ``close`` tells whether
-    it is at most ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate (the iterate is
-    about optimal and a little outside the limits). When it is not (the iterate's own repair
-    failed or cost much), the iterate pulled toward ``eps`` by ``1 - pull`` is repaired for
-    each of ``RATE_RESCUE_PULLS``: the feasible set is convex, so the pulled point breaks the
-    limits by at most ``pull`` times the iterate's excess, and the greedy repair gets room
-    where the iterate rides on a limit and the box at once (module docstring). The first
-    repair that succeeds (the nearest to the iterate) competes with ``eps``.
+    False, and eps left as it was, where some interval is empty.
     """
-    projected = np.clip(iterate, lower_free, upper_free)
-    positions = x_ref.copy()
-    positions[free_from:] += projected
-    target = (1.0 + RATE_REPAIR_TOLERANCE) * jerk_objective(positions)
-    if objective <= target:
-        return eps, objective, True
-    anchor = eps[free_from:]
-    for pull in RATE_RESCUE_PULLS:
-        candidate = _repair_rate_limits(x_ref, free_from, anchor + pull * (projected - anchor),
-                                        lower_free, upper_free, limits)
-        if candidate is not None:
-            candidate_objective = jerk_objective(x_ref + candidate)
-            if candidate_objective < objective:
-                eps, objective = candidate, candidate_objective
+    num_rows = x_ref.shape[0]
+    x = (x_ref[:, joint] + eps[:, joint]).tolist()
+    low_box = (x_ref[free_from:, joint] + lower_free[:, joint]).tolist()
+    high_box = (x_ref[free_from:, joint] + upper_free[:, joint]).tolist()
+    last_violation = int(rows[-1])
+    unchanged = 0
+    for row in range(int(rows[0]), num_rows):
+        if row > last_violation and unchanged >= 2:
             break
-    return eps, objective, objective <= target
+        low = low_box[row - free_from]
+        high = high_box[row - free_from]
+        if joint_step is not None:
+            previous = x[row - 1]
+            low = max(low, previous - joint_step)
+            high = min(high, previous + joint_step)
+        if joint_second is not None:
+            predicted = 2.0 * x[row - 1] - x[row - 2]
+            low = max(low, predicted - joint_second)
+            high = min(high, predicted + joint_second)
+        if low > high:
+            return False
+        value = x[row]
+        clamped = low if value < low else (high if value > high else value)
+        unchanged = unchanged + 1 if clamped == value else 0
+        x[row] = clamped
+    eps[free_from:, joint] = np.minimum(np.maximum(
+        np.array(x[free_from:]) - x_ref[free_from:, joint], lower_free[:, joint]),
+        upper_free[:, joint])
+    return True
+
+
+def _joint_jerk(x: np.ndarray) -> np.ndarray:
+    """Return the sum of squared third differences of each column of x (N, J): (J,)."""
+    jerk = _third_differences(x)
+    return np.einsum('ij,ij->j', jerk, jerk)
+
+
+class _RateCandidates:
+    """
+    Per joint, the least jerky answer so far that meets the box and the limits.
+
+    The joints are independent (box, limits and jerk are per joint), so each joint takes the
+    best of its candidates: an iterate's repair, the box answer (as it is or repaired), the
+    reference repaired, and repairs pulled toward the best so far (``pull``). The answer is
+    therefore never jerkier, joint by joint, than any candidate it was offered.
+    """
+
+    def __init__(self, x_ref, free_from, lower_free, upper_free, limits):
+        self._x_ref, self._free_from = x_ref, free_from
+        self._lower, self._upper = lower_free, upper_free
+        self._limits = limits
+        num_joints = x_ref.shape[1]
+        self.eps = np.zeros_like(x_ref)
+        self.jerk = np.full(num_joints, np.inf)
+        self.found = np.zeros(num_joints, dtype=bool)
+
+    def take(self, eps: np.ndarray, joints: np.ndarray) -> None:
+        """Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already."""
+        jerk = _joint_jerk(self._x_ref + eps)
+        better = joints & (jerk < self.jerk)
+        self.eps[:, better] = eps[:, better]
+        self.jerk[better] = jerk[better]
+        self.found |= better
+
+    def repair(self, eps_free: np.ndarray, joints: np.ndarray) -> np.ndarray:
+        """Offer eps_free (n, J), repaired on ``joints``; return where the repair met them."""
+        eps, ok = _repair_joints(self._x_ref, self._free_from, eps_free, self._lower,
+                                 self._upper, self._limits, joints)
+        self.take(eps, ok & joints)
+        return ok & joints
+
+    def pull(self, iterate: np.ndarray, joints: np.ndarray, time_left) -> bool:
+        """
+        Repair the iterate pulled toward the best so far; tell whether that best is close.
+
+        ``close``: on ``joints`` (which have a candidate) the best is at most
+        ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate (the iterate is about
+        optimal and a little outside the limits). When it is not (the iterate's own repair
+        failed or cost much), the iterate pulled toward the best by ``1 - pull`` is repaired
+        for each of ``RATE_RESCUE_PULLS`` while ``time_left()``: the feasible set is convex,
+        so the pulled point breaks the limits by at most ``pull`` times the iterate's excess,
+        and the greedy repair gets room where the iterate rides on a limit and the box at
+        once (module docstring). Per joint the first repair that succeeds (the nearest to the
+        iterate) competes with the best.
+        """
+        projected = np.minimum(np.maximum(iterate, self._lower), self._upper)
+        positions = self._x_ref.copy()
+        positions[self._free_from:] += projected
+        target = (1.0 + RATE_REPAIR_TOLERANCE) * float(_joint_jerk(positions)[joints].sum())
+        if float(self.jerk[joints].sum()) <= target:
+            return True
+        anchor = self.eps[self._free_from:].copy()
+        waiting = joints.copy()
+        for pull in RATE_RESCUE_PULLS:
+            if not waiting.any() or not time_left():
+                break
+            waiting &= ~self.repair(anchor + pull * (projected - anchor), waiting)
+        return float(self.jerk[joints].sum()) <= target
 
 
 def _rho_for(stiffness: float) -> float:
