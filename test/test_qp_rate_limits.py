@@ -6,6 +6,8 @@ sample reach back to the frozen rows (and, right after a switch, to the history 
 exact reference is piqp with the limits as inequalities (benchmarks/bench_qp.py).
 """
 
+import math
+
 from lipo_ros.core import qp
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 import numpy as np
@@ -666,3 +668,79 @@ def test_a_steady_timeline_tick_sets_up_nothing_after_the_first(monkeypatch):
     busy = [count for count in per_tick if count]
     assert len(per_tick) > 200
     assert len(busy) == 1, busy
+
+
+def test_one_joint_that_cannot_meet_its_limits_keeps_the_others_limits():
+    # Review Q4 (2026-12-18): a gripper step that no point of its box can take within the
+    # limits made solve_rate_limited drop the limits of all seven joints (the plan then
+    # tracked every joint at 0.8 v / 0.4 a); the arm joints alone were solvable within theirs
+    # (review/qp_one_joint_drops_all.py: 46 of 104 such QPs). The joints are independent: only
+    # the gripper loses its limits, the arm keeps them and about its own optimum.
+    rng = np.random.default_rng(11)
+    smoother = JerkSmoother(time_limit_s=None)
+    dt = bench_qp.DT_S
+    step, second = np.full(7, 2.0 * dt), np.full(7, 20.0 * dt * dt)
+    checked = 0
+    for _ in range(60):
+        x_ref, free_from, lower, upper = bench_qp.transition_instance(
+            rng, 'gripper step', peak_velocity_rad_s=rng.uniform(0.9, 1.05) * 2.0)
+        result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
+        assert_box_and_frozen(result, free_from, lower, upper)
+        if result.status != 'solved_without_rate_limits':
+            assert result.status == 'solved' and result.rate_limits_dropped is None
+            continue
+        dropped = result.rate_limits_dropped
+        assert dropped.shape == (7,) and dropped.any()
+        kept = ~dropped
+        assert limit_excess((x_ref + result.eps)[:, kept], free_from, step[kept],
+                            second[kept]) <= 0.0
+        arm = smoother.solve_rate_limited(x_ref[:, :6], free_from, lower[:, :6],
+                                          upper[:, :6], step[:6], second[:6])
+        if arm.status != 'solved':
+            continue
+        checked += 1
+        assert dropped.tolist() == [False] * 6 + [True]
+        # About the arm-only answer (both are OSQP rounds repaired; measured 0.9998-1.021).
+        arm_jerk = jerk_objective((x_ref + result.eps)[:, :6])
+        assert arm_jerk <= 1.05 * jerk_objective(x_ref[:, :6] + arm.eps)
+    assert checked >= 10, checked
+
+
+def _saved_instance(index):
+    """Return a review's saved limits-on instance (review/qp_big_gaps.py, qp_stress.py)."""
+    data = np.load(f'{__file__.rsplit("/", 1)[0]}/data/qp_instance_{index}.npz')
+    return (data['x_ref'], int(data['free_from']), data['lower'], data['upper'], data['step'],
+            data['second'])
+
+
+@pytest.mark.parametrize('index, rescue_rounds, worst_gap', [
+    (1797, 0, 0.06),    # one rate-limited round (a short budget): 212 % before, 5.4 % now
+    (1797, qp.RATE_RESCUE_ROUNDS, 0.005),   # 3.05 % before, 0.12 % now
+    (673, 0, 0.40),     # one joint, a thin corridor: 39 % either way, and now bounded
+    (673, qp.RATE_RESCUE_ROUNDS, 0.03),     # 2.79 % either way
+])
+def test_saved_large_gap_instances_end_no_worse_than_any_known_answer_and_are_bounded(
+        monkeypatch, index, rescue_rounds, worst_gap):
+    # Review Q2 (2026-12-18): two saved instances kept 2.8-3.05 % gaps, and with the rescue
+    # rounds cut by a loaded 20 ms budget 1797 came back at 212 % (the repaired reference,
+    # for all six joints, where the iterate's repair failed on some). The budget here is in
+    # rounds, not wall time. Each joint now takes the best of its candidates; the answer's
+    # gap_bound (against the box-only problem's lower bound, a relaxation) bounds its gap.
+    x_ref, free_from, lower, upper, step, second = instance = _saved_instance(index)
+    shape = (x_ref.shape[0], free_from, x_ref.shape[1])
+    optimum = jerk_objective(x_ref + bench_qp.ExactRateSolver(*shape).solve(*instance))
+    monkeypatch.setattr(qp, 'RATE_RESCUE_ROUNDS', rescue_rounds)
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(*instance)
+    assert result.status == 'solved'
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+    gap = (result.objective - optimum) / optimum
+    assert gap <= worst_gap, f'gap {gap:.4f}'
+    assert gap <= result.gap_bound < math.inf
+    # Never jerkier, joint by joint, than the repaired reference (the answer of before).
+    limits = {1: step, 2: second}
+    eps, ok = qp._repair_joints(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
+                                lower[free_from:], upper[free_from:], limits)
+    answer_jerk = qp._joint_jerk(x_ref + result.eps)
+    reference_jerk = qp._joint_jerk(x_ref + eps)
+    assert np.all(answer_jerk[ok] <= reference_jerk[ok])

@@ -698,8 +698,14 @@ class Timeline:
             # No eps within the box meets the rate limits (a chunk faster than them, or an
             # outlier sample: one 0.3 rad off gave 535 rad/s^2 at 400 Hz with 20 configured,
             # issue 13): the limits come first, the plan tracks the smoothed chunk within
-            # them (lagging it where it is faster; its eps bounds may not hold there).
-            positions = self._track_within_rate_limits(history, positions, delay)
+            # them (lagging it where it is faster; its eps bounds may not hold there). Only
+            # the joints that lost their limits in the QP (the others' hold there) and the
+            # pass-through joints, as before.
+            tracked = self._track_within_rate_limits(history, positions, delay)
+            joints = ~config.smoothed_joint_mask
+            joints[config.smoothed_joint_mask] = (True if smooth.rate_limits_dropped is None
+                                                  else smooth.rate_limits_dropped)
+            positions[:, joints] = tracked[:, joints]
             eps = positions - q_ref
 
         samples = np.vstack([history, positions,
