@@ -347,6 +347,28 @@ def test_infeasible_rate_limits_are_held_by_tracking_the_box_only_answer():
                                outcome.q_ref + outcome.eps, atol=1e-12)
 
 
+def test_a_joint_whose_limits_are_infeasible_leaves_the_others_to_the_qp():
+    # Review Q4: one joint faster than its limit (0.1 rad/s against 0.05) dropped the rate
+    # limits of every joint in the QP, and the plan tracked all of them at 0.8 v: joints at
+    # 0.03 rad/s, whose blend after the 0.1 s latency needs 0.065 rad/s, had the QP bring
+    # them within 0.9 v inside their box and were then tracked at 0.8 v, off their box.
+    # Now only that joint is tracked; the others keep the QP's answer within their eps box.
+    config = LipoConfig(joint_names=JOINTS, velocity_limit_rad_s=0.05, solver_time_limit_s=1.0)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    line = np.outer(np.arange(50) * DT, [0.1, -0.03, 0.03])
+    outcome = timeline.on_chunk(0.1, validate_chunk(line, 0.0, config))
+    assert outcome.smooth.status == 'solved_without_rate_limits'
+    assert outcome.smooth.rate_limits_dropped.tolist() == [True, False, False]
+    steps = outcome.plan.steps[:outcome.plan.motion_steps]
+    d = outcome.delay_steps
+    assert np.max(np.abs(np.diff(steps[d:, 0]))) / DT <= 0.05 * (1 + 1e-9)
+    assert np.max(np.abs(np.diff(steps[d:, 1:], axis=0))) / DT <= 0.05 * (1 + 1e-9)
+    deviation = np.abs(steps[:, 1:] - outcome.q_ref[:, 1:])
+    assert np.all(deviation <= outcome.eps_bound[:, 1:] + BOUND_ATOL)
+    np.testing.assert_allclose(steps, outcome.q_ref + outcome.eps, atol=1e-12)
+
+
 def test_retuning_the_latency_estimate_keeps_what_was_measured():
     config = LipoConfig(joint_names=JOINTS)
     timeline = started_timeline(config)
