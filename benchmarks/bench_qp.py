@@ -62,7 +62,12 @@ solved three ways:
   the benchmark's own warm-up left some shapes like that, and those set-ups were the
   first-call p99 (5-7 ms).
 
-``--limits-only`` runs that row alone.
+``--limits-only`` runs that row alone (and the next).
+
+``budget overrun`` (review Q5): the limits-on instances again, prepared, with ``time_limit_s``
+of 1 and 2 ms, and each call's wall and thread CPU time over the budget (p50 / p99 / max, and
+how many calls end past it), with the gaps of the answers: how hard the budget is, and what it
+costs. ``--no-overrun`` skips it.
 """
 
 import argparse
@@ -116,6 +121,8 @@ GRIPPER_CLOSED_RAD = 0.04
 VELOCITY_LIMIT_RAD_S = 2.0
 ACCELERATION_LIMIT_RAD_S2 = 20.0
 RATE_LIMITED = 'limits on'
+BUDGET_OVERRUN = 'budget overrun'
+OVERRUN_BUDGETS_S = (0.001, 0.002)   # short budgets: a loaded node's, or a fast control rate
 
 
 def transition_instance(rng, family, chunk_steps=50, num_joints=7, delay_steps=None,
@@ -545,6 +552,65 @@ def run_rate_limited(instances, compare_class=None):
     return stats
 
 
+def run_budget_overrun(instances, compare_class=None, budgets_s=OVERRUN_BUDGETS_S):
+    """
+    Solve the limits-on instances at short budgets: how far past ``time_limit_s`` a call ends.
+
+    Per budget, a smoother per package solver with every shape prepared (a stream, as in
+    ``run_rate_limited``), the solvers interleaved per instance; each call's wall and thread
+    CPU time over the budget, and the gaps of the answers against piqp (the quality that the
+    budget leaves).
+    """
+    classes = {'lipo_ros': JerkSmoother}
+    if compare_class is not None:
+        classes['compare'] = compare_class
+    shapes = sorted({_shape(instance) for instance in instances})
+    exact = {shape: ExactRateSolver(*shape) for shape in shapes}
+    optimum = []
+    for instance in instances:
+        eps = exact[_shape(instance)].solve(*instance)
+        optimum.append(None if eps is None else jerk_objective(instance[0] + eps))
+    stats = {}
+    for budget in budgets_s:
+        smoothers = {}
+        for name, cls in classes.items():
+            smoothers[name] = smoother = cls(time_limit_s=budget)
+            for shape in shapes:
+                smoother.prepare(*shape, rate_limit_orders=(1, 2))
+            for instance in {_shape(instance): instance for instance in instances}.values():
+                smoother.solve_rate_limited(*instance)      # warm, not measured
+        names = list(smoothers)
+        records = {name: [] for name in names}
+        for index, instance in enumerate(instances):
+            for name in names[index % len(names):] + names[:index % len(names)]:
+                wall, cpu, result = _timed_cpu(smoothers[name].solve_rate_limited, *instance)
+                gap = (None if optimum[index] is None or result.status != 'solved'
+                       else (result.objective - optimum[index]) / optimum[index])
+                records[name].append((wall / budget, cpu / budget, gap, result.status,
+                                      rate_limit_excess(instance[0] + result.eps, instance[1],
+                                                        *instance[4:])
+                                      if result.status == 'solved' else 0.0))
+        for name in names:
+            wall = np.array([record[0] for record in records[name]])
+            cpu = np.array([record[1] for record in records[name]])
+            gaps = [record[2] for record in records[name] if record[2] is not None]
+            stats[f'{name} {budget * 1e3:g} ms'] = {
+                'budget_ms': budget * 1e3,
+                'wall_over_budget_p50': float(np.median(wall)),
+                'wall_over_budget_p99': float(np.percentile(wall, 99)),
+                'wall_over_budget_max': float(np.max(wall)),
+                'cpu_over_budget_p50': float(np.median(cpu)),
+                'cpu_over_budget_p99': float(np.percentile(cpu, 99)),
+                'cpu_over_budget_max': float(np.max(cpu)),
+                'calls_over_budget_cpu': int(np.sum(cpu > 1.0)),
+                'calls': len(cpu),
+                'fallbacks': sum(record[3].startswith('fallback') for record in records[name]),
+                'max_gap': float(np.max(gaps)) if gaps else float('nan'),
+                'median_gap': float(np.median(gaps)) if gaps else float('nan'),
+                'max_limit_excess_rad': float(max(record[4] for record in records[name]))}
+    return stats
+
+
 def random_instances(chunk_steps, num_joints, num_instances, seed):
     """Return num_instances random LiPo chunk switches of one size."""
     rng = np.random.default_rng(seed)
@@ -612,7 +678,8 @@ def missed_targets(stats, targets=TARGETS):
 
 def is_target_row(key):
     """Tell whether a result row is one the 50 x 7 targets apply to."""
-    return key not in ('%dx%d' % size for size in SIZES if size != TARGET_SIZE)
+    return key != BUDGET_OVERRUN and key not in ('%dx%d' % size for size in SIZES
+                                                 if size != TARGET_SIZE)
 
 
 def print_table(results, machine):
@@ -626,7 +693,7 @@ def print_table(results, machine):
     print(header)
     print('-' * len(header))
     for key, stats in results.items():
-        if key == RATE_LIMITED:
+        if key in (RATE_LIMITED, BUDGET_OVERRUN):
             continue
         missed = missed_targets(stats) if is_target_row(key) else []
         for name in SOLVERS:
@@ -695,6 +762,23 @@ def print_table(results, machine):
               'solver-settings change); unprepared: a new smoother without set-up (a delay '
               'window the node did not prepare: OSQP set-up inside the call)')
 
+    if BUDGET_OVERRUN in results:
+        print(f'\n{BUDGET_OVERRUN} (the limits-on instances, prepared, at short budgets: a '
+              'call\'s time over time_limit_s, p50 / p99 / max; gaps of the "solved" answers)')
+        header = (f"{'solver, budget':>18} {'wall / budget':>22} {'CPU / budget':>22} "
+                  f"{'CPU > budget':>13} {'fallbacks':>10} {'median gap':>11} {'max gap':>9} "
+                  f"{'limit excess':>13}")
+        print(header)
+        print('-' * len(header))
+        for name, row in results[BUDGET_OVERRUN].items():
+            print(f"{name:>18} {row['wall_over_budget_p50']:>6.2f} / "
+                  f"{row['wall_over_budget_p99']:>5.2f} / {row['wall_over_budget_max']:>5.2f} "
+                  f"{row['cpu_over_budget_p50']:>6.2f} / {row['cpu_over_budget_p99']:>5.2f} / "
+                  f"{row['cpu_over_budget_max']:>5.2f} "
+                  f"{row['calls_over_budget_cpu']:>6d} / {row['calls']:<5d} "
+                  f"{row['fallbacks']:>10d} {row['median_gap']:>11.1e} {row['max_gap']:>9.1e} "
+                  f"{row['max_limit_excess_rad']:>13.1e}")
+
 
 def main(argv=None):
     """Run the benchmark; return 0 (targets are reported, not enforced)."""
@@ -705,6 +789,9 @@ def main(argv=None):
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--limits-only', action='store_true',
                         help='only the limits-on row (side-by-side runs of the rate-limited QP)')
+    parser.add_argument('--no-overrun', action='store_true',
+                        help='skip the budget-overrun rows (short budgets on the limits-on '
+                        'instances)')
     parser.add_argument('--compare-with', type=Path,
                         help="another core/qp.py whose JerkSmoother defaults become 'compare'")
     args = parser.parse_args(argv)
@@ -733,8 +820,10 @@ def main(argv=None):
     else:
         if instances:
             results[CLOSED_LOOP] = run_instances(instances, compare_class)
-    results[RATE_LIMITED] = run_rate_limited(rate_limited_instances(rng, num_instances),
-                                             compare_class)
+    limited = rate_limited_instances(rng, num_instances)
+    results[RATE_LIMITED] = run_rate_limited(limited, compare_class)
+    if not args.no_overrun:
+        results[BUDGET_OVERRUN] = run_budget_overrun(limited, compare_class)
     machine['load_average_after'] = machine_description()['load_average_1_5_15_min']
     print_table(results, machine)
     if args.out is not None:

@@ -502,15 +502,15 @@ def test_pulled_repairs_keep_an_answer_that_is_already_close():
 
 
 def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
-    # Each round after the first box round starts only with budget left (review Q5: OSQP's
-    # own time limit gave every round and every problem of a call the whole budget again):
-    # with the budget gone at once the thin corridor keeps its one box round, and the answer
-    # is the best repair at hand (the box answer's or the reference's), within the limits.
+    # Each rescue round starts only if one like the last fits in the budget: with the budget
+    # gone at once the thin corridor keeps its first round and the pulled repairs (the first
+    # round of each problem has OSQP's whole budget: it buys the answer's quality).
     instance = _thin_corridor_instance()
     monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))
     result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
     assert result.status == 'solved'
-    assert result.iterations == qp.DEFAULT_OSQP_SETTINGS['max_iter']
+    # One round of the box-only problem first (the budget stops its rounds too), one of this.
+    assert result.iterations == 2 * qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert limit_excess(instance[0] + result.eps, instance[1], *instance[4:]) <= 0.0
     assert_box_and_frozen(result, *instance[1:4])
 
@@ -580,10 +580,13 @@ def test_a_box_answer_that_meets_the_limits_is_returned_with_its_certificate():
             solved += 1
             assert result.iterations > box.iterations
             assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
-        else:       # limits infeasible on some joints: the box-only answer there
+        else:       # limits infeasible on some joints: about the box-only answer there
             assert result.status == 'solved_without_rate_limits'
             dropped = result.rate_limits_dropped
-            np.testing.assert_array_equal(result.eps[:, dropped], box.eps[:, dropped])
+            # The best box point at hand for those joints (the box answer or a projected
+            # rate-limited iterate): measured 0.9991-1.00025x the box answer's jerk there.
+            assert (qp._joint_jerk(x_ref + result.eps)[dropped].sum()
+                    <= 1.001 * qp._joint_jerk(x_ref + box.eps)[dropped].sum())
             assert limit_excess((x_ref + result.eps)[:, ~dropped], free_from, step[~dropped],
                                 second[~dropped]) <= 0.0
     assert broken >= 10 and solved >= 3, (broken, solved)

@@ -934,9 +934,14 @@ class JerkSmoother:
         kept = ~dropped
         candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits)
         # The box answer's joints that already meet their limits are candidates as they are.
+        # A joint without limits takes the least jerky box point at hand: the box answer or a
+        # projected iterate of the rate-limited problem, whose bounds do not bind on it (the
+        # same box QP for that joint: no second box solve for it; its plan is tracked within
+        # the limits downstream anyway).
+        iterates = []       # (n, J) each; the joints without limits choose among them
         if not box.used_fallback:
             candidates.take(box.eps, kept & ~box_excess)
-        box_repaired = reference_repaired = False
+        reference_repaired = ran = False
         if half_width > 0.0:
             scale = 1.0 / half_width
             lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
@@ -962,7 +967,10 @@ class JerkSmoother:
                              np.concatenate(highs))
                 for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
-                    if not self._limit_osqp_time(problem, start):
+                    # The first round has OSQP's whole budget, as the box path's first (what
+                    # it buys: the answer's quality; module docstring: the time budget), a
+                    # rescue round only what is left.
+                    if not self._limit_osqp_time(problem, start, round_index == 0):
                         break       # the budget is used up: the candidates at hand
                     status, round_iterations, x = problem.iterate()
                     iterations += round_iterations
@@ -970,19 +978,17 @@ class JerkSmoother:
                         return self._fallback(start, x_ref, 'fallback_interrupted', iterations)
                     if x is None or not math.isfinite(float(x.sum())):
                         break
+                    ran = True
                     accepted = status in _ACCEPTED_STATUSES
                     # The limits hold exactly only after the repair. It is kept when it costs
                     # little jerk over the iterate (itself about optimal, a little outside the
                     # limits); otherwise pulled repairs, then the next iterate.
                     iterate = x.reshape(num_free, num_joints) * half_width
                     candidates.repair(iterate, kept)
-                    if not box_repaired and (kept & ~candidates.found).any():
-                        # The box answer repaired, then the reference: anchors of the pulled
-                        # repairs for the joints whose iterate's repair failed.
-                        box_repaired = True
-                        if not box.used_fallback:
-                            candidates.repair(box.eps[free_from:], kept & ~candidates.found)
+                    iterates.append(iterate)
                     if not reference_repaired and (kept & ~candidates.found).any():
+                        # The reference repaired: the anchor of the pulled repairs for the
+                        # joints whose iterate's repair failed.
                         reference_repaired = True
                         candidates.repair(np.zeros_like(iterate), kept & ~candidates.found)
                     anchored = kept & candidates.found
@@ -990,7 +996,8 @@ class JerkSmoother:
                         # Nothing meets the limits to pull toward: no rescue rounds.
                         if round_index + 1 >= RATE_LIMITED_MAX_ROUNDS:
                             break
-                    elif candidates.pull(iterate, anchored, lambda: self._time_left(start, 1.0)):
+                    elif candidates.pull(iterate, anchored, lambda: round_index == 0
+                                         or self._time_left(start, 1.0)):
                         break
                     if not accepted:
                         break
@@ -1001,7 +1008,7 @@ class JerkSmoother:
                 pass            # (every candidate kept so far was checked)
         # Where the QP gave nothing usable for a joint (or no round ran): the box answer
         # repaired, then the reference itself.
-        if not box_repaired and not box.used_fallback and (kept & ~candidates.found).any():
+        if not ran and not box.used_fallback and (kept & ~candidates.found).any():
             candidates.repair(box.eps[free_from:], kept & ~candidates.found)
         if not reference_repaired and (kept & ~candidates.found).any():
             candidates.repair(np.zeros((num_free, num_joints)), kept & ~candidates.found)
@@ -1010,20 +1017,27 @@ class JerkSmoother:
         if dropped.any():
             # No point meets the box and a joint's limits from this start (its frozen samples
             # or its reference break them by more than the box can fix): that joint's limits
-            # are dropped, and it takes the box-only answer.
-            if cut_short and self._time_left(start, 1.0):
-                # The box-only answer with all its rounds (within what is left of the budget).
+            # are dropped, and it takes the best box point at hand.
+            every_joint = np.ones(num_joints, dtype=bool)
+            unlimited = _RateCandidates(x_ref, free_from, lower_free, upper_free, {})
+            unlimited.take(box.eps, every_joint)
+            for iterate in iterates:
+                unlimited.repair(iterate, every_joint)      # (projected onto the box)
+            if dropped.all() and cut_short and self._time_left(start, 1.0):
+                # No joint kept its limits: the box-only answer with all its rounds (within
+                # what is left of the budget), as where they are dropped up front.
                 full, full_certificate = self._solve_box(x_ref, free_from, lower, upper,
                                                          None, start)
                 if not full.used_fallback or box.used_fallback:
                     # Its rounds replace the cut-short ones in the count (the same problem).
                     iterations += full.iterations - box.iterations
                     box = full
+                    unlimited.take(box.eps, dropped)
                 if full_certificate is not None:
                     box_certificate = full_certificate.merged(box_certificate)
             if box.used_fallback and dropped.all():
                 return self._result(start, box.eps, box.status, iterations, box.objective)
-            eps[:, dropped] = box.eps[:, dropped]
+            eps[:, dropped] = unlimited.eps[:, dropped]
         objective = jerk_objective(x_ref + eps)
         gap_bound = (math.inf if box_certificate is None
                      else box_certificate.relative_gap_bound(objective))
