@@ -236,11 +236,64 @@ limit somewhere, by a little), at the default 20 ms budget:
   MB resident at 50 x 7 and 0.6 MB at 100 x 8 (measured), so only a latency spread over many
   delay windows costs memory, and only for the problems it actually sets up.
 
+* Joint by joint (review Q4 and Q2, 2026-12-18). The joints are independent (box, limits and
+  jerk are per joint), but one joint whose limits no point of its box meets (a gripper step)
+  dropped the limits of all of them, and the plan then tracked every joint at 0.8 v / 0.4 a
+  (review/qp_one_joint_drops_all.py: of 104 such gripper-step QPs in 200, the arm joints
+  alone were solvable within theirs on 46). Now ``_rate_limits_unreachable`` answers per
+  joint, the rate-limited problem gets bounds that never bind for the joints without limits
+  (the same box QP for them), and ``_RateCandidates`` keeps per joint the least jerky answer
+  that meets its limits: the box answer where it meets them, each iterate's repair, the
+  reference repaired, the pulled repairs; a joint with none loses its limits alone
+  (``SmoothResult.rate_limits_dropped``; the timeline tracks only those joints) and takes the
+  best box point at hand (the box answer or a projected iterate: 0.9991-1.00025x the full box
+  answer's jerk, 154 QPs). Where a joint's limits are dropped up front, the others take the
+  box answer repaired when that meets their limits, without a rate-limited round (that round
+  on a quarter of bench_qp's limits-on QPs cost +0.35 ms at its CPU p99): on 238 such QPs
+  (seeds 0-2) the kept joints' true gap to piqp's optimum for them was median 0.03 %, max
+  0.49 %. The saved review instances (review/qp_big_gaps.py, now test/data): 1797 (6 joints,
+  100 steps) 212 % -> 5.4 % with one rate-limited round (a budget that cuts the rescue rounds;
+  before, the repaired reference for every joint where one joint's iterate repair failed) and
+  3.05 % -> 0.12 % with the rescue rounds; 673 (one joint, a thin corridor) 39 % / 2.79 % either
+  way (20 rescue rounds would reach 0.03 %; the pulls tried wider, nearer and repeated toward
+  the new best gained nothing). A rate-limited answer's ``gap_bound`` is now its gap against
+  the box-only problem's lower bound (a relaxation, so a valid bound; 0.2-3 % on partial
+  drops, 39.5 % on 673's one-round answer): before it was inf. Tried and dropped: the box
+  answer repaired as a candidate before every rate-limited round (it rarely certifies there:
+  +2 of 300 QPs, +0.1-0.2 ms each).
+* The time budget (review Q5 / F7, 2026-12-18). OSQP's ``time_limit`` counts from each of its
+  solves (and a set-up in the call into the first), so every round, and each problem of a
+  call, had the whole budget again, and the box re-solve after dropped limits restarted the
+  clock: at 1 ms budgets calls ended at up to 2.2-2.5x the budget in CPU time (bench_qp's
+  ``budget overrun`` rows). Now the first round of the box problem and the first round of
+  the rate-limited one (with its repairs: the iterate's, the reference's, up to three pulled,
+  0.1-0.45 ms each) keep OSQP's whole budget; everything after them starts only within the
+  budget (box rounds and rescue rounds only if one like the last fits, OSQP given what is
+  left, pulled repairs in rescue rounds and the final box solve only with time left). So a
+  call ends by the budget plus at most: validation and relaxations (0.1-0.2 ms), one box round
+  and one rate-limited round with its repairs where the budget is shorter than those (about
+  1-2 ms of CPU at 50 x 7), plus, unprepared, the set-ups. Holding the budget exactly was
+  measured and not taken: with the first rate-limited round also cut to what is left, the
+  CPU max at a 1 ms budget fell from 2.2 to 1.6x, but the worst gap rose from 0.35 % to 130 %
+  (the repaired box answer or reference in place of the round). Measured side by side with the
+  previous code (bench_qp ``--limits-only``, 300 QPs, seeds 0 / 1 / 2, load average 2.2-2.9
+  from other jobs, the mutation run paused), CPU time over the budget, p99 / max: at 1 ms
+  1.80 / 2.15, 1.78 / 1.86, 2.07 / 2.37 against 1.48 / 1.74, 1.54 / 2.11, 1.65 / 2.50 (calls
+  past the budget 69 / 47 / 30 against 73 / 82 / 55); at 2 ms 0.90 / 1.06, 0.90 / 0.93,
+  1.05 / 1.13 against 0.76 / 0.87, 0.75 / 1.06, 0.83 / 1.24: the worst case is lower on two
+  seeds of three, the p99 higher (the rate-limited round that the kept joints of a partial
+  drop now get). At the default 20 ms budget: stream CPU p99 1.84 / 1.90 / 2.18 against
+  1.63 / 1.66 / 1.85 ms, wall p99 1.84 / 2.06 / 2.46 against 1.63 / 1.94 / 2.51, median
+  0.79 / 0.91 / 0.90 against 0.75 / 0.83 / 0.83 ms, max gap 0.28 / 0.42 / 0.21 % against
+  0.28 / 0.42 / 0.26 %, fallbacks 0, limit excess 0 (and in those runs 'dropped' counts the
+  QPs with any joint dropped: 77 / 77 / 84 against 78 / 77 / 85).
+
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
 that OSQP returns at its time limit or that is finished after the wall-time budget: a checked
 answer is never replaced by eps = 0 for the clock; the budget only stops further rounds (one
-starts only if a round like the last fits). ``JerkSmoother(max_rounds=1)`` is a fixed
+starts only if a round like the last fits) and the other work after each problem's first round
+(see "The time budget" above). ``JerkSmoother(max_rounds=1)`` is a fixed
 34-iteration budget. OSQP settings passed to ``JerkSmoother`` trade speed for
 accuracy: ``max_iter=4000, check_termination=25, eps_abs=1e-7, eps_rel=1e-7`` gives a near-exact
 answer (gap < 1e-8) in a median 6 ms, but up to 55 ms.
@@ -941,6 +994,19 @@ class JerkSmoother:
         iterates = []       # (n, J) each; the joints without limits choose among them
         if not box.used_fallback:
             candidates.take(box.eps, kept & ~box_excess)
+            # With a joint's limits dropped up front, the other joints take the box answer
+            # repaired where that meets their limits: no rate-limited round (its cost on a
+            # quarter of bench_qp's limits-on QPs was the p99; the answer is reported without
+            # a certified 1 %, with its gap_bound against the box-only bound; module
+            # docstring).
+            if (dropped.any() and box_certificate is not None
+                    and (candidates.repair(box.eps[free_from:], kept & box_excess)
+                         | ~box_excess | dropped).all()):
+                eps = candidates.eps.copy()
+                eps[:, dropped] = box.eps[:, dropped]
+                objective = jerk_objective(x_ref + eps)
+                return self._rate_result(start, eps, dropped, iterations, objective,
+                                         box_certificate.relative_gap_bound(objective))
         reference_repaired = ran = False
         if half_width > 0.0:
             scale = 1.0 / half_width
