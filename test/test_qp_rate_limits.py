@@ -176,8 +176,8 @@ def test_limits_nothing_can_meet_cost_no_round_on_the_rate_limited_problem():
     # the p99 of the limits-on row). Relaxations now prove it before any round.
     rng = np.random.default_rng(20241303)
     instances = bench_qp.rate_limited_instances(rng, 80)
-    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
-    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother = JerkSmoother(time_limit_s=None)
+    box_only = JerkSmoother(time_limit_s=None)
     exact = {}
     infeasible = recognised = 0
     for instance in instances:
@@ -203,10 +203,11 @@ def test_at_most_one_round_on_the_rate_limited_problem():
     # (measured: its limits held instead of being dropped) and made the limits-on row's
     # slowest solves (136-170 iterations, 2.5-3 ms): one round, then the repair. Rescue rounds
     # run only where the answer that meets the limits stays far from the iterate (5 QPs in
-    # 1800, see the thin-corridor tests below); none of these needs one.
+    # 1800, see the thin-corridor tests below); none of these needs one. (Rounds are counted:
+    # no wall-time budget, which a loaded machine would let cut a round short.)
     rng = np.random.default_rng(5)
-    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
-    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother = JerkSmoother(time_limit_s=None)
+    box_only = JerkSmoother(time_limit_s=None)
     round_iterations = qp.DEFAULT_OSQP_SETTINGS['max_iter']
     dropped = box_answers = 0
     for x_ref, free_from, lower, upper, step, second in bench_qp.rate_limited_instances(
@@ -270,9 +271,9 @@ def test_a_seam_no_sample_can_follow_is_recognised_before_any_round():
     x_ref = 2.0 * x_ref
     assert qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:], upper[free_from:],
                                        {1: step, 2: second}).all()
-    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(
         x_ref, free_from, lower, upper, step, second)
-    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(x_ref, free_from, lower, upper)
+    box = JerkSmoother(time_limit_s=None).solve(x_ref, free_from, lower, upper)
     assert result.status == 'solved_without_rate_limits'
     assert result.rate_limits_dropped.all()
     assert result.iterations == box.iterations
@@ -466,7 +467,7 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert optimum <= result.objective <= worst_ratio * optimum
     # Box-only rounds first (until one breaks the limits), then rescue rounds until the answer
     # is close to the iterate (here three), not all four.
-    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(*instance[:4])
+    box = JerkSmoother(time_limit_s=None).solve(*instance[:4])
     box_iterations = result.iterations - rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert qp.DEFAULT_OSQP_SETTINGS['max_iter'] <= box_iterations <= box.iterations
 

@@ -264,7 +264,7 @@ limit somewhere, by a little), at the default 20 ms budget:
 * The time budget (review Q5 / F7, 2026-12-18). OSQP's ``time_limit`` counts from each of its
   solves (and a set-up in the call into the first), so every round, and each problem of a
   call, had the whole budget again, and the box re-solve after dropped limits restarted the
-  clock: at 1 ms budgets calls ended at up to 2.2-2.5x the budget in CPU time (bench_qp's
+  clock: at a 1 ms budget calls ended at up to 1.7-2.5x the budget in CPU time (bench_qp's
   ``budget overrun`` rows). Now the first round of the box problem and the first round of
   the rate-limited one (with its repairs: the iterate's, the reference's, up to three pulled,
   0.1-0.45 ms each) keep OSQP's whole budget; everything after them starts only within the
@@ -273,7 +273,7 @@ limit somewhere, by a little), at the default 20 ms budget:
   call ends by the budget plus at most: validation and relaxations (0.1-0.2 ms), one box round
   and one rate-limited round with its repairs where the budget is shorter than those (about
   1-2 ms of CPU at 50 x 7), plus, unprepared, the set-ups. Holding the budget exactly was
-  measured and not taken: with the first rate-limited round also cut to what is left, the
+  measured and not taken: with the first rate-limited round also cut to what is left (40 QPs),
   CPU max at a 1 ms budget fell from 2.2 to 1.6x, but the worst gap rose from 0.35 % to 130 %
   (the repaired box answer or reference in place of the round). Measured side by side with the
   previous code (bench_qp ``--limits-only``, 300 QPs, seeds 0 / 1 / 2, load average 2.2-2.9
