@@ -398,14 +398,17 @@ def test_a_repair_passes_a_sample_whose_box_has_no_width():
 
 
 def test_a_repair_fixes_what_the_iterate_breaks_on_a_reference_within_the_limits():
+    # Joint 1 ramps at 0.009 per step (limit 0.01); the iterate adds 3 mrad on one sample:
+    # the step into it breaks the limit (the positions are x_ref + eps).
     x_ref = np.zeros((20, 2))
+    x_ref[:, 1] = 0.009 * np.arange(20)
     bound = np.zeros_like(x_ref)
     bound[HISTORY_STEPS + 1:] = 0.05
     iterate = np.zeros_like(x_ref[HISTORY_STEPS + 1:])
-    iterate[6, 1] = 0.04                    # a spike on joint 1 only
+    iterate[6, 1] = 0.003
     eps = _repaired(x_ref, HISTORY_STEPS + 1, iterate, -bound, bound,
                     {1: np.array([0.01, 0.01])})
-    assert np.any(eps[:, 1] != 0.0)
+    assert np.any(eps[:, 1] != 0.0) and np.all(eps[:, 0] == 0.0)
 
 
 # --- prepare and the cache ------------------------------------------------------------------
