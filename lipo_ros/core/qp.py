@@ -187,7 +187,7 @@ limit somewhere, by a little), at the default 20 ms budget:
   pulled and repaired left 0.01-0.02 / 0.1-0.2 / 4.7-5.8 % at pull 0.999 / 0.99 / 0.9 on the
   two; OSQP's iterate (0.25 mrad over a limit) went through only at 0.9 on one (6.0 %) and at
   0.5 on the other (104 %). So: where the best answer that meets the limits is more than
-  ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate, ``_pulled_repair`` (pulls
+  ``RATE_REPAIR_TOLERANCE`` jerkier than the projected iterate, ``_RateCandidates.pull`` (pulls
   ``RATE_RESCUE_PULLS``, nearest first, ~0.1 ms each), and only if that stays far, up to
   ``RATE_RESCUE_ROUNDS`` more rounds, each repaired and pulled again, within the budget. Of the
   1800 QPs 5 took rescue rounds (2-5 rounds, 1.9-8.9 ms at load average 4: fewer than 1 %, so
@@ -926,7 +926,7 @@ class JerkSmoother:
         dt**2) on every difference that touches a free row, including the first ones, which
         reach back into the frozen rows (the seam). Both hold exactly on a 'solved' answer, as
         do the bounds on eps: OSQP's near-feasible answer (the box path's settings, one round of
-        34 iterations) goes through ``_repair_rate_limits`` and is checked; where that repair
+        34 iterations) goes through ``_repair_joints`` and is checked; where that repair
         fails or costs much, repairs of the iterate pulled toward the best answer that meets
         the limits, and rescue rounds (``_RateCandidates``; see the module docstring). The
         joints are independent: each joint's answer is the least jerky of its candidates that
@@ -934,9 +934,13 @@ class JerkSmoother:
         ValueError for a limit that is negative or not finite. A joint for which no candidate
         meets its limits (the reference or the frozen samples break them by more than the box
         can fix; ``_rate_limits_unreachable`` proves most such joints before the round) takes
-        the box-only answer instead: the status then says ``solved_without_rate_limits`` and
-        ``rate_limits_dropped`` names those joints; the bounds on eps still hold everywhere,
-        and the other joints keep their rate limits. The box-only problem is solved first in
+        the best box-only point at hand instead (the box answer or a projected iterate): the
+        status then says ``solved_without_rate_limits`` and ``rate_limits_dropped`` names
+        those joints; the bounds on eps still hold everywhere, and the other joints keep their
+        rate limits (where joints are dropped before the round, the others take the box answer
+        repaired when that meets their limits, without a rate-limited round). The time budget
+        bounds what starts after each problem's first round (module docstring: the time
+        budget). The box-only problem is solved first in
         any case: where its answer meets the limits it is the answer (with its ``gap_bound``);
         ``iterations`` counts its rounds and the rate-limited ones. ``gap_bound`` of a
         rate-limited answer is measured against the box-only problem's lower bound, which is a
