@@ -204,7 +204,9 @@ def test_an_iterate_clearly_jerkier_than_the_reference_is_no_improvement():
         pytest.fail('no amplitude gives 1.3-1.9x the reference jerk')
     fake = _fake_solve(x=lambda size: (scale * pattern).ravel() / half_width)
     result = _smoother_with(fake, instance).solve(*instance)
-    assert (result.status, result.iterations) == ('fallback_no_improvement', 7)
+    # Three rounds of the fake's 7 iterations (it never certifies).
+    assert (result.status, result.iterations) == ('fallback_no_improvement',
+                                                  7 * qp.DEFAULT_MAX_ROUNDS)
 
 
 def test_a_budget_that_ran_out_before_any_gain_is_a_time_limit_fallback():
