@@ -6,6 +6,8 @@ sample reach back to the frozen rows (and, right after a switch, to the history 
 exact reference is piqp with the limits as inequalities (benchmarks/bench_qp.py).
 """
 
+import math
+
 from lipo_ros.core import qp
 from lipo_ros.core.qp import HISTORY_STEPS, jerk_objective, JerkSmoother
 import numpy as np
@@ -174,8 +176,8 @@ def test_limits_nothing_can_meet_cost_no_round_on_the_rate_limited_problem():
     # the p99 of the limits-on row). Relaxations now prove it before any round.
     rng = np.random.default_rng(20241303)
     instances = bench_qp.rate_limited_instances(rng, 80)
-    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
-    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother = JerkSmoother(time_limit_s=None)
+    box_only = JerkSmoother(time_limit_s=None)
     exact = {}
     infeasible = recognised = 0
     for instance in instances:
@@ -201,10 +203,11 @@ def test_at_most_one_round_on_the_rate_limited_problem():
     # (measured: its limits held instead of being dropped) and made the limits-on row's
     # slowest solves (136-170 iterations, 2.5-3 ms): one round, then the repair. Rescue rounds
     # run only where the answer that meets the limits stays far from the iterate (5 QPs in
-    # 1800, see the thin-corridor tests below); none of these needs one.
+    # 1800, see the thin-corridor tests below); none of these needs one. (Rounds are counted:
+    # no wall-time budget, which a loaded machine would let cut a round short.)
     rng = np.random.default_rng(5)
-    smoother = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
-    box_only = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S)
+    smoother = JerkSmoother(time_limit_s=None)
+    box_only = JerkSmoother(time_limit_s=None)
     round_iterations = qp.DEFAULT_OSQP_SETTINGS['max_iter']
     dropped = box_answers = 0
     for x_ref, free_from, lower, upper, step, second in bench_qp.rate_limited_instances(
@@ -239,22 +242,26 @@ def _relaxed_instances(rng, count):
 
 @pytest.mark.parametrize('orders', [(1,), (2,), (1, 2)])
 def test_the_infeasibility_relaxations_never_reject_a_feasible_problem(orders):
-    # They decide to drop the limits without a solve: only where piqp finds no solution.
+    # They decide to drop a joint's limits without a solve: only where piqp finds no solution
+    # for that joint (the joints are independent).
     rng = np.random.default_rng(20241305)
     instances = _relaxed_instances(rng, 60)
     proven = 0
     for x_ref, free_from, lower, upper, step, second in instances:
         limits = {order: limit for order, limit in ((1, step), (2, second)) if order in orders}
-        if not qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:],
-                                           upper[free_from:], limits):
-            continue
-        proven += 1
-        rows, joints = x_ref.shape
-        solver = bench_qp.ExactRateSolver(rows, free_from, joints)
+        unreachable = qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:],
+                                                  upper[free_from:], limits)
+        assert unreachable.shape == (x_ref.shape[1],)
+        rows = x_ref.shape[0]
+        solver = bench_qp.ExactRateSolver(rows, free_from, 1)
         # piqp with the other limit switched off (a huge limit) where only one is tested.
-        huge = np.full(joints, 1e3)
-        assert solver.solve(x_ref, free_from, lower, upper, limits.get(1, huge),
-                            limits.get(2, huge)) is None
+        huge = np.full(x_ref.shape[1], 1e3)
+        for joint in np.flatnonzero(unreachable):
+            proven += 1
+            column = slice(joint, joint + 1)
+            assert solver.solve(x_ref[:, column], free_from, lower[:, column],
+                                upper[:, column], limits.get(1, huge)[column],
+                                limits.get(2, huge)[column]) is None
     assert proven >= 5
 
 
@@ -263,11 +270,12 @@ def test_a_seam_no_sample_can_follow_is_recognised_before_any_round():
     x_ref, free_from, lower, upper, step, second = _seam_instance()
     x_ref = 2.0 * x_ref
     assert qp._rate_limits_unreachable(x_ref, free_from, lower[free_from:], upper[free_from:],
-                                       {1: step, 2: second})
-    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(
+                                       {1: step, 2: second}).all()
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(
         x_ref, free_from, lower, upper, step, second)
-    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(x_ref, free_from, lower, upper)
+    box = JerkSmoother(time_limit_s=None).solve(x_ref, free_from, lower, upper)
     assert result.status == 'solved_without_rate_limits'
+    assert result.rate_limits_dropped.all()
     assert result.iterations == box.iterations
     np.testing.assert_array_equal(result.eps, box.eps)
 
@@ -449,7 +457,9 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert jerk_objective(x_ref + reference) > 5.0 * optimum
     monkeypatch.setattr(qp, 'RATE_RESCUE_PULLS', pulls)
     monkeypatch.setattr(qp, 'RATE_RESCUE_ROUNDS', rescue_rounds)
-    result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
+    # No wall-time budget: the rounds, not the machine's load, decide (a loaded machine cut
+    # the 20 ms budget's fourth round here).
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(*instance)
     assert result.status == 'solved'
     assert_box_and_frozen(result, free_from, lower, upper)
     assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
@@ -457,7 +467,7 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
     assert optimum <= result.objective <= worst_ratio * optimum
     # Box-only rounds first (until one breaks the limits), then rescue rounds until the answer
     # is close to the iterate (here three), not all four.
-    box = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve(*instance[:4])
+    box = JerkSmoother(time_limit_s=None).solve(*instance[:4])
     box_iterations = result.iterations - rounds * qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert qp.DEFAULT_OSQP_SETTINGS['max_iter'] <= box_iterations <= box.iterations
 
@@ -465,26 +475,37 @@ def test_an_iterate_the_repair_cannot_follow_still_ends_near_the_optimum(
 def test_pulled_repairs_keep_an_answer_that_is_already_close():
     x_ref, free_from, lower, upper, step, second = _thin_corridor_instance()
     limits = {1: step, 2: second}
-    eps = qp._repair_rate_limits(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
-                                 lower[free_from:], upper[free_from:], limits)
+    every_joint = np.ones(x_ref.shape[1], dtype=bool)
+    candidates = qp._RateCandidates(x_ref, free_from, lower[free_from:], upper[free_from:],
+                                    limits)
+    assert candidates.repair(np.zeros_like(x_ref[free_from:]), every_joint).all()
+    eps = candidates.eps.copy()
     objective = jerk_objective(x_ref + eps)
-    # The answer itself as the iterate: close, returned as it is.
-    same, same_objective, close = qp._pulled_repair(
-        x_ref, free_from, eps[free_from:], eps, objective, lower[free_from:],
-        upper[free_from:], limits)
-    assert close and same is eps and same_objective == objective
+    np.testing.assert_allclose(candidates.jerk.sum(), objective, rtol=1e-12)
+    # The answer itself as the iterate: close, kept as it is.
+    assert candidates.pull(eps[free_from:], every_joint, lambda: True)
+    np.testing.assert_array_equal(candidates.eps, eps)
     # An iterate far from it (the mirror image): pulled, repaired, and taken only if better.
     far = -eps[free_from:]
-    pulled, pulled_objective, close = qp._pulled_repair(
-        x_ref, free_from, far, eps, objective, lower[free_from:], upper[free_from:], limits)
-    assert pulled_objective <= objective
-    assert pulled_objective == jerk_objective(x_ref + pulled)
+    candidates.pull(far, every_joint, lambda: True)
+    pulled = candidates.eps
+    assert jerk_objective(x_ref + pulled) <= objective
+    np.testing.assert_allclose(candidates.jerk.sum(), jerk_objective(x_ref + pulled),
+                               rtol=1e-12)
     assert limit_excess(x_ref + pulled, free_from, step, second) <= 0.0
+    # Without time left nothing is pulled (an iterate 0.9 of the way to the mirror image,
+    # whose pulled repair would be taken above).
+    candidates = qp._RateCandidates(x_ref, free_from, lower[free_from:], upper[free_from:],
+                                    limits)
+    candidates.repair(np.zeros_like(x_ref[free_from:]), every_joint)
+    candidates.pull(far, every_joint, lambda: False)
+    np.testing.assert_array_equal(candidates.eps, eps)
 
 
 def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
     # Each rescue round starts only if one like the last fits in the budget: with the budget
-    # gone at once the thin corridor keeps its first round and the pulled repair (6 %).
+    # gone at once the thin corridor keeps its first round and the pulled repairs (the first
+    # round of each problem has OSQP's whole budget: it buys the answer's quality).
     instance = _thin_corridor_instance()
     monkeypatch.setattr(qp.time, 'perf_counter', SlowClock(0.025))
     result = JerkSmoother(time_limit_s=DEFAULT_BUDGET_S).solve_rate_limited(*instance)
@@ -492,6 +513,7 @@ def test_rescue_rounds_stop_when_the_budget_is_used(monkeypatch):
     # One round of the box-only problem first (the budget stops its rounds too), one of this.
     assert result.iterations == 2 * qp.DEFAULT_OSQP_SETTINGS['max_iter']
     assert limit_excess(instance[0] + result.eps, instance[1], *instance[4:]) <= 0.0
+    assert_box_and_frozen(result, *instance[1:4])
 
 
 def test_set_up_matrices_are_kept_for_the_most_recent_shapes():
@@ -559,9 +581,15 @@ def test_a_box_answer_that_meets_the_limits_is_returned_with_its_certificate():
             solved += 1
             assert result.iterations > box.iterations
             assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
-        else:       # infeasible limits: the box-only answer, solved once
+        else:       # limits infeasible on some joints: about the box-only answer there
             assert result.status == 'solved_without_rate_limits'
-            np.testing.assert_array_equal(result.eps, box.eps)
+            dropped = result.rate_limits_dropped
+            # The best box point at hand for those joints (the box answer or a projected
+            # rate-limited iterate): measured 0.9991-1.00025x the box answer's jerk there.
+            assert (qp._joint_jerk(x_ref + result.eps)[dropped].sum()
+                    <= 1.001 * qp._joint_jerk(x_ref + box.eps)[dropped].sum())
+            assert limit_excess((x_ref + result.eps)[:, ~dropped], free_from, step[~dropped],
+                                second[~dropped]) <= 0.0
     assert broken >= 10 and solved >= 3, (broken, solved)
 
 
@@ -644,3 +672,79 @@ def test_a_steady_timeline_tick_sets_up_nothing_after_the_first(monkeypatch):
     busy = [count for count in per_tick if count]
     assert len(per_tick) > 200
     assert len(busy) == 1, busy
+
+
+def test_one_joint_that_cannot_meet_its_limits_keeps_the_others_limits():
+    # Review Q4 (2026-12-18): a gripper step that no point of its box can take within the
+    # limits made solve_rate_limited drop the limits of all seven joints (the plan then
+    # tracked every joint at 0.8 v / 0.4 a); the arm joints alone were solvable within theirs
+    # (review/qp_one_joint_drops_all.py: 46 of 104 such QPs). The joints are independent: only
+    # the gripper loses its limits, the arm keeps them and about its own optimum.
+    rng = np.random.default_rng(11)
+    smoother = JerkSmoother(time_limit_s=None)
+    dt = bench_qp.DT_S
+    step, second = np.full(7, 2.0 * dt), np.full(7, 20.0 * dt * dt)
+    checked = 0
+    for _ in range(60):
+        x_ref, free_from, lower, upper = bench_qp.transition_instance(
+            rng, 'gripper step', peak_velocity_rad_s=rng.uniform(0.9, 1.05) * 2.0)
+        result = smoother.solve_rate_limited(x_ref, free_from, lower, upper, step, second)
+        assert_box_and_frozen(result, free_from, lower, upper)
+        if result.status != 'solved_without_rate_limits':
+            assert result.status == 'solved' and result.rate_limits_dropped is None
+            continue
+        dropped = result.rate_limits_dropped
+        assert dropped.shape == (7,) and dropped.any()
+        kept = ~dropped
+        assert limit_excess((x_ref + result.eps)[:, kept], free_from, step[kept],
+                            second[kept]) <= 0.0
+        arm = smoother.solve_rate_limited(x_ref[:, :6], free_from, lower[:, :6],
+                                          upper[:, :6], step[:6], second[:6])
+        if arm.status != 'solved':
+            continue
+        checked += 1
+        assert dropped.tolist() == [False] * 6 + [True]
+        # About the arm-only answer (both are OSQP rounds repaired; measured 0.9998-1.021).
+        arm_jerk = jerk_objective((x_ref + result.eps)[:, :6])
+        assert arm_jerk <= 1.05 * jerk_objective(x_ref[:, :6] + arm.eps)
+    assert checked >= 10, checked
+
+
+def _saved_instance(index):
+    """Return a review's saved limits-on instance (review/qp_big_gaps.py, qp_stress.py)."""
+    data = np.load(f'{__file__.rsplit("/", 1)[0]}/data/qp_instance_{index}.npz')
+    return (data['x_ref'], int(data['free_from']), data['lower'], data['upper'], data['step'],
+            data['second'])
+
+
+@pytest.mark.parametrize('index, rescue_rounds, worst_gap', [
+    (1797, 0, 0.06),    # one rate-limited round (a short budget): 212 % before, 5.4 % now
+    (1797, qp.RATE_RESCUE_ROUNDS, 0.005),   # 3.05 % before, 0.12 % now
+    (673, 0, 0.40),     # one joint, a thin corridor: 39 % either way, and now bounded
+    (673, qp.RATE_RESCUE_ROUNDS, 0.03),     # 2.79 % either way
+])
+def test_saved_large_gap_instances_end_no_worse_than_any_known_answer_and_are_bounded(
+        monkeypatch, index, rescue_rounds, worst_gap):
+    # Review Q2 (2026-12-18): two saved instances kept 2.8-3.05 % gaps, and with the rescue
+    # rounds cut by a loaded 20 ms budget 1797 came back at 212 % (the repaired reference,
+    # for all six joints, where the iterate's repair failed on some). The budget here is in
+    # rounds, not wall time. Each joint now takes the best of its candidates; the answer's
+    # gap_bound (against the box-only problem's lower bound, a relaxation) bounds its gap.
+    x_ref, free_from, lower, upper, step, second = instance = _saved_instance(index)
+    shape = (x_ref.shape[0], free_from, x_ref.shape[1])
+    optimum = jerk_objective(x_ref + bench_qp.ExactRateSolver(*shape).solve(*instance))
+    monkeypatch.setattr(qp, 'RATE_RESCUE_ROUNDS', rescue_rounds)
+    result = JerkSmoother(time_limit_s=None).solve_rate_limited(*instance)
+    assert result.status == 'solved'
+    assert_box_and_frozen(result, free_from, lower, upper)
+    assert limit_excess(x_ref + result.eps, free_from, step, second) <= 0.0
+    gap = (result.objective - optimum) / optimum
+    assert gap <= worst_gap, f'gap {gap:.4f}'
+    assert gap <= result.gap_bound < math.inf
+    # Never jerkier, joint by joint, than the repaired reference (the answer of before).
+    limits = {1: step, 2: second}
+    eps, ok = qp._repair_joints(x_ref, free_from, np.zeros_like(x_ref[free_from:]),
+                                lower[free_from:], upper[free_from:], limits)
+    answer_jerk = qp._joint_jerk(x_ref + result.eps)
+    reference_jerk = qp._joint_jerk(x_ref + eps)
+    assert np.all(answer_jerk[ok] <= reference_jerk[ok])
