@@ -2,9 +2,10 @@
 
 import math
 
-from hypothesis import example, given, HealthCheck, settings, strategies as st
+from hypothesis import assume, example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.core.guard import POSITION_TOLERANCE_RAD, START_PERIODS
+from lipo_ros.core.guard import (POSITION_TOLERANCE_RAD, START_PERIODS,
+                                  VELOCITY_TOLERANCE_RAD_S)
 import numpy as np
 import pytest
 
@@ -28,7 +29,7 @@ def smooth_plan(t0, steps=100, scale=1.0, phase=0.0):
 
 
 def assert_within_limits(times, q, qd, qdd, velocity=VELOCITY, acceleration=ACCELERATION,
-                         tolerance=1e-9):
+                         tolerance=1e-9, residual_rad=POSITION_TOLERANCE_RAD):
     """Assert the samples stay within the limits and continuous between consecutive times."""
     h = np.diff(times)[:, None]
     speed = np.max(np.abs(qd) / velocity)
@@ -36,7 +37,7 @@ def assert_within_limits(times, q, qd, qdd, velocity=VELOCITY, acceleration=ACCE
     assert np.all(np.abs(qdd) <= acceleration * (1 + tolerance))
     assert np.all(np.abs(np.diff(qd, axis=0)) <= acceleration * h * (1 + tolerance) + 1e-12)
     residual = np.diff(q, axis=0) - 0.5 * (qd[1:] + qd[:-1]) * h
-    assert np.max(np.abs(residual)) <= POSITION_TOLERANCE_RAD
+    assert np.max(np.abs(residual)) <= residual_rad
 
 
 def sampled(follower, times):
@@ -542,3 +543,91 @@ def test_a_narrow_range_at_100_hz_is_reached_and_held_at_rest(width, speed):
     assert np.max(np.abs(qdd[last])) <= 1e-9
     assert -1e-6 <= q[-1] <= width + 1e-6
     assert np.max(np.abs(qdd)) <= 30.0 * (1 + 1e-9)
+
+
+@st.composite
+def plans_resting_near_a_limit(draw):
+    """1-3 joints, each a cosine move that comes to rest on, or up to 1 mm from, a limit."""
+    joints = draw(st.integers(1, 3))
+    tick = draw(st.sampled_from([TICK, 0.01]))
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    distance = np.array([draw(st.floats(0.05, 0.8)) for _ in range(joints)])
+    # Peak velocity D pi / 2T and acceleration D pi^2 / 2T^2 up to 0.8 / 0.5 x the limits
+    # (the 400 Hz quintic overshoots the cosine's samples' acceleration by up to 1.4x).
+    shortest = np.maximum(distance * np.pi / (2.0 * 0.8 * velocity),
+                          np.sqrt(distance * np.pi ** 2 / (2.0 * 0.5 * acceleration)))
+    duration = shortest * np.array([draw(st.floats(1.0, 3.0)) for _ in range(joints)])
+    gap = np.array([draw(st.sampled_from([0.0, 1e-9, 1e-7, 1e-6, 1e-5, 3e-5, 1e-4, 3e-4,
+                                          1e-3])) for _ in range(joints)])
+    direction = np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(joints)])
+    offset = draw(st.floats(0.0, 1.0))
+    return joints, tick, distance, duration, gap, direction, offset
+
+
+def near_limit_run(case, beyond=0.0, guard=True):
+    """Return the (q, qd, qdd) samples and the follower of a plans_resting_near_a_limit case."""
+    joints, tick, distance, duration, gap, direction, offset = case
+    lower, upper = LOWER[:joints], UPPER[:joints]
+    limit = np.where(direction > 0.0, upper, lower)
+    goal = limit - direction * (gap - beyond)
+    t = DT * np.arange(int((duration.max() + 1.0) / DT))[:, None]
+    s = np.clip(t / duration, 0.0, 1.0)
+    plan = goal - direction * distance * 0.5 * (1.0 + np.cos(np.pi * s))
+    kwargs = dict(guard_period_s=tick, velocity_limits=VELOCITY[:joints],
+                  acceleration_limits=ACCELERATION[:joints]) if guard else {}
+    follower = PlanFollower(joints, lower_limits=lower, upper_limits=upper, **kwargs)
+    follower.reset(0.0, plan[0])
+    follower.set_plan(0.0, 0.0, DT, plan)
+    times = tick * (offset + np.arange(1, int((duration.max() + 0.8) / tick)))
+    if not guard:
+        times = np.concatenate([[0.0], times])      # from the reset on (the guard's start)
+    return times, sampled(follower, times), follower
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plans_resting_near_a_limit())
+# review2 F5: a cosine move onto the limit (0.6 rad in 0.5 s, 400 Hz) was guarded, 1.3e-4 rad
+# off the plan; at 100 Hz such plans were guarded up to 1 mm before the limit, 1.7 mm off.
+@example((1, TICK, np.array([0.6]), np.array([0.5]), np.array([0.0]), np.array([1.0]), 0.28))
+@example((1, 0.01, np.array([0.6]), np.array([0.8]), np.array([1e-4]), np.array([1.0]), 0.07))
+def test_a_valid_plan_coming_to_rest_at_a_limit_is_followed_bit_for_bit(case):
+    # The stopping check on the plan's own states used a bound with margins (a period of
+    # delay at the peak speed, one more period at the current speed): a plan decelerating
+    # onto a limit at less than the acceleration limit failed it in its last ticks. A valid
+    # plan is the guard's to leave alone, however close to a limit it rests.
+    joints, tick = case[0], case[1]
+    times, plain, _ = near_limit_run(case, guard=False)
+    q, qd, qdd = plain
+    h = np.diff(times)[:, None]
+    # Only valid plans: the plain 400 / 100 Hz spline within every limit and continuous (the
+    # guard's tolerances, README) at every tick. The limit-aware spline of a hard stop right
+    # on a limit can bend beyond the acceleration limit, or (100 Hz) by more than the
+    # trapezoid tolerance per tick (1.3e-4 rad), and then the guard must act.
+    assume(np.all(np.abs(qd) <= VELOCITY[:joints]) and np.all(
+        np.abs(qdd) <= ACCELERATION[:joints]))
+    assume(np.all(np.abs(np.diff(qd, axis=0)) <= ACCELERATION[:joints] * h))
+    assume(np.all(np.abs(np.diff(q, axis=0) - 0.5 * (qd[1:] + qd[:-1]) * h)
+                  <= POSITION_TOLERANCE_RAD))
+    assume(np.all(np.abs(np.diff(qd, axis=0) - 0.5 * (qdd[1:] + qdd[:-1]) * h)
+                  <= VELOCITY_TOLERANCE_RAD_S))
+    assert np.all((q >= LOWER[:joints]) & (q <= UPPER[:joints]))
+    _, actual, follower = near_limit_run(case)
+    assert follower.num_guard_activations == 0 and follower.num_guarded_samples == 0
+    for e, a in zip(plain, actual):
+        np.testing.assert_array_equal(a, e[1:])
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plans_resting_near_a_limit(), st.floats(2e-3, 3e-2))
+def test_a_plan_coming_to_rest_beyond_a_limit_is_still_guarded(case, beyond):
+    # The same moves aimed 2-30 mm beyond the limit: they reach it still moving, and the
+    # guard stops them on it within the rate limits.
+    # (At a 100 Hz period the guard's own segments, acceleration linear over 10 ms, have a
+    # trapezoid residual up to h^2 x 2a / 12: 5e-4 rad at 30 rad/s^2; main's too.)
+    joints, tick = case[0], case[1]
+    times, (q, qd, qdd), follower = near_limit_run(case, beyond=beyond)
+    assert follower.num_guard_activations >= 1
+    residual = max(POSITION_TOLERANCE_RAD, tick * tick * 2.0 * ACCELERATION.max() / 12.0)
+    assert_within_limits(times, q, qd, qdd, velocity=VELOCITY[:joints],
+                         acceleration=ACCELERATION[:joints], residual_rad=residual)
+    assert np.all((q >= LOWER[:joints] - 1e-9) & (q <= UPPER[:joints] + 1e-9))

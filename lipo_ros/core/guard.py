@@ -174,6 +174,10 @@ _SAME_TIME_S = 1e-9
 # (a reset far from the first sample: decided from there, its segments cost without end).
 START_PERIODS = 8
 
+# A plan's state that only the exact stopping check passes is the plan's if the plan reaches,
+# within this many cuts by valid steps, a state that passes the bound (see _stoppable).
+LOOKAHEAD_POINTS = 64
+
 # Bisection steps for the largest end acceleration that can still stop before a limit
 # (2 a / 2^16: 6e-4 rad/s^2 at 20 rad/s^2).
 BISECTIONS = 16
@@ -223,26 +227,69 @@ def stopping_distance(qd, qdd, h, acceleration):
     return np.maximum(peak, 0.0) * h + np.maximum(end, 0.0) ** 2 / (2.0 * a)
 
 
-def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0):
+def braking_travel(qd, qdd, h, acceleration):
+    """
+    Return how far toward +q a state moves at most when braking starts one segment h late.
+
+    The exact counterpart of ``stopping_distance``: the acceleration goes linearly from
+    ``qdd`` to -``acceleration`` over h (the guard's ramp), then stays there; the result is
+    the largest position reached from the state's (>= 0). For -q, pass (-qd, -qdd). Arrays
+    broadcast.
+    """
+    a = acceleration
+    qd, qdd = np.broadcast_arrays(np.asarray(qd, dtype=float), np.asarray(qdd, dtype=float))
+    h = np.broadcast_to(np.asarray(h, dtype=float), qd.shape)
+    # Over the ramp v(tau) = qd + qdd tau - k tau^2, k = (a + qdd) / 2h.
+    k = (a + qdd) / (2.0 * h)
+    end_qd = qd + qdd * h - k * h * h
+    end_q = h * (qd + h * (0.5 * qdd - k * h / 3.0))
+    after_ramp = end_q + np.maximum(end_qd, 0.0) ** 2 / (2.0 * a)
+    # Where v turns negative inside the ramp: its last root there (the larger one for k > 0,
+    # the only one for k <= 0 with qd > 0), where the position peaks.
+    with np.errstate(invalid='ignore', divide='ignore'):
+        root = np.where(np.abs(k) > 1e-300,
+                        (qdd + np.sqrt(np.maximum(qdd * qdd + 4.0 * k * qd, 0.0)))
+                        / (2.0 * np.where(np.abs(k) > 1e-300, k, 1.0)),
+                        np.where(qdd < 0.0, -qd / np.where(qdd < 0.0, qdd, -1.0), h))
+    root = np.where(k < 0.0, (qdd - np.sqrt(np.maximum(qdd * qdd + 4.0 * k * qd, 0.0)))
+                    / (2.0 * np.where(k < 0.0, k, 1.0)), root)
+    root = np.clip(np.nan_to_num(root, nan=0.0), 0.0, h)
+    inside = h * 0.0 + root * (qd + root * (0.5 * qdd - k * root / 3.0))
+    peak = np.where(end_qd > 0.0, after_ramp, inside)
+    return np.maximum(peak, 0.0)
+
+
+def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0,
+                  margin=True):
     """
     Tell (up, down) where a state can still stop before its limits with braking one h late.
 
     A margin of one more segment at the current speed keeps room for the last ticks, which
-    the deadbeat law closes onto the limit. ``checked``: (up, down) sides to check; None:
-    the sides the state is inside of (beyond a limit the guard brings it back in from there).
-    ``allowance``: how much further than the room the state may still need (rad).
+    the deadbeat law closes onto the limit (the guarding law's own states). ``checked``: (up,
+    down) sides to check; None: the sides the state is inside of (beyond a limit the guard
+    brings it back in from there). ``allowance``: how much further than the room the state
+    may still need (rad). ``margin`` False (a plan's states): no margin, and where the bound
+    (``stopping_distance``) fails the exact ``braking_travel`` decides (the bound alone
+    guarded valid plans coming to rest within 0.1 mm of a limit, review2 F5).
     """
     up_room = upper - q
     down_room = q - lower
     if checked is None:
         checked = (up_room >= 0.0, down_room >= 0.0)
-    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * h
-    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * h
+    extra = h if margin else 0.0
+    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * extra
+    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * extra
     slack = 1.0 + LIMIT_TOLERANCE
     up_ok = ~checked[0] | (up <= up_room * slack + 1e-12 + allowance)
     down_ok = ~checked[1] | (down <= down_room * slack + 1e-12 + allowance)
+    if not margin and not (np.all(up_ok) and np.all(down_ok)):
+        # The bound is cheap and holds on almost every state; the exact travel (>= 0, at
+        # most the bound) only where it fails, i.e. near a limit.
+        up_ok = up_ok | (braking_travel(qd, qdd, h, acceleration)
+                         <= up_room * slack + 1e-12 + allowance)
+        down_ok = down_ok | (braking_travel(-qd, -qdd, h, acceleration)
+                             <= down_room * slack + 1e-12 + allowance)
     return up_ok, down_ok
-
 
 def _fits(q, qd, qdd, u, h, reach, a, limit, allowance=STOP_ALLOWANCE_RAD) -> bool:
     """Scalar _room_to_stop toward +q for the end of a segment ending at qdd u (see track)."""
@@ -525,8 +572,9 @@ class RateGuard:
         qdd0 = np.vstack([start[2][None], qdd[:-1]])
         durations = np.diff(np.concatenate([[b], ends]))
         valid = step_is_valid((q0, qd0, qdd0), (q, qd, qdd), durations, self._velocity,
-                              self._acceleration, self._lower, self._upper, self._braking,
-                              self._period_s)
+                              self._acceleration, period_s=self._period_s)
+        if self._braking is not None:
+            valid = self._stoppable(valid, ends, (q, qd, qdd), durations)
         bad = int(np.argmin(valid)) if not valid.all() else valid.size
         if bad > 0:
             self._append(b, REFERENCE)
@@ -537,6 +585,71 @@ class RateGuard:
             self._pending_kind = GUARDING
             self.activations += 1
             self._on_activation(self._end_s)
+
+    def _stop_checks(self, state, durations):
+        """Return the (K,) (bound, exact) stopping checks of the plan's states (see below)."""
+        q, qd, qdd = state
+        reach = np.maximum(durations, self._period_s)[:, None]
+        up, down = _room_to_stop(q, qd, qdd, reach, self._braking, self._lower, self._upper)
+        bound = np.all(up & down, axis=1)
+        if bound.all():
+            return bound, bound
+        up, down = _room_to_stop(q, qd, qdd, reach, self._braking, self._lower, self._upper,
+                                 margin=False)
+        return bound, np.all(up & down, axis=1) | bound
+
+    def _stoppable(self, steps, ends, state, durations):
+        """
+        Return which of the plan's K steps the guard may leave to the plan near a limit.
+
+        A step is the plan's where it is valid (``steps``) and its end state passes the
+        stopping bound (``_room_to_stop``, as the guarding law's own states: what the guard
+        takes over from), or, where only the exact check (``braking_travel``) holds, where the
+        plan itself goes on by valid steps of such states to one that passes the bound within
+        ``LOOKAHEAD_POINTS`` (a plan coming to rest near a limit: it stops itself; review2
+        F5). Then the guard takes over (at the first step that is not the plan's) only from a
+        state that passes the bound, as before.
+        """
+        bound, exact = self._stop_checks(state, durations)
+        valid = steps & bound
+        if valid.all() or not np.any(steps & exact & ~bound):
+            return valid
+        more = self._lookahead_times(float(ends[-1]), LOOKAHEAD_POINTS)
+        mq, mqd, mqdd = self._reference_many(more)
+        q, qd, qdd = state
+        mdur = np.diff(np.concatenate([[ends[-1]], more]))
+        msteps = step_is_valid(
+            (np.vstack([q[-1:], mq[:-1]]), np.vstack([qd[-1:], mqd[:-1]]),
+             np.vstack([qdd[-1:], mqdd[:-1]])), (mq, mqd, mqdd), mdur, self._velocity,
+            self._acceleration, period_s=self._period_s)
+        mbound, mexact = self._stop_checks((mq, mqd, mqdd), mdur)
+        all_steps = np.concatenate([steps, msteps])
+        all_bound = np.concatenate([bound, mbound])
+        all_exact = np.concatenate([exact, mexact])
+        # Steps from each state to the nearest one that passes the bound, along the plan.
+        distance = math.inf
+        chained = np.zeros(all_steps.size, dtype=bool)
+        for i in range(all_steps.size - 1, -1, -1):
+            if all_bound[i]:
+                distance = 0
+            elif all_exact[i] and i + 1 < all_steps.size and all_steps[i + 1]:
+                distance += 1
+            else:
+                distance = math.inf
+            chained[i] = distance <= LOOKAHEAD_POINTS
+        return steps & chained[:steps.size]
+
+    def _lookahead_times(self, after: float, count: int) -> np.ndarray:
+        """Return the next ``count`` cuts after ``after`` (grid points and plan switches)."""
+        period = self._period_s
+        same = _same_time(after)
+        first = math.floor(after / period + same / period) + 1
+        grid = period * np.arange(first, first + count)
+        extra = [c for c in self._cuts if after + same < c < grid[-1] - same
+                 and np.min(np.abs(grid - c)) > _same_time(c)]
+        if not extra:
+            return grid
+        return np.sort(np.concatenate([grid, extra]))[:count]
 
     def _on_activation(self, t: float) -> None:
         """Tell the owner (a hook: a log line); called once per activation."""
