@@ -4,7 +4,7 @@ import math
 
 from hypothesis import assume, example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.core.guard import (POSITION_TOLERANCE_RAD, START_PERIODS,
+from lipo_ros.core.guard import (POSITION_TOLERANCE_RAD, START_PERIODS, stopping_distance,
                                   VELOCITY_TOLERANCE_RAD_S)
 import numpy as np
 import pytest
@@ -631,3 +631,70 @@ def test_a_plan_coming_to_rest_beyond_a_limit_is_still_guarded(case, beyond):
     assert_within_limits(times, q, qd, qdd, velocity=VELOCITY[:joints],
                          acceleration=ACCELERATION[:joints], residual_rad=residual)
     assert np.all((q >= LOWER[:joints] - 1e-9) & (q <= UPPER[:joints] + 1e-9))
+
+
+@st.composite
+def limits_tightened_ahead(draw):
+    """1-3 joints moving at 0.2..v rad/s, accelerating or braking; a new limit ahead of each."""
+    joints = draw(st.integers(1, 3))
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    speed = np.array([draw(st.floats(0.2, 1.0)) for _ in range(joints)]) * velocity
+    toward = np.array([draw(st.floats(-0.3, 1.0)) for _ in range(joints)]) * acceleration
+    direction = np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(joints)])
+    # Where the new limit lies, as a fraction of the stopping distance at the change.
+    fraction = np.array([draw(st.floats(0.0, 0.8)) for _ in range(joints)])
+    cruise = draw(st.floats(0.0, 0.2))
+    return joints, speed, toward, direction, fraction, cruise
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(limits_tightened_ahead())
+# review2 F4: 1.8 rad/s (here 2, the guard catching up with the plan), the limit 1 mm ahead.
+@example((1, np.array([1.8]), np.array([0.0]), np.array([1.0]), np.array([0.01]), 0.2))
+def test_a_limit_tightened_within_the_stopping_distance_is_reached_within_the_rate_limits(
+        case):
+    # A position limit moved inside a moving joint's stopping distance (a URDF's limits at
+    # runtime, a re-tune through the interpolator's limit transition) was clipped hard: the
+    # position frozen on the new limit while the velocity still read up to 1.8 rad/s for
+    # 17-39 ticks (trapezoid residual 4.8e-3 rad, 32 x a in the positions' second
+    # differences). The joint cannot stop before it: it brakes at a from the change, stops
+    # past the limit by at most its stopping distance and comes back inside.
+    joints, speed, toward, direction, fraction, cruise = case
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    wide = np.full(joints, 5.0)
+    ramp = speed / (0.5 * acceleration)
+    t = DT * np.arange(120)[:, None]
+    qd = np.where(t < ramp, 0.5 * acceleration * t,
+                  np.clip(speed + toward * (t - ramp), 0.1 * velocity, velocity))
+    travel = np.concatenate([np.zeros((1, joints)), np.cumsum(0.5 * (qd[1:] + qd[:-1]) * DT,
+                                                              axis=0)])
+    follower = PlanFollower(joints, guard_period_s=TICK, velocity_limits=velocity,
+                            acceleration_limits=acceleration, lower_limits=-wide,
+                            upper_limits=wide)
+    follower.reset(0.0, np.zeros(joints))
+    follower.set_plan(0.0, 0.0, DT, direction * travel)
+    change = int(round((ramp.max() + cruise) / TICK)) + 1
+    times = TICK * np.arange(1, change + 900)
+    rows = [follower.sample(float(x)) for x in times[:change]]
+    q0, qd0, qdd0 = (direction * x for x in rows[-1])       # toward the new limit: +
+    stop = stopping_distance(qd0, qdd0, TICK, acceleration)
+    new_limit = q0 + fraction * stop                          # (in +direction coordinates)
+    follower.set_limits(np.where(direction > 0, -wide, direction * new_limit),
+                        np.where(direction > 0, new_limit, wide))
+    rows += [follower.sample(float(x)) for x in times[change:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert_within_limits(times, q, qd, qdd, velocity=velocity, acceleration=acceleration)
+    second = np.max(np.abs(np.diff(q, 2, axis=0)) / acceleration) / TICK ** 2
+    assert second <= 1.0 + 1e-6, f'second differences {second} x the acceleration limit'
+    ahead = direction * q[change:]
+    # Braking at a from the first tick after the change on.
+    np.testing.assert_allclose(direction * qdd[change], -acceleration, rtol=1e-9)
+    # It stops past the new limit by at most its stopping distance at the change (the bound
+    # that counts one period of delay), and comes back inside to rest on the limit.
+    assert np.all(np.max(ahead, axis=0) - q0 <= stop + 1e-9)
+    assert np.all(np.max(ahead, axis=0) > new_limit)            # (it could not stop before)
+    assert np.all(ahead[-1] <= new_limit + 1e-9)
+    np.testing.assert_allclose(ahead[-1], new_limit, atol=1e-9)
+    np.testing.assert_allclose(qd[-1], 0.0, atol=1e-9)
+    assert not follower.rate_guard_active
+    assert follower.num_limit_overruns == 1

@@ -543,6 +543,17 @@ class PlanFollower:
         return self._num_guard_activations
 
     @property
+    def num_limit_overruns(self) -> int:
+        """
+        How many limit changes left a joint outside them or within its stopping distance.
+
+        Such a joint cannot stop before its new limit: it brakes at the acceleration limit,
+        past the limit by at most its stopping distance, and comes back inside within the
+        rate limits (core/guard.py). Counted by the rate guard (0 without one).
+        """
+        return 0 if self._rate_guard is None else self._rate_guard.limit_overruns
+
+    @property
     def num_guarded_samples(self) -> int:
         """How many sampled (committed) times the rate guard's output replaced the plan's."""
         return 0 if self._rate_guard is None else self._rate_guard.guarded_samples

@@ -358,6 +358,9 @@ class RateGuard:
         self._reference_many = reference_many
         self.activations = 0
         self.guarded_samples = 0
+        # Limit changes (split with the output's state) that put a joint's output outside
+        # them or within its stopping distance of one.
+        self.limit_overruns = 0
         self.set_limits(velocity_limit_rad_s, acceleration_limit_rad_s2,
                         default_acceleration_rad_s2, lower_limits, upper_limits)
         self._clear()
@@ -512,6 +515,12 @@ class RateGuard:
         if given is not None:
             state, clip = tuple(np.array(x, dtype=float) for x in given), None
             self._pending_kind = GUARDING        # back on the reference at once if equal
+            beyond = (state[0] < self._lower) | (state[0] > self._upper)
+            up, down = self._stop_room(state, self._period_s)
+            if np.any(beyond | ~(up & down)):
+                # New limits the output cannot obey at once (tightened under it or within its
+                # stopping distance): it comes back in within the rate limits.
+                self.limit_overruns += 1
         self._end_s, self._end_state, self._end_clip = t, state, clip
         self._cuts = [c for c in self._cuts if c > t + _same_time(t)]
 
@@ -691,20 +700,44 @@ class RateGuard:
         b, e, h, state, reference_start, reference_end = self._segment_ends()
         if self._rejoined(b, e, h, state, reference_start, reference_end):
             return
-        u = self.track(state, reference_start, reference_end, h)
         # Position clip: what the braking leaves past a limit (measured: 24 urad at 1 rad/s
         # into one) is clipped, on joints whose chain of guarded segments was inside the
-        # limits at a segment start; one that starts outside (the measured arm, a limit
-        # tightened at runtime) comes back in unclipped, and is clipped from the first
-        # segment start it reaches inside on. A band instead (clip where the start was within
-        # 1 mm of the limit) stepped the output onto the limit by up to 1.8 mm in one tick.
-        inside = (state[0] >= self._lower) & (state[0] <= self._upper)
+        # limits, and able to stop before them, at a segment start; one that starts outside
+        # (the measured arm, a limit tightened at runtime under it) or inside a limit
+        # tightened within its stopping distance (review2 F4: clipped, it stopped on the limit
+        # in one tick at 1.8 rad/s) comes back in unclipped, and is clipped from the first
+        # segment start where it is inside and can stop on. A band instead (clip where the
+        # start was within 1 mm of the limit) stepped the output onto the limit by up to 1.8
+        # mm in one tick.
+        up, down = self._stop_room(state, h)
+        inside = (state[0] >= self._lower) & (state[0] <= self._upper) & up & down
         clip = inside if self._end_clip is None else (self._end_clip | inside)
+        u = self.track(state, reference_start, reference_end, h)
+        # An unclipped joint moving toward a limit it cannot stop before (F4, or farther out
+        # beyond one) brakes at a until it turns: the guarding law eased off near the limit
+        # (to -12 of -30 rad/s^2 at 0.02 rad/s) and went 4 % farther than braking would.
+        a = self._tracking_acceleration
+        u = np.where(~clip & (state[1] > 0.0) & ~up, -a,
+                     np.where(~clip & (state[1] < 0.0) & ~down, a, u))
         bounds = (clip, np.where(clip, self._lower, -np.inf), np.where(clip, self._upper, np.inf))
         self._append(b, GUARDING, state, (u - state[2]) / h, bounds)
         self._end_s = e
         self._end_state = self._cubic(state, (u - state[2]) / h, h)
         self._end_clip = clip
+
+    def _stop_room(self, state, h: float):
+        """
+        Return (J,) (up, down): where braking from the next segment on stops before a limit.
+
+        Exact (``braking_travel``) with the guarding law's allowance, on both sides: beyond
+        a limit, moving farther out, a side fails.
+        """
+        a = self._tracking_acceleration
+        reach = max(h, self._period_s)
+        allowance = np.maximum(STOP_ALLOWANCE_RAD, ALLOWANCE_PER_A_H2 * a * reach * reach)
+        every = np.ones(self._num_joints, dtype=bool)
+        return _room_to_stop(state[0], state[1], state[2], reach, a, self._lower, self._upper,
+                             (every, every), allowance, margin=False)
 
     def track(self, state, reference_start, reference_end, h: float) -> np.ndarray:
         """
