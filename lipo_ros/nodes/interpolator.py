@@ -351,9 +351,16 @@ class Interpolator(Node):
         # Limits may change at runtime; the follower keeps its spline, only the guards change
         # (from the next unsampled time on, continuously: the rate guard takes the step).
         with self._follower_lock:
+            overruns = self.follower.num_limit_overruns
             self.follower.set_limits(*config.position_limits())
             self.follower.set_rate_limits(*self._rate_limits(config))
             self._grid_first = None     # the window's points ahead are decided again
+            overran = self.follower.num_limit_overruns > overruns
+        if overran:
+            self.get_logger().warning(
+                'new limits put a joint outside them or within its stopping distance: it '
+                'brakes at the acceleration limit, past the new limit by at most that '
+                'distance, and comes back inside within the rate limits (limit_overruns)')
 
     def _on_plan(self, msg: Union[JointTrajectory, bytes]) -> None:
         if self._stop_rest_s is not None:
@@ -688,6 +695,7 @@ class Interpolator(Node):
                        'clamped_samples': self.follower.num_clamped_samples,
                        'guard_activations': self.follower.num_guard_activations,
                        'guarded_samples': self.follower.num_guarded_samples,
+                       'limit_overruns': self.follower.num_limit_overruns,
                        'early_timer_calls': (self._sim_timer.early_calls
                                              if self._sim_timer is not None else 0),
                        'target_rate_hz': self.rate_hz,
