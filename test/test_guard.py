@@ -5,7 +5,7 @@ import math
 from hypothesis import assume, example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
 from lipo_ros.core.guard import (POSITION_TOLERANCE_RAD, START_PERIODS, stopping_distance,
-                                  VELOCITY_TOLERANCE_RAD_S)
+                                 VELOCITY_TOLERANCE_RAD_S)
 import numpy as np
 import pytest
 
@@ -573,8 +573,8 @@ def near_limit_run(case, beyond=0.0, guard=True):
     t = DT * np.arange(int((duration.max() + 1.0) / DT))[:, None]
     s = np.clip(t / duration, 0.0, 1.0)
     plan = goal - direction * distance * 0.5 * (1.0 + np.cos(np.pi * s))
-    kwargs = dict(guard_period_s=tick, velocity_limits=VELOCITY[:joints],
-                  acceleration_limits=ACCELERATION[:joints]) if guard else {}
+    kwargs = {'guard_period_s': tick, 'velocity_limits': VELOCITY[:joints],
+              'acceleration_limits': ACCELERATION[:joints]} if guard else {}
     follower = PlanFollower(joints, lower_limits=lower, upper_limits=upper, **kwargs)
     follower.reset(0.0, plan[0])
     follower.set_plan(0.0, 0.0, DT, plan)
@@ -595,7 +595,7 @@ def test_a_valid_plan_coming_to_rest_at_a_limit_is_followed_bit_for_bit(case):
     # delay at the peak speed, one more period at the current speed): a plan decelerating
     # onto a limit at less than the acceleration limit failed it in its last ticks. A valid
     # plan is the guard's to leave alone, however close to a limit it rests.
-    joints, tick = case[0], case[1]
+    joints = case[0]
     times, plain, _ = near_limit_run(case, guard=False)
     q, qd, qdd = plain
     h = np.diff(times)[:, None]

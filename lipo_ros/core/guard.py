@@ -96,6 +96,52 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   step, and the reference's own state at the rejoin (within RETURN_ACCELERATION_FRACTION of
   the output's) was sent: 15.028 rad/s^2 against 15 (found by the new approach test).
 
+Review2 fixes (2026-12-18), each with a test in test_guard that fails on the code before:
+
+- Valid plans resting on or near a position limit (F5). The stopping check on the plan's own
+  states is the guarding law's bound (``stopping_distance``: a period of delay at the peak
+  speed, plus one more period at the current speed), and a plan decelerating onto a limit at
+  less than a fails it in its last ticks: a cosine move of 0.6 rad in 0.5 s onto the limit
+  (2 rad/s, 20 rad/s^2) was guarded for 24 ticks, 1.3e-4 rad off the plan; at a 100 Hz period
+  such plans were guarded up to 1 mm before the limit, 1.7 mm off. Where the bound fails on
+  a valid step, the exact travel of braking one period late (``braking_travel``: the
+  acceleration linear to -a over the period, then -a) decides, together with the plan
+  itself: the state is the plan's if the plan goes on, by valid steps of such states, to
+  one that passes the bound within ``LOOKAHEAD_POINTS`` (64) cuts (a plan coming to rest
+  stops itself; the longest such run measured on cosine moves at 400 / 100 Hz: 7). So the
+  guard takes over only from a state that passes the bound, as before: on plans into a
+  limit its output is unchanged (24 cosine approaches 2-30 mm beyond a limit at 400 / 100
+  Hz, bit for bit; of review2's scripts only the slowest approaches changed, 0.05 rad/s:
+  residual 7.8e-6 -> 1.7e-6 rad, and a zero-width range is now held on it, not 2.6e-7 rad
+  outside), where taking over from the exact check alone cycled on the limit at 100 Hz
+  (+-15 rad/s^2 per tick, residual 2.8e-4 rad). The review's 18 near-limit cases (gaps
+  0-20 mm, 400 Hz) and the 100 Hz ones: no activation, output bit for bit. The bound
+  alone is still cheap and holds far from limits, so the exact check and the lookahead
+  (one more reference_many of 64 times) run only on blocks near a limit. Caveats: a plan switch within the lookahead
+  after a state was decided keeps that decision (as any decision before a switch), so the
+  guard can then take over from a state that passed only the exact check (it brakes at a
+  and stops before the limit if the old plan braked at most as abruptly as that); at a
+  100 Hz period the trapezoid tolerance (POSITION_TOLERANCE_RAD, not scaled with the
+  period) still guards some smooth plans whose limit-aware spline bends hard onto a
+  limit (1.3-2.2e-4 rad per 10 ms step): they count as invalid (test_guard filters them).
+- A limit tightened within a moving joint's stopping distance (F4: a URDF's limits at
+  runtime, a re-tune). The output was clipped to the new limit at once: the position frozen
+  on it while the velocity still read up to 1.8 rad/s for 17-39 ticks (residual 2-4.8e-3
+  rad, 13-38 x a in the positions' second differences). Such a joint is no longer clipped
+  while it cannot stop before the limit (``_stop_room``: ``braking_travel`` with the
+  guarding law's allowance, at each segment start); it brakes at a until it turns (the law
+  alone eased off near the limit: -12 of -30 rad/s^2, 7 % farther than braking at a), and
+  comes back in within the rate limits like an output that starts outside. **The effective
+  limit meanwhile** is where that braking stops the joint: at most its stopping distance at
+  the change (``stopping_distance``) past its position then, so past the new limit by that
+  minus the room it had; the new limit is the target (the reference is clipped to it) from
+  the change on, and clips the joint again from the first segment start where it is inside
+  and can stop. Each such change counts in ``limit_overruns`` (PlanFollower
+  ``num_limit_overruns``, the interpolator's ``limit_overruns``, a warning). Measured on the
+  review's cases (1.8 -> 2 rad/s, limit 1-80 mm ahead): residual <= 1.4e-5 rad, second
+  differences <= 1.00 a, no tick clipped while moving, past the limit by 17-96 mm, back on
+  it after about 0.3 s.
+
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
 what the guarding law then uses to catch up after a discontinuity. With no velocity limit,
@@ -290,6 +336,7 @@ def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allow
         down_ok = down_ok | (braking_travel(-qd, -qdd, h, acceleration)
                              <= down_room * slack + 1e-12 + allowance)
     return up_ok, down_ok
+
 
 def _fits(q, qd, qdd, u, h, reach, a, limit, allowance=STOP_ALLOWANCE_RAD) -> bool:
     """Scalar _room_to_stop toward +q for the end of a segment ending at qdd u (see track)."""
