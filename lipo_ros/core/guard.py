@@ -117,13 +117,17 @@ Review2 fixes (2026-12-18), each with a test in test_guard that fails on the cod
   (+-15 rad/s^2 per tick, residual 2.8e-4 rad). The review's 18 near-limit cases (gaps
   0-20 mm, 400 Hz) and the 100 Hz ones: no activation, output bit for bit. The bound
   alone is still cheap and holds far from limits, so the exact check and the lookahead
-  (one more reference_many of 64 times) run only on blocks near a limit. Caveats: a plan switch within the lookahead
-  after a state was decided keeps that decision (as any decision before a switch), so the
-  guard can then take over from a state that passed only the exact check (it brakes at a
-  and stops before the limit if the old plan braked at most as abruptly as that); at a
-  100 Hz period the trapezoid tolerance (POSITION_TOLERANCE_RAD, not scaled with the
-  period) still guards some smooth plans whose limit-aware spline bends hard onto a
-  limit (1.3-2.2e-4 rad per 10 ms step): they count as invalid (test_guard filters them).
+  (one more reference_many of 64 times) run only on blocks near a limit. Caveats: such a
+  decision reads the reference up to 64 cuts past its time, so a plan switch applied within
+  that range after it was decided keeps it (as any decision before a switch), and whether
+  it saw the old or the new plan depends on whether it was decided (by a window, or a
+  CHECK_BLOCK ahead) before the switch: the one exception to "decisions depend only on the
+  reference and the cuts", near a limit only; the guard can then take over from a state
+  that passed only the exact check (it brakes at a, and stops before the limit where the
+  old plan braked no more abruptly than that ramp). At a 100 Hz period the trapezoid
+  tolerance (POSITION_TOLERANCE_RAD, not scaled with the period) still guards some smooth
+  plans whose limit-aware spline bends hard onto a limit (1.3-2.2e-4 rad per 10 ms step):
+  they count as invalid (test_guard filters them).
 - A limit tightened within a moving joint's stopping distance (F4: a URDF's limits at
   runtime, a re-tune). The output was clipped to the new limit at once: the position frozen
   on it while the velocity still read up to 1.8 rad/s for 17-39 ticks (residual 2-4.8e-3
