@@ -437,7 +437,8 @@ class RateGuard:
         upper = np.full(j, np.inf) if upper_limits is None else np.array(
             upper_limits, dtype=float).reshape(j)
         self._lower, self._upper = lower, upper
-        bounded = configured and bool(np.any(np.isfinite(lower) | np.isfinite(upper)))
+        self._position_limited = bool(np.any(np.isfinite(lower) | np.isfinite(upper)))
+        bounded = configured and self._position_limited
         self._braking = self._acceleration if bounded else None
 
     # ------------------------------------------------------------------ schedule
@@ -783,10 +784,12 @@ class RateGuard:
         Exact (``braking_travel``) with the guarding law's allowance, on both sides: beyond
         a limit, moving farther out, a side fails.
         """
+        every = np.ones(self._num_joints, dtype=bool)
+        if not self._position_limited:
+            return every, every
         a = self._tracking_acceleration
         reach = max(h, self._period_s)
         allowance = np.maximum(STOP_ALLOWANCE_RAD, ALLOWANCE_PER_A_H2 * a * reach * reach)
-        every = np.ones(self._num_joints, dtype=bool)
         return _room_to_stop(state[0], state[1], state[2], reach, a, self._lower, self._upper,
                              (every, every), allowance, margin=False)
 
