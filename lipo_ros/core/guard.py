@@ -762,15 +762,19 @@ class RateGuard:
         # start was within 1 mm of the limit) stepped the output onto the limit by up to 1.8
         # mm in one tick.
         up, down = self._stop_room(state, h)
-        inside = (state[0] >= self._lower) & (state[0] <= self._upper) & up & down
+        if self._position_limited:
+            inside = (state[0] >= self._lower) & (state[0] <= self._upper) & up & down
+        else:
+            inside = up                          # (all True: no limit to be outside of)
         clip = inside if self._end_clip is None else (self._end_clip | inside)
         u = self.track(state, reference_start, reference_end, h)
         # An unclipped joint moving toward a limit it cannot stop before (F4, or farther out
         # beyond one) brakes at a until it turns: the guarding law eased off near the limit
         # (to -12 of -30 rad/s^2 at 0.02 rad/s) and went 4 % farther than braking would.
-        a = self._tracking_acceleration
-        u = np.where(~clip & (state[1] > 0.0) & ~up, -a,
-                     np.where(~clip & (state[1] < 0.0) & ~down, a, u))
+        if self._position_limited and not (up.all() and down.all()):
+            a = self._tracking_acceleration
+            u = np.where(~clip & (state[1] > 0.0) & ~up, -a,
+                         np.where(~clip & (state[1] < 0.0) & ~down, a, u))
         bounds = (clip, np.where(clip, self._lower, -np.inf), np.where(clip, self._upper, np.inf))
         self._append(b, GUARDING, state, (u - state[2]) / h, bounds)
         self._end_s = e
