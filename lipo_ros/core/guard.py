@@ -145,6 +145,14 @@ Review2 fixes (2026-12-18), each with a test in test_guard that fails on the cod
   review's cases (1.8 -> 2 rad/s, limit 1-80 mm ahead): residual <= 1.4e-5 rad, second
   differences <= 1.00 a, no tick clipped while moving, past the limit by 17-96 mm, back on
   it after about 0.3 s.
+- Cost of both (benchmarks/bench_guard.py, no position limits, 10 runs of --repeats 3,
+  old and new trees alternated and in both orders, loaded 2-core machine, load 3-5, the
+  mutation run paused): every scenario's output identical; median CPU per guarded sample
+  194-354 us against 194-291 (typically +2-5 %), per unguarded sample 3.7-7.8 against
+  3.5-7.3 us (+0.2 us, on a path whose code did not change). A valid 7-joint plan with
+  position limits, resting 0.05 mm from them or 20 mm away (6 runs each, alternated): p50
+  10.5-11.3 us per sample against 10.1-10.9; p99 250-2840 us both, too noisy under that
+  load to compare.
 
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
