@@ -2,9 +2,10 @@
 
 import math
 
-from hypothesis import example, given, HealthCheck, settings, strategies as st
+from hypothesis import assume, example, given, HealthCheck, settings, strategies as st
 from lipo_ros.core.follower import PlanFollower
-from lipo_ros.core.guard import POSITION_TOLERANCE_RAD, START_PERIODS
+from lipo_ros.core.guard import (POSITION_TOLERANCE_RAD, START_PERIODS, stopping_distance,
+                                 VELOCITY_TOLERANCE_RAD_S)
 import numpy as np
 import pytest
 
@@ -28,7 +29,7 @@ def smooth_plan(t0, steps=100, scale=1.0, phase=0.0):
 
 
 def assert_within_limits(times, q, qd, qdd, velocity=VELOCITY, acceleration=ACCELERATION,
-                         tolerance=1e-9):
+                         tolerance=1e-9, residual_rad=POSITION_TOLERANCE_RAD):
     """Assert the samples stay within the limits and continuous between consecutive times."""
     h = np.diff(times)[:, None]
     speed = np.max(np.abs(qd) / velocity)
@@ -36,7 +37,7 @@ def assert_within_limits(times, q, qd, qdd, velocity=VELOCITY, acceleration=ACCE
     assert np.all(np.abs(qdd) <= acceleration * (1 + tolerance))
     assert np.all(np.abs(np.diff(qd, axis=0)) <= acceleration * h * (1 + tolerance) + 1e-12)
     residual = np.diff(q, axis=0) - 0.5 * (qd[1:] + qd[:-1]) * h
-    assert np.max(np.abs(residual)) <= POSITION_TOLERANCE_RAD
+    assert np.max(np.abs(residual)) <= residual_rad
 
 
 def sampled(follower, times):
@@ -542,3 +543,162 @@ def test_a_narrow_range_at_100_hz_is_reached_and_held_at_rest(width, speed):
     assert np.max(np.abs(qdd[last])) <= 1e-9
     assert -1e-6 <= q[-1] <= width + 1e-6
     assert np.max(np.abs(qdd)) <= 30.0 * (1 + 1e-9)
+
+
+@st.composite
+def plans_resting_near_a_limit(draw):
+    """1-3 joints, each a cosine move that comes to rest on, or up to 1 mm from, a limit."""
+    joints = draw(st.integers(1, 3))
+    tick = draw(st.sampled_from([TICK, 0.01]))
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    distance = np.array([draw(st.floats(0.05, 0.8)) for _ in range(joints)])
+    # Peak velocity D pi / 2T and acceleration D pi^2 / 2T^2 up to 0.8 / 0.5 x the limits
+    # (the 400 Hz quintic overshoots the cosine's samples' acceleration by up to 1.4x).
+    shortest = np.maximum(distance * np.pi / (2.0 * 0.8 * velocity),
+                          np.sqrt(distance * np.pi ** 2 / (2.0 * 0.5 * acceleration)))
+    duration = shortest * np.array([draw(st.floats(1.0, 3.0)) for _ in range(joints)])
+    gap = np.array([draw(st.sampled_from([0.0, 1e-9, 1e-7, 1e-6, 1e-5, 3e-5, 1e-4, 3e-4,
+                                          1e-3])) for _ in range(joints)])
+    direction = np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(joints)])
+    offset = draw(st.floats(0.0, 1.0))
+    return joints, tick, distance, duration, gap, direction, offset
+
+
+def near_limit_run(case, beyond=0.0, guard=True):
+    """Return the (q, qd, qdd) samples and the follower of a plans_resting_near_a_limit case."""
+    joints, tick, distance, duration, gap, direction, offset = case
+    lower, upper = LOWER[:joints], UPPER[:joints]
+    limit = np.where(direction > 0.0, upper, lower)
+    goal = limit - direction * (gap - beyond)
+    t = DT * np.arange(int((duration.max() + 1.0) / DT))[:, None]
+    s = np.clip(t / duration, 0.0, 1.0)
+    plan = goal - direction * distance * 0.5 * (1.0 + np.cos(np.pi * s))
+    kwargs = {'guard_period_s': tick, 'velocity_limits': VELOCITY[:joints],
+              'acceleration_limits': ACCELERATION[:joints]} if guard else {}
+    follower = PlanFollower(joints, lower_limits=lower, upper_limits=upper, **kwargs)
+    follower.reset(0.0, plan[0])
+    follower.set_plan(0.0, 0.0, DT, plan)
+    times = tick * (offset + np.arange(1, int((duration.max() + 0.8) / tick)))
+    if not guard:
+        times = np.concatenate([[0.0], times])      # from the reset on (the guard's start)
+    return times, sampled(follower, times), follower
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plans_resting_near_a_limit())
+# review2 F5: a cosine move onto the limit (0.6 rad in 0.5 s, 400 Hz) was guarded, 1.3e-4 rad
+# off the plan; at 100 Hz such plans were guarded up to 1 mm before the limit, 1.7 mm off.
+@example((1, TICK, np.array([0.6]), np.array([0.5]), np.array([0.0]), np.array([1.0]), 0.28))
+@example((1, 0.01, np.array([0.6]), np.array([0.8]), np.array([1e-4]), np.array([1.0]), 0.07))
+def test_a_valid_plan_coming_to_rest_at_a_limit_is_followed_bit_for_bit(case):
+    # The stopping check on the plan's own states used a bound with margins (a period of
+    # delay at the peak speed, one more period at the current speed): a plan decelerating
+    # onto a limit at less than the acceleration limit failed it in its last ticks. A valid
+    # plan is the guard's to leave alone, however close to a limit it rests.
+    joints = case[0]
+    times, plain, _ = near_limit_run(case, guard=False)
+    q, qd, qdd = plain
+    h = np.diff(times)[:, None]
+    # Only valid plans: the plain 400 / 100 Hz spline within every limit and continuous (the
+    # guard's tolerances, README) at every tick. The limit-aware spline of a hard stop right
+    # on a limit can bend beyond the acceleration limit, or (100 Hz) by more than the
+    # trapezoid tolerance per tick (1.3e-4 rad), and then the guard must act.
+    assume(np.all(np.abs(qd) <= VELOCITY[:joints]) and np.all(
+        np.abs(qdd) <= ACCELERATION[:joints]))
+    assume(np.all(np.abs(np.diff(qd, axis=0)) <= ACCELERATION[:joints] * h))
+    assume(np.all(np.abs(np.diff(q, axis=0) - 0.5 * (qd[1:] + qd[:-1]) * h)
+                  <= POSITION_TOLERANCE_RAD))
+    assume(np.all(np.abs(np.diff(qd, axis=0) - 0.5 * (qdd[1:] + qdd[:-1]) * h)
+                  <= VELOCITY_TOLERANCE_RAD_S))
+    assert np.all((q >= LOWER[:joints]) & (q <= UPPER[:joints]))
+    _, actual, follower = near_limit_run(case)
+    assert follower.num_guard_activations == 0 and follower.num_guarded_samples == 0
+    for e, a in zip(plain, actual):
+        np.testing.assert_array_equal(a, e[1:])
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(plans_resting_near_a_limit(), st.floats(2e-3, 3e-2))
+@example((3, TICK, np.array([0.5, 0.685652, 0.5]), np.array([0.49672941, 1.43977546, 0.49087385]),
+          np.array([0.0, 3e-4, 0.0]), -np.ones(3), 0.5), 0.02232046368147006)
+def test_a_plan_coming_to_rest_beyond_a_limit_is_still_guarded(case, beyond):
+    # The same moves aimed 2-30 mm beyond the limit: they reach it still moving, and the
+    # guard stops them on it within the rate limits, sampled on the guard's grid (between
+    # grid points the plan's quintic, where it is rejoined, can pass the limits slightly:
+    # 1.0055 x a here at half a tick off the grid, on main too).
+    # (At a 100 Hz period the guard's own segments, acceleration linear over 10 ms, have a
+    # trapezoid residual up to h^2 x 2a / 12: 5e-4 rad at 30 rad/s^2; main's too.)
+    joints, tick = case[0], case[1]
+    times, (q, qd, qdd), follower = near_limit_run(case[:-1] + (0.0,), beyond=beyond)
+    assert follower.num_guard_activations >= 1
+    residual = max(POSITION_TOLERANCE_RAD, tick * tick * 2.0 * ACCELERATION.max() / 12.0 + 1e-9)
+    assert_within_limits(times, q, qd, qdd, velocity=VELOCITY[:joints],
+                         acceleration=ACCELERATION[:joints], residual_rad=residual)
+    assert np.all((q >= LOWER[:joints] - 1e-9) & (q <= UPPER[:joints] + 1e-9))
+
+
+@st.composite
+def limits_tightened_ahead(draw):
+    """1-3 joints moving at 0.2..v rad/s, accelerating or braking; a new limit ahead of each."""
+    joints = draw(st.integers(1, 3))
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    speed = np.array([draw(st.floats(0.2, 1.0)) for _ in range(joints)]) * velocity
+    toward = np.array([draw(st.floats(-0.3, 1.0)) for _ in range(joints)]) * acceleration
+    direction = np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(joints)])
+    # Where the new limit lies, as a fraction of the stopping distance at the change.
+    fraction = np.array([draw(st.floats(0.0, 0.8)) for _ in range(joints)])
+    cruise = draw(st.floats(0.0, 0.2))
+    return joints, speed, toward, direction, fraction, cruise
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(limits_tightened_ahead())
+# review2 F4: 1.8 rad/s (here 2, the guard catching up with the plan), the limit 1 mm ahead.
+@example((1, np.array([1.8]), np.array([0.0]), np.array([1.0]), np.array([0.01]), 0.2))
+def test_a_limit_tightened_within_the_stopping_distance_is_reached_within_the_rate_limits(
+        case):
+    # A position limit moved inside a moving joint's stopping distance (a URDF's limits at
+    # runtime, a re-tune through the interpolator's limit transition) was clipped hard: the
+    # position frozen on the new limit while the velocity still read up to 1.8 rad/s for
+    # 17-39 ticks (trapezoid residual 4.8e-3 rad, 32 x a in the positions' second
+    # differences). The joint cannot stop before it: it brakes at a from the change, stops
+    # past the limit by at most its stopping distance and comes back inside.
+    joints, speed, toward, direction, fraction, cruise = case
+    velocity, acceleration = VELOCITY[:joints], ACCELERATION[:joints]
+    wide = np.full(joints, 5.0)
+    ramp = speed / (0.5 * acceleration)
+    t = DT * np.arange(120)[:, None]
+    qd = np.where(t < ramp, 0.5 * acceleration * t,
+                  np.clip(speed + toward * (t - ramp), 0.1 * velocity, velocity))
+    travel = np.concatenate([np.zeros((1, joints)), np.cumsum(0.5 * (qd[1:] + qd[:-1]) * DT,
+                                                              axis=0)])
+    follower = PlanFollower(joints, guard_period_s=TICK, velocity_limits=velocity,
+                            acceleration_limits=acceleration, lower_limits=-wide,
+                            upper_limits=wide)
+    follower.reset(0.0, np.zeros(joints))
+    follower.set_plan(0.0, 0.0, DT, direction * travel)
+    change = int(round((ramp.max() + cruise) / TICK)) + 1
+    times = TICK * np.arange(1, change + 900)
+    rows = [follower.sample(float(x)) for x in times[:change]]
+    q0, qd0, qdd0 = (direction * x for x in rows[-1])       # toward the new limit: +
+    stop = stopping_distance(qd0, qdd0, TICK, acceleration)
+    new_limit = q0 + fraction * stop                          # (in +direction coordinates)
+    follower.set_limits(np.where(direction > 0, -wide, direction * new_limit),
+                        np.where(direction > 0, new_limit, wide))
+    rows += [follower.sample(float(x)) for x in times[change:]]
+    q, qd, qdd = (np.array([r[k] for r in rows]) for k in range(3))
+    assert_within_limits(times, q, qd, qdd, velocity=velocity, acceleration=acceleration)
+    second = np.max(np.abs(np.diff(q, 2, axis=0)) / acceleration) / TICK ** 2
+    assert second <= 1.0 + 1e-6, f'second differences {second} x the acceleration limit'
+    ahead = direction * q[change:]
+    # Braking at a from the first tick after the change on.
+    np.testing.assert_allclose(direction * qdd[change], -acceleration, rtol=1e-9)
+    # It stops past the new limit by at most its stopping distance at the change (the bound
+    # that counts one period of delay), and comes back inside to rest on the limit.
+    assert np.all(np.max(ahead, axis=0) - q0 <= stop + 1e-9)
+    assert np.all(np.max(ahead, axis=0) > new_limit)            # (it could not stop before)
+    assert np.all(ahead[-1] <= new_limit + 1e-9)
+    np.testing.assert_allclose(ahead[-1], new_limit, atol=1e-9)
+    np.testing.assert_allclose(qd[-1], 0.0, atol=1e-9)
+    assert not follower.rate_guard_active
+    assert follower.num_limit_overruns == 1

@@ -96,6 +96,64 @@ Review fixes (2026-12-18), each with a test in test_guard that failed before:
   step, and the reference's own state at the rejoin (within RETURN_ACCELERATION_FRACTION of
   the output's) was sent: 15.028 rad/s^2 against 15 (found by the new approach test).
 
+Review2 fixes (2026-12-18), each with a test in test_guard that fails on the code before:
+
+- Valid plans resting on or near a position limit (F5). The stopping check on the plan's own
+  states is the guarding law's bound (``stopping_distance``: a period of delay at the peak
+  speed, plus one more period at the current speed), and a plan decelerating onto a limit at
+  less than a fails it in its last ticks: a cosine move of 0.6 rad in 0.5 s onto the limit
+  (2 rad/s, 20 rad/s^2) was guarded for 24 ticks, 1.3e-4 rad off the plan; at a 100 Hz period
+  such plans were guarded up to 1 mm before the limit, 1.7 mm off. Where the bound fails on
+  a valid step, the exact travel of braking one period late (``braking_travel``: the
+  acceleration linear to -a over the period, then -a) decides, together with the plan
+  itself: the state is the plan's if the plan goes on, by valid steps of such states, to
+  one that passes the bound within ``LOOKAHEAD_POINTS`` (64) cuts (a plan coming to rest
+  stops itself; the longest such run measured on cosine moves at 400 / 100 Hz: 7). So the
+  guard takes over only from a state that passes the bound, as before: on plans into a
+  limit its output is unchanged (24 cosine approaches 2-30 mm beyond a limit at 400 / 100
+  Hz, bit for bit; of review2's scripts only the slowest approaches changed, 0.05 rad/s:
+  residual 7.8e-6 -> 1.7e-6 rad, and a zero-width range is now held on it, not 2.6e-7 rad
+  outside), where taking over from the exact check alone cycled on the limit at 100 Hz
+  (+-15 rad/s^2 per tick, residual 2.8e-4 rad). The review's 18 near-limit cases (gaps
+  0-20 mm, 400 Hz) and the 100 Hz ones: no activation, output bit for bit. The bound
+  alone is still cheap and holds far from limits, so the exact check and the lookahead
+  (one more reference_many of 64 times) run only on blocks near a limit. Caveats: such a
+  decision reads the reference up to 64 cuts past its time, so a plan switch applied within
+  that range after it was decided keeps it (as any decision before a switch), and whether
+  it saw the old or the new plan depends on whether it was decided (by a window, or a
+  CHECK_BLOCK ahead) before the switch: the one exception to "decisions depend only on the
+  reference and the cuts", near a limit only; the guard can then take over from a state
+  that passed only the exact check (it brakes at a, and stops before the limit where the
+  old plan braked no more abruptly than that ramp). At a 100 Hz period the trapezoid
+  tolerance (POSITION_TOLERANCE_RAD, not scaled with the period) still guards some smooth
+  plans whose limit-aware spline bends hard onto a limit (1.3-2.2e-4 rad per 10 ms step):
+  they count as invalid (test_guard filters them).
+- A limit tightened within a moving joint's stopping distance (F4: a URDF's limits at
+  runtime, a re-tune). The output was clipped to the new limit at once: the position frozen
+  on it while the velocity still read up to 1.8 rad/s for 17-39 ticks (residual 2-4.8e-3
+  rad, 13-38 x a in the positions' second differences). Such a joint is no longer clipped
+  while it cannot stop before the limit (``_stop_room``: ``braking_travel`` with the
+  guarding law's allowance, at each segment start); it brakes at a until it turns (the law
+  alone eased off near the limit: -12 of -30 rad/s^2, 7 % farther than braking at a), and
+  comes back in within the rate limits like an output that starts outside. **The effective
+  limit meanwhile** is where that braking stops the joint: at most its stopping distance at
+  the change (``stopping_distance``) past its position then, so past the new limit by that
+  minus the room it had; the new limit is the target (the reference is clipped to it) from
+  the change on, and clips the joint again from the first segment start where it is inside
+  and can stop. Each such change counts in ``limit_overruns`` (PlanFollower
+  ``num_limit_overruns``, the interpolator's ``limit_overruns``, a warning). Measured on the
+  review's cases (1.8 -> 2 rad/s, limit 1-80 mm ahead): residual <= 1.4e-5 rad, second
+  differences <= 1.00 a, no tick clipped while moving, past the limit by 17-96 mm, back on
+  it after about 0.3 s.
+- Cost of both (benchmarks/bench_guard.py, no position limits, 10 runs of --repeats 3,
+  old and new trees alternated and in both orders, loaded 2-core machine, load 3-5, the
+  mutation run paused): every scenario's output identical; median CPU per guarded sample
+  194-354 us against 194-291 (typically +2-5 %), per unguarded sample 3.7-7.8 against
+  3.5-7.3 us (+0.2 us, on a path whose code did not change). A valid 7-joint plan with
+  position limits, resting 0.05 mm from them or 20 mm away (6 runs each, alternated): p50
+  10.5-11.3 us per sample against 10.1-10.9; p99 250-2840 us both, too noisy under that
+  load to compare.
+
 With no acceleration limit configured, a valid plan is followed at its own acceleration and
 only continuity is checked; ``default_acceleration_rad_s2`` (DEFAULT_ACCELERATION_RAD_S2) is
 what the guarding law then uses to catch up after a discontinuity. With no velocity limit,
@@ -174,6 +232,10 @@ _SAME_TIME_S = 1e-9
 # (a reset far from the first sample: decided from there, its segments cost without end).
 START_PERIODS = 8
 
+# A plan's state that only the exact stopping check passes is the plan's if the plan reaches,
+# within this many cuts by valid steps, a state that passes the bound (see _stoppable).
+LOOKAHEAD_POINTS = 64
+
 # Bisection steps for the largest end acceleration that can still stop before a limit
 # (2 a / 2^16: 6e-4 rad/s^2 at 20 rad/s^2).
 BISECTIONS = 16
@@ -223,24 +285,68 @@ def stopping_distance(qd, qdd, h, acceleration):
     return np.maximum(peak, 0.0) * h + np.maximum(end, 0.0) ** 2 / (2.0 * a)
 
 
-def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0):
+def braking_travel(qd, qdd, h, acceleration):
+    """
+    Return how far toward +q a state moves at most when braking starts one segment h late.
+
+    The exact counterpart of ``stopping_distance``: the acceleration goes linearly from
+    ``qdd`` to -``acceleration`` over h (the guard's ramp), then stays there; the result is
+    the largest position reached from the state's (>= 0). For -q, pass (-qd, -qdd). Arrays
+    broadcast.
+    """
+    a = acceleration
+    qd, qdd = np.broadcast_arrays(np.asarray(qd, dtype=float), np.asarray(qdd, dtype=float))
+    h = np.broadcast_to(np.asarray(h, dtype=float), qd.shape)
+    # Over the ramp v(tau) = qd + qdd tau - k tau^2, k = (a + qdd) / 2h.
+    k = (a + qdd) / (2.0 * h)
+    end_qd = qd + qdd * h - k * h * h
+    end_q = h * (qd + h * (0.5 * qdd - k * h / 3.0))
+    after_ramp = end_q + np.maximum(end_qd, 0.0) ** 2 / (2.0 * a)
+    # Where v turns negative inside the ramp: its last root there (the larger one for k > 0,
+    # the only one for k <= 0 with qd > 0), where the position peaks.
+    with np.errstate(invalid='ignore', divide='ignore'):
+        root = np.where(np.abs(k) > 1e-300,
+                        (qdd + np.sqrt(np.maximum(qdd * qdd + 4.0 * k * qd, 0.0)))
+                        / (2.0 * np.where(np.abs(k) > 1e-300, k, 1.0)),
+                        np.where(qdd < 0.0, -qd / np.where(qdd < 0.0, qdd, -1.0), h))
+    root = np.where(k < 0.0, (qdd - np.sqrt(np.maximum(qdd * qdd + 4.0 * k * qd, 0.0)))
+                    / (2.0 * np.where(k < 0.0, k, 1.0)), root)
+    root = np.clip(np.nan_to_num(root, nan=0.0), 0.0, h)
+    inside = h * 0.0 + root * (qd + root * (0.5 * qdd - k * root / 3.0))
+    peak = np.where(end_qd > 0.0, after_ramp, inside)
+    return np.maximum(peak, 0.0)
+
+
+def _room_to_stop(q, qd, qdd, h, acceleration, lower, upper, checked=None, allowance=0.0,
+                  margin=True):
     """
     Tell (up, down) where a state can still stop before its limits with braking one h late.
 
     A margin of one more segment at the current speed keeps room for the last ticks, which
-    the deadbeat law closes onto the limit. ``checked``: (up, down) sides to check; None:
-    the sides the state is inside of (beyond a limit the guard brings it back in from there).
-    ``allowance``: how much further than the room the state may still need (rad).
+    the deadbeat law closes onto the limit (the guarding law's own states). ``checked``: (up,
+    down) sides to check; None: the sides the state is inside of (beyond a limit the guard
+    brings it back in from there). ``allowance``: how much further than the room the state
+    may still need (rad). ``margin`` False (a plan's states): no margin, and where the bound
+    (``stopping_distance``) fails the exact ``braking_travel`` decides (the bound alone
+    guarded valid plans coming to rest within 0.1 mm of a limit, review2 F5).
     """
     up_room = upper - q
     down_room = q - lower
     if checked is None:
         checked = (up_room >= 0.0, down_room >= 0.0)
-    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * h
-    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * h
+    extra = h if margin else 0.0
+    up = stopping_distance(qd, qdd, h, acceleration) + np.maximum(qd, 0.0) * extra
+    down = stopping_distance(-qd, -qdd, h, acceleration) + np.maximum(-qd, 0.0) * extra
     slack = 1.0 + LIMIT_TOLERANCE
     up_ok = ~checked[0] | (up <= up_room * slack + 1e-12 + allowance)
     down_ok = ~checked[1] | (down <= down_room * slack + 1e-12 + allowance)
+    if not margin and not (np.all(up_ok) and np.all(down_ok)):
+        # The bound is cheap and holds on almost every state; the exact travel (>= 0, at
+        # most the bound) only where it fails, i.e. near a limit.
+        up_ok = up_ok | (braking_travel(qd, qdd, h, acceleration)
+                         <= up_room * slack + 1e-12 + allowance)
+        down_ok = down_ok | (braking_travel(-qd, -qdd, h, acceleration)
+                             <= down_room * slack + 1e-12 + allowance)
     return up_ok, down_ok
 
 
@@ -311,6 +417,9 @@ class RateGuard:
         self._reference_many = reference_many
         self.activations = 0
         self.guarded_samples = 0
+        # Limit changes (split with the output's state) that put a joint's output outside
+        # them or within its stopping distance of one.
+        self.limit_overruns = 0
         self.set_limits(velocity_limit_rad_s, acceleration_limit_rad_s2,
                         default_acceleration_rad_s2, lower_limits, upper_limits)
         self._clear()
@@ -336,7 +445,8 @@ class RateGuard:
         upper = np.full(j, np.inf) if upper_limits is None else np.array(
             upper_limits, dtype=float).reshape(j)
         self._lower, self._upper = lower, upper
-        bounded = configured and bool(np.any(np.isfinite(lower) | np.isfinite(upper)))
+        self._position_limited = bool(np.any(np.isfinite(lower) | np.isfinite(upper)))
+        bounded = configured and self._position_limited
         self._braking = self._acceleration if bounded else None
 
     # ------------------------------------------------------------------ schedule
@@ -465,6 +575,12 @@ class RateGuard:
         if given is not None:
             state, clip = tuple(np.array(x, dtype=float) for x in given), None
             self._pending_kind = GUARDING        # back on the reference at once if equal
+            beyond = (state[0] < self._lower) | (state[0] > self._upper)
+            up, down = self._stop_room(state, self._period_s)
+            if np.any(beyond | ~(up & down)):
+                # New limits the output cannot obey at once (tightened under it or within its
+                # stopping distance): it comes back in within the rate limits.
+                self.limit_overruns += 1
         self._end_s, self._end_state, self._end_clip = t, state, clip
         self._cuts = [c for c in self._cuts if c > t + _same_time(t)]
 
@@ -525,8 +641,9 @@ class RateGuard:
         qdd0 = np.vstack([start[2][None], qdd[:-1]])
         durations = np.diff(np.concatenate([[b], ends]))
         valid = step_is_valid((q0, qd0, qdd0), (q, qd, qdd), durations, self._velocity,
-                              self._acceleration, self._lower, self._upper, self._braking,
-                              self._period_s)
+                              self._acceleration, period_s=self._period_s)
+        if self._braking is not None:
+            valid = self._stoppable(valid, ends, (q, qd, qdd), durations)
         bad = int(np.argmin(valid)) if not valid.all() else valid.size
         if bad > 0:
             self._append(b, REFERENCE)
@@ -537,6 +654,71 @@ class RateGuard:
             self._pending_kind = GUARDING
             self.activations += 1
             self._on_activation(self._end_s)
+
+    def _stop_checks(self, state, durations):
+        """Return the (K,) (bound, exact) stopping checks of the plan's states (see below)."""
+        q, qd, qdd = state
+        reach = np.maximum(durations, self._period_s)[:, None]
+        up, down = _room_to_stop(q, qd, qdd, reach, self._braking, self._lower, self._upper)
+        bound = np.all(up & down, axis=1)
+        if bound.all():
+            return bound, bound
+        up, down = _room_to_stop(q, qd, qdd, reach, self._braking, self._lower, self._upper,
+                                 margin=False)
+        return bound, np.all(up & down, axis=1) | bound
+
+    def _stoppable(self, steps, ends, state, durations):
+        """
+        Return which of the plan's K steps the guard may leave to the plan near a limit.
+
+        A step is the plan's where it is valid (``steps``) and its end state passes the
+        stopping bound (``_room_to_stop``, as the guarding law's own states: what the guard
+        takes over from), or, where only the exact check (``braking_travel``) holds, where the
+        plan itself goes on by valid steps of such states to one that passes the bound within
+        ``LOOKAHEAD_POINTS`` (a plan coming to rest near a limit: it stops itself; review2
+        F5). Then the guard takes over (at the first step that is not the plan's) only from a
+        state that passes the bound, as before.
+        """
+        bound, exact = self._stop_checks(state, durations)
+        valid = steps & bound
+        if valid.all() or not np.any(steps & exact & ~bound):
+            return valid
+        more = self._lookahead_times(float(ends[-1]), LOOKAHEAD_POINTS)
+        mq, mqd, mqdd = self._reference_many(more)
+        q, qd, qdd = state
+        mdur = np.diff(np.concatenate([[ends[-1]], more]))
+        msteps = step_is_valid(
+            (np.vstack([q[-1:], mq[:-1]]), np.vstack([qd[-1:], mqd[:-1]]),
+             np.vstack([qdd[-1:], mqdd[:-1]])), (mq, mqd, mqdd), mdur, self._velocity,
+            self._acceleration, period_s=self._period_s)
+        mbound, mexact = self._stop_checks((mq, mqd, mqdd), mdur)
+        all_steps = np.concatenate([steps, msteps])
+        all_bound = np.concatenate([bound, mbound])
+        all_exact = np.concatenate([exact, mexact])
+        # Steps from each state to the nearest one that passes the bound, along the plan.
+        distance = math.inf
+        chained = np.zeros(all_steps.size, dtype=bool)
+        for i in range(all_steps.size - 1, -1, -1):
+            if all_bound[i]:
+                distance = 0
+            elif all_exact[i] and i + 1 < all_steps.size and all_steps[i + 1]:
+                distance += 1
+            else:
+                distance = math.inf
+            chained[i] = distance <= LOOKAHEAD_POINTS
+        return steps & chained[:steps.size]
+
+    def _lookahead_times(self, after: float, count: int) -> np.ndarray:
+        """Return the next ``count`` cuts after ``after`` (grid points and plan switches)."""
+        period = self._period_s
+        same = _same_time(after)
+        first = math.floor(after / period + same / period) + 1
+        grid = period * np.arange(first, first + count)
+        extra = [c for c in self._cuts if after + same < c < grid[-1] - same
+                 and np.min(np.abs(grid - c)) > _same_time(c)]
+        if not extra:
+            return grid
+        return np.sort(np.concatenate([grid, extra]))[:count]
 
     def _on_activation(self, t: float) -> None:
         """Tell the owner (a hook: a log line); called once per activation."""
@@ -578,20 +760,50 @@ class RateGuard:
         b, e, h, state, reference_start, reference_end = self._segment_ends()
         if self._rejoined(b, e, h, state, reference_start, reference_end):
             return
-        u = self.track(state, reference_start, reference_end, h)
         # Position clip: what the braking leaves past a limit (measured: 24 urad at 1 rad/s
         # into one) is clipped, on joints whose chain of guarded segments was inside the
-        # limits at a segment start; one that starts outside (the measured arm, a limit
-        # tightened at runtime) comes back in unclipped, and is clipped from the first
-        # segment start it reaches inside on. A band instead (clip where the start was within
-        # 1 mm of the limit) stepped the output onto the limit by up to 1.8 mm in one tick.
-        inside = (state[0] >= self._lower) & (state[0] <= self._upper)
+        # limits, and able to stop before them, at a segment start; one that starts outside
+        # (the measured arm, a limit tightened at runtime under it) or inside a limit
+        # tightened within its stopping distance (review2 F4: clipped, it stopped on the limit
+        # in one tick at 1.8 rad/s) comes back in unclipped, and is clipped from the first
+        # segment start where it is inside and can stop on. A band instead (clip where the
+        # start was within 1 mm of the limit) stepped the output onto the limit by up to 1.8
+        # mm in one tick.
+        up, down = self._stop_room(state, h)
+        if self._position_limited:
+            inside = (state[0] >= self._lower) & (state[0] <= self._upper) & up & down
+        else:
+            inside = up                          # (all True: no limit to be outside of)
         clip = inside if self._end_clip is None else (self._end_clip | inside)
+        u = self.track(state, reference_start, reference_end, h)
+        # An unclipped joint moving toward a limit it cannot stop before (F4, or farther out
+        # beyond one) brakes at a until it turns: the guarding law eased off near the limit
+        # (to -12 of -30 rad/s^2 at 0.02 rad/s) and went 4 % farther than braking would.
+        if self._position_limited and not (up.all() and down.all()):
+            a = self._tracking_acceleration
+            u = np.where(~clip & (state[1] > 0.0) & ~up, -a,
+                         np.where(~clip & (state[1] < 0.0) & ~down, a, u))
         bounds = (clip, np.where(clip, self._lower, -np.inf), np.where(clip, self._upper, np.inf))
         self._append(b, GUARDING, state, (u - state[2]) / h, bounds)
         self._end_s = e
         self._end_state = self._cubic(state, (u - state[2]) / h, h)
         self._end_clip = clip
+
+    def _stop_room(self, state, h: float):
+        """
+        Return (J,) (up, down): where braking from the next segment on stops before a limit.
+
+        Exact (``braking_travel``) with the guarding law's allowance, on both sides: beyond
+        a limit, moving farther out, a side fails.
+        """
+        every = np.ones(self._num_joints, dtype=bool)
+        if not self._position_limited:
+            return every, every
+        a = self._tracking_acceleration
+        reach = max(h, self._period_s)
+        allowance = np.maximum(STOP_ALLOWANCE_RAD, ALLOWANCE_PER_A_H2 * a * reach * reach)
+        return _room_to_stop(state[0], state[1], state[2], reach, a, self._lower, self._upper,
+                             (every, every), allowance, margin=False)
 
     def track(self, state, reference_start, reference_end, h: float) -> np.ndarray:
         """
