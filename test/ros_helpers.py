@@ -88,6 +88,10 @@ class RosTestEnv:
         overrides.append(Parameter('use_sim_time', value=True))
         return self.create_node(name, parameter_overrides=overrides, **node_kwargs)
 
+    def nodes(self):
+        """Return the nodes added to this environment so far."""
+        return list(self._nodes)
+
     def add_node(self, node):
         """Spin ``node`` in this environment's executor and destroy it at close; return it."""
         if node.context is not self.context:
@@ -309,8 +313,13 @@ class SimClock:
         message.clock = Time(nanoseconds=now_ns).to_msg()
 
         def followers_see_it():
+            # And every interpolator's sim-time loop thread ran the ticks due by then (they
+            # run on that thread, woken by the /clock callback): after advance() its ticks
+            # are certain too, as an executor timer's are after spin_pending().
             return all(
-                node.get_clock().now().nanoseconds == now_ns for node in self._followers)
+                node.get_clock().now().nanoseconds == now_ns for node in self._followers) and all(
+                node.sim_handoff.caught_up() for node in self._env.nodes()
+                if getattr(node, 'sim_handoff', None) is not None)
 
         deadline = time.monotonic() + timeout_s
         while True:

@@ -236,7 +236,7 @@ class PlanFollower:
             # that sample instead, a plan joined from rest was sent at 22 rad/s^2 against a
             # 20 rad/s^2 limit (review). The guard begins at most START_PERIODS before the
             # first sample (a reset at t = 0 sampled at wall time 1.8e9 s: 7e11 segments).
-            guard.restart(t, guard.last_output())
+            guard.restart(t, guard.continued_state())
 
     def _active_spline(self, t: float) -> QuinticSpline:
         """Return the spline in force at time t."""

@@ -416,6 +416,18 @@ class RateGuard:
         """Return the last committed (q, qd, qdd), or None."""
         return self._last_output
 
+    def continued_state(self):
+        """
+        Return the (q, qd, qdd) the output goes on from: the last output, else a restart's.
+
+        A restart not sampled yet keeps the state it was given: a second restart before the
+        next sample (a clock jump's hold anchored again at the first tick after it) continues
+        from there too, not from the reference (the command stopped dead in one tick).
+        """
+        if self._last_output is None and self._restart_request is not None:
+            return self._restart_request[1]
+        return self._last_output
+
     def split(self, t: float, state=None) -> None:
         """
         Re-decide what follows t: the reference changes from there on (a plan switch).

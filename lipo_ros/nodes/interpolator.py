@@ -84,6 +84,8 @@ from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_g
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -108,6 +110,72 @@ MAX_SWITCH_ATTEMPTS = 4
 MIN_SWITCH_MARGIN_S = 0.0005
 # clock_jump_forward_s's default (a smoother parameter), for an interpolator run alone.
 CLOCK_JUMP_FORWARD_S = 0.5
+# Sim time, loop thread: grid ticks that fell due between two /clock values the thread saw
+# are run (each at its own grid time) only if /clock came faster than the tick rate within
+# the last CLOCK_STEPS_KEPT steps (so they were missed for the executor's delay, not for a
+# slow clock), and at most this many: a chunk's QP holds the executor thread 2-5 ms, during
+# which no /clock is taken (its subscription keeps one message).
+MAX_CATCH_UP_TICKS = 4
+CLOCK_STEPS_KEPT = 8
+
+
+class SimTimeHandoff:
+    """
+    The newest sim time, from the /clock callback (executor thread) to the 400 Hz loop thread.
+
+    ``offer`` (executor thread: a clock jump callback on every change of the node's ROS time)
+    stores it under the condition's lock and wakes the loop; ``take`` (loop thread) waits for
+    a time it has not handled yet; ``handled`` records that the loop ran its ticks for it, so
+    a test can wait for that (``caught_up``). No value crosses the threads outside the lock.
+    """
+
+    def __init__(self):
+        self._condition = threading.Condition()
+        self._offered_ns: Optional[int] = None
+        self._offers = 0          # counts offers: a time offered again (a jump back) is new
+        self._handled = 0
+        self._stopped = False
+
+    @property
+    def offers(self) -> int:
+        """Return how many times were offered so far."""
+        with self._condition:
+            return self._offers
+
+    def offer(self, now_ns: int) -> None:
+        """Store the newest sim time and wake the loop thread."""
+        with self._condition:
+            self._offered_ns = now_ns
+            self._offers += 1
+            self._condition.notify_all()
+
+    def take(self, timeout_s: float) -> Optional[tuple]:
+        """Return (offer count, sim time ns) not taken yet, or None on timeout / stop."""
+        with self._condition:
+            if not self._condition.wait_for(
+                    lambda: self._stopped or self._offers != self._handled, timeout_s):
+                return None
+            if self._stopped:
+                return None
+            return self._offers, self._offered_ns
+
+    def handled(self, offers: int) -> None:
+        """Record that the loop ran every tick due up to the offer ``offers``."""
+        with self._condition:
+            self._handled = offers
+            self._condition.notify_all()
+
+    def caught_up(self, timeout_s: float = 0.0) -> bool:
+        """Return whether the loop handled the newest offer (waiting up to ``timeout_s``)."""
+        with self._condition:
+            return self._condition.wait_for(
+                lambda: self._stopped or self._offers == self._handled, timeout_s)
+
+    def stop(self) -> None:
+        """Make ``take`` return None from now on."""
+        with self._condition:
+            self._stopped = True
+            self._condition.notify_all()
 
 
 class TickStatistics:
@@ -269,6 +337,7 @@ class Interpolator(Node):
         # Under wall time no callback comes for a system clock step: the steady time base
         # below sees it (its own step detection replaces the ClockStepDetector here).
         self._jump_handler, _ = watch_clock_jumps(self, forward_s, self._on_clock_jump)
+        self._clock_jump_forward_s = forward_s
         use_sim_time = self.get_parameter('use_sim_time').value
         # The spline's time under wall time: the steady clock plus a slewed offset to ROS time
         # (core/timebase.py); under sim time the ROS clock (/clock). ``steady_clock`` is the
@@ -280,18 +349,40 @@ class Interpolator(Node):
         self._stop = threading.Event()
         self._thread = None
         self._sim_timer: Optional[SimTimeTimer] = None
+        self.sim_handoff: Optional[SimTimeHandoff] = None
+        # A clock jump's held command is anchored at the first tick after it (_on_clock_jump):
+        # (follower generation, switches, loop offers) at the jump. ``_tick_offer``: the
+        # handoff offer the sim-time loop thread is ticking for (only that thread uses it).
+        self._jump_reanchor: Optional[tuple] = None
+        self._tick_offer = math.inf
+        self.catch_up_ticks = 0
         # On a simulated clock the tick period is a matter of sim time; the wall time between
         # ticks only measures how fast the simulation runs.
         self._periods_on_ros_clock = bool(use_sim_time)
-        if value('realtime_thread') and not use_sim_time:
+        if value('realtime_thread'):
             sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-            self._thread = threading.Thread(target=self._run_loop, name='lipo_interpolator',
+            target = self._run_loop
+            if use_sim_time:
+                # Ticks on the sim-time grid, run by this thread, woken by every change of the
+                # ROS time (the /clock callback on the executor thread). As an executor timer
+                # a tick waited for whatever callback ran (a chunk's QP, 2-5 ms). Added after
+                # watch_clock_jumps' handler: rcl calls a clock's jump callbacks in the order
+                # they were added, so a jump's reset comes before the ticks at the new time.
+                self.sim_handoff = SimTimeHandoff()
+                self._sim_wake = self.get_clock().create_jump_callback(
+                    JumpThreshold(min_forward=Duration(nanoseconds=1),
+                                  min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+                    post_callback=self._on_sim_time)
+                target = self._run_sim_loop
+            self._thread = threading.Thread(target=target, name='lipo_interpolator',
                                             daemon=True)
             self._thread.start()
         elif use_sim_time:
-            # Not a plain create_timer: under sim time the EventsExecutor called it twice at
-            # one sim time and then skipped a period (common.SimTimeTimer). A lambda, so a
-            # test's replacement of _tick takes effect.
+            # realtime_thread false: the ticks are an executor timer (one thread for
+            # everything, deterministic under a test's stepped /clock). Not a plain
+            # create_timer: under sim time the EventsExecutor called it twice at one sim time
+            # and then skipped a period (common.SimTimeTimer). A lambda, so a test's
+            # replacement of _tick takes effect.
             self._sim_timer = SimTimeTimer(self, 1.0 / self.rate_hz,
                                            lambda now: self._tick(now))
         else:
@@ -510,21 +601,36 @@ class Interpolator(Node):
         with self._follower_lock:
             if self.last_command is None:
                 return
-            q = self.last_command[1]
             self.clock_jumps += 1
             # The last command was the trajectory at the previous tick + the point lead: on
-            # the new time line it sits one period before the next tick's sample (now + lead).
-            # Reset at now instead, the guard placed it (lead - period) too early, and the
-            # first command after the jump moved a lead's worth of motion in one period
+            # the new time line it sits one period before the next tick's sample (tick +
+            # lead). Reset at now instead, the guard placed it (lead - period) too early, and
+            # the first command after the jump moved a lead's worth of motion in one period
             # (review: 4.9 mm at 100 Hz with a 15 ms lead; a frozen tick without a lead).
-            anchor_s = now_s + self._point_lead_s - 1.0 / self.rate_hz
-            self.follower.reset(anchor_s, q)
-            # A hold plan, so the stream goes on (a reset follower has no plan to sample).
-            self.follower.set_plan(anchor_s, anchor_s, 1.0 / self.rate_hz,
-                                   np.repeat(q[None, :], 2, 0))
-            self._last_sample_s = -math.inf
+            # Under wall time this runs in the tick (now is its time); under sim time in the
+            # jump handler, between ticks: the next tick comes up to a period after now (a
+            # jump back: at the next grid time), and anchored at now the first command moved
+            # up to a period more than its velocity says (review2 F2: 9.4 mm at 100 Hz with a
+            # 15 ms lead). So the hold starts here (plans may switch in before the next tick)
+            # and the first tick anchors it again at its own sample time - period, unless a
+            # plan switched in meanwhile.
+            self._hold_last_command(now_s + self._point_lead_s - 1.0 / self.rate_hz)
+            # Offers up to this one were times before the jump: a tick for one of them that
+            # runs now (the loop thread was behind) is no tick after the jump.
+            offers = -1 if self.sim_handoff is None else self.sim_handoff.offers
+            self._jump_reanchor = (self.follower.generation, self.follower.num_switches,
+                                   offers)
         self.get_logger().warning(f'clock jumped to {now_s:.3f} s: holding the last command '
                                   'until the re-anchored plan arrives')
+
+    def _hold_last_command(self, anchor_s: float) -> None:
+        """Reset the follower to hold the last command from anchor_s on (under the lock)."""
+        q = self.last_command[1]
+        self.follower.reset(anchor_s, q)
+        # A hold plan, so the stream goes on (a reset follower has no plan to sample).
+        self.follower.set_plan(anchor_s, anchor_s, 1.0 / self.rate_hz,
+                               np.repeat(q[None, :], 2, 0))
+        self._last_sample_s = -math.inf
 
     def _tick(self, now: Time) -> None:
         """
@@ -552,6 +658,13 @@ class Interpolator(Node):
         with self._follower_lock:
             if not self.follower.has_plan:
                 return
+            reanchor = self._jump_reanchor
+            if reanchor is not None and self._tick_offer > reanchor[2]:
+                # The first tick after a clock jump: the held command one period before its
+                # sample, unless a plan (the re-anchored one) switched in since the jump.
+                if reanchor[:2] == (self.follower.generation, self.follower.num_switches):
+                    self._hold_last_command(sample_t - 1.0 / self.rate_hz)
+                self._jump_reanchor = None
             # Under the lock: a plan switch cannot land between a tick's samples.
             q, qd, qdd = self.follower.sample(sample_t)
             if window_outputs and self._window_stamped:
@@ -560,7 +673,7 @@ class Interpolator(Node):
                 stamp_s = 0.0
                 window = self.follower.sample_many(t + self._window_offsets_s)
             self._last_sample_s = max(self._last_sample_s, sample_t)
-        self.last_command = (sample_t, q, qd, qdd)
+            self.last_command = (sample_t, q, qd, qdd)   # read by _on_clock_jump
         if self.follower.num_guard_activations != self._guard_activations_logged:
             self._log_guard_activation()
         for output in self._point_outputs:
@@ -665,9 +778,74 @@ class Interpolator(Node):
                 self.get_logger().error(f'interpolator tick failed: {error!r}',
                                         throttle_duration_sec=1.0)
 
+    def _on_sim_time(self, jump) -> None:
+        """Hand the new ROS time to the loop thread (executor thread, every /clock)."""
+        self.sim_handoff.offer(self.get_clock().now().nanoseconds)
+
+    def _run_sim_loop(self) -> None:
+        """
+        Under sim time: run the ticks of the sim-time grid as /clock reaches them.
+
+        The grid is k * period of sim time (what the executor timer gave with the node made
+        before the first /clock). A tick runs at the first sim time handed over at or after
+        its grid time, sampled at that time (as the timer did): one per grid time, and one
+        per /clock when /clock is slower than the tick rate (60 Hz: 60 ticks per sim
+        second). Grid times that a single step of the handed-over time passed over are run
+        too, each at its own grid time and before the tick at the new time, when /clock came
+        faster than the tick rate (so they were missed because the executor thread was busy
+        and /clock, depth 1, dropped), at most MAX_CATCH_UP_TICKS; a step back starts the grid
+        again at the new time (a clock jump: _on_clock_jump has reset the plan).
+        """
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        self._enable_realtime_priority()
+        period_ns = int(round(1e9 / self.rate_hz))
+        jump_ns = int(round(self._clock_jump_forward_s * 1e9))
+        steps: Deque[int] = deque(maxlen=CLOCK_STEPS_KEPT)
+        last_ns: Optional[int] = None
+        next_ns: Optional[int] = None      # the next grid time not ticked yet
+        while not self._stop.is_set():
+            offer = self.sim_handoff.take(0.1)
+            if offer is None:
+                continue
+            offers, now_ns = offer
+            try:
+                step_ns = None if last_ns is None else now_ns - last_ns
+                last_ns = now_ns
+                if step_ns is None:
+                    next_ns = now_ns        # the first /clock: tick now, as the timer did
+                elif step_ns < 0 or step_ns > jump_ns:
+                    # A clock jump (_on_clock_jump held the last command): the next tick at
+                    # the first grid time at or after the new time. The first command after
+                    # it moves one period of motion (_tick), so with a jump of whole periods
+                    # the stream keeps its period across it.
+                    next_ns = -(-now_ns // period_ns) * period_ns
+                    steps.clear()
+                elif step_ns > 0:
+                    steps.append(step_ns)
+                self._tick_offer = offers
+                if now_ns >= next_ns:
+                    due = (now_ns - next_ns) // period_ns + 1
+                    last_due_ns = next_ns + (due - 1) * period_ns
+                    if (due > 1 and steps and min(steps) < period_ns
+                            and step_ns <= (MAX_CATCH_UP_TICKS + 1) * period_ns):
+                        for k in range(min(due - 1, MAX_CATCH_UP_TICKS), 0, -1):
+                            self.catch_up_ticks += 1
+                            self._tick(Time(nanoseconds=last_due_ns - k * period_ns))
+                    next_ns = (now_ns // period_ns + 1) * period_ns
+                    self._tick(Time(nanoseconds=now_ns))
+            except Exception as error:  # keep streaming; a crash here would freeze the arm
+                if not self.context.ok():
+                    break  # shutting down: the publishers are gone, not an error
+                self.get_logger().error(f'interpolator tick failed: {error!r}',
+                                        throttle_duration_sec=1.0)
+            finally:
+                self.sim_handoff.handled(offers)
+
     def shutdown(self) -> None:
         """Stop the loop thread (called before destroy_node)."""
         self._stop.set()
+        if self.sim_handoff is not None:
+            self.sim_handoff.stop()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=1.0)
 
@@ -690,6 +868,7 @@ class Interpolator(Node):
                        'guarded_samples': self.follower.num_guarded_samples,
                        'early_timer_calls': (self._sim_timer.early_calls
                                              if self._sim_timer is not None else 0),
+                       'catch_up_ticks': self.catch_up_ticks,
                        'target_rate_hz': self.rate_hz,
                        'pid': os.getpid()})
         level, message = DiagnosticStatus.OK, 'streaming'
