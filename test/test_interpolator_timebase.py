@@ -152,3 +152,59 @@ def test_a_clock_jump_holds_the_last_command_without_a_step_at_any_point_lead(
     assert np.max(np.abs(residual)) <= allowed, (np.argmax(np.abs(residual)), residual.min())
     # Within the acceleration limit per tick (to the rounding of epoch-size times: 1e-4).
     assert np.max(np.abs(np.diff(qd))) <= 20.0 * period * (1 + 1e-4)
+
+
+@pytest.mark.parametrize('rate_hz, lead_s', [(400.0, 0.0025), (100.0, 0.015), (200.0, 0.0085),
+                                             (400.0, 0.0)])
+@pytest.mark.parametrize('jump_periods, phase', [(-600, 0.3), (-2, 0.5), (600, 0.3)])
+def test_a_sim_time_jump_through_the_jump_handler_holds_without_a_step(
+        ros_env, rate_hz, lead_s, jump_periods, phase):
+    # Under sim time the jump handler (rcl's jump callback, on the executor thread) runs
+    # between ticks (jumps of 600 periods back and on, of 2 back): it held the last command anchored at the jump's now + lead - period,
+    # and the first tick after it came up to a period later (the next grid time), so that
+    # command moved up to one period of motion more than its velocity says (review2 F2:
+    # 9.4 mm at 100 Hz with a 15 ms lead). Here the sim clock is set as /clock sets it (the
+    # ROS time override, which calls the node's jump handler), the jump lands at ``phase`` of
+    # a period after a tick and the ticks go on at the grid times of the new time line
+    # (jumps of whole periods: the stream keeps its period). j1 moves at 1 rad/s.
+    period = 1.0 / rate_hz
+    jump_s = jump_periods * period
+    node = Interpolator(context=ros_env.context, parameter_overrides=[
+        Parameter('joint_names', value=JOINTS), Parameter('realtime_thread', value=False),
+        Parameter('use_sim_time', value=True),
+        Parameter('rate_hz', value=rate_hz), Parameter('point_time_from_start_s', value=lead_s),
+        Parameter('velocity_limit_rad_s', value=[2.0, 2.0, 2.0]),
+        Parameter('acceleration_limit_rad_s2', value=[20.0, 20.0, 20.0])])
+    ros_env.add_node(node)    # never spun: the test calls every tick
+    clock = node.get_clock()
+    assert node.time_base is None and clock.ros_time_is_active
+
+    def at(t_s):
+        return Time(nanoseconds=int(round(t_s * 1e9)))
+
+    jump_tick = int(round(0.5 / period))
+    commands = []
+    for k in range(int(round(0.8 / period))):
+        t = 100.0 + k * period + (jump_s if k >= jump_tick else 0.0)
+        if k == jump_tick:
+            clock.set_ros_time_override(at(t - (1.0 - phase) * period))   # the jump
+            assert node.clock_jumps == 1
+        clock.set_ros_time_override(at(t))
+        node._tick(at(t))
+        if k == 0:
+            times = PLAN_DT * np.arange(int(60.0 / PLAN_DT))
+            positions = np.zeros((times.size, len(JOINTS)))
+            positions[:, 0] = np.where(times < 0.2, 2.5 * times ** 2, times - 0.1)   # 1 rad/s
+            node.submit_plan(t - 0.1, PLAN_DT, positions, now_s=t)
+        elif node.last_command is not None:
+            commands.append((node.last_command[1][0], node.last_command[2][0]))
+    assert node.clock_jumps == 1
+    q, qd = (np.array(c) for c in zip(*commands))
+    assert qd[jump_tick - 2] == pytest.approx(1.0, abs=1e-6)     # moving when the clock jumps
+    # Every command moves by what its velocity says over a period, the first after the jump
+    # included (trapezoid, up to what an acceleration changing by at most 2a in one period
+    # adds: h^2 2a / 12), and brakes within the acceleration limit.
+    residual = np.diff(q) - 0.5 * (qd[1:] + qd[:-1]) * period
+    allowed = period ** 2 * 2 * 20.0 / 12 + 1e-6
+    assert np.max(np.abs(residual)) <= allowed, (np.argmax(np.abs(residual)), residual.min())
+    assert np.max(np.abs(np.diff(qd))) <= 20.0 * period * (1 + 1e-4)
