@@ -8,10 +8,17 @@ SimTimeTimer) when a /clock arrived while a timer callback was still queued: her
 and the 1 Hz diagnostics timer are both due at the first /clock and the executor runs only
 one callback before the next /clock, as an executor lagging a simulator's clock does. Both
 executors are run, whatever LIPO_TEST_EXECUTOR says.
+
+With ``realtime_thread`` (the default) the sim-time ticks run on the interpolator's loop
+thread, woken by every /clock (so a chunk's QP on the executor thread no longer runs in their
+place); SimClock.advance waits until that thread ran the ticks due. ``realtime_thread: false``
+keeps them an executor timer (SimTimeTimer, which the smoother's step timer uses too).
 """
 
+import threading
+
 from lipo_ros.nodes.common import SimTimeTimer
-from lipo_ros.nodes.interpolator import Interpolator
+from lipo_ros.nodes.interpolator import Interpolator, MAX_CATCH_UP_TICKS
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
@@ -22,15 +29,18 @@ START_NS = 100_000_000_000
 JOINTS = ['j1', 'j2']
 
 
-def start_interpolator(env):
+def start_interpolator(env, realtime_thread=True, threads=None):
     """Start an interpolator with a plan on sim time; return it, the clock, its tick times."""
     node = env.add_node(Interpolator(context=env.context, parameter_overrides=[
-        Parameter('use_sim_time', value=True), Parameter('joint_names', value=JOINTS)]))
+        Parameter('use_sim_time', value=True), Parameter('joint_names', value=JOINTS),
+        Parameter('realtime_thread', value=realtime_thread)]))
     ticks = []
     original = node._tick
 
     def tick(now):
         ticks.append(now.nanoseconds)
+        if threads is not None:
+            threads.add(threading.current_thread())
         original(now)
 
     node._tick = tick
@@ -56,10 +66,11 @@ def assert_one_tick_per_period(ticks, last_period):
     assert periods == list(range(periods[0], last_period + 1)), periods
 
 
+@pytest.mark.parametrize('realtime_thread', [True, False])
 @pytest.mark.parametrize('executor', EXECUTORS)
-def test_one_tick_per_period_from_the_first_clock_on(executor):
+def test_one_tick_per_period_from_the_first_clock_on(executor, realtime_thread):
     with ros_test_env(executor=executor) as env:
-        node, clock, ticks = start_interpolator(env)
+        node, clock, ticks = start_interpolator(env, realtime_thread)
         run(env, clock, 40, TICK_NS * 1e-9)
         assert_one_tick_per_period(ticks, 40)
         # /clock steps of one period: every tick at its due time, none twice.
@@ -67,16 +78,110 @@ def test_one_tick_per_period_from_the_first_clock_on(executor):
         assert node.last_command is not None
 
 
+@pytest.mark.parametrize('realtime_thread', [True, False])
 @pytest.mark.parametrize('executor', EXECUTORS)
-def test_one_tick_per_period_with_a_1khz_clock(executor):
-    # A simulator's /clock: 1 ms steps, two or three to a period. rcl's timer fires at the
-    # first clock value at or past its due time: one tick per period, less than 1 ms late.
+def test_one_tick_per_period_with_a_1khz_clock(executor, realtime_thread):
+    # A simulator's /clock: 1 ms steps, two or three to a period. A tick runs at the first
+    # clock value at or past its due time: one tick per period, less than 1 ms late.
     with ros_test_env(executor=executor) as env:
-        node, clock, ticks = start_interpolator(env)
+        node, clock, ticks = start_interpolator(env, realtime_thread)
         run(env, clock, 100, 0.001)
         assert_one_tick_per_period(ticks, 40)
         late_ns = [t - START_NS - ((t - START_NS) // TICK_NS) * TICK_NS for t in ticks]
         assert all(0 <= late < 1_000_000 for late in late_ns), late_ns
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_the_sim_time_ticks_run_on_the_loop_thread(executor):
+    with ros_test_env(executor=executor) as env:
+        threads = set()
+        node, clock, ticks = start_interpolator(env, threads=threads)
+        run(env, clock, 20, 0.001)
+        assert node._sim_timer is None and node._thread.is_alive()
+        assert threads == {node._thread}
+        assert node.loop_priority == node.parameters.value('realtime_priority')
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_grid_times_a_clock_step_passed_over_are_ticked_at_their_own_times(executor):
+    # /clock at 1 kHz, but now and then the executor thread takes one only after a few
+    # milliseconds (a chunk's QP; the subscription keeps one message): the grid times passed
+    # over run at their own time, before the tick at the new /clock, each once, in order.
+    with ros_test_env(executor=executor) as env:
+        node, clock, ticks = start_interpolator(env)
+        clock_ns = {clock._now_ns}
+        for step_ms in [1] * 10 + [4] + [1] * 5 + [5] + [1] * 5 + [9] + [1] * 6 + [3, 3, 3]:
+            clock.advance(step_ms * 1e-3)
+            spin_pending(env.executor)
+            clock_ns.add(clock._now_ns)
+        last_period = (clock._now_ns - START_NS) // TICK_NS
+        assert_one_tick_per_period(ticks, last_period)
+        assert ticks == sorted(ticks)
+        assert node.catch_up_ticks >= 4
+        # Each at a /clock time (the first at or after its grid time) or at its grid time.
+        assert all(t in clock_ns or (t - START_NS) % TICK_NS == 0 for t in ticks), ticks
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_a_60hz_clock_gives_one_tick_per_clock(executor):
+    # /clock slower than the tick rate (a simulator rendering at 60 Hz): one tick per /clock at
+    # its time, no burst of the 6-7 grid times in between (commands in the past, all sent at
+    # once): the command rate follows /clock (README).
+    with ros_test_env(executor=executor) as env:
+        node, clock, ticks = start_interpolator(env)
+        times = []
+        for _ in range(30):
+            clock.advance(1.0 / 60.0)
+            spin_pending(env.executor)
+            times.append(clock._now_ns)
+        assert ticks[-30:] == times
+        assert node.catch_up_ticks == 0
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_a_long_stall_catches_up_a_bounded_number_of_grid_times(executor):
+    with ros_test_env(executor=executor) as env:
+        node, clock, ticks = start_interpolator(env)
+        # A step below the jump threshold (0.3 s: 120 grid times) and two of a few periods.
+        for steps in (120.3, MAX_CATCH_UP_TICKS + 0.6, MAX_CATCH_UP_TICKS - 1.5):
+            run(env, clock, 10, 0.001)
+            before, start_ns = len(ticks), clock._now_ns
+            clock.advance(steps * TICK_NS * 1e-9)
+            spin_pending(env.executor)
+            # The grid times in (start, now]: all of them up to MAX_CATCH_UP_TICKS + 1.
+            passed = (clock._now_ns - START_NS) // TICK_NS - (start_ns - START_NS) // TICK_NS
+            assert passed >= MAX_CATCH_UP_TICKS - 2
+            assert len(ticks) - before == min(passed, MAX_CATCH_UP_TICKS + 1)
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_after_a_clock_jump_back_the_ticks_follow_the_grid_of_the_new_time(executor):
+    with ros_test_env(executor=executor) as env:
+        node, clock, ticks = start_interpolator(env)
+        run(env, clock, 20, 0.001)
+        assert node.clock_jumps == 0
+        before = len(ticks)
+        restart_ns = START_NS - 1_000_000_000 + 1_300_000      # 1.3 ms after a grid time
+        clock.set_time(restart_ns * 1e-9)
+        spin_pending(env.executor)
+        assert node.clock_jumps == 1 and len(ticks) == before   # next grid time not reached
+        run(env, clock, 20, 0.001)
+        new = ticks[before:]
+        grid = [(t - restart_ns + 1_300_000) // TICK_NS for t in new]
+        assert grid == list(range(1, len(new) + 1)), new
+        assert node.last_command is not None
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_shutdown_stops_the_sim_time_loop_thread(executor):
+    with ros_test_env(executor=executor) as env:
+        node, clock, ticks = start_interpolator(env)
+        run(env, clock, 5, 0.001)
+        node.shutdown()
+        assert not node._thread.is_alive()
+        before = len(ticks)
+        run(env, clock, 5, 0.001)
+        assert len(ticks) == before
 
 
 def _timer_1ms_after_a_tick(ros_env, name):

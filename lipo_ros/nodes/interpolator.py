@@ -826,8 +826,7 @@ class Interpolator(Node):
                 if now_ns >= next_ns:
                     due = (now_ns - next_ns) // period_ns + 1
                     last_due_ns = next_ns + (due - 1) * period_ns
-                    if (due > 1 and steps and min(steps) < period_ns
-                            and step_ns <= (MAX_CATCH_UP_TICKS + 1) * period_ns):
+                    if due > 1 and steps and min(steps) < period_ns:
                         for k in range(min(due - 1, MAX_CATCH_UP_TICKS), 0, -1):
                             self.catch_up_ticks += 1
                             self._tick(Time(nanoseconds=last_due_ns - k * period_ns))
