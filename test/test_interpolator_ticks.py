@@ -22,6 +22,8 @@ from lipo_ros.nodes.interpolator import Interpolator, MAX_CATCH_UP_TICKS
 import numpy as np
 import pytest
 from rclpy.parameter import Parameter
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock
 from ros_helpers import EXECUTORS, ros_test_env, SimClock, spin_pending
 
 TICK_NS = 2_500_000
@@ -198,16 +200,11 @@ def _timer_1ms_after_a_tick(ros_env, name):
 
 
 def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env):
-    # What the EventsExecutor does: rcl_timer_call on a timer not due yet (here 1 ms after a
-    # tick), which moves its next call a period too far. SimTimeTimer skips that call and
-    # puts the next call back on its due time.
+    # What the EventsExecutor did to an rcl timer: a dispatch while it is not due (here 1 ms
+    # after a tick). SimTimeTimer's callback finds no grid time due and runs nothing.
     timer, calls, clock = _timer_1ms_after_a_tick(ros_env, 'early_call')
-    timer.timer.handle.call_timer()                     # the early dispatch
-    assert timer.timer.time_until_next_call() == TICK_NS + 1_500_000
-    timer.timer.callback()
+    timer._on_due()                                   # the early dispatch
     assert calls == [START_NS] and timer.early_calls == 1
-    assert timer.timer.time_until_next_call() == 1_500_000
-    assert timer.timer.timer_period_ns == TICK_NS
     for _ in range(2):
         clock.advance(0.0005)
         spin_pending(ros_env.executor)
@@ -218,24 +215,48 @@ def test_an_early_call_between_due_times_runs_nothing_and_keeps_the_grid(ros_env
     assert calls == [START_NS + k * TICK_NS for k in range(4)]
 
 
-@pytest.mark.xfail(strict=True, reason='open defect: SimTimeTimer re-arms once per tick')
 def test_a_second_early_call_in_one_tick_also_keeps_the_grid(ros_env):
-    # Review suspicion (code reading), confirmed: SimTimeTimer re-arms once per tick, but every
-    # early rcl_timer_call moves the next call one period on, so a second early dispatch in
-    # the same tick leaves the timer a period late (here 4.0 ms to the next call instead of
-    # 1.5). It happens under the EventsExecutor: in test_interpolator_lead 140 of its 212
-    # early calls were second ones in a tick (rcl's next call 5-7.5 ms away at the tick
-    # time). A re-arm per early call keeps the grid but each reset is followed by another
-    # early call there (7122 early calls instead of 212): not fixed yet.
+    # The rcl-timer SimTimeTimer re-armed once per tick, and every early rcl_timer_call moved
+    # its next call one period on: a second early dispatch in the same tick left the timer a
+    # period late (4.0 ms to the next call instead of 1.5; under the EventsExecutor 140 of the
+    # 212 early calls of test_interpolator_lead). Without an rcl timer no call moves the grid.
     timer, calls, clock = _timer_1ms_after_a_tick(ros_env, 'early_calls')
     for count in (1, 2, 3):
-        timer.timer.handle.call_timer()                 # an early dispatch
-        timer.timer.callback()
+        timer._on_due()                               # an early dispatch
         assert timer.early_calls == count
-        assert timer.timer.time_until_next_call() == 1_500_000, count
-        assert timer.timer.timer_period_ns == TICK_NS
     assert calls == [START_NS]
     for step_s in (0.0015, 0.0025, 0.0025):
         clock.advance(step_s)
         spin_pending(ros_env.executor)
     assert calls == [START_NS + k * TICK_NS for k in range(4)]
+
+
+@pytest.mark.parametrize('executor', EXECUTORS)
+def test_a_sim_time_timer_keeps_its_grid_with_clock_bursts_and_jumps(executor):
+    # /clock in bursts (several values published before the executor runs: a lagging
+    # executor, the EventsExecutor's case of a dispatch queued twice) and a jump back: one call
+    # per grid time from the first on, each at the first clock value at or after it, none
+    # twice; after the jump the grid of the new time.
+    with ros_test_env(executor=executor) as env:
+        node = env.create_sim_time_node('bursts')
+        calls = []
+        timer = SimTimeTimer(node, TICK_NS * 1e-9, lambda now: calls.append(now.nanoseconds))
+        clock = SimClock(env, start_s=START_NS * 1e-9, followers=[node])
+        spin_pending(env.executor)
+        for burst in range(20):
+            for _ in range(3):
+                clock._publisher.publish(Clock(clock=Time(
+                    nanoseconds=clock._now_ns + 500_000).to_msg()))
+                clock._now_ns += 500_000
+            clock.advance(0.001)
+            spin_pending(env.executor)
+        periods = [(t - START_NS) // TICK_NS for t in calls]
+        assert periods == list(range(0, (clock._now_ns - START_NS) // TICK_NS + 1)), periods
+        assert timer.early_calls == 0
+        restart_ns = START_NS - 10**9 + 1_300_000
+        clock.set_time(restart_ns * 1e-9)
+        spin_pending(env.executor)
+        before = len(calls)
+        run(env, clock, 20, 0.001)
+        grid = [(t - restart_ns + 1_300_000) // TICK_NS for t in calls[before:]]
+        assert grid == list(range(1, len(grid) + 1)), calls[before:]

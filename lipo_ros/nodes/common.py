@@ -6,6 +6,7 @@ import faulthandler
 import gc
 import os
 import signal
+import threading
 import time
 import traceback
 from typing import Callable, Dict, Iterable, List, Optional
@@ -389,58 +390,70 @@ def watch_clock_jumps(node: Node, forward_s: float, on_jump: Callable):
 
 class SimTimeTimer:
     """
-    A timer on the node's ROS clock (sim time) whose callback runs once per period it is due.
+    A timer on the node's sim time: its callback runs once per grid time k * period.
 
-    rclpy's EventsExecutor (Jazzy 7.1.6, timers_manager.cpp) enqueues one DispatchTimer per
-    UpdateTimers pass that finds the timer due, without looking whether a dispatch is already
-    queued, and DispatchTimer calls rcl_timer_call unconditionally; rcl_timer_call does not
-    check that the timer is due either, it moves the next call time one period on. An
-    UpdateTimers left queued by the previous dispatch plus the one of the /clock jump that
-    made the timer due then dispatch it twice: two ticks at one sim time, and the second
-    pushed the next call one period too far (the interpolator's first ticks: 100.0025,
-    100.0025, then 100.0075; a /clock faster than the executor queues more of them).
+    It runs at the first ROS time at or after each grid time (so at most once per /clock: at
+    60 Hz /clock a 400 Hz timer runs 60 times a sim second); after a jump back the grid goes
+    on from the new time. Not an rcl timer: rclpy's EventsExecutor (Jazzy 7.1.6,
+    timers_manager.cpp) enqueues one DispatchTimer per UpdateTimers pass that finds a timer
+    due, without looking whether one is queued already, and its DispatchTimer calls
+    rcl_timer_call, which does not check that the timer is due and moves the next call a
+    period on. A pass left queued by the previous dispatch plus the one of the /clock that
+    made the timer due dispatched it twice: two ticks at one sim time, the next a period late
+    (the interpolator's first ticks: 100.0025, 100.0025, 100.0075). The rcl timer re-armed
+    (period set to the remainder, reset) after such an early call kept the grid, but a reset
+    queues another pass: re-armed on every early call the early calls multiplied (7122 instead
+    of 212 in test_interpolator_lead), re-armed once per tick a second early call in a tick
+    left the timer a period late (140 of those 212).
 
-    A due call leaves rcl's next call time in (now, now + period]; one made before the timer
-    was due leaves it beyond now + period. Such a call runs no callback (counted in
-    ``early_calls``) and puts the next call time back where it was (period set to the
-    remainder, reset, period restored), so the timer fires at its grid time. Under the
-    SingleThreadedExecutor no call is early: its behaviour is rcl's, unchanged.
+    Here a clock jump callback (every change of the node's ROS time, i.e. the /clock callback,
+    on the executor thread) queues a task in the node's executor when a grid time is due, at
+    most one until it ran (Jazzy's EventsExecutor supports no guard conditions); the task runs
+    ``callback(now)`` if a grid time is still due. A call with none due (``early_calls``) runs
+    nothing, and there is no rcl state to put back.
     """
 
     def __init__(self, node: Node, period_s: float, callback: Callable[[object], None]):
         """Call ``callback(now)`` (the ROS time) every ``period_s`` of the node's ROS clock."""
         self._node = node
         self._callback = callback
+        self._period_ns = int(round(period_s * 1e9))
         self.early_calls = 0
-        self._rearmed = False
-        self.timer = node.create_timer(period_s, self._on_timer)
-        self._period_ns = self.timer.timer_period_ns
+        # Both callbacks run on the thread that sets the clock and the executor's: a lock,
+        # not the interpreter's bytecode boundaries, keeps the grid state consistent.
+        self._lock = threading.Lock()
+        self._next_ns: Optional[int] = None   # the next grid time due; None: the first time
+        self._last_ns: Optional[int] = None
+        self._queued = False
+        self._jump_handle = node.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=Duration(nanoseconds=1),
+                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+            post_callback=self._on_time)
 
-    def _on_timer(self) -> None:
+    def _on_time(self, jump) -> None:
+        now_ns = self._node.get_clock().now().nanoseconds
+        with self._lock:
+            if self._last_ns is not None and now_ns < self._last_ns:
+                # A jump back: the next grid time at or after the new time.
+                self._next_ns = -(-now_ns // self._period_ns) * self._period_ns
+            self._last_ns = now_ns
+            executor = self._node.executor
+            if (self._queued or executor is None
+                    or (self._next_ns is not None and now_ns < self._next_ns)):
+                return
+            self._queued = True
+        executor.create_task(self._on_due)
+
+    def _on_due(self) -> None:
         now = self._node.get_clock().now()
-        until_next_ns = self.timer.time_until_next_call()
-        if until_next_ns is not None and until_next_ns > self._period_ns:
-            self.early_calls += 1
-            if self.early_calls == 1:
-                self._node.get_logger().info(
-                    'the executor called the tick timer before it was due (rclpy '
-                    'EventsExecutor under sim time): no tick, the timer is re-armed on its '
-                    'period (diagnostics early_timer_calls counts these)')
-            # One re-arm per tick: each reset queues another pass over the timers, and a
-            # re-arm per early call multiplied the early calls (1, 2, 5, 8, 15, 22, 37 in a
-            # test that stepped /clock without spinning in between).
-            if not self._rearmed:
-                self._rearmed = True
-                self._rearm(until_next_ns - self._period_ns)
-            return
-        self._rearmed = False
+        with self._lock:
+            self._queued = False
+            now_ns = now.nanoseconds
+            if self._next_ns is not None and now_ns < self._next_ns:
+                self.early_calls += 1
+                return
+            self._next_ns = (now_ns // self._period_ns + 1) * self._period_ns
         self._callback(now)
-
-    def _rearm(self, remaining_ns: int) -> None:
-        """Make the next call come ``remaining_ns`` from now, then every period again."""
-        self.timer.timer_period_ns = remaining_ns
-        self.timer.reset()
-        self.timer.timer_period_ns = self._period_ns
 
 
 class ClockTimeSource(TimeSource):
@@ -590,9 +603,9 @@ def make_executor(nodes: Iterable[Node], context=None):
     run with either, LIPO_TEST_EXECUTOR=events|single; .ci/run runs test_nodes.py with both),
     and ``events_executor: false`` is the way back. Under sim
     time it dispatched a due timer twice when a /clock arrived while a dispatch was queued
-    (two ticks at one sim time, then a skipped period): the sim-time ticks are SimTimeTimer,
-    which skips such an early call and re-arms the timer. A node without the parameter does
-    not vote.
+    (two ticks at one sim time, then a skipped period): the sim-time timers are SimTimeTimer
+    (no rcl timer) or, for the interpolator's ticks, its loop thread. A node without the
+    parameter does not vote.
     """
     nodes = list(nodes)
     if any(node.has_parameter('events_executor')
