@@ -23,7 +23,8 @@ Scenarios, each ``--seconds`` long:
   heavy     a policy answers a request every action step (30 chunks/s, 30x the normal load)
   inputs1k  stream in sim time, with /clock and /joint_states at 1 kHz (a simulator's clock,
             joint_state_broadcaster at a 1 kHz controller rate); the chain runs on
-            use_sim_time, so the 400 Hz ticks are a timer in the executor. Opt-in
+            use_sim_time, so the 400 Hz ticks follow /clock (the interpolator's loop
+            thread, woken by the /clock callback of the executor thread). Opt-in
             (--scenarios stream,inputs1k --layouts one); targets against the stream row:
             executor CPU <= 25 %, chunk -> plan p99 within 1.2x, and the 400 Hz period kept as
             far as sim time allows: a tick runs at the first /clock at or after its due time,
@@ -337,6 +338,7 @@ def tick_cost_alone(ticks=4000, block=200):
             node = Interpolator(subscribe_plans=False, context=context,
                                 node_name=f'bench_tick_{len(nodes)}', parameter_overrides=[
                                     Parameter('use_sim_time', value=True),
+                                    Parameter('realtime_thread', value=False),
                                     Parameter('joint_names', value=JOINTS)]
                                 + output_overrides('jtc_point' if mode == 'jtc_point'
                                                    else 'jtc_window')

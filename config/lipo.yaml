@@ -106,5 +106,5 @@
     window_duration_s: 0.1          # jtc_window: stretch of the spline per message
     window_point_spacing_s: 0.01    # jtc_window: time between its points
     window_time_base: absolute      # jtc_window: absolute (stamp = tick) | zero (stamp 0)
-    realtime_thread: true           # absolute-time loop thread (timer when use_sim_time)
+    realtime_thread: true           # loop thread (sim time: woken by /clock); false: timer
     realtime_priority: 50           # SCHED_FIFO priority of that thread; 0 = normal

@@ -213,7 +213,8 @@ INTERPOLATOR_PARAMETERS: Tuple[ParameterSpec, ...] = (
     _S('array_command_topic', STRING, 'forward_position_controller/commands',
        'Float64MultiArray position commands out.', read_only=True),
     _S('realtime_thread', BOOL, True,
-       'Run the loop in a dedicated thread with absolute-time scheduling (off with sim time).',
+       'Run the 400 Hz loop in a dedicated thread: on absolute deadlines, or under sim time '
+       'woken by /clock on the sim-time grid; false: an executor timer.',
        read_only=True),
     _S('realtime_priority', INT, 50,
        'SCHED_FIFO priority of the loop thread (0 = normal scheduling); falls back with a '

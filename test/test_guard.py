@@ -106,6 +106,27 @@ def test_a_reset_while_moving_continues_within_the_limits_instead_of_stopping_in
     assert follower.num_guarded_samples > 0 and follower.num_guard_activations == 0
 
 
+def test_a_second_reset_before_the_next_sample_continues_from_the_same_output():
+    # The interpolator holds the last command at a clock jump, then anchors that hold again
+    # at the first tick after it (review2 F2): two resets with no sample in between. The
+    # second one restarted from the reference (qd = 0, a velocity step in one tick) because
+    # the first had cleared the last output; it continues from the output as one reset does.
+    results = []
+    for anchors in ([50.0], [49.99, 50.0]):
+        follower = guarded()
+        follower.reset(0.0, np.zeros(3))
+        follower.set_plan(0.0, 0.0, DT, smooth_plan(0.0))
+        before = sampled(follower, 0.0007 + TICK * np.arange(300))
+        q_last = before[0][-1]
+        assert np.max(np.abs(before[1][-1])) > 0.3
+        for anchor in anchors:
+            follower.reset(anchor, q_last)
+            follower.set_plan(anchor, anchor, TICK, np.repeat(q_last[None], 2, axis=0))
+        results.append(sampled(follower, 50.0 + TICK * np.arange(1, 100)))
+    for once, twice in zip(*results):
+        np.testing.assert_allclose(twice, once, rtol=0, atol=1e-12)
+
+
 def test_windows_sent_ahead_hold_what_the_ticks_sample_later():
     # A window (sample_ahead / sample_many) is sent before the ticks reach its points; the
     # guard decides each segment once, by time, so the ticks that reach those times later

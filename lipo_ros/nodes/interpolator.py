@@ -41,8 +41,21 @@ cached (its points move with the tick) and keeps the 5x cost.
 
 Timing: with wall time the loop runs in its own thread on absolute deadlines (a drift-free
 schedule, not a chain of relative sleeps), with a short GIL switch interval so the executor
-thread cannot hold it for Python's default 5 ms; with use_sim_time an rclpy timer on the ROS
-clock drives it, so tests can step /clock deterministically. Under wall time the spline is
+thread cannot hold it for Python's default 5 ms. With use_sim_time the same thread runs the
+ticks of the sim-time grid (k * period), woken by every change of the ROS time (a clock jump
+callback, i.e. the /clock callback on the executor thread, hands the time over under a lock:
+SimTimeHandoff): a tick at the first /clock at or after its grid time, sampled at that time,
+one per /clock when /clock is slower (60 Hz: 60 ticks per sim second, the command rate
+follows /clock), and grid times that one step of /clock passed over while /clock was faster
+than the ticks (the executor thread busy with a chunk's QP, 2-5 ms, the /clock subscription
+keeping one message) each at its own time, at most MAX_CATCH_UP_TICKS: 400 ticks per sim
+second at 1 kHz. As an executor timer (SimTimeTimer), before, a tick also waited for any
+callback that ran, and a due time passed over was lost: 396.2-397.6 ticks per sim second
+(bench_runtime inputs1k). What it cannot change: /clock itself is taken on the executor
+thread, so during a QP no time is handed over and the steady-clock period across it stays
+the QP's length. ``realtime_thread: false`` keeps the ticks an executor timer under either
+clock (SimTimeTimer under sim time: one thread for everything; tests that step /clock and
+call nothing else use it). Under wall time the spline is
 evaluated on a steady time base too (core/timebase.py): the monotonic clock plus an offset
 that follows ROS time at most 1 % faster or slower, so a system clock that is slewed or
 stepped (chrony, NTP at boot) never steps the spline time or runs it backwards; a step beyond
