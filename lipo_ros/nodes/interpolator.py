@@ -137,16 +137,28 @@ class SimTimeHandoff:
     The newest sim time, from the /clock callback (executor thread) to the 400 Hz loop thread.
 
     ``offer`` (executor thread: a clock jump callback on every change of the node's ROS time)
-    stores it under the condition's lock and wakes the loop; ``take`` (loop thread) waits for
-    a time it has not handled yet; ``handled`` records that the loop ran its ticks for it, so
-    a test can wait for that (``caught_up``). No value crosses the threads outside the lock.
+    stores it under the condition's lock and wakes the loop if a tick may be due; ``take``
+    (loop thread) waits for a time it has not handled yet; ``handled`` records that the loop
+    ran its ticks for it and when the next is due, so a test can wait for that
+    (``caught_up``). No value crosses the threads outside the lock.
+
+    An offer before the next due time, the loop idle, wakes nothing (it is handled at once):
+    every wake takes the interpreter lock from the executor thread, and waking the loop at
+    each 1 kHz /clock instead of at the 400 Hz due times made that thread take /clock late
+    more often (/clock intervals over 3 ms: 346-376 against 85-98 with the executor timer,
+    bench_runtime inputs1k, 20 s). ``take`` also says whether /clock came faster than the
+    ticks over the last CLOCK_STEPS_KEPT steps (the loop's catch-up condition).
     """
 
-    def __init__(self):
+    def __init__(self, period_ns: int):
         self._condition = threading.Condition()
+        self._period_ns = period_ns
         self._offered_ns: Optional[int] = None
+        self._last_ns: Optional[int] = None
+        self._steps: Deque[int] = deque(maxlen=CLOCK_STEPS_KEPT)
         self._offers = 0          # counts offers: a time offered again (a jump back) is new
         self._handled = 0
+        self._due_ns: Optional[int] = None
         self._stopped = False
 
     @property
@@ -156,26 +168,36 @@ class SimTimeHandoff:
             return self._offers
 
     def offer(self, now_ns: int) -> None:
-        """Store the newest sim time and wake the loop thread."""
+        """Store the newest sim time and wake the loop thread if a tick may be due."""
         with self._condition:
+            last, self._last_ns = self._last_ns, now_ns
+            if last is not None and now_ns > last:
+                self._steps.append(now_ns - last)
+            elif last is not None:
+                self._steps.clear()
             self._offered_ns = now_ns
             self._offers += 1
+            if (self._handled == self._offers - 1 and self._due_ns is not None
+                    and last is not None and last <= now_ns < self._due_ns):
+                self._handled = self._offers     # the loop is idle and nothing is due
             self._condition.notify_all()
 
     def take(self, timeout_s: float) -> Optional[tuple]:
-        """Return (offer count, sim time ns) not taken yet, or None on timeout / stop."""
+        """Return (offer count, sim time ns, /clock faster than the ticks), or None."""
         with self._condition:
             if not self._condition.wait_for(
                     lambda: self._stopped or self._offers != self._handled, timeout_s):
                 return None
             if self._stopped:
                 return None
-            return self._offers, self._offered_ns
+            fast = bool(self._steps) and min(self._steps) < self._period_ns
+            return self._offers, self._offered_ns, fast
 
-    def handled(self, offers: int) -> None:
-        """Record that the loop ran every tick due up to the offer ``offers``."""
+    def handled(self, offers: int, due_ns: Optional[int]) -> None:
+        """Record that the loop ran every tick due up to offer ``offers``; next due at due_ns."""
         with self._condition:
-            self._handled = offers
+            self._handled = max(self._handled, offers)
+            self._due_ns = due_ns
             self._condition.notify_all()
 
     def caught_up(self, timeout_s: float = 0.0) -> bool:
@@ -381,7 +403,7 @@ class Interpolator(Node):
                 # a tick waited for whatever callback ran (a chunk's QP, 2-5 ms). Added after
                 # watch_clock_jumps' handler: rcl calls a clock's jump callbacks in the order
                 # they were added, so a jump's reset comes before the ticks at the new time.
-                self.sim_handoff = SimTimeHandoff()
+                self.sim_handoff = SimTimeHandoff(int(round(1e9 / self.rate_hz)))
                 self._sim_wake = self.get_clock().create_jump_callback(
                     JumpThreshold(min_forward=Duration(nanoseconds=1),
                                   min_backward=Duration(nanoseconds=-1), on_clock_change=True),
@@ -813,14 +835,13 @@ class Interpolator(Node):
         self._enable_realtime_priority()
         period_ns = int(round(1e9 / self.rate_hz))
         jump_ns = int(round(self._clock_jump_forward_s * 1e9))
-        steps: Deque[int] = deque(maxlen=CLOCK_STEPS_KEPT)
         last_ns: Optional[int] = None
         next_ns: Optional[int] = None      # the next grid time not ticked yet
         while not self._stop.is_set():
             offer = self.sim_handoff.take(0.1)
             if offer is None:
                 continue
-            offers, now_ns = offer
+            offers, now_ns, fast = offer
             try:
                 step_ns = None if last_ns is None else now_ns - last_ns
                 last_ns = now_ns
@@ -832,14 +853,12 @@ class Interpolator(Node):
                     # it moves one period of motion (_tick), so with a jump of whole periods
                     # the stream keeps its period across it.
                     next_ns = -(-now_ns // period_ns) * period_ns
-                    steps.clear()
-                elif step_ns > 0:
-                    steps.append(step_ns)
+                    fast = False
                 self._tick_offer = offers
                 if now_ns >= next_ns:
                     due = (now_ns - next_ns) // period_ns + 1
                     last_due_ns = next_ns + (due - 1) * period_ns
-                    if due > 1 and steps and min(steps) < period_ns:
+                    if due > 1 and fast:
                         for k in range(min(due - 1, MAX_CATCH_UP_TICKS), 0, -1):
                             self.catch_up_ticks += 1
                             self._tick(Time(nanoseconds=last_due_ns - k * period_ns))
@@ -851,7 +870,7 @@ class Interpolator(Node):
                 self.get_logger().error(f'interpolator tick failed: {error!r}',
                                         throttle_duration_sec=1.0)
             finally:
-                self.sim_handoff.handled(offers)
+                self.sim_handoff.handled(offers, next_ns)
 
     def shutdown(self) -> None:
         """Stop the loop thread (called before destroy_node)."""
