@@ -48,12 +48,15 @@ SimTimeHandoff): a tick at the first /clock at or after its grid time, sampled a
 one per /clock when /clock is slower (60 Hz: 60 ticks per sim second, the command rate
 follows /clock), and grid times that one step of /clock passed over while /clock was faster
 than the ticks (the executor thread busy with a chunk's QP, 2-5 ms, the /clock subscription
-keeping one message) each at its own time, at most MAX_CATCH_UP_TICKS: 400 ticks per sim
-second at 1 kHz. As an executor timer (SimTimeTimer), before, a tick also waited for any
-callback that ran, and a due time passed over was lost: 396.2-397.6 ticks per sim second
-(bench_runtime inputs1k). What it cannot change: /clock itself is taken on the executor
-thread, so during a QP no time is handed over and the steady-clock period across it stays
-the QP's length. ``realtime_thread: false`` keeps the ticks an executor timer under either
+keeping one message) each at its own time, at most MAX_CATCH_UP_TICKS. bench_runtime
+inputs1k (/clock and joint states at 1 kHz, 3 runs each side by side, shared machine): 399.8-
+400.0 ticks per sim second against 394.8-396.5 as an executor timer (SimTimeTimer: a tick
+waited for any callback that ran, and a due time passed over was lost). What it cannot
+change: /clock itself is taken on the executor thread, so during a QP no time is handed over
+and the steady-clock period across it stays the QP's length (steady p99 5.0-9.8 ms against
+4.0-4.5 on that loaded machine, 3.69 in a quieter run; README Benchmarks); the loop is woken
+only when a tick is due (SimTimeHandoff). ``realtime_thread: false`` keeps the ticks an
+executor timer under either
 clock (SimTimeTimer under sim time: one thread for everything; tests that step /clock and
 call nothing else use it). Under wall time the spline is
 evaluated on a steady time base too (core/timebase.py): the monotonic clock plus an offset
