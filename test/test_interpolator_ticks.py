@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from rclpy.time import Time
-from rosgraph_msgs.msg import Clock
 from ros_helpers import EXECUTORS, ros_test_env, SimClock, spin_pending
+from rosgraph_msgs.msg import Clock
 
 TICK_NS = 2_500_000
 START_NS = 100_000_000_000

@@ -160,12 +160,13 @@ def test_a_clock_jump_holds_the_last_command_without_a_step_at_any_point_lead(
 def test_a_sim_time_jump_through_the_jump_handler_holds_without_a_step(
         ros_env, rate_hz, lead_s, jump_periods, phase):
     # Under sim time the jump handler (rcl's jump callback, on the executor thread) runs
-    # between ticks (jumps of 600 periods back and on, of 2 back): it held the last command anchored at the jump's now + lead - period,
-    # and the first tick after it came up to a period later (the next grid time), so that
-    # command moved up to one period of motion more than its velocity says (review2 F2:
-    # 9.4 mm at 100 Hz with a 15 ms lead). Here the sim clock is set as /clock sets it (the
-    # ROS time override, which calls the node's jump handler), the jump lands at ``phase`` of
-    # a period after a tick and the ticks go on at the grid times of the new time line
+    # between ticks (jumps of 600 periods back and on, of 2 back): it held the last command
+    # anchored at the jump's now + lead - period, and the first tick after it came up to a
+    # period later (the next grid time), so that command moved up to one period of motion
+    # more than its velocity says (review2 F2: 9.4 mm at 100 Hz with a 15 ms lead). Here the
+    # sim clock is set as /clock sets it (the ROS time override, which calls the node's jump
+    # handler), the jump lands at ``phase`` of a period after a tick and the ticks go on at
+    # the grid times of the new time line
     # (jumps of whole periods: the stream keeps its period). j1 moves at 1 rad/s.
     period = 1.0 / rate_hz
     jump_s = jump_periods * period
