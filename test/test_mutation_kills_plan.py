@@ -10,7 +10,7 @@ import math
 from lipo_ros.core.config import LipoConfig
 from lipo_ros.core.plan import (DEFAULT_STOP_ACCELERATION_RAD_S2, HISTORY_STEPS,
                                 MAX_STOP_TAIL_STEPS, Plan, RATE_MARGIN, RateLimits,
-                                STOP_TAIL_GROWTH, stop_limits_for, stop_tail,
+                                stop_limits_for, stop_tail, STOP_TAIL_GROWTH,
                                 third_difference_matrix)
 import numpy as np
 from numpy.testing import assert_allclose
