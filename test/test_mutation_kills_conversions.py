@@ -15,7 +15,7 @@ from lipo_ros.conversions import (array_to_float64_multiarray, chunk_from_float6
                                   chunk_from_joint_trajectory, jtc_trajectory_from_msg,
                                   plan_from_joint_trajectory, seconds_to_duration,
                                   trajectory_arrays, trajectory_positions, WindowEncoder)
-from lipo_ros.core.chunk import ChunkError, ChunkShapeError, EmptyChunkError
+from lipo_ros.core.chunk import Chunk, ChunkError, ChunkShapeError, EmptyChunkError
 from lipo_ros.core.config import LipoConfig
 import numpy as np
 import pytest
@@ -247,3 +247,156 @@ def test_truncated_little_endian_bytes_give_the_reader_error():
         trajectory_arrays(data[:7])
     detail = str(raised.value).removeprefix('malformed serialized JointTrajectory: ')
     assert detail and detail != str(raised.value) and detail != 'None'
+
+
+# Survivors of the conversions.py run of 2026-12-18 (second session, 78 survivors): see
+# docs/mutation_survivors_today.md for the ones these tests kill and the equivalent rest.
+
+def test_negative_and_out_of_range_times_from_start_decode_like_the_messages():
+    # Duration.sec is an int32 (a negative time_from_start borrows from sec) and nanosec a
+    # uint32 on the wire: the one-struct reader must read them as rclpy does, whatever a
+    # publisher puts there (4294967295 ns is out of the message's documented range, not of
+    # its type).
+    msg = trajectory(chunk_positions(4))
+    for point, (sec, nanosec) in zip(msg.points, [(-2, 500_000_000), (-1, 0),
+                                                  (0, 2**31), (1, 2**32 - 1)]):
+        point.time_from_start = Duration(sec=sec, nanosec=nanosec)
+    from_bytes = trajectory_arrays(serialize_message(msg))
+    np.testing.assert_array_equal(from_bytes.times_from_start_s,
+                                  trajectory_arrays(msg).times_from_start_s)
+    np.testing.assert_allclose(from_bytes.times_from_start_s,
+                               [-1.5, -1.0, 2.147483648, 5.294967295], rtol=0, atol=1e-9)
+
+
+class _EmptyStringsAsLengthZero(conversions._CdrWriter):
+    """Writes every '' as a CDR string of length 0 without terminator (rclpy reads '')."""
+
+    def string(self, text):
+        if text:
+            super().string(text)
+        else:
+            self.uint32(0)
+
+
+def test_an_empty_joint_name_of_length_zero_decodes_as_rclpy_reads_it(monkeypatch):
+    # An extra joint named '' (ignored by the mapping) written without its terminator.
+    monkeypatch.setattr(conversions, '_CdrWriter', _EmptyStringsAsLengthZero)
+    names = ['c', '', 'a', 'b']
+    positions = chunk_positions(5)
+    data = conversions.chunk_to_serialized_trajectory(
+        Chunk(positions[:, [2, 0, 0, 1]], 3.0, DT), names)
+    assert list(deserialize_message(data, JointTrajectory).joint_names) == names
+    assert trajectory_arrays(data).joint_names == names
+    np.testing.assert_array_equal(trajectory_positions(data, ['a', 'b', 'c']), positions)
+
+
+def test_bytes_cut_right_after_a_whole_string_do_not_blame_the_string():
+    # frame_id and the last joint name are complete: what is missing is the count after them.
+    data = conversions.chunk_to_serialized_trajectory(
+        Chunk(chunk_positions(3), 1.0, DT), ['a', 'b', 'c'])
+    frame_id_end = 4 + 8 + 4 + 1                     # header, stamp, length 1, terminator
+    last_name_end = data.index(b'c\x00') + 2
+    for cut in (frame_id_end, last_name_end):
+        with pytest.raises(ChunkShapeError) as raised:
+            trajectory_arrays(data[:cut])
+        assert str(raised.value).startswith('malformed serialized JointTrajectory: ')
+        assert 'string of' not in str(raised.value)
+
+
+@pytest.mark.parametrize('field', ['joint names', 'points'])
+def test_a_count_beyond_the_bytes_is_rejected_with_the_count_and_the_size(field):
+    msg = trajectory(chunk_positions(2))
+    data = bytearray(serialize_message(msg))
+    names_offset = 4 + 8 + 8      # header, stamp, frame_id '' (length 1, terminator, pad 3)
+    assert struct.unpack_from('<I', data, names_offset) == (3,)
+    points_offset = names_offset + 4 + 3 * 8          # three names of one letter, padded
+    assert struct.unpack_from('<I', data, points_offset) == (2,)
+    struct.pack_into('<I', data, names_offset if field == 'joint names' else points_offset,
+                     2**32 - 1)
+    with pytest.raises(ChunkShapeError) as raised:
+        trajectory_arrays(bytes(data))
+    assert str(raised.value) == ('malformed serialized JointTrajectory: '
+                                 f'4294967295 {field} in {len(data)} bytes')
+
+
+def test_points_that_all_have_the_wrong_number_of_positions_are_rejected_by_name():
+    # Every point alike (so the one-struct reader sees one shape), none matching the names.
+    msg = JointTrajectory(joint_names=['a', 'b', 'c'])
+    msg.points = [JointTrajectoryPoint(positions=[0.1 * k, 0.2],
+                                       time_from_start=seconds_to_duration(k * DT))
+                  for k in range(4)]
+    with pytest.raises(ChunkShapeError) as raised:
+        trajectory_arrays(serialize_message(msg))
+    assert str(raised.value) == 'point 0 has 2 positions for 3 joint names'
+
+
+def test_points_exactly_filling_the_bytes_are_read_at_once(monkeypatch):
+    # The writer's own output has no trailing padding; with these names no point has padding
+    # either, so the bytes are exactly the points' minimum size: still one shape, one struct.
+    names = ['abcde', 'c', 'de']
+    positions = chunk_positions(6)
+    data = conversions.chunk_to_serialized_trajectory(Chunk(positions, 2.0, DT),
+                                                      names)
+    # After the last name (length 3, 'de', terminator), its pad byte and the point count.
+    points_offset = data.index(b'\x03\x00\x00\x00de\x00') + 7 + 1 + 4
+    assert len(data) - points_offset == 6 * (24 + 8 * 3)
+
+    def point_by_point_not_used(*args):
+        raise AssertionError('points of one shape went through the point-by-point reader')
+
+    monkeypatch.setattr(conversions, '_points_one_by_one', point_by_point_not_used)
+    arrays = trajectory_arrays(data)
+    np.testing.assert_array_equal(arrays.positions, positions)
+    np.testing.assert_allclose(arrays.times_from_start_s, np.arange(6) * DT, rtol=0,
+                               atol=1e-9)
+
+
+def test_two_points_claimed_where_the_bytes_hold_one_are_not_laid_out(monkeypatch):
+    msg = JointTrajectory(joint_names=['a', 'b', 'c'])
+    msg.points = [JointTrajectoryPoint(positions=[0.1, 0.2, 0.3])]
+    data = bytearray(serialize_message(msg))
+    points_offset = 4 + 8 + 8 + 4 + 3 * 8
+    assert struct.unpack_from('<I', data, points_offset) == (1,)
+    struct.pack_into('<I', data, points_offset, 2)
+
+    def not_laid_out(*args):
+        raise AssertionError('a point count the bytes cannot hold was laid out')
+
+    monkeypatch.setattr(conversions, '_lay_out_points', not_laid_out)
+    with pytest.raises(ChunkError):
+        trajectory_arrays(bytes(data))
+
+
+@pytest.mark.parametrize('header', [conversions.CDR_LITTLE_ENDIAN_HEADER, b'\x00\x00\x00\x00'])
+def test_an_encapsulation_header_alone_is_a_cut_message_not_a_wrong_encapsulation(header):
+    # Four bytes are a whole encapsulation header (CDR little or big endian): what is wrong is
+    # the missing payload, which the reader (or rclpy) reports.
+    with pytest.raises(ChunkShapeError) as raised:
+        trajectory_arrays(header)
+    assert str(raised.value).startswith('malformed serialized JointTrajectory: ')
+    assert 'not a CDR encapsulation' not in str(raised.value)
+
+
+def test_a_plan_encoded_without_a_frame_id_has_an_empty_frame_id():
+    encoded = conversions.PlanEncoder().encode(1.5, DT, chunk_positions(8), 3, ['a', 'b', 'c'])
+    assert deserialize_message(encoded, JointTrajectory).header.frame_id == ''
+
+
+@pytest.mark.parametrize('times_us, even', [
+    ([0, 33_333, 66_667, 100_000, 133_333], True),      # 1/30 s rounded to whole us
+    ([0, 33_333, 66_666, 99_999, 133_341.5], True),     # one step 9.5 us long
+    ([0, 33_333, 66_666, 99_999, 133_342.5], False),    # one step 10.5 us long
+])
+def test_plan_spacing_tolerance_is_the_chunks_ten_microseconds(times_us, even):
+    # A publisher rounding times to microseconds sends an even plan; like the chunk
+    # validation (TIME_TOLERANCE_S * 10), the plan allows 10 us of unevenness.
+    msg = JointTrajectory(joint_names=['a', 'b', 'c'])
+    msg.points = [JointTrajectoryPoint(positions=[0.0, 0.1, 0.2],
+                                       time_from_start=Duration(sec=0, nanosec=int(t * 1000)))
+                  for t in times_us]
+    if even:
+        _, dt, positions = plan_from_joint_trajectory(msg, ['a', 'b', 'c'])
+        assert dt == pytest.approx(0.033333, abs=1e-12) and positions.shape == (5, 3)
+    else:
+        with pytest.raises(ChunkShapeError, match='not evenly spaced'):
+            plan_from_joint_trajectory(msg, ['a', 'b', 'c'])
