@@ -10,7 +10,9 @@ longer lead: from rest on the upper limit into a plan stepping away from it, 1.7
 the limit without the re-limiting of the first knot (``_limited_first_knot``), 0 with it.
 """
 
-from lipo_ros.core.spline import QuinticSpline
+from lipo_ros.core import spline as spline_module
+from lipo_ros.core.spline import (limit_knot_derivatives, minimum_jerk_knot_derivatives,
+                                  QuinticSpline)
 import numpy as np
 import pytest
 
@@ -98,3 +100,81 @@ def test_a_leading_segment_inside_the_limits_keeps_the_plans_first_knot(lead_ste
     expected = through.evaluate(3 * DT + 1e-12)
     for got_x, expected_x, atol in zip(got, expected, (1e-12, 1e-9, 1e-6)):
         np.testing.assert_allclose(got_x, expected_x, rtol=0, atol=atol)
+
+
+# Survivors of the core/spline.py run of 2026-12-18 (second session; see
+# docs/mutation_survivors_today.md).
+
+def _hermite_coefficients_by_solving(h, state):
+    """Return the quintic's coefficients in s = t / h for end states (p, v, a) at s = 0, 1."""
+    # Rows: p, dp/dt, d2p/dt2 at s = 0 and s = 1 of sum_k c_k s^k (independent of spline.py).
+    rows = []
+    for s in (0.0, 1.0):
+        for order in range(3):
+            row = [0.0] * 6
+            for k in range(order, 6):
+                falling = np.prod(np.arange(k - order + 1, k + 1)) if order else 1.0
+                row[k] = falling * s ** (k - order) / h ** order
+            rows.append(row)
+    return np.linalg.solve(np.array(rows), state)
+
+
+def _jerk_integral(h, state):
+    """Return int_0^h (d3q/dt3)^2 dt of the quintic Hermite segment, by Gauss-Legendre."""
+    c = _hermite_coefficients_by_solving(h, state)
+    nodes, weights = np.polynomial.legendre.leggauss(6)
+    s = (nodes + 1.0) / 2.0
+    jerk = (6.0 * c[3] + 24.0 * c[4] * s + 60.0 * c[5] * s ** 2) / h ** 3
+    return float(np.sum(weights / 2.0 * jerk ** 2) * h)
+
+
+@pytest.mark.parametrize('duration_steps', [1.0, 0.4, 1.9])
+def test_the_jerk_form_is_the_jerk_integral_of_the_segment(duration_steps):
+    # x^T Q x of _segment_jerk_form is the jerk integral over a segment of that many steps,
+    # in grid units (v per step, a per step^2); the Gram matrix behind it is recomputed here
+    # (it is a module constant, built at import, which a mutation run never reaches).
+    rng = np.random.default_rng(int(duration_steps * 10))
+    gram = spline_module._hermite_jerk_gram()
+    np.testing.assert_array_equal(gram, spline_module._HERMITE_JERK_GRAM)
+    form = spline_module._segment_jerk_form(duration_steps)
+    for _ in range(20):
+        state = rng.normal(size=6)
+        expected = _jerk_integral(duration_steps, state)
+        assert state @ form @ state == pytest.approx(expected, rel=1e-9, abs=1e-12)
+        unit = _jerk_integral(1.0, state)
+        assert state @ gram @ state == pytest.approx(unit, rel=1e-9, abs=1e-12)
+
+
+def test_minimum_jerk_knots_ignore_knots_after_the_last_fixed_one():
+    # Knots are (K, J) with K > num_free: those after knot num_free do not enter.
+    rng = np.random.default_rng(7)
+    knot_p, knot_v, knot_a = (rng.normal(size=(9, 2)) for _ in range(3))
+    start = tuple(rng.normal(size=(3, 2)))
+    exact = minimum_jerk_knot_derivatives(start, 1.3, knot_p[:4], knot_v[:4], knot_a[:4],
+                                          DT, 3)
+    longer = minimum_jerk_knot_derivatives(start, 1.3, knot_p, knot_v, knot_a, DT, 3)
+    for got, expected in zip(longer, exact):
+        np.testing.assert_array_equal(got, expected)
+        assert got.shape == (3, 2)
+
+
+def test_knots_accelerating_toward_a_limit_are_limited_by_the_documented_bound():
+    # h |v| <= 2.5 r + h^2 min(alpha, 0) / 8 (alpha the acceleration away from the limit):
+    # with alpha = -10 r / h^2 the bound is 1.25 r. A knot at 0.8 of it keeps its values bit
+    # for bit; one at 1.06 of it (still inside 2.5 r - 10 r / 9) gets |v| = the bound, its
+    # acceleration (within the 20 r / h^2 cap) kept; a knot outside the limits keeps its values.
+    h, room = DT, 0.01
+    toward = 10.0 * room / h ** 2
+    lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    positions = np.array([[1.0 - room, -1.0 + room], [1.0 - room, -1.0 + room],
+                          [1.0 + 1e-3, -1.0 - 1e-3]])
+    speed = np.array([0.8, 1.06, 1.0]) * 1.25 * room / h
+    velocities = np.column_stack((speed, -speed))
+    accelerations = np.array([[toward, -toward], [toward, -toward], [toward, -toward]])
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, h,
+                                                  lower, upper)
+    for knot in (0, 2):
+        np.testing.assert_array_equal(limited_v[knot], velocities[knot])
+        np.testing.assert_array_equal(limited_a[knot], accelerations[knot])
+    np.testing.assert_array_equal(limited_a[1], accelerations[1])
+    np.testing.assert_allclose(limited_v[1], [1.25 * room / h, -1.25 * room / h], rtol=1e-12)
