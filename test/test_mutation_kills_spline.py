@@ -178,3 +178,44 @@ def test_knots_accelerating_toward_a_limit_are_limited_by_the_documented_bound()
         np.testing.assert_array_equal(limited_a[knot], accelerations[knot])
     np.testing.assert_array_equal(limited_a[1], accelerations[1])
     np.testing.assert_allclose(limited_v[1], [1.25 * room / h, -1.25 * room / h], rtol=1e-12)
+
+
+@pytest.mark.parametrize('start_steps, gap_steps, end_steps', [
+    (-0.5, 0.25, 0.0), (-1.9, 1.0, 0.0), (0.3, 0.25, 1.0)])
+def test_a_leading_segment_to_the_plans_last_knot_with_limits_ends_there(
+        start_steps, gap_steps, end_steps):
+    # One knot left after the gap (the plan's last, or beyond it the held last sample one
+    # grid step later): with limits, the spline runs from the state to that sample and ends.
+    positions = _away_from_limit(1.0, -1.0)[:, None]
+    last_s = (len(positions) - 1) * DT
+    t = last_s + start_steps * DT
+    spline = QuinticSpline.from_state(t, positions[-3], np.zeros(1), np.zeros(1), 0.0, DT,
+                                      positions, min_first_gap_s=gap_steps * DT,
+                                      lower=np.array([-2.0]), upper=np.array([1.0]))
+    assert spline.num_segments == 1
+    assert spline.end_time_s == pytest.approx(last_s + end_steps * DT, abs=1e-12)
+    q, _, _ = spline.evaluate_many(np.linspace(t, spline.end_time_s, 400))
+    assert np.all(q <= 1.0 + LIMIT_ROUNDING) and np.all(q >= -2.0 - LIMIT_ROUNDING)
+    np.testing.assert_allclose(spline.evaluate(spline.end_time_s)[0], positions[-1],
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize('slope, lead_steps', [(1.5, 1.9), (3.0, 1.5)])
+def test_a_long_leading_segment_that_stays_inside_keeps_the_plans_first_knot(slope,
+                                                                                lead_steps):
+    # Longer than a step, so the knot fails the per-knot condition for the lead's duration,
+    # but the segment itself (checked densely on [0, 1]) stays inside: only a segment that
+    # leaves the limits has its end knot limited again, so the knot is the plan's own.
+    # Joint 0 from rest on its upper limit, joint 1 the mirror image at its lower one.
+    positions = np.stack([_away_from_limit(1.0, -1.0, slope=slope),
+                          _away_from_limit(-1.0, 1.0, slope=slope)], axis=1)
+    lower, upper = np.array([-2.0, -1.0]), np.array([1.0, 2.0])
+    t = 3 * DT - lead_steps * DT
+    spline = QuinticSpline.from_state(t, positions[0], np.zeros(2), np.zeros(2), 0.0, DT,
+                                      positions, min_first_gap_s=DT, lower=lower, upper=upper)
+    q, _, _ = spline.evaluate_many(np.linspace(t, 3 * DT, 400))
+    assert np.all(q <= upper + LIMIT_ROUNDING) and np.all(q >= lower - LIMIT_ROUNDING)
+    through = QuinticSpline.through_samples(0.0, DT, positions, lower=lower, upper=upper)
+    got, expected = spline.evaluate(3 * DT + 1e-12), through.evaluate(3 * DT + 1e-12)
+    for got_x, expected_x, atol in zip(got, expected, (1e-12, 1e-9, 1e-6)):
+        np.testing.assert_allclose(got_x, expected_x, rtol=0, atol=atol)
