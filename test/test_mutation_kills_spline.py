@@ -219,3 +219,45 @@ def test_a_long_leading_segment_that_stays_inside_keeps_the_plans_first_knot(slo
     got, expected = spline.evaluate(3 * DT + 1e-12), through.evaluate(3 * DT + 1e-12)
     for got_x, expected_x, atol in zip(got, expected, (1e-12, 1e-9, 1e-6)):
         np.testing.assert_allclose(got_x, expected_x, rtol=0, atol=atol)
+
+
+@pytest.mark.parametrize('start_steps, smooth_knots', [
+    (-0.5, 3), (0.2, 6), (4.4, 1), (9.3, 6), (13.6, 6), (14.5, 4)])
+def test_smooth_knots_are_the_least_jerk_ones_after_the_start_and_the_plans_elsewhere(
+        start_steps, smooth_knots):
+    # The definition in from_state's docstring, on a smooth plan without limits: the first
+    # smooth_knots knots after t (fewer near the plan's end: its last knot stays fixed) get
+    # minimum_jerk_knot_derivatives' (v, a), every other knot the plan's own; from before the
+    # plan's first sample to its last knot, smooth_knots = 1 included.
+    # Monotone, gently curved samples: no segment passes its end samples, so the shape check
+    # (which the new values also go through) changes nothing, at the plan's ends either.
+    rng = np.random.default_rng(int(10 * start_steps) + 100 + smooth_knots)
+    steps = np.arange(16)[:, None]
+    positions = 0.02 * steps * [1.0, -0.5] + 0.0004 * steps ** 2 * [1.0, 1.0]
+    t = start_steps * DT
+    plain = QuinticSpline.through_samples(0.0, DT, positions)
+    state = tuple(x + rng.normal(0.0, scale, 2)
+                  for x, scale in zip(plain.evaluate(t), (0.0, 0.05, 1.0)))
+    spline = QuinticSpline.from_state(t, *state, 0.0, DT, positions, smooth_knots=smooth_knots)
+    first = max(0, int(np.floor(start_steps + 0.25)) + 1)
+    num_free = min(smooth_knots, len(positions) - 1 - first)
+    knot_times = np.arange(first, len(positions)) * DT
+    # The plan's own knot values (what through_samples uses; evaluate() at the last knot
+    # would give the rest after the end).
+    knot_v, knot_a = (x[first:] for x in spline_module._plan_knot_derivatives(positions, DT,
+                                                                            None))
+    expected_v, expected_a = knot_v.copy(), knot_a.copy()
+    if num_free > 0:
+        free_v, free_a = minimum_jerk_knot_derivatives(
+            state, (first * DT - t) / DT, positions[first:], knot_v, knot_a, DT, num_free)
+        expected_v[:num_free], expected_a[:num_free] = free_v, free_a
+    if num_free == 0:      # the join is at the plan's last knot: nothing to smooth
+        unsmoothed = QuinticSpline.from_state(t, *state, 0.0, DT, positions)
+        times = np.linspace(t, spline.end_time_s, 50)
+        for got_x, expected_x in zip(spline.evaluate_many(times), unsmoothed.evaluate_many(times)):
+            np.testing.assert_array_equal(got_x, expected_x)
+        return
+    got = [spline.evaluate(s) for s in knot_times[:-1]]
+    np.testing.assert_allclose([g[0] for g in got], positions[first:-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose([g[1] for g in got], expected_v[:-1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose([g[2] for g in got], expected_a[:-1], rtol=1e-9, atol=1e-7)
