@@ -201,8 +201,8 @@ def test_a_leading_segment_to_the_plans_last_knot_with_limits_ends_there(
 
 
 @pytest.mark.parametrize('slope, lead_steps', [(1.5, 1.9), (3.0, 1.5)])
-def test_a_long_leading_segment_that_stays_inside_keeps_the_plans_first_knot(slope,
-                                                                                lead_steps):
+def test_a_long_leading_segment_that_stays_inside_keeps_the_plans_first_knot(
+        slope, lead_steps):
     # Longer than a step, so the knot fails the per-knot condition for the lead's duration,
     # but the segment itself (checked densely on [0, 1]) stays inside: only a segment that
     # leaves the limits has its end knot limited again, so the knot is the plan's own.
@@ -244,8 +244,8 @@ def test_smooth_knots_are_the_least_jerk_ones_after_the_start_and_the_plans_else
     knot_times = np.arange(first, len(positions)) * DT
     # The plan's own knot values (what through_samples uses; evaluate() at the last knot
     # would give the rest after the end).
-    knot_v, knot_a = (x[first:] for x in spline_module._plan_knot_derivatives(positions, DT,
-                                                                            None))
+    plan_v, plan_a = spline_module._plan_knot_derivatives(positions, DT, None)
+    knot_v, knot_a = plan_v[first:], plan_a[first:]
     expected_v, expected_a = knot_v.copy(), knot_a.copy()
     if num_free > 0:
         free_v, free_a = minimum_jerk_knot_derivatives(
