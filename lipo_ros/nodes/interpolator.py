@@ -704,6 +704,11 @@ class Interpolator(Node):
             if not self.follower.has_plan:
                 return
             reanchor = self._jump_reanchor
+            if reanchor is not None and self._tick_offer <= reanchor[2]:
+                # A tick for a /clock before the jump that runs after it (the loop thread was
+                # still in that offer's ticks): the follower holds on the new time line now,
+                # sampled at the old time it stalled the position for a tick (review3 S1).
+                return
             if reanchor is not None and self._tick_offer > reanchor[2]:
                 # The first tick after a clock jump: the held command one period before its
                 # sample, unless a plan (the re-anchored one) switched in since the jump.

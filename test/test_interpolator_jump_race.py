@@ -1,0 +1,93 @@
+"""
+A sim-time clock jump while the loop thread still runs the ticks of the /clock before it.
+
+The jump callback (executor thread) holds the last command on the new time line; ticks of the
+/clock before the jump that the loop thread runs after that (a catch-up after a /clock step
+that passed over grid times, or a busy core) sampled the held follower at their old time: the
+position stalled for one tick while the velocity read 1 rad/s (2.5 mm trapezoid residual,
+444 rad/s^2 in the positions' second differences against a 20 rad/s^2 limit; review3 S1).
+The loop thread is held at the first tick of that /clock until the jump callback ran, so the
+interleaving is certain, without timing.
+"""
+
+import threading
+
+from lipo_ros.nodes.interpolator import Interpolator
+import numpy as np
+from rclpy.parameter import Parameter
+from rclpy.time import Time
+
+PERIOD_S = 0.0025
+VELOCITY, ACCELERATION = 2.0, 20.0
+PLAN_DT = 1.0 / 30.0
+START_NS = 100_000_000_000
+JUMP_NS = 1_000_000_000
+
+
+def test_ticks_of_a_clock_before_a_jump_that_run_after_it_send_nothing(ros_env):
+    node = ros_env.add_node(Interpolator(context=ros_env.context, parameter_overrides=[
+        Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
+        Parameter('realtime_thread', value=True),
+        Parameter('velocity_limit_rad_s', value=[VELOCITY]),
+        Parameter('acceleration_limit_rad_s2', value=[ACCELERATION])]))
+    clock = node.get_clock()
+    commands = []       # (tick ns, sample time, q, qd) of every command sent
+    hold = {'armed': False}
+    held, released = threading.Event(), threading.Event()
+    original = node._tick
+
+    def tick(now):
+        if hold['armed'] and threading.current_thread() is node._thread:
+            hold['armed'] = False
+            held.set()
+            assert released.wait(10.0)
+        before = node.last_command
+        original(now)
+        command = node.last_command
+        if command is not None and command is not before:
+            commands.append((now.nanoseconds, command[0], float(command[1][0]),
+                             float(command[2][0])))
+
+    node._tick = tick
+    now_ns = START_NS
+
+    def set_time(ns, wait=True):
+        clock.set_ros_time_override(Time(nanoseconds=ns))
+        if wait:
+            assert node.sim_handoff.caught_up(10.0)
+
+    set_time(now_ns)
+    t = PLAN_DT * np.arange(int(20.0 / PLAN_DT))
+    node.submit_plan(now_ns * 1e-9, PLAN_DT, np.where(t < 0.2, 2.5 * t ** 2, t - 0.1)[:, None],
+                     now_s=now_ns * 1e-9)       # 1 rad/s from 0.2 s on
+    for _ in range(400):                        # /clock at 1 kHz
+        now_ns += 1_000_000
+        set_time(now_ns)
+    hold['armed'] = True
+    now_ns += 5_000_000         # the executor was busy: the step passes over a grid time
+    set_time(now_ns, wait=False)
+    assert held.wait(10.0)
+    jump_at = len(commands)
+    now_ns += JUMP_NS           # a sim reset / bag loop, handled while the loop is held
+    set_time(now_ns, wait=False)
+    assert node.clock_jumps == 1
+    released.set()
+    assert node.sim_handoff.caught_up(10.0)
+    for _ in range(60):
+        now_ns += 1_000_000
+        set_time(now_ns)
+    node.shutdown()
+    # Nothing for the times before the jump once it was handled.
+    assert all(c[0] >= now_ns - 60_000_000 for c in commands[jump_at:]), commands[jump_at:3]
+    # And the stream stays within the rate limits across it (the first command after the
+    # jump is one period of motion after the last one before it).
+    times = np.array([c[1] for c in commands[100:]])
+    q = np.array([c[2] for c in commands[100:]])
+    qd = np.array([c[3] for c in commands[100:]])
+    h = np.diff(times)
+    h[h > 0.5] = PERIOD_S
+    slope = np.diff(q) / h
+    second = np.abs(2.0 * np.diff(slope) / (h[1:] + h[:-1]))
+    assert np.max(second) <= ACCELERATION * (1.0 + 1e-6), np.max(second)
+    residual = np.abs(np.diff(q) - 0.5 * (qd[1:] + qd[:-1]) * h)
+    assert np.max(residual) <= 1e-4, np.max(residual)
