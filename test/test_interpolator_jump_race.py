@@ -91,3 +91,41 @@ def test_ticks_of_a_clock_before_a_jump_that_run_after_it_send_nothing(ros_env):
     assert np.max(second) <= ACCELERATION * (1.0 + 1e-6), np.max(second)
     residual = np.abs(np.diff(q) - 0.5 * (qd[1:] + qd[:-1]) * h)
     assert np.max(residual) <= 1e-4, np.max(residual)
+
+
+def test_a_clock_step_of_exactly_the_jump_threshold_starts_the_grid_again(ros_env):
+    # rcl reports a forward jump at delta >= min_forward (clock_jump_forward_s, 0.5 s): the
+    # jump handler held the command, but the loop thread took the step for a fast /clock's
+    # and caught up four grid times before the new time (10 ms of commands sent at once,
+    # stamped in the past; review3 S2).
+    node = ros_env.add_node(Interpolator(context=ros_env.context, parameter_overrides=[
+        Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
+        Parameter('realtime_thread', value=True)]))
+    clock = node.get_clock()
+    ticks = []
+    original = node._tick
+
+    def tick(now):
+        ticks.append(now.nanoseconds)
+        original(now)
+
+    node._tick = tick
+    now_ns = START_NS
+
+    def set_time(ns):
+        clock.set_ros_time_override(Time(nanoseconds=ns))
+        assert node.sim_handoff.caught_up(10.0)
+
+    set_time(now_ns)
+    t = PLAN_DT * np.arange(600)
+    node.submit_plan(now_ns * 1e-9, PLAN_DT, (0.5 * np.sin(t))[:, None], now_s=now_ns * 1e-9)
+    for _ in range(200):
+        now_ns += 1_000_000
+        set_time(now_ns)
+    before, catch_up = len(ticks), node.catch_up_ticks
+    now_ns += 500_000_000
+    set_time(now_ns)
+    assert node.clock_jumps == 1
+    assert node.catch_up_ticks == catch_up
+    assert ticks[before:] == [now_ns]       # on the grid: the new time is a grid time
+    node.shutdown()

@@ -862,7 +862,8 @@ class Interpolator(Node):
                 last_ns = now_ns
                 if step_ns is None:
                     next_ns = now_ns        # the first /clock: tick now, as the timer did
-                elif step_ns < 0 or step_ns > jump_ns:
+                elif step_ns < 0 or step_ns >= jump_ns:
+                    # (>=: rcl reports a forward jump at delta >= min_forward, review3 S2.)
                     # A clock jump (_on_clock_jump held the last command): the next tick at
                     # the first grid time at or after the new time. The first command after
                     # it moves one period of motion (_tick), so with a jump of whole periods
