@@ -12,6 +12,8 @@ interleaving is certain, without timing.
 
 import threading
 
+import pytest
+
 from lipo_ros.nodes.interpolator import Interpolator
 import numpy as np
 from rclpy.parameter import Parameter
@@ -129,3 +131,81 @@ def test_a_clock_step_of_exactly_the_jump_threshold_starts_the_grid_again(ros_en
     assert node.catch_up_ticks == catch_up
     assert ticks[before:] == [now_ns]       # on the grid: the new time is a grid time
     node.shutdown()
+
+
+@pytest.mark.parametrize('rate_hz, lead_s', [(400.0, None), (100.0, 0.015)])
+def test_a_plan_switching_in_between_a_jump_and_the_first_tick_joins_one_period_on(
+        ros_env, rate_hz, lead_s):
+    # The jump handler holds the last command; the first tick after the jump comes at the
+    # first grid time at or after the new time. When the re-anchored plan switches in before
+    # that tick, the tick does not anchor the hold again, so the hold's own anchor decides:
+    # at the jump time it was up to two periods before the first sample (4.85 mm and
+    # 1.52 a x period in one tick at 400 Hz, review3 S3). The jump lands 0.1 ms past a grid
+    # time; the loop thread is held at its first tick until the plan has switched in.
+    period_s = 1.0 / rate_hz
+    period_ns = int(round(1e9 * period_s))
+    overrides = [Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
+                 Parameter('realtime_thread', value=True), Parameter('rate_hz', value=rate_hz),
+                 Parameter('velocity_limit_rad_s', value=[VELOCITY]),
+                 Parameter('acceleration_limit_rad_s2', value=[ACCELERATION])]
+    if lead_s is not None:
+        overrides.append(Parameter('point_time_from_start_s', value=lead_s))
+    node = ros_env.add_node(Interpolator(context=ros_env.context,
+                                         parameter_overrides=overrides))
+    clock = node.get_clock()
+    commands = []
+    hold = {'armed': False}
+    held, released = threading.Event(), threading.Event()
+    original = node._tick
+
+    def tick(now):
+        if hold['armed'] and threading.current_thread() is node._thread:
+            hold['armed'] = False
+            held.set()
+            assert released.wait(10.0)
+        before = node.last_command
+        original(now)
+        command = node.last_command
+        if command is not None and command is not before:
+            commands.append((command[0], float(command[1][0]), float(command[2][0])))
+
+    node._tick = tick
+    now_ns = START_NS
+
+    def set_time(ns, wait=True):
+        clock.set_ros_time_override(Time(nanoseconds=ns))
+        if wait:
+            assert node.sim_handoff.caught_up(10.0)
+
+    set_time(now_ns)
+    t = PLAN_DT * np.arange(int(20.0 / PLAN_DT))
+    node.submit_plan(now_ns * 1e-9, PLAN_DT, np.where(t < 0.2, 2.5 * t ** 2, t - 0.1)[:, None],
+                     now_s=now_ns * 1e-9)       # 1 rad/s from 0.2 s on
+    for _ in range(int(0.4 * rate_hz)):
+        now_ns += period_ns
+        set_time(now_ns)
+    jump_at = len(commands)
+    q_last = commands[-1][1]
+    hold['armed'] = True
+    now_ns += JUMP_NS + 100_000
+    set_time(now_ns, wait=False)
+    assert node.clock_jumps == 1
+    # The re-anchored plan, as the smoother sends it: 1 rad/s from the held position on.
+    node.submit_plan(now_ns * 1e-9, PLAN_DT, q_last + t[:, None])
+    released.set()
+    assert node.sim_handoff.caught_up(10.0)
+    for _ in range(20):
+        now_ns += period_ns
+        set_time(now_ns)
+    node.shutdown()
+    (_, q0, qd0), (_, q1, qd1) = commands[jump_at - 1], commands[jump_at]
+    # A velocity change within the acceleration limit, and one period of motion: the hold is
+    # anchored at the grid time, the tick samples at its /clock's time, 0.1 ms later here
+    # (any tick at a /clock off the grid has that offset), hence qd x 0.1 ms more. Before:
+    # 1.52 a x period and a second period of motion (+2.4 mm at 400 Hz).
+    assert abs(qd1 - qd0) <= ACCELERATION * period_s * (1.0 + 1e-6), (qd0, qd1)
+    offset_s = 100e-6
+    # Tolerance: the trapezoid's error with the acceleration changing within the period,
+    # at most a h^2 / 6 (the guard's own bound, 2.1e-5 rad at 400 Hz, 3.3e-4 at 100 Hz).
+    np.testing.assert_allclose(q1 - q0, 0.5 * (qd0 + qd1) * period_s + qd1 * offset_s,
+                               rtol=0.0, atol=ACCELERATION * period_s ** 2 / 6.0)

@@ -659,7 +659,18 @@ class Interpolator(Node):
             # 15 ms lead). So the hold starts here (plans may switch in before the next tick)
             # and the first tick anchors it again at its own sample time - period, unless a
             # plan switched in meanwhile.
-            self._hold_last_command(now_s + self._point_lead_s - 1.0 / self.rate_hz)
+            period_s = 1.0 / self.rate_hz
+            first_tick_s = now_s
+            if self.sim_handoff is not None:
+                # The loop thread's first tick after a jump is at the first grid time at or
+                # after the new time (_run_sim_loop): anchored there, a plan that switches in
+                # before that tick (so the tick does not anchor again) joins the hold one
+                # period before the first sample, not up to two (review3 S3: 4.85 mm and
+                # 1.52 a x period in one tick at 400 Hz, 16.9 mm at 100 Hz / 15 ms lead).
+                period_ns = int(round(1e9 * period_s))
+                now_ns = int(round(now_s * 1e9))
+                first_tick_s = (-(-now_ns // period_ns) * period_ns) * 1e-9
+            self._hold_last_command(first_tick_s + self._point_lead_s - period_s)
             # Offers up to this one were times before the jump: a tick for one of them that
             # runs now (the loop thread was behind) is no tick after the jump.
             offers = -1 if self.sim_handoff is None else self.sim_handoff.offers
