@@ -12,10 +12,9 @@ interleaving is certain, without timing.
 
 import threading
 
-import pytest
-
 from lipo_ros.nodes.interpolator import Interpolator
 import numpy as np
+import pytest
 from rclpy.parameter import Parameter
 from rclpy.time import Time
 
