@@ -25,37 +25,59 @@ START_NS = 100_000_000_000
 JUMP_NS = 1_000_000_000
 
 
-def test_ticks_of_a_clock_before_a_jump_that_run_after_it_send_nothing(ros_env):
-    node = ros_env.add_node(Interpolator(context=ros_env.context, parameter_overrides=[
-        Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
-        Parameter('realtime_thread', value=True),
-        Parameter('velocity_limit_rad_s', value=[VELOCITY]),
-        Parameter('acceleration_limit_rad_s2', value=[ACCELERATION])]))
-    clock = node.get_clock()
-    commands = []       # (tick ns, sample time, q, qd) of every command sent
-    hold = {'armed': False}
-    held, released = threading.Event(), threading.Event()
-    original = node._tick
+def sim_interpolator(ros_env, rate_hz=400.0, lead_s=None):
+    """Return an Interpolator under sim time with its loop thread and the test's limits."""
+    overrides = [Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
+                 Parameter('realtime_thread', value=True), Parameter('rate_hz', value=rate_hz),
+                 Parameter('velocity_limit_rad_s', value=[VELOCITY]),
+                 Parameter('acceleration_limit_rad_s2', value=[ACCELERATION])]
+    if lead_s is not None:
+        overrides.append(Parameter('point_time_from_start_s', value=lead_s))
+    return ros_env.add_node(Interpolator(context=ros_env.context,
+                                         parameter_overrides=overrides))
 
-    def tick(now):
-        if hold['armed'] and threading.current_thread() is node._thread:
-            hold['armed'] = False
-            held.set()
-            assert released.wait(10.0)
-        before = node.last_command
-        original(now)
-        command = node.last_command
+
+class HeldTicks:
+    """
+    Record ``node``'s commands; once armed, hold the loop thread at its next tick.
+
+    ``commands``: (tick ns, sample time, q, qd) of every command sent. The held tick waits
+    until ``released`` is set, so what the executor does meanwhile (a jump callback, a plan
+    switch) lands between two ticks for certain, without timing.
+    """
+
+    def __init__(self, node):
+        self.node = node
+        self.commands = []
+        self.armed = False
+        self.held, self.released = threading.Event(), threading.Event()
+        self._original = node._tick
+        node._tick = self._tick
+
+    def _tick(self, now):
+        if self.armed and threading.current_thread() is self.node._thread:
+            self.armed = False
+            self.held.set()
+            assert self.released.wait(10.0)
+        before = self.node.last_command
+        self._original(now)
+        command = self.node.last_command
         if command is not None and command is not before:
-            commands.append((now.nanoseconds, command[0], float(command[1][0]),
-                             float(command[2][0])))
+            self.commands.append((now.nanoseconds, command[0], float(command[1][0]),
+                                  float(command[2][0])))
 
-    node._tick = tick
-    now_ns = START_NS
-
-    def set_time(ns, wait=True):
-        clock.set_ros_time_override(Time(nanoseconds=ns))
+    def set_time(self, ns, wait=True):
+        """Publish sim time ``ns`` to the node's clock; wait for the loop to handle it."""
+        self.node.get_clock().set_ros_time_override(Time(nanoseconds=ns))
         if wait:
-            assert node.sim_handoff.caught_up(10.0)
+            assert self.node.sim_handoff.caught_up(10.0)
+
+
+def test_ticks_of_a_clock_before_a_jump_that_run_after_it_send_nothing(ros_env):
+    node = sim_interpolator(ros_env)
+    ticks = HeldTicks(node)
+    commands, set_time = ticks.commands, ticks.set_time
+    now_ns = START_NS
 
     set_time(now_ns)
     t = PLAN_DT * np.arange(int(20.0 / PLAN_DT))
@@ -64,15 +86,15 @@ def test_ticks_of_a_clock_before_a_jump_that_run_after_it_send_nothing(ros_env):
     for _ in range(400):                        # /clock at 1 kHz
         now_ns += 1_000_000
         set_time(now_ns)
-    hold['armed'] = True
+    ticks.armed = True
     now_ns += 5_000_000         # the executor was busy: the step passes over a grid time
     set_time(now_ns, wait=False)
-    assert held.wait(10.0)
+    assert ticks.held.wait(10.0)
     jump_at = len(commands)
     now_ns += JUMP_NS           # a sim reset / bag loop, handled while the loop is held
     set_time(now_ns, wait=False)
     assert node.clock_jumps == 1
-    released.set()
+    ticks.released.set()
     assert node.sim_handoff.caught_up(10.0)
     for _ in range(60):
         now_ns += 1_000_000
@@ -143,38 +165,10 @@ def test_a_plan_switching_in_between_a_jump_and_the_first_tick_joins_one_period_
     # time; the loop thread is held at its first tick until the plan has switched in.
     period_s = 1.0 / rate_hz
     period_ns = int(round(1e9 * period_s))
-    overrides = [Parameter('use_sim_time', value=True), Parameter('joint_names', value=['j1']),
-                 Parameter('realtime_thread', value=True), Parameter('rate_hz', value=rate_hz),
-                 Parameter('velocity_limit_rad_s', value=[VELOCITY]),
-                 Parameter('acceleration_limit_rad_s2', value=[ACCELERATION])]
-    if lead_s is not None:
-        overrides.append(Parameter('point_time_from_start_s', value=lead_s))
-    node = ros_env.add_node(Interpolator(context=ros_env.context,
-                                         parameter_overrides=overrides))
-    clock = node.get_clock()
-    commands = []
-    hold = {'armed': False}
-    held, released = threading.Event(), threading.Event()
-    original = node._tick
-
-    def tick(now):
-        if hold['armed'] and threading.current_thread() is node._thread:
-            hold['armed'] = False
-            held.set()
-            assert released.wait(10.0)
-        before = node.last_command
-        original(now)
-        command = node.last_command
-        if command is not None and command is not before:
-            commands.append((command[0], float(command[1][0]), float(command[2][0])))
-
-    node._tick = tick
+    node = sim_interpolator(ros_env, rate_hz, lead_s)
+    ticks = HeldTicks(node)
+    commands, set_time = ticks.commands, ticks.set_time
     now_ns = START_NS
-
-    def set_time(ns, wait=True):
-        clock.set_ros_time_override(Time(nanoseconds=ns))
-        if wait:
-            assert node.sim_handoff.caught_up(10.0)
 
     set_time(now_ns)
     t = PLAN_DT * np.arange(int(20.0 / PLAN_DT))
@@ -184,20 +178,20 @@ def test_a_plan_switching_in_between_a_jump_and_the_first_tick_joins_one_period_
         now_ns += period_ns
         set_time(now_ns)
     jump_at = len(commands)
-    q_last = commands[-1][1]
-    hold['armed'] = True
+    q_last = commands[-1][2]
+    ticks.armed = True
     now_ns += JUMP_NS + 100_000
     set_time(now_ns, wait=False)
     assert node.clock_jumps == 1
     # The re-anchored plan, as the smoother sends it: 1 rad/s from the held position on.
     node.submit_plan(now_ns * 1e-9, PLAN_DT, q_last + t[:, None])
-    released.set()
+    ticks.released.set()
     assert node.sim_handoff.caught_up(10.0)
     for _ in range(20):
         now_ns += period_ns
         set_time(now_ns)
     node.shutdown()
-    (_, q0, qd0), (_, q1, qd1) = commands[jump_at - 1], commands[jump_at]
+    (_, _, q0, qd0), (_, _, q1, qd1) = commands[jump_at - 1], commands[jump_at]
     # A velocity change within the acceleration limit, and one period of motion: the hold is
     # anchored at the grid time, the tick samples at its /clock's time, 0.1 ms later here
     # (any tick at a /clock off the grid has that offset), hence qd x 0.1 ms more. Before:

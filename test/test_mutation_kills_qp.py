@@ -17,7 +17,7 @@ import osqp
 import pytest
 from scipy import sparse
 from test_qp import _fake_solve, _smoother_with, bench_qp, SlowClock, smooth_instance
-from test_qp_rate_limits import limit_excess
+from test_qp_rate_limits import _count_setups, limit_excess
 
 
 def _box_instance(seed=0, num_joints=3):
@@ -414,18 +414,6 @@ def test_a_repair_fixes_what_the_iterate_breaks_on_a_reference_within_the_limits
 
 
 # --- prepare and the cache ------------------------------------------------------------------
-
-def _count_setups(monkeypatch):
-    setups = []
-    original = qp._ShapeProblem.__init__
-
-    def counting(self, *args, **kwargs):
-        setups.append(1)
-        original(self, *args, **kwargs)
-
-    monkeypatch.setattr(qp._ShapeProblem, '__init__', counting)
-    return setups
-
 
 def test_prepare_sets_up_the_smallest_shapes_and_ignores_empty_ones(monkeypatch):
     setups = _count_setups(monkeypatch)
