@@ -388,6 +388,24 @@ def watch_clock_jumps(node: Node, forward_s: float, on_jump: Callable):
     return handler, detector
 
 
+def first_grid_time_ns(now_ns: int, period_ns: int) -> int:
+    """Return the first grid time k * period_ns at or after ``now_ns`` (integer arithmetic)."""
+    return -(-now_ns // period_ns) * period_ns
+
+
+def watch_every_time_change(node: Node, callback: Callable[[object], None]):
+    """
+    Call ``callback(jump)`` on every change of ``node``'s ROS time; return the handle to keep.
+
+    A jump callback with thresholds of 1 ns either way: under sim time that is every /clock
+    message, on the thread that sets the clock (the executor's).
+    """
+    return node.get_clock().create_jump_callback(
+        JumpThreshold(min_forward=Duration(nanoseconds=1),
+                      min_backward=Duration(nanoseconds=-1), on_clock_change=True),
+        post_callback=callback)
+
+
 class SimTimeTimer:
     """
     A timer on the node's sim time: its callback runs once per grid time k * period.
@@ -425,17 +443,14 @@ class SimTimeTimer:
         self._next_ns: Optional[int] = None   # the next grid time due; None: the first time
         self._last_ns: Optional[int] = None
         self._queued = False
-        self._jump_handle = node.get_clock().create_jump_callback(
-            JumpThreshold(min_forward=Duration(nanoseconds=1),
-                          min_backward=Duration(nanoseconds=-1), on_clock_change=True),
-            post_callback=self._on_time)
+        self._jump_handle = watch_every_time_change(node, self._on_time)
 
     def _on_time(self, jump) -> None:
         now_ns = self._node.get_clock().now().nanoseconds
         with self._lock:
             if self._last_ns is not None and now_ns < self._last_ns:
                 # A jump back: the next grid time at or after the new time.
-                self._next_ns = -(-now_ns // self._period_ns) * self._period_ns
+                self._next_ns = first_grid_time_ns(now_ns, self._period_ns)
             self._last_ns = now_ns
             executor = self._node.executor
             if (self._queued or executor is None

@@ -91,17 +91,15 @@ from lipo_ros.core.guard import DEFAULT_ACCELERATION_RAD_S2
 from lipo_ros.core.plan import stop_limits_for, stop_tail
 from lipo_ros.core.timebase import SteadyTimeBase
 from lipo_ros.nodes.common import (CLOCK_STEP_BACKWARD_S, COMMAND_QOS, declare_specs,
-                                   DIAGNOSTICS_QOS,
+                                   DIAGNOSTICS_QOS, first_grid_time_ns,
                                    LipoParameters, parameter_values, PLAN_QOS,
                                    prioritise_calling_thread, publish_diagnostics,
                                    SimTimeTimer, spin_node_main, STOP_MARGIN_S,
-                                   watch_clock_jumps)
+                                   watch_clock_jumps, watch_every_time_change)
 from lipo_ros.parameters import (check_window, INTERPOLATOR_PARAMETERS, output_group_specs,
                                  output_groups_from_values, OUTPUT_MODES, OutputGroup)
 from lipo_ros.realtime import sleep_until_next_tick
 import numpy as np
-from rclpy.clock import JumpThreshold
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.time import Time
 from std_msgs.msg import Float64MultiArray
@@ -407,10 +405,7 @@ class Interpolator(Node):
                 # watch_clock_jumps' handler: rcl calls a clock's jump callbacks in the order
                 # they were added, so a jump's reset comes before the ticks at the new time.
                 self.sim_handoff = SimTimeHandoff(int(round(1e9 / self.rate_hz)))
-                self._sim_wake = self.get_clock().create_jump_callback(
-                    JumpThreshold(min_forward=Duration(nanoseconds=1),
-                                  min_backward=Duration(nanoseconds=-1), on_clock_change=True),
-                    post_callback=self._on_sim_time)
+                self._sim_wake = watch_every_time_change(self, self._on_sim_time)
                 target = self._run_sim_loop
             self._thread = threading.Thread(target=target, name='lipo_interpolator',
                                             daemon=True)
@@ -669,7 +664,7 @@ class Interpolator(Node):
                 # 1.52 a x period in one tick at 400 Hz, 16.9 mm at 100 Hz / 15 ms lead).
                 period_ns = int(round(1e9 * period_s))
                 now_ns = int(round(now_s * 1e9))
-                first_tick_s = (-(-now_ns // period_ns) * period_ns) * 1e-9
+                first_tick_s = first_grid_time_ns(now_ns, period_ns) * 1e-9
             self._hold_last_command(first_tick_s + self._point_lead_s - period_s)
             # Offers up to this one were times before the jump: a tick for one of them that
             # runs now (the loop thread was behind) is no tick after the jump.
@@ -879,7 +874,7 @@ class Interpolator(Node):
                     # the first grid time at or after the new time. The first command after
                     # it moves one period of motion (_tick), so with a jump of whole periods
                     # the stream keeps its period across it.
-                    next_ns = -(-now_ns // period_ns) * period_ns
+                    next_ns = first_grid_time_ns(now_ns, period_ns)
                     fast = False
                 self._tick_offer = offers
                 if now_ns >= next_ns:
