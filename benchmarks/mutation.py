@@ -83,6 +83,19 @@ EXTRA_TESTS_PATTERN = 'test/test_mutation_kills_{stem}.py'
 
 KILLED_STATUSES = ('killed', 'timeout')
 
+# mutmut stops a mutant's tests after (their measured time + 1 s) x timeout_multiplier of wall
+# time (and twice that of CPU time). Its default multiplier, 15, lets a mutant that makes a
+# test block without using CPU (waiting on a subprocess or a queue) hold a worker for 15x the
+# covering tests' time: task_space's tool tests take 79 s together, so one such mutant
+# (``_on_chain__mutmut_2``) held its worker for 20 minutes, and the run looked stalled. A
+# multiplier per module where that happens; ``--timeout-multiplier`` overrides it. A mutant
+# stopped by the limit counts as killed (mutmut's rule), so the multiplier is kept well above
+# the tests' run-to-run spread on a loaded machine (2x here).
+TIMEOUT_MULTIPLIERS = {
+    'core/task_space.py': 4.0,
+    'core/kinematics.py': 4.0,
+}
+
 
 def covering_tests(module: str) -> list:
     """Return the test files for ``module``: the table's, plus its mutation-kill file if any."""
@@ -113,7 +126,7 @@ def remove_copies_keep_verdicts(module: str) -> None:
             path.unlink()
 
 
-def configure_mutmut(module: str) -> None:
+def configure_mutmut(module: str, timeout_multiplier=None) -> None:
     """Make mutmut's configuration, read from setup.cfg, mutate ``module`` only."""
     from mutmut import configuration
 
@@ -122,6 +135,10 @@ def configure_mutmut(module: str) -> None:
         'pytest_add_cli_args_test_selection': covering_tests(module),
         'mutants_dir': str(mutants_dir_for(module)),
     }
+    if timeout_multiplier is None:
+        timeout_multiplier = TIMEOUT_MULTIPLIERS.get(module)
+    if timeout_multiplier is not None:
+        overrides['timeout_multiplier'] = float(timeout_multiplier)
     read_setup_cfg = configuration._config_reader
 
     def reader_with_overrides():
@@ -204,6 +221,9 @@ def main(argv=None) -> int:
                              'quick re-check of the survivors; the score then counts only them')
     parser.add_argument('--max-children', type=int, default=os.cpu_count() or 2,
                         help='parallel mutant workers (default: the number of cores)')
+    parser.add_argument('--timeout-multiplier', type=float, default=None,
+                        help="wall-time limit per mutant in units of its tests' measured time "
+                             "(default: TIMEOUT_MULTIPLIERS, else mutmut's 15)")
     args = parser.parse_args(argv)
     if args.list:
         for module in sorted(COVERING_TESTS):
@@ -213,7 +233,7 @@ def main(argv=None) -> int:
         parser.error('name a module (or --list)')
 
     os.chdir(REPO_ROOT)
-    configure_mutmut(args.module)
+    configure_mutmut(args.module, args.timeout_multiplier)
     elapsed_s = None
     if not args.report:
         if args.refresh:
