@@ -84,17 +84,14 @@ EXTRA_TESTS_PATTERN = 'test/test_mutation_kills_{stem}.py'
 KILLED_STATUSES = ('killed', 'timeout')
 
 # mutmut stops a mutant's tests after (their measured time + 1 s) x timeout_multiplier of wall
-# time (and twice that of CPU time). Its default multiplier, 15, lets a mutant that makes a
-# test block without using CPU (waiting on a subprocess or a queue) hold a worker for 15x the
-# covering tests' time: task_space's tool tests take 79 s together, so one such mutant
-# (``_on_chain__mutmut_2``) held its worker for 20 minutes, and the run looked stalled. A
-# multiplier per module where that happens; ``--timeout-multiplier`` overrides it. A mutant
-# stopped by the limit counts as killed (mutmut's rule), so the multiplier is kept well above
-# the tests' run-to-run spread on a loaded machine (2x here).
-TIMEOUT_MULTIPLIERS = {
-    'core/task_space.py': 4.0,
-    'core/kinematics.py': 4.0,
-}
+# time (twice that of CPU time), and counts the mutant as killed (timeout). Keep its default,
+# 15, on this shared machine: at 4x, with the run at nice 19 under a load of 5, task_space's
+# largest_scale tests (12 s) ran past 52 s under mutants that change nothing (dtype=float ->
+# None, range(200) -> range(201)): 18 false kills in 268 mutants. (The "stall" of an earlier
+# task_space run, a mutant waiting 9 minutes on 6 s of CPU, was such a mutant starved of CPU
+# or paused by a measurement, not a blocking test.) ``--timeout-multiplier`` is for a quiet
+# machine; changing it makes mutmut re-run the mutants that timed out.
+TIMEOUT_MULTIPLIERS = {}
 
 
 def covering_tests(module: str) -> list:
