@@ -778,17 +778,22 @@ class JerkSmoother:
         """
         return self._solve_box(x_ref, free_from, eps_lower, eps_upper)[0]
 
-    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None, start=None):
+    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None, start=None,
+                   checked=False):
         """
         Solve the box-only problem (``solve``): return the result and its ``_GapCertificate``.
 
         After each uncertified round ``keep_going`` gets the best projected eps so far (N, J);
         False stops the rounds there (the answer is then the best iterate, as at the budget).
         ``start`` is when the time budget started (default: now). The certificate is None
-        where there was nothing to certify or no round ran.
+        where there was nothing to certify or no round ran. ``checked``: the arrays come from
+        ``_validated`` already (``solve_rate_limited``), so they are not checked again.
         """
         start = time.perf_counter() if start is None else start
-        x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
+        if checked:
+            lower, upper = eps_lower, eps_upper
+        else:
+            x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
         free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
@@ -967,21 +972,21 @@ class JerkSmoother:
         # the rate path's round and repair left up to 5 % there (module docstring). Joints
         # without limits take it as it is.
         # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
-        room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
-                for order, limit in kept_limits.items()}
+        room = _repair_room(kept_limits)
         cut_short = []
 
         def meets_limits(box_eps):
             # Where an uncertified round's answer already breaks the limits, more box rounds
             # are wasted on the rate-limited path (module docstring: CPU p99).
-            if _rate_excess_rows(x_ref + box_eps, free_from, kept_limits, room).any():
+            if _rate_excess_joints(x_ref + box_eps, free_from, kept_limits, room).any():
                 cut_short.append(True)
                 return False
             return True
 
         box, box_certificate = self._solve_box(x_ref, free_from, lower, upper,
-                                               None if dropped.all() else meets_limits, start)
-        box_excess = _rate_excess_rows(x_ref + box.eps, free_from, kept_limits, room).any(axis=0)
+                                               None if dropped.all() else meets_limits, start,
+                                               checked=True)
+        box_excess = _rate_excess_joints(x_ref + box.eps, free_from, kept_limits, room)
         if dropped.all() or (box.status == 'solved' and not box_excess.any()):
             if box.used_fallback:
                 return box
@@ -1014,17 +1019,28 @@ class JerkSmoother:
         reference_repaired = ran = False
         if half_width > 0.0:
             scale = 1.0 / half_width
-            lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
-            for order, limit in sorted(limits.items()):
-                reference = np.diff(x_ref[free_from - order:], n=order, axis=0)
-                # Joints without limits get bounds that no point of the box reaches.
-                wide = (np.abs(reference).max(axis=0) + 1.0
-                        + 2.0 ** order * np.maximum(-lower_free, upper_free).max(axis=0))
-                # OSQP's answer is only near-feasible: a slightly tighter QP leaves the exact
-                # repair below less to do.
-                tight = np.where(dropped, wide, limit * (1.0 - RATE_LIMIT_MARGIN))
-                lows.append(((-tight - reference) * scale).ravel())
-                highs.append(((tight - reference) * scale).ravel())
+            # OSQP's bounds, one (n, J) block per constraint block, written in place (the
+            # list-and-concatenate version took 0.1 ms of the p99 calls; module docstring).
+            size = num_free * num_joints
+            lows = np.empty((1 + len(limits)) * size)
+            highs = np.empty_like(lows)
+            np.multiply(lower_free.ravel(), scale, out=lows[:size])
+            np.multiply(upper_free.ravel(), scale, out=highs[:size])
+            reach = (np.maximum(-lower_free, upper_free).max(axis=0) if dropped.any()
+                     else None)
+            for block, (order, reference) in enumerate(
+                    _rate_differences(x_ref, free_from, sorted(limits)), 1):
+                tight = limits[order] * (1.0 - RATE_LIMIT_MARGIN)
+                if reach is not None:
+                    # Joints without limits get bounds that no point of the box reaches.
+                    wide = np.abs(reference).max(axis=0) + 1.0 + 2.0 ** order * reach
+                    # OSQP's answer is only near-feasible: a slightly tighter QP leaves the
+                    # exact repair below less to do.
+                    tight = np.where(dropped, wide, tight)
+                low = lows[block * size:(block + 1) * size].reshape(num_free, num_joints)
+                high = highs[block * size:(block + 1) * size].reshape(num_free, num_joints)
+                np.multiply(np.subtract(-tight, reference, out=low), scale, out=low)
+                np.multiply(np.subtract(tight, reference, out=high), scale, out=high)
             try:
                 problem = self._rate_problem(num_rows, free_from, num_joints,
                                              tuple(sorted(limits)))
@@ -1033,8 +1049,7 @@ class JerkSmoother:
                 problem.set_rho(RATE_LIMITED_RHO_FACTOR * _rho_for(
                     math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
                               / reference_jerk.size) * scale))
-                problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
-                             np.concatenate(highs))
+                problem.load(data[:num_free].ravel() * scale, lows, highs)
                 for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
                     # The first round has OSQP's whole budget, as the box path's first (what
@@ -1097,7 +1112,7 @@ class JerkSmoother:
                 # No joint kept its limits: the box-only answer with all its rounds (within
                 # what is left of the budget), as where they are dropped up front.
                 full, full_certificate = self._solve_box(x_ref, free_from, lower, upper,
-                                                         None, start)
+                                                         None, start, checked=True)
                 if not full.used_fallback or box.used_fallback:
                     # Its rounds replace the cut-short ones in the count (the same problem).
                     iterations += full.iterations - box.iterations
@@ -1195,8 +1210,12 @@ def _validated_limits(num_joints, max_step_change, max_second_difference) -> dic
                                (2, 'max_second_difference', max_second_difference)):
         if limit is None:
             continue
-        limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
-        if not (np.all(np.isfinite(limit)) and np.all(limit >= 0.0)):
+        limit = np.asarray(limit, dtype=float)
+        if limit.shape != (num_joints,):
+            limit = np.broadcast_to(limit, (num_joints,))
+        # min() and max() are NaN where an element is, and NaN fails both comparisons: two
+        # reductions instead of broadcast_to, isfinite and two all() (30-55 us a call).
+        if limit.size and not (float(limit.min()) >= 0.0 and float(limit.max()) < math.inf):
             raise ValueError(f'{name} must be finite and >= 0, got {limit}')
         limits[order] = limit
     return limits
@@ -1264,13 +1283,34 @@ def _pairwise_unreachable(low, high, step) -> np.ndarray:
             | (high + reach < highest_low - tolerance).any(axis=0))
 
 
+def _rate_differences(positions, free_from, limits):
+    """
+    Yield (order, differences of that order ending at rows free_from ..) for ``limits``.
+
+    The same floats as ``np.diff`` (x[1:] - x[:-1], twice for the second order), from one
+    subtraction for both orders: np.diff's Python wrapper was a third of the check's cost,
+    and the check runs 5-10 times per call (module docstring: the limits-on p99).
+    """
+    first = positions[free_from - 1:] - positions[free_from - 2:-1]
+    for order in limits:
+        yield order, first[1:] if order == 1 else first[1:] - first[:-1]
+
+
 def _rate_excess_rows(positions, free_from, limits, room):
     """Return a (rows, J) mask: differences ending at that row exceed ``room`` (per order)."""
     num_rows, num_joints = positions.shape
     over = np.zeros((num_rows, num_joints), dtype=bool)
-    for order, limit in limits.items():
-        differences = np.diff(positions[free_from - order:], n=order, axis=0)
-        over[free_from:] |= np.abs(differences) > room[order]
+    tail = over[free_from:]
+    for order, differences in _rate_differences(positions, free_from, limits):
+        tail |= np.abs(differences) > room[order]
+    return over
+
+
+def _rate_excess_joints(positions, free_from, limits, room) -> np.ndarray:
+    """Return (J,) bool: ``_rate_excess_rows(...).any(axis=0)`` without the (rows, J) mask."""
+    over = np.zeros(positions.shape[1], dtype=bool)
+    for order, differences in _rate_differences(positions, free_from, limits):
+        over |= np.abs(differences).max(axis=0) > room[order]
     return over
 
 
@@ -1280,7 +1320,8 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
     return eps if ok.all() else None
 
 
-def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, joints=None):
+def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, joints=None,
+                   room=None):
     """
     Return (eps (N, J) near ``eps_free``, ok (J,)): ok where eps meets the box and the limits.
 
@@ -1291,11 +1332,15 @@ def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, j
     ends two unchanged rows after the last violation. The limits are met with a margin of
     ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross them; the result is
     checked as the tests check it. A joint where some interval is empty (greedy clamping found
-    no way through) keeps ``eps_free`` projected onto the box, and its ok is False.
+    no way through) keeps ``eps_free`` projected onto the box, and its ok is False. ``room``
+    is ``_repair_room(limits)`` where the caller has it already.
     """
     eps = np.zeros_like(x_ref)
     eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
-    room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
+    if not limits:      # the projection alone (the joints without limits)
+        return eps, np.ones(x_ref.shape[1], dtype=bool)
+    if room is None:
+        room = _repair_room(limits)
     over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
     repaired = over.any(axis=0)
     if joints is not None:
@@ -1310,8 +1355,13 @@ def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, j
                                           upper_free,
                                           None if step is None else float(step[joint]),
                                           None if second is None else float(second[joint]))
-    ok = ~failed & ~_rate_excess_rows(x_ref + eps, free_from, limits, limits).any(axis=0)
+    ok = ~failed & ~_rate_excess_joints(x_ref + eps, free_from, limits, limits)
     return eps, ok
+
+
+def _repair_room(limits) -> dict:
+    """Return the limits less ``REPAIR_MARGIN_RAD`` (not below 0): what a repair aims for."""
+    return {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
 
 
 def _repair_joint(x_ref, free_from, eps, joint, rows, lower_free, upper_free, joint_step,
@@ -1372,6 +1422,7 @@ class _RateCandidates:
         self._x_ref, self._free_from = x_ref, free_from
         self._lower, self._upper = lower_free, upper_free
         self._limits = limits
+        self._room = _repair_room(limits)
         num_joints = x_ref.shape[1]
         self.eps = np.zeros_like(x_ref)
         self.jerk = np.full(num_joints, np.inf)
@@ -1388,7 +1439,7 @@ class _RateCandidates:
     def repair(self, eps_free: np.ndarray, joints: np.ndarray) -> np.ndarray:
         """Offer eps_free (n, J), repaired on ``joints``; return where the repair met them."""
         eps, ok = _repair_joints(self._x_ref, self._free_from, eps_free, self._lower,
-                                 self._upper, self._limits, joints)
+                                 self._upper, self._limits, joints, self._room)
         self.take(eps, ok & joints)
         return ok & joints
 
