@@ -966,7 +966,8 @@ class JerkSmoother:
         # that joint loses its limits at once; the joints are independent, so the others keep
         # theirs (review Q4; see the module docstring).
         dropped = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
-        kept_limits = {order: np.where(dropped, np.inf, limit) for order, limit in limits.items()}
+        kept_limits = ({order: np.where(dropped, np.inf, limit) for order, limit in limits.items()}
+                       if dropped.any() else limits)
         # The box-only optimum first: where it meets the limits it is the rate-limited optimum
         # too (constraints it satisfies cannot change it), with the box path's certificate;
         # the rate path's round and repair left up to 5 % there (module docstring). Joints
@@ -994,7 +995,7 @@ class JerkSmoother:
                                      box.gap_bound)
         iterations = box.iterations
         kept = ~dropped
-        candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits)
+        candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits, room)
         # The box answer's joints that already meet their limits are candidates as they are.
         # A joint without limits takes the least jerky box point at hand: the box answer or a
         # projected iterate of the rate-limited problem, whose bounds do not bind on it (the
@@ -1310,7 +1311,10 @@ def _rate_excess_joints(positions, free_from, limits, room) -> np.ndarray:
     """Return (J,) bool: ``_rate_excess_rows(...).any(axis=0)`` without the (rows, J) mask."""
     over = np.zeros(positions.shape[1], dtype=bool)
     for order, differences in _rate_differences(positions, free_from, limits):
-        over |= np.abs(differences).max(axis=0) > room[order]
+        excess = np.abs(differences) > room[order]
+        # Most checks pass: one flat any() then, the per-joint reduction only on an excess.
+        if excess.any():
+            over |= excess.any(axis=0)
     return over
 
 
@@ -1418,11 +1422,11 @@ class _RateCandidates:
     therefore never jerkier, joint by joint, than any candidate it was offered.
     """
 
-    def __init__(self, x_ref, free_from, lower_free, upper_free, limits):
+    def __init__(self, x_ref, free_from, lower_free, upper_free, limits, room=None):
         self._x_ref, self._free_from = x_ref, free_from
         self._lower, self._upper = lower_free, upper_free
         self._limits = limits
-        self._room = _repair_room(limits)
+        self._room = _repair_room(limits) if room is None else room
         num_joints = x_ref.shape[1]
         self.eps = np.zeros_like(x_ref)
         self.jerk = np.full(num_joints, np.inf)
@@ -1432,8 +1436,9 @@ class _RateCandidates:
         """Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already."""
         jerk = _joint_jerk(self._x_ref + eps)
         better = joints & (jerk < self.jerk)
-        self.eps[:, better] = eps[:, better]
-        self.jerk[better] = jerk[better]
+        # copyto with a (J,) mask broadcast over the rows: a third of boolean column indexing.
+        np.copyto(self.eps, eps, where=better)
+        np.copyto(self.jerk, jerk, where=better)
         self.found |= better
 
     def repair(self, eps_free: np.ndarray, joints: np.ndarray) -> np.ndarray:
