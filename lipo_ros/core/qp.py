@@ -1345,20 +1345,27 @@ def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, j
         return eps, np.ones(x_ref.shape[1], dtype=bool)
     if room is None:
         room = _repair_room(limits)
-    over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
+    positions = x_ref + eps
+    over = _rate_excess_rows(positions, free_from, limits, room)
     repaired = over.any(axis=0)
     if joints is not None:
         repaired &= joints
     step, second = room.get(1), room.get(2)
     failed = np.zeros(x_ref.shape[1], dtype=bool)
-    for joint in np.flatnonzero(repaired):
-        # One joint at a time in Python floats: a few tens of rows, where numpy's per-call
-        # cost on 7-element rows made a repair 0.1-0.45 ms.
-        failed[joint] = not _repair_joint(x_ref, free_from, eps, joint,
-                                          np.flatnonzero(over[:, joint]), lower_free,
-                                          upper_free,
-                                          None if step is None else float(step[joint]),
-                                          None if second is None else float(second[joint]))
+    if repaired.any():
+        # The box in positions, for every joint at once (three numpy calls per repaired
+        # joint fewer; module docstring: the limits-on p99).
+        low_box = (x_ref[free_from:] + lower_free).T
+        high_box = (x_ref[free_from:] + upper_free).T
+        for joint in np.flatnonzero(repaired):
+            # One joint at a time in Python floats: a few tens of rows, where numpy's
+            # per-call cost on 7-element rows made a repair 0.1-0.45 ms.
+            failed[joint] = not _repair_joint(
+                x_ref, free_from, eps, joint, np.flatnonzero(over[:, joint]), lower_free,
+                upper_free, None if step is None else float(step[joint]),
+                None if second is None else float(second[joint]),
+                (positions[:, joint].tolist(), low_box[joint].tolist(),
+                 high_box[joint].tolist()))
     ok = ~failed & ~_rate_excess_joints(x_ref + eps, free_from, limits, limits)
     return eps, ok
 
@@ -1369,16 +1376,15 @@ def _repair_room(limits) -> dict:
 
 
 def _repair_joint(x_ref, free_from, eps, joint, rows, lower_free, upper_free, joint_step,
-                  joint_second) -> bool:
+                  joint_second, lists) -> bool:
     """
     Clamp one joint of eps in place from its excess ``rows`` on (``_repair_joints``).
 
-    False, and eps left as it was, where some interval is empty.
+    False, and eps left as it was, where some interval is empty. ``lists``: the joint's
+    positions (x_ref + eps, all rows) and its box in positions (free rows), as Python lists.
     """
     num_rows = x_ref.shape[0]
-    x = (x_ref[:, joint] + eps[:, joint]).tolist()
-    low_box = (x_ref[free_from:, joint] + lower_free[:, joint]).tolist()
-    high_box = (x_ref[free_from:, joint] + upper_free[:, joint]).tolist()
+    x, low_box, high_box = lists
     last_violation = int(rows[-1])
     unchanged = 0
     for row in range(int(rows[0]), num_rows):
