@@ -1257,11 +1257,11 @@ def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -
     # Reachable from the frozen samples: the velocity j steps on is within v_0 +- j a.
     growth = np.arange(1.0, low.shape[0])[:, None] * second
     tolerance = UNREACHABLE_TOLERANCE_RAD
-    unreachable = ((position_low[1:] - last
-                    > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance).any(axis=0)
-                   | (position_high[1:] - last
-                      < np.maximum(velocity - growth, -speed).cumsum(axis=0)
-                      - tolerance).any(axis=0))
+    unreachable = (_columns_any(position_low[1:] - last
+                                > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance)
+                   | _columns_any(position_high[1:] - last
+                                  < np.maximum(velocity - growth, -speed).cumsum(axis=0)
+                                  - tolerance))
     if step is None:
         return unreachable | _pairwise_unreachable(velocity_low, velocity_high, second)
     pairwise = _pairwise_unreachable(low, high, np.concatenate([step, second]))
@@ -1280,8 +1280,15 @@ def _pairwise_unreachable(low, high, step) -> np.ndarray:
     reach = np.arange(float(low.shape[0]))[:, None] * step
     lowest_high = np.minimum.accumulate(high - reach, axis=0)
     highest_low = np.maximum.accumulate(low + reach, axis=0)
-    return ((low - reach > lowest_high + tolerance).any(axis=0)
-            | (high + reach < highest_low - tolerance).any(axis=0))
+    return (_columns_any(low - reach > lowest_high + tolerance)
+            | _columns_any(high + reach < highest_low - tolerance))
+
+
+def _columns_any(mask: np.ndarray) -> np.ndarray:
+    """Return ``mask.any(axis=0)``; a flat any() first (the usual all-False case: half the cost)."""
+    if mask.any():
+        return mask.any(axis=0)
+    return np.zeros(mask.shape[1], dtype=bool)
 
 
 def _rate_differences(positions, free_from, limits):
@@ -1311,10 +1318,8 @@ def _rate_excess_joints(positions, free_from, limits, room) -> np.ndarray:
     """Return (J,) bool: ``_rate_excess_rows(...).any(axis=0)`` without the (rows, J) mask."""
     over = np.zeros(positions.shape[1], dtype=bool)
     for order, differences in _rate_differences(positions, free_from, limits):
-        excess = np.abs(differences) > room[order]
         # Most checks pass: one flat any() then, the per-joint reduction only on an excess.
-        if excess.any():
-            over |= excess.any(axis=0)
+        over |= _columns_any(np.abs(differences) > room[order])
     return over
 
 
