@@ -1002,8 +1002,10 @@ class JerkSmoother:
         # same box QP for that joint: no second box solve for it; its plan is tracked within
         # the limits downstream anyway).
         iterates = []       # (n, J) each; the joints without limits choose among them
+        box_jerk = None
         if not box.used_fallback:
-            candidates.take(box.eps, kept & ~box_excess)
+            box_jerk = _joint_jerk(x_ref + box.eps)
+            candidates.take(box.eps, kept & ~box_excess, box_jerk)
             # With a joint's limits dropped up front, the other joints take the box answer
             # repaired where that meets their limits: no rate-limited round (its cost on a
             # quarter of bench_qp's limits-on QPs was the p99; the answer is reported without
@@ -1106,9 +1108,18 @@ class JerkSmoother:
             # are dropped, and it takes the best box point at hand.
             every_joint = np.ones(num_joints, dtype=bool)
             unlimited = _RateCandidates(x_ref, free_from, lower_free, upper_free, {})
-            unlimited.take(box.eps, every_joint)
+            unlimited.take(box.eps, every_joint, box_jerk)
+            projections = {id(iterate): (projected, jerk)
+                           for iterate, projected, jerk in candidates.projections}
             for iterate in iterates:
-                unlimited.repair(iterate, every_joint)      # (projected onto the box)
+                if id(iterate) in projections:
+                    # The projection pull() evaluated: the same point, the same jerk.
+                    projected, jerk = projections[id(iterate)]
+                    point = np.zeros_like(x_ref)
+                    point[free_from:] = projected
+                    unlimited.take(point, every_joint, jerk)
+                else:
+                    unlimited.repair(iterate, every_joint)      # (projected onto the box)
             if dropped.all() and cut_short and self._time_left(start, 1.0):
                 # No joint kept its limits: the box-only answer with all its rounds (within
                 # what is left of the budget), as where they are dropped up front.
@@ -1442,10 +1453,18 @@ class _RateCandidates:
         self.eps = np.zeros_like(x_ref)
         self.jerk = np.full(num_joints, np.inf)
         self.found = np.zeros(num_joints, dtype=bool)
+        # (iterate, its projection onto the box (n, J), the projection's _joint_jerk) per
+        # pull: the joints without limits choose among the same points (no second jerk).
+        self.projections = []
 
-    def take(self, eps: np.ndarray, joints: np.ndarray) -> None:
-        """Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already."""
-        jerk = _joint_jerk(self._x_ref + eps)
+    def take(self, eps: np.ndarray, joints: np.ndarray, jerk=None) -> None:
+        """
+        Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already.
+
+        ``jerk``: ``_joint_jerk(x_ref + eps)`` where the caller has it.
+        """
+        if jerk is None:
+            jerk = _joint_jerk(self._x_ref + eps)
         better = joints & (jerk < self.jerk)
         # copyto with a (J,) mask broadcast over the rows: a third of boolean column indexing.
         np.copyto(self.eps, eps, where=better)
@@ -1476,7 +1495,9 @@ class _RateCandidates:
         projected = np.minimum(np.maximum(iterate, self._lower), self._upper)
         positions = self._x_ref.copy()
         positions[self._free_from:] += projected
-        target = (1.0 + RATE_REPAIR_TOLERANCE) * float(_joint_jerk(positions)[joints].sum())
+        jerk = _joint_jerk(positions)
+        self.projections.append((iterate, projected, jerk))
+        target = (1.0 + RATE_REPAIR_TOLERANCE) * float(jerk[joints].sum())
         if float(self.jerk[joints].sum()) <= target:
             return True
         anchor = self.eps[self._free_from:].copy()
