@@ -1296,7 +1296,7 @@ def _pairwise_unreachable(low, high, step) -> np.ndarray:
 
 
 def _columns_any(mask: np.ndarray) -> np.ndarray:
-    """Return ``mask.any(axis=0)``; a flat any() first (the usual all-False case: half the cost)."""
+    """Return ``mask.any(axis=0)``, a flat any() first (half the cost where all is False)."""
     if mask.any():
         return mask.any(axis=0)
     return np.zeros(mask.shape[1], dtype=bool)
