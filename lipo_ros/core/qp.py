@@ -287,6 +287,42 @@ limit somewhere, by a little), at the default 20 ms budget:
   0.79 / 0.91 / 0.90 against 0.75 / 0.83 / 0.83 ms, max gap 0.28 / 0.42 / 0.21 % against
   0.28 / 0.42 / 0.26 %, fallbacks 0, limit excess 0 (and in those runs 'dropped' counts the
   QPs with any joint dropped: 77 / 77 / 84 against 78 / 77 / 85).
+* The limits-on p99 (issue 13 item 3, 2026-12-18 evening). Where it comes from (bench_qp's
+  limits-on instances, seeds 0-2, each QP's best of 3 solves in thread CPU time, phases timed
+  with perf_counter): the stream p99 is the 3rd slowest of 300 QPs, and the slowest 5-8 % are
+  the QPs whose box answer breaks a limit, so that a rate-limited round follows the box round
+  (61 of 900); the slowest of those are partial drops (a joint's limits dropped up front: the
+  box round, the box answer's repair, the rate-limited round, the iterate's and the
+  reference's repairs). Such a call took about 1.8-2.2 ms: OSQP 0.9 ms (box round 0.34 ms,
+  rate-limited round 0.44-0.50 ms: 34 iterations at 8 / 11.5 us plus about 55 us of fixed cost
+  per solve, the data update included) and 0.9-1.0 ms of Python, spread over about 250 numpy
+  calls of 2-5 us each on (45, 7) arrays: the relaxations 0.13 ms, the certificate 0.08, each
+  repair 0.06-0.15, the candidates' bookkeeping, the limit checks (5-10 per call), the bounds.
+  No phase dominates, so the Python was cut by number of calls, every change leaving every
+  answer bit for bit the same (checked on the 900 QPs against the previous code; answers
+  differ only where the budget cuts rounds, i.e. with the machine's timing): the rate-limit
+  checks take both orders from one subtraction (np.diff's wrapper was a third of a check) and
+  reduce per joint only where a flat any() found an excess (``_columns_any``; the relaxations
+  too); OSQP's bounds of the rate-limited problem are written in place (the wide bounds only
+  where a joint is dropped); the limits are checked with two reductions (30-55 us before) and
+  the box path does not check the inputs again; the candidates keep their answers with
+  ``np.copyto`` (boolean column indexing cost 3x), share the repair margin, and the repair
+  takes every joint's box as lists from one call; the joints without limits choose among the
+  box answer and the projections ``pull`` evaluated already (their jerk not computed twice).
+  Measured and not taken: warm-starting the rate-limited round from the box round's iterate
+  (its x and the box rows' duals, the difference rows' at zero): at 34 iterations the worst
+  gap fell (seeds 0 / 1 / 2 / 3 / 5: 0.19 / 0.29 / 0.18 / 0.83 / 0.17 % against 0.28 / 0.42 /
+  0.21 / 0.85 / 0.32 %) at the same time per call; with 24 iterations (0.16 ms less on those
+  QPs) 1.14 % and 1.77 % on seeds 0 and 5 (thin corridors), with 30 (0.05 ms less) 0.20 /
+  0.21 % on seeds 0 / 5 but one QP more with a joint's limits dropped; not taken for lack of
+  time to re-check the tests on changed answers (a way to better gaps, not to the p99).
+  Skipping the box round where the reference breaks a limit by much (to go straight to the
+  rate-limited round): no threshold predicts that the box answer breaks one (references over
+  1.5x / 2x a limit: the box answer met the limits on 277 of 314 / 17 of 22, seeds 0-2).
+  Review3's Q-b (seed 5 at 150 instances, instance 19, 1.10 %) is a thin corridor on one
+  joint: its iterate's repair and the three pulls fail in the first round, a rescue round's
+  repair reaches 1.026x that joint's optimum; the warm start leaves 1.09-1.10 %: not fixed.
+  Side by side: see the README's Benchmarks section (per-joint rate limits) for the runs.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
