@@ -322,7 +322,11 @@ limit somewhere, by a little), at the default 20 ms budget:
   Review3's Q-b (seed 5 at 150 instances, instance 19, 1.10 %) is a thin corridor on one
   joint: its iterate's repair and the three pulls fail in the first round, a rescue round's
   repair reaches 1.026x that joint's optimum; the warm start leaves 1.09-1.10 %: not fixed.
-  Side by side: see the README's Benchmarks section (per-joint rate limits) for the runs.
+  Side by side with main's code (bench_qp ``--limits-only``, 300 QPs, seeds 0-2, four runs
+  each, load average 2-4.5 from other jobs): stream CPU p99 1.80-2.49 against 2.01-2.66 ms
+  (lower in 12 of 12 runs, by 0.04-0.32 ms), median 0.81-1.18 against 0.87-1.19 ms, the same
+  answers (fallbacks 0, limit excess 0, max gap 0.21-0.42 %, dropped 77-84); <= 2 ms in CPU
+  time in 4 of 12 runs against 0 (README, Benchmarks: per-joint rate limits).
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
