@@ -287,6 +287,46 @@ limit somewhere, by a little), at the default 20 ms budget:
   0.79 / 0.91 / 0.90 against 0.75 / 0.83 / 0.83 ms, max gap 0.28 / 0.42 / 0.21 % against
   0.28 / 0.42 / 0.26 %, fallbacks 0, limit excess 0 (and in those runs 'dropped' counts the
   QPs with any joint dropped: 77 / 77 / 84 against 78 / 77 / 85).
+* The limits-on p99 (issue 13 item 3, 2026-12-18 evening). Where it comes from (bench_qp's
+  limits-on instances, seeds 0-2, each QP's best of 3 solves in thread CPU time, phases timed
+  with perf_counter): the stream p99 is the 3rd slowest of 300 QPs, and the slowest 5-8 % are
+  the QPs whose box answer breaks a limit, so that a rate-limited round follows the box round
+  (61 of 900); the slowest of those are partial drops (a joint's limits dropped up front: the
+  box round, the box answer's repair, the rate-limited round, the iterate's and the
+  reference's repairs). Such a call took about 1.8-2.2 ms: OSQP 0.9 ms (box round 0.34 ms,
+  rate-limited round 0.44-0.50 ms: 34 iterations at 8 / 11.5 us plus about 55 us of fixed cost
+  per solve, the data update included) and 0.9-1.0 ms of Python, spread over about 250 numpy
+  calls of 2-5 us each on (45, 7) arrays: the relaxations 0.13 ms, the certificate 0.08, each
+  repair 0.06-0.15, the candidates' bookkeeping, the limit checks (5-10 per call), the bounds.
+  No phase dominates, so the Python was cut by number of calls, every change leaving every
+  answer bit for bit the same (checked on the 900 QPs against the previous code; answers
+  differ only where the budget cuts rounds, i.e. with the machine's timing): the rate-limit
+  checks take both orders from one subtraction (np.diff's wrapper was a third of a check) and
+  reduce per joint only where a flat any() found an excess (``_columns_any``; the relaxations
+  too); OSQP's bounds of the rate-limited problem are written in place (the wide bounds only
+  where a joint is dropped); the limits are checked with two reductions (30-55 us before) and
+  the box path does not check the inputs again; the candidates keep their answers with
+  ``np.copyto`` (boolean column indexing cost 3x), share the repair margin, and the repair
+  takes every joint's box as lists from one call; the joints without limits choose among the
+  box answer and the projections ``pull`` evaluated already (their jerk not computed twice).
+  Measured and not taken: warm-starting the rate-limited round from the box round's iterate
+  (its x and the box rows' duals, the difference rows' at zero): at 34 iterations the worst
+  gap fell (seeds 0 / 1 / 2 / 3 / 5: 0.19 / 0.29 / 0.18 / 0.83 / 0.17 % against 0.28 / 0.42 /
+  0.21 / 0.85 / 0.32 %) at the same time per call; with 24 iterations (0.16 ms less on those
+  QPs) 1.14 % and 1.77 % on seeds 0 and 5 (thin corridors), with 30 (0.05 ms less) 0.20 /
+  0.21 % on seeds 0 / 5 but one QP more with a joint's limits dropped; not taken for lack of
+  time to re-check the tests on changed answers (a way to better gaps, not to the p99).
+  Skipping the box round where the reference breaks a limit by much (to go straight to the
+  rate-limited round): no threshold predicts that the box answer breaks one (references over
+  1.5x / 2x a limit: the box answer met the limits on 277 of 314 / 17 of 22, seeds 0-2).
+  Review3's Q-b (seed 5 at 150 instances, instance 19, 1.10 %) is a thin corridor on one
+  joint: its iterate's repair and the three pulls fail in the first round, a rescue round's
+  repair reaches 1.026x that joint's optimum; the warm start leaves 1.09-1.10 %: not fixed.
+  Side by side with main's code (bench_qp ``--limits-only``, 300 QPs, seeds 0-2, four runs
+  each, load average 2-4.5 from other jobs): stream CPU p99 1.80-2.49 against 2.01-2.66 ms
+  (lower in 12 of 12 runs, by 0.04-0.32 ms), median 0.81-1.18 against 0.87-1.19 ms, the same
+  answers (fallbacks 0, limit excess 0, max gap 0.21-0.42 %, dropped 77-84); <= 2 ms in CPU
+  time in 4 of 12 runs against 0 (README, Benchmarks: per-joint rate limits).
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
@@ -778,17 +818,22 @@ class JerkSmoother:
         """
         return self._solve_box(x_ref, free_from, eps_lower, eps_upper)[0]
 
-    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None, start=None):
+    def _solve_box(self, x_ref, free_from, eps_lower, eps_upper, keep_going=None, start=None,
+                   checked=False):
         """
         Solve the box-only problem (``solve``): return the result and its ``_GapCertificate``.
 
         After each uncertified round ``keep_going`` gets the best projected eps so far (N, J);
         False stops the rounds there (the answer is then the best iterate, as at the budget).
         ``start`` is when the time budget started (default: now). The certificate is None
-        where there was nothing to certify or no round ran.
+        where there was nothing to certify or no round ran. ``checked``: the arrays come from
+        ``_validated`` already (``solve_rate_limited``), so they are not checked again.
         """
         start = time.perf_counter() if start is None else start
-        x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
+        if checked:
+            lower, upper = eps_lower, eps_upper
+        else:
+            x_ref, lower, upper = _validated(x_ref, free_from, eps_lower, eps_upper)
         free_from = int(free_from)
         num_rows, num_joints = x_ref.shape
         num_free = num_rows - free_from
@@ -961,27 +1006,28 @@ class JerkSmoother:
         # that joint loses its limits at once; the joints are independent, so the others keep
         # theirs (review Q4; see the module docstring).
         dropped = _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits)
-        kept_limits = {order: np.where(dropped, np.inf, limit) for order, limit in limits.items()}
+        kept_limits = ({order: np.where(dropped, np.inf, limit) for order, limit in limits.items()}
+                       if dropped.any() else limits)
         # The box-only optimum first: where it meets the limits it is the rate-limited optimum
         # too (constraints it satisfies cannot change it), with the box path's certificate;
         # the rate path's round and repair left up to 5 % there (module docstring). Joints
         # without limits take it as it is.
         # Checked with the repair's margin, so that rounding in x_ref + eps cannot cross a limit.
-        room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0)
-                for order, limit in kept_limits.items()}
+        room = _repair_room(kept_limits)
         cut_short = []
 
         def meets_limits(box_eps):
             # Where an uncertified round's answer already breaks the limits, more box rounds
             # are wasted on the rate-limited path (module docstring: CPU p99).
-            if _rate_excess_rows(x_ref + box_eps, free_from, kept_limits, room).any():
+            if _rate_excess_joints(x_ref + box_eps, free_from, kept_limits, room).any():
                 cut_short.append(True)
                 return False
             return True
 
         box, box_certificate = self._solve_box(x_ref, free_from, lower, upper,
-                                               None if dropped.all() else meets_limits, start)
-        box_excess = _rate_excess_rows(x_ref + box.eps, free_from, kept_limits, room).any(axis=0)
+                                               None if dropped.all() else meets_limits, start,
+                                               checked=True)
+        box_excess = _rate_excess_joints(x_ref + box.eps, free_from, kept_limits, room)
         if dropped.all() or (box.status == 'solved' and not box_excess.any()):
             if box.used_fallback:
                 return box
@@ -989,15 +1035,17 @@ class JerkSmoother:
                                      box.gap_bound)
         iterations = box.iterations
         kept = ~dropped
-        candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits)
+        candidates = _RateCandidates(x_ref, free_from, lower_free, upper_free, kept_limits, room)
         # The box answer's joints that already meet their limits are candidates as they are.
         # A joint without limits takes the least jerky box point at hand: the box answer or a
         # projected iterate of the rate-limited problem, whose bounds do not bind on it (the
         # same box QP for that joint: no second box solve for it; its plan is tracked within
         # the limits downstream anyway).
         iterates = []       # (n, J) each; the joints without limits choose among them
+        box_jerk = None
         if not box.used_fallback:
-            candidates.take(box.eps, kept & ~box_excess)
+            box_jerk = _joint_jerk(x_ref + box.eps)
+            candidates.take(box.eps, kept & ~box_excess, box_jerk)
             # With a joint's limits dropped up front, the other joints take the box answer
             # repaired where that meets their limits: no rate-limited round (its cost on a
             # quarter of bench_qp's limits-on QPs was the p99; the answer is reported without
@@ -1014,17 +1062,28 @@ class JerkSmoother:
         reference_repaired = ran = False
         if half_width > 0.0:
             scale = 1.0 / half_width
-            lows, highs = [lower_free.ravel() * scale], [upper_free.ravel() * scale]
-            for order, limit in sorted(limits.items()):
-                reference = np.diff(x_ref[free_from - order:], n=order, axis=0)
-                # Joints without limits get bounds that no point of the box reaches.
-                wide = (np.abs(reference).max(axis=0) + 1.0
-                        + 2.0 ** order * np.maximum(-lower_free, upper_free).max(axis=0))
-                # OSQP's answer is only near-feasible: a slightly tighter QP leaves the exact
-                # repair below less to do.
-                tight = np.where(dropped, wide, limit * (1.0 - RATE_LIMIT_MARGIN))
-                lows.append(((-tight - reference) * scale).ravel())
-                highs.append(((tight - reference) * scale).ravel())
+            # OSQP's bounds, one (n, J) block per constraint block, written in place (the
+            # list-and-concatenate version took 0.1 ms of the p99 calls; module docstring).
+            size = num_free * num_joints
+            lows = np.empty((1 + len(limits)) * size)
+            highs = np.empty_like(lows)
+            np.multiply(lower_free.ravel(), scale, out=lows[:size])
+            np.multiply(upper_free.ravel(), scale, out=highs[:size])
+            reach = (np.maximum(-lower_free, upper_free).max(axis=0) if dropped.any()
+                     else None)
+            for block, (order, reference) in enumerate(
+                    _rate_differences(x_ref, free_from, sorted(limits)), 1):
+                tight = limits[order] * (1.0 - RATE_LIMIT_MARGIN)
+                if reach is not None:
+                    # Joints without limits get bounds that no point of the box reaches.
+                    wide = np.abs(reference).max(axis=0) + 1.0 + 2.0 ** order * reach
+                    # OSQP's answer is only near-feasible: a slightly tighter QP leaves the
+                    # exact repair below less to do.
+                    tight = np.where(dropped, wide, tight)
+                low = lows[block * size:(block + 1) * size].reshape(num_free, num_joints)
+                high = highs[block * size:(block + 1) * size].reshape(num_free, num_joints)
+                np.multiply(np.subtract(-tight, reference, out=low), scale, out=low)
+                np.multiply(np.subtract(tight, reference, out=high), scale, out=high)
             try:
                 problem = self._rate_problem(num_rows, free_from, num_joints,
                                              tuple(sorted(limits)))
@@ -1033,8 +1092,7 @@ class JerkSmoother:
                 problem.set_rho(RATE_LIMITED_RHO_FACTOR * _rho_for(
                     math.sqrt(float(np.vdot(reference_jerk, reference_jerk))
                               / reference_jerk.size) * scale))
-                problem.load(data[:num_free].ravel() * scale, np.concatenate(lows),
-                             np.concatenate(highs))
+                problem.load(data[:num_free].ravel() * scale, lows, highs)
                 for round_index in range(RATE_LIMITED_MAX_ROUNDS + RATE_RESCUE_ROUNDS):
                     round_start = time.perf_counter()
                     # The first round has OSQP's whole budget, as the box path's first (what
@@ -1090,14 +1148,23 @@ class JerkSmoother:
             # are dropped, and it takes the best box point at hand.
             every_joint = np.ones(num_joints, dtype=bool)
             unlimited = _RateCandidates(x_ref, free_from, lower_free, upper_free, {})
-            unlimited.take(box.eps, every_joint)
+            unlimited.take(box.eps, every_joint, box_jerk)
+            projections = {id(iterate): (projected, jerk)
+                           for iterate, projected, jerk in candidates.projections}
             for iterate in iterates:
-                unlimited.repair(iterate, every_joint)      # (projected onto the box)
+                if id(iterate) in projections:
+                    # The projection pull() evaluated: the same point, the same jerk.
+                    projected, jerk = projections[id(iterate)]
+                    point = np.zeros_like(x_ref)
+                    point[free_from:] = projected
+                    unlimited.take(point, every_joint, jerk)
+                else:
+                    unlimited.repair(iterate, every_joint)      # (projected onto the box)
             if dropped.all() and cut_short and self._time_left(start, 1.0):
                 # No joint kept its limits: the box-only answer with all its rounds (within
                 # what is left of the budget), as where they are dropped up front.
                 full, full_certificate = self._solve_box(x_ref, free_from, lower, upper,
-                                                         None, start)
+                                                         None, start, checked=True)
                 if not full.used_fallback or box.used_fallback:
                     # Its rounds replace the cut-short ones in the count (the same problem).
                     iterations += full.iterations - box.iterations
@@ -1195,8 +1262,12 @@ def _validated_limits(num_joints, max_step_change, max_second_difference) -> dic
                                (2, 'max_second_difference', max_second_difference)):
         if limit is None:
             continue
-        limit = np.broadcast_to(np.asarray(limit, dtype=float), (num_joints,))
-        if not (np.all(np.isfinite(limit)) and np.all(limit >= 0.0)):
+        limit = np.asarray(limit, dtype=float)
+        if limit.shape != (num_joints,):
+            limit = np.broadcast_to(limit, (num_joints,))
+        # min() and max() are NaN where an element is, and NaN fails both comparisons: two
+        # reductions instead of broadcast_to, isfinite and two all() (30-55 us a call).
+        if limit.size and not (float(limit.min()) >= 0.0 and float(limit.max()) < math.inf):
             raise ValueError(f'{name} must be finite and >= 0, got {limit}')
         limits[order] = limit
     return limits
@@ -1237,11 +1308,11 @@ def _rate_limits_unreachable(x_ref, free_from, lower_free, upper_free, limits) -
     # Reachable from the frozen samples: the velocity j steps on is within v_0 +- j a.
     growth = np.arange(1.0, low.shape[0])[:, None] * second
     tolerance = UNREACHABLE_TOLERANCE_RAD
-    unreachable = ((position_low[1:] - last
-                    > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance).any(axis=0)
-                   | (position_high[1:] - last
-                      < np.maximum(velocity - growth, -speed).cumsum(axis=0)
-                      - tolerance).any(axis=0))
+    unreachable = (_columns_any(position_low[1:] - last
+                                > np.minimum(velocity + growth, speed).cumsum(axis=0) + tolerance)
+                   | _columns_any(position_high[1:] - last
+                                  < np.maximum(velocity - growth, -speed).cumsum(axis=0)
+                                  - tolerance))
     if step is None:
         return unreachable | _pairwise_unreachable(velocity_low, velocity_high, second)
     pairwise = _pairwise_unreachable(low, high, np.concatenate([step, second]))
@@ -1260,17 +1331,46 @@ def _pairwise_unreachable(low, high, step) -> np.ndarray:
     reach = np.arange(float(low.shape[0]))[:, None] * step
     lowest_high = np.minimum.accumulate(high - reach, axis=0)
     highest_low = np.maximum.accumulate(low + reach, axis=0)
-    return ((low - reach > lowest_high + tolerance).any(axis=0)
-            | (high + reach < highest_low - tolerance).any(axis=0))
+    return (_columns_any(low - reach > lowest_high + tolerance)
+            | _columns_any(high + reach < highest_low - tolerance))
+
+
+def _columns_any(mask: np.ndarray) -> np.ndarray:
+    """Return ``mask.any(axis=0)``, a flat any() first (half the cost where all is False)."""
+    if mask.any():
+        return mask.any(axis=0)
+    return np.zeros(mask.shape[1], dtype=bool)
+
+
+def _rate_differences(positions, free_from, limits):
+    """
+    Yield (order, differences of that order ending at rows free_from ..) for ``limits``.
+
+    The same floats as ``np.diff`` (x[1:] - x[:-1], twice for the second order), from one
+    subtraction for both orders: np.diff's Python wrapper was a third of the check's cost,
+    and the check runs 5-10 times per call (module docstring: the limits-on p99).
+    """
+    first = positions[free_from - 1:] - positions[free_from - 2:-1]
+    for order in limits:
+        yield order, first[1:] if order == 1 else first[1:] - first[:-1]
 
 
 def _rate_excess_rows(positions, free_from, limits, room):
     """Return a (rows, J) mask: differences ending at that row exceed ``room`` (per order)."""
     num_rows, num_joints = positions.shape
     over = np.zeros((num_rows, num_joints), dtype=bool)
-    for order, limit in limits.items():
-        differences = np.diff(positions[free_from - order:], n=order, axis=0)
-        over[free_from:] |= np.abs(differences) > room[order]
+    tail = over[free_from:]
+    for order, differences in _rate_differences(positions, free_from, limits):
+        tail |= np.abs(differences) > room[order]
+    return over
+
+
+def _rate_excess_joints(positions, free_from, limits, room) -> np.ndarray:
+    """Return (J,) bool: ``_rate_excess_rows(...).any(axis=0)`` without the (rows, J) mask."""
+    over = np.zeros(positions.shape[1], dtype=bool)
+    for order, differences in _rate_differences(positions, free_from, limits):
+        # Most checks pass: one flat any() then, the per-joint reduction only on an excess.
+        over |= _columns_any(np.abs(differences) > room[order])
     return over
 
 
@@ -1280,7 +1380,8 @@ def _repair_rate_limits(x_ref, free_from, eps_free, lower_free, upper_free, limi
     return eps if ok.all() else None
 
 
-def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, joints=None):
+def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, joints=None,
+                   room=None):
     """
     Return (eps (N, J) near ``eps_free``, ok (J,)): ok where eps meets the box and the limits.
 
@@ -1291,40 +1392,55 @@ def _repair_joints(x_ref, free_from, eps_free, lower_free, upper_free, limits, j
     ends two unchanged rows after the last violation. The limits are met with a margin of
     ``REPAIR_MARGIN_RAD`` so that rounding in ``x_ref + eps`` cannot cross them; the result is
     checked as the tests check it. A joint where some interval is empty (greedy clamping found
-    no way through) keeps ``eps_free`` projected onto the box, and its ok is False.
+    no way through) keeps ``eps_free`` projected onto the box, and its ok is False. ``room``
+    is ``_repair_room(limits)`` where the caller has it already.
     """
     eps = np.zeros_like(x_ref)
     eps[free_from:] = np.minimum(np.maximum(eps_free, lower_free), upper_free)
-    room = {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
-    over = _rate_excess_rows(x_ref + eps, free_from, limits, room)
+    if not limits:      # the projection alone (the joints without limits)
+        return eps, np.ones(x_ref.shape[1], dtype=bool)
+    if room is None:
+        room = _repair_room(limits)
+    positions = x_ref + eps
+    over = _rate_excess_rows(positions, free_from, limits, room)
     repaired = over.any(axis=0)
     if joints is not None:
         repaired &= joints
     step, second = room.get(1), room.get(2)
     failed = np.zeros(x_ref.shape[1], dtype=bool)
-    for joint in np.flatnonzero(repaired):
-        # One joint at a time in Python floats: a few tens of rows, where numpy's per-call
-        # cost on 7-element rows made a repair 0.1-0.45 ms.
-        failed[joint] = not _repair_joint(x_ref, free_from, eps, joint,
-                                          np.flatnonzero(over[:, joint]), lower_free,
-                                          upper_free,
-                                          None if step is None else float(step[joint]),
-                                          None if second is None else float(second[joint]))
-    ok = ~failed & ~_rate_excess_rows(x_ref + eps, free_from, limits, limits).any(axis=0)
+    if repaired.any():
+        # The box in positions, for every joint at once (three numpy calls per repaired
+        # joint fewer; module docstring: the limits-on p99).
+        low_box = (x_ref[free_from:] + lower_free).T
+        high_box = (x_ref[free_from:] + upper_free).T
+        for joint in np.flatnonzero(repaired):
+            # One joint at a time in Python floats: a few tens of rows, where numpy's
+            # per-call cost on 7-element rows made a repair 0.1-0.45 ms.
+            failed[joint] = not _repair_joint(
+                x_ref, free_from, eps, joint, np.flatnonzero(over[:, joint]), lower_free,
+                upper_free, None if step is None else float(step[joint]),
+                None if second is None else float(second[joint]),
+                (positions[:, joint].tolist(), low_box[joint].tolist(),
+                 high_box[joint].tolist()))
+    ok = ~failed & ~_rate_excess_joints(x_ref + eps, free_from, limits, limits)
     return eps, ok
 
 
+def _repair_room(limits) -> dict:
+    """Return the limits less ``REPAIR_MARGIN_RAD`` (not below 0): what a repair aims for."""
+    return {order: np.maximum(limit - REPAIR_MARGIN_RAD, 0.0) for order, limit in limits.items()}
+
+
 def _repair_joint(x_ref, free_from, eps, joint, rows, lower_free, upper_free, joint_step,
-                  joint_second) -> bool:
+                  joint_second, lists) -> bool:
     """
     Clamp one joint of eps in place from its excess ``rows`` on (``_repair_joints``).
 
-    False, and eps left as it was, where some interval is empty.
+    False, and eps left as it was, where some interval is empty. ``lists``: the joint's
+    positions (x_ref + eps, all rows) and its box in positions (free rows), as Python lists.
     """
     num_rows = x_ref.shape[0]
-    x = (x_ref[:, joint] + eps[:, joint]).tolist()
-    low_box = (x_ref[free_from:, joint] + lower_free[:, joint]).tolist()
-    high_box = (x_ref[free_from:, joint] + upper_free[:, joint]).tolist()
+    x, low_box, high_box = lists
     last_violation = int(rows[-1])
     unchanged = 0
     for row in range(int(rows[0]), num_rows):
@@ -1368,27 +1484,37 @@ class _RateCandidates:
     therefore never jerkier, joint by joint, than any candidate it was offered.
     """
 
-    def __init__(self, x_ref, free_from, lower_free, upper_free, limits):
+    def __init__(self, x_ref, free_from, lower_free, upper_free, limits, room=None):
         self._x_ref, self._free_from = x_ref, free_from
         self._lower, self._upper = lower_free, upper_free
         self._limits = limits
+        self._room = _repair_room(limits) if room is None else room
         num_joints = x_ref.shape[1]
         self.eps = np.zeros_like(x_ref)
         self.jerk = np.full(num_joints, np.inf)
         self.found = np.zeros(num_joints, dtype=bool)
+        # (iterate, its projection onto the box (n, J), the projection's _joint_jerk) per
+        # pull: the joints without limits choose among the same points (no second jerk).
+        self.projections = []
 
-    def take(self, eps: np.ndarray, joints: np.ndarray) -> None:
-        """Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already."""
-        jerk = _joint_jerk(self._x_ref + eps)
+    def take(self, eps: np.ndarray, joints: np.ndarray, jerk=None) -> None:
+        """
+        Offer eps (N, J) for ``joints`` (J,) mask, which must meet their limits already.
+
+        ``jerk``: ``_joint_jerk(x_ref + eps)`` where the caller has it.
+        """
+        if jerk is None:
+            jerk = _joint_jerk(self._x_ref + eps)
         better = joints & (jerk < self.jerk)
-        self.eps[:, better] = eps[:, better]
-        self.jerk[better] = jerk[better]
+        # copyto with a (J,) mask broadcast over the rows: a third of boolean column indexing.
+        np.copyto(self.eps, eps, where=better)
+        np.copyto(self.jerk, jerk, where=better)
         self.found |= better
 
     def repair(self, eps_free: np.ndarray, joints: np.ndarray) -> np.ndarray:
         """Offer eps_free (n, J), repaired on ``joints``; return where the repair met them."""
         eps, ok = _repair_joints(self._x_ref, self._free_from, eps_free, self._lower,
-                                 self._upper, self._limits, joints)
+                                 self._upper, self._limits, joints, self._room)
         self.take(eps, ok & joints)
         return ok & joints
 
@@ -1409,7 +1535,9 @@ class _RateCandidates:
         projected = np.minimum(np.maximum(iterate, self._lower), self._upper)
         positions = self._x_ref.copy()
         positions[self._free_from:] += projected
-        target = (1.0 + RATE_REPAIR_TOLERANCE) * float(_joint_jerk(positions)[joints].sum())
+        jerk = _joint_jerk(positions)
+        self.projections.append((iterate, projected, jerk))
+        target = (1.0 + RATE_REPAIR_TOLERANCE) * float(jerk[joints].sum())
         if float(self.jerk[joints].sum()) <= target:
             return True
         anchor = self.eps[self._free_from:].copy()
