@@ -10,14 +10,12 @@ with the exact forward kinematics, in millimetres, at the step where it happens.
 
 import math
 
-import numpy as np
-from numpy.testing import assert_allclose
-import pytest
-
 from lipo_ros.core.kinematics import SerialChain
 from lipo_ros.core.task_space import (largest_scale, MAX_VERTEX_JOINTS, MM_PER_M,
                                       TaskSpaceBound)
-
+import numpy as np
+from numpy.testing import assert_allclose
+import pytest
 from urdf_fixtures import planar_arm_urdf, random_chain_urdf
 
 TOLERANCE_M = 0.05
