@@ -1000,3 +1000,191 @@ def test_the_discrete_braking_speed_is_the_fastest_that_stops_within_the_distanc
     step = 7.5 * dt
     exact = _discrete_braking_speed(step * dt * n * (n + 1.0) / 2.0, np.full(n.size, 7.5), dt)
     np.testing.assert_allclose(exact, n * step, rtol=1e-12, atol=1e-15)
+
+
+# ------------------------------------------------- second timeline run (89b0a24, mutkill2)
+def test_a_timeline_before_reset_is_not_started_and_has_no_plan():
+    # The smoother node waits for a joint state before reset(): until then `started` is what
+    # it checks, and any use of the plan must say that reset comes first.
+    timeline = Timeline(LipoConfig(joint_names=JOINTS))
+    assert timeline.started is False
+    with pytest.raises(RuntimeError, match=r'reset\(t, q\) must be called before use'):
+        timeline.plan
+    with pytest.raises(RuntimeError, match=r'reset\(t, q\) must be called before use'):
+        timeline.tick(0.0)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.started is True
+
+
+def test_holding_is_false_until_a_hold_and_again_after_resume():
+    # /diagnostics publishes `holding` as str(value): it must read False, not None.
+    timeline = Timeline(LipoConfig(joint_names=JOINTS))
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.holding is False
+    timeline.hold(0.5)
+    assert timeline.holding is True
+    timeline.resume(1.0)
+    assert timeline.holding is False
+
+
+@pytest.mark.parametrize('q', [np.zeros(2), np.zeros(4), np.zeros((1, 3)),
+                               [0.0, np.nan, 0.0], [np.inf, 0.0, 0.0]])
+@pytest.mark.parametrize('limits', [{}, {'position_lower_rad': (-1.0,) * 3,
+                                         'position_upper_rad': (1.0,) * 3}])
+def test_reset_rejects_a_position_of_the_wrong_shape_or_not_finite_by_name(q, limits):
+    # A wrong-length joint state or a NaN must not become the plan; the node logs the message.
+    timeline = Timeline(LipoConfig(joint_names=JOINTS, **limits))
+    with pytest.raises(ValueError, match=r'^reset position must be 3 finite values, got '):
+        timeline.reset(0.0, q)
+    assert not timeline.started
+
+
+def follow(config, latencies_s, dt=DT):
+    """Return (timeline, outcomes): line chunks observed every execution horizon, on the grid."""
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    velocity = np.array([0.1, -0.05, 0.02])
+    outcomes = []
+    for index, latency in enumerate(latencies_s):
+        t_obs = index * config.execution_horizon_steps * dt
+        positions = velocity * t_obs + np.outer(np.arange(config.chunk_length_steps) * dt,
+                                                velocity)
+        outcomes.append(timeline.on_chunk(t_obs + latency,
+                                          validate_chunk(positions, t_obs, config)))
+    return timeline, outcomes
+
+
+def test_the_latency_estimate_forgets_chunks_older_than_its_window():
+    # "A high percentile of recent chunk latencies": with a window of 4 and the 100th
+    # percentile, four fast chunks after slow ones bring the estimate (and with it the
+    # request lead time) down to their latency. The outcome reports each chunk's own latency.
+    config = LipoConfig(joint_names=JOINTS, latency_window=4, latency_percentile=100.0)
+    latencies = [0.4, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1, 0.1]
+    timeline, outcomes = follow(config, latencies)
+    for outcome, latency in zip(outcomes, latencies):
+        assert outcome.latency_s == pytest.approx(latency, abs=1e-12)
+    assert timeline.latency.estimate_s == pytest.approx(0.1, abs=1e-12)
+    assert timeline.latency.num_samples == 4
+
+
+@pytest.mark.parametrize('rate_hz', [10.0, 30.0, 50.0])
+@pytest.mark.parametrize('latency_steps', [3, 6, 11])
+def test_a_whole_step_latency_gets_the_smallest_window_that_covers_it(rate_hz, latency_steps):
+    # Timing model: the window is ceil((latency + lookahead + lead) / dt) + 1 steps. A
+    # latency plus horizon of exactly k steps (a simulated policy answering on its grid)
+    # has sampled k steps, so the window is k + 1, not k + 2 (float rounding of k dt counts
+    # as k: GRID_TOLERANCE_S). The same at a hold: it stops right after step k.
+    dt = 1.0 / rate_hz
+    config = LipoConfig(joint_names=JOINTS, action_period_s=dt, commit_lookahead_s=2 * dt,
+                        command_lead_s=0.0, delay_steps=2, blend_end_steps=6)
+    _, outcomes = follow(config, [latency_steps * dt] * 3, dt=dt)
+    for outcome in outcomes:
+        assert outcome.delay_steps == latency_steps + 2 + SWITCH_SUPPORT_STEPS
+
+
+def test_a_gap_needing_a_whole_number_of_steps_gets_a_zone_of_that_many():
+    # _transition_blend_end: a gap whose minimum-jerk duration is exactly k steps (to float
+    # rounding) is closed in k steps, not k + 1; at k = the usable rest of the chunk it is
+    # still accepted.
+    from lipo_ros.core.plan import MIN_JERK_PEAK_VELOCITY, RATE_MARGIN
+    timeline, config, chunk, t_obs = _offset_chunk(0.0)
+    delay = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config)).delay_steps
+    velocity, _ = timeline.transition_limits()
+    for zone in (20, 27, 50 - 2 - delay):
+        gap = zone * DT * RATE_MARGIN * velocity[0] / MIN_JERK_PEAK_VELOCITY
+        timeline, config, chunk, t_obs = _offset_chunk(gap)
+        outcome = timeline.on_chunk(t_obs + 0.05, validate_chunk(chunk, t_obs, config))
+        assert (outcome.delay_steps, outcome.blend_end_steps) == (delay, delay + zone)
+
+
+def test_a_configured_blend_shorter_than_the_minimum_is_kept_where_the_chunk_holds_it():
+    # blend_zone: min_blend_steps is the floor for a chunk too short for the configured blend;
+    # a configured blend of 1 step that exactly reaches the last usable step stays 1 step.
+    config = LipoConfig(joint_names=JOINTS, chunk_length_steps=12, delay_steps=5,
+                        blend_end_steps=6, min_blend_steps=3, execution_horizon_steps=6)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    # 7.5 steps of latency on the grid: 8 steps committed, a window of 9, blend end 10.
+    outcome = timeline.on_chunk(7.5 * DT, validate_chunk(np.zeros((12, 3)), 0.0, config))
+    assert (outcome.delay_steps, outcome.blend_end_steps) == (9, 10)
+    with pytest.raises(chunk_errors.StaleChunkError, match='no usable part is left'):
+        timeline.on_chunk(6 * DT + 8.5 * DT, validate_chunk(np.zeros((12, 3)), 6 * DT, config))
+
+
+def test_a_ramp_is_at_rest_two_steps_after_its_last_motion_step():
+    # A ramp reaches its target at its last motion step; the plan then holds two samples
+    # there (the Plan contract's minimum: the spline through them is at rest from the second
+    # on). From then on the timeline says waiting, and a far chunk is ramped to again (at
+    # rest) instead of rejected as a jump; one step before, it is still ramping.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = resting_timeline(config, np.zeros(3))
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.full((50, 3), 0.9), 1.9, config))
+    assert outcome.ramp
+    plan = outcome.plan
+    spline = QuinticSpline.through_samples(plan.start_time_s - HISTORY_STEPS * DT, DT,
+                                           plan.samples)
+    at_rest = plan.motion_end_time_s + 2 * DT
+    q, qd, qdd = spline.evaluate_many(np.arange(at_rest, at_rest + 0.1, 1.0 / 400.0))
+    np.testing.assert_allclose(q, np.tile(plan.final_position, (q.shape[0], 1)), atol=1e-12)
+    np.testing.assert_allclose(np.hstack([qd, qdd]), 0.0, atol=1e-9)
+    assert timeline.state_at(at_rest - DT) == STATE_RAMPING
+    assert timeline.state_at(at_rest + 1e-9) == STATE_WAITING
+    far = validate_chunk(np.full((50, 3), -0.5), at_rest - 0.05, config)
+    assert timeline.on_chunk(at_rest + 1e-9, far).ramp
+
+
+def test_every_shape_the_measured_latencies_span_stays_set_up_for_the_next_chunk():
+    # _prepare_next_shapes reserves room in the smoother's cache for all the shapes it sets
+    # up: chunks at 40 steps of latency, then one at 4, span about 40 windows, 4 OSQP
+    # problems each with both rate limits (160, more than the 64 the cache keeps by
+    # default). After one tick, the next chunk at 4 steps must find its problem set up.
+    config = LipoConfig(joint_names=JOINTS, chunk_length_steps=100, execution_horizon_steps=45,
+                        velocity_limit_rad_s=2.0, acceleration_limit_rad_s2=40.0,
+                        initial_latency_s=40 * DT)
+    smoother = RecordingSmoother(time_limit_s=1.0)
+    timeline = Timeline(config, smoother)
+    timeline.reset(0.0, np.zeros(3))
+    velocity = np.array([0.1, -0.05, 0.02])
+    latencies = [40, 40, 40, 40, 4, 4]
+    for index, latency in enumerate(latencies):
+        t_obs = index * 45 * DT
+        if index == len(latencies) - 1:
+            timeline.tick(t_obs)
+            smoother.unprepared = []
+        positions = velocity * t_obs + np.outer(np.arange(100) * DT, velocity)
+        timeline.on_chunk(t_obs + latency * DT, validate_chunk(positions, t_obs, config))
+    assert smoother.unprepared == []
+
+
+def test_the_first_chunk_at_the_longest_window_reset_prepares_needs_no_set_up():
+    # _prepare_solver: reset() sets up delay_steps .. delay_steps + 5 wherever the chunk
+    # can hold the window and the shortest blend (d + min_blend_steps <= steps - 2). A 15-step
+    # chunk at 8.5 steps of latency, on the grid, gets d = 10 = 15 - 2 - 3: the last one.
+    config = LipoConfig(joint_names=JOINTS, chunk_length_steps=15, execution_horizon_steps=8)
+    smoother = stream(config, 8.5 * DT, 0.0, chunks=1, ticks=False)
+    assert (smoother.solves, smoother.unprepared) == (1, [])
+
+
+def test_a_chunk_stamped_at_its_arrival_is_not_from_the_future_even_with_no_tolerance():
+    # max_future_stamp_s = 0 (allowed: synchronised clocks) rejects stamps after the arrival
+    # only; a policy that stamps its observation at the arrival time (zero latency) is fine.
+    config = LipoConfig(joint_names=JOINTS, max_future_stamp_s=0.0)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    outcome = timeline.on_chunk(0.5, validate_chunk(np.zeros((50, 3)), 0.5, config))
+    assert outcome.latency_s == 0.0
+    with pytest.raises(chunk_errors.FutureChunkError, match='in the future'):
+        timeline.on_chunk(0.6, validate_chunk(np.zeros((50, 3)), 0.6 + 1e-6, config))
+
+
+def test_a_chunk_observed_up_to_one_step_before_a_reset_is_accepted():
+    # The staleness check allows one step before the origin (the observation of the tick
+    # just before reset); exactly one step is still inside, more is stale.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(1.0, np.zeros(3))
+    with pytest.raises(chunk_errors.StaleChunkError, match='older than the running plan'):
+        timeline.on_chunk(1.1, validate_chunk(np.zeros((50, 3)), 1.0 - 1.01 * DT, config))
+    outcome = timeline.on_chunk(1.1, validate_chunk(np.zeros((50, 3)),
+                                                    1.0 - config.action_period_s, config))
+    assert not outcome.ramp
