@@ -261,3 +261,265 @@ def test_smooth_knots_are_the_least_jerk_ones_after_the_start_and_the_plans_else
     np.testing.assert_allclose([g[0] for g in got], positions[first:-1], rtol=0, atol=1e-12)
     np.testing.assert_allclose([g[1] for g in got], expected_v[:-1], rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose([g[2] for g in got], expected_a[:-1], rtol=1e-9, atol=1e-7)
+
+
+# ----------------------------------------------- the shape-preserving projection (89b0a24)
+def _shape_region(positions, dt):
+    """
+    Return the region of _projected_knots' docstring, per knot: (monotone, sign, bounds).
+
+    bounds = (V_max, A_low(V), A_high(V)) for monotone knots (V = sign h v, A = sign h^2 a),
+    and (toward, room) for the others (v = 0, 0 <= toward h^2 a <= 3 room).
+    """
+    differences = np.diff(positions, axis=0)
+    left = np.vstack((differences[:1], differences))
+    right = np.vstack((differences, differences[-1:]))
+    sign = np.sign(left)
+    monotone = sign * np.sign(right) > 0.0
+    smaller = np.minimum(np.abs(left), np.abs(right))
+    toward = np.where(right != 0.0, np.sign(right), -sign)
+    room = np.where(left == 0.0, np.abs(right), np.where(right == 0.0, np.abs(left), smaller))
+    return monotone, sign, left, right, smaller, toward, room
+
+
+def _stepped_plan(rng, num_samples=40, num_joints=4):
+    """Return samples mixing held levels, one-sample steps, pulses, ramps and extrema."""
+    columns = []
+    for _ in range(num_joints):
+        column = []
+        while len(column) < num_samples:
+            kind = rng.integers(4)
+            if kind == 0:        # a held level
+                column += [rng.choice([0.0, 0.04, rng.uniform(-0.2, 0.2)])] * int(
+                    rng.integers(1, 5))
+            elif kind == 1:      # a ramp, either way
+                start = column[-1] if column else 0.0
+                column += list(start + np.cumsum(rng.uniform(0.005, 0.06, int(
+                    rng.integers(2, 6))) * rng.choice([-1.0, 1.0])))
+            else:                # single samples: steps, pulses, extrema
+                column.append(rng.uniform(-0.2, 0.2))
+        columns.append(column[:num_samples])
+    return np.array(columns).T
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_projected_knots_lie_in_the_documented_region_and_knots_inside_it_stay(seed):
+    # shape_preserving_knot_derivatives with every knot marked projects every knot
+    # (_projected_knots): monotone knots into 0 <= V <= 2 min(|left|, |right|),
+    # max(-8 V, -3 |left|) <= A <= min(8 V, 3 |right|); the others to v = 0 and a curving
+    # toward the non-equal neighbours by at most 3 times the smaller change (a = 0 inside a
+    # plateau). A knot already inside keeps its values (to rounding); one outside ends on
+    # the region's edge, not inside it (a projection). This region is what the docstring's
+    # proof needs for segments that stay within their samples.
+    from lipo_ros.core.spline import shape_preserving_knot_derivatives
+    rng = np.random.default_rng(seed)
+    dt = (1.0 / 10.0, 1.0 / 30.0, 1.0 / 50.0)[seed % 3]
+    h, h2 = dt, dt * dt
+    positions = _stepped_plan(rng)
+    monotone, sign, left, right, smaller, toward, room = _shape_region(positions, dt)
+    scale = np.maximum(smaller, 0.01)
+    # Half the knots drawn inside the region, half anywhere (both signs, up to 4x outside).
+    inside_draw = rng.random(positions.shape) < 0.5
+    big_v = rng.uniform(-4.0, 4.0, positions.shape) * scale / h
+    big_a = rng.uniform(-16.0, 16.0, positions.shape) * scale / h2
+    v_in = rng.uniform(0.0, 2.0, positions.shape) * smaller
+    low_in = np.maximum(-8.0 * v_in, -3.0 * np.abs(left))
+    high_in = np.minimum(8.0 * v_in, 3.0 * np.abs(right))
+    a_in = low_in + rng.random(positions.shape) * (high_in - low_in)
+    curve_in = rng.random(positions.shape) * 3.0 * room
+    velocities = np.where(inside_draw, np.where(monotone, sign * v_in / h, 0.0), big_v)
+    accelerations = np.where(inside_draw, np.where(monotone, sign * a_in, toward * curve_in)
+                             / h2, big_a)
+    shaped = np.ones(positions.shape, dtype=bool)
+    got_v, got_a, got_shaped = shape_preserving_knot_derivatives(
+        positions, velocities, accelerations, dt, shaped.copy())
+    assert got_shaped.all()
+    tol = 1e-12
+    V, A = sign * got_v * h, sign * got_a * h2
+    low, high = np.maximum(-8.0 * V, -3.0 * np.abs(left)), np.minimum(8.0 * V, 3.0 * np.abs(right))
+    m = monotone
+    assert np.all(V[m] >= -tol) and np.all(V[m] <= 2.0 * smaller[m] + tol)
+    assert np.all(A[m] >= low[m] - tol) and np.all(A[m] <= high[m] + tol)
+    curve = toward * got_a * h2
+    assert np.all(got_v[~m] == 0.0)
+    assert np.all(curve[~m] >= -tol) and np.all(curve[~m] <= 3.0 * room[~m] + tol)
+    assert np.all(got_a[~m & (toward == 0.0)] == 0.0)
+    # Inside stays: compared in h v and h^2 a (rad), to rounding.
+    V_in, A_in = sign * velocities * h, sign * accelerations * h2
+    inside = np.where(m, (V_in >= 0.0) & (V_in <= 2.0 * smaller)
+                      & (A_in >= np.maximum(-8.0 * V_in, -3.0 * np.abs(left)))
+                      & (A_in <= np.minimum(8.0 * V_in, 3.0 * np.abs(right))),
+                      (velocities == 0.0) & (toward * accelerations * h2 >= 0.0)
+                      & (toward * accelerations * h2 <= 3.0 * room))
+    assert inside.sum() > positions.size // 3
+    np.testing.assert_allclose((got_v * h)[inside], (velocities * h)[inside], rtol=0, atol=tol)
+    np.testing.assert_allclose((got_a * h2)[inside], (accelerations * h2)[inside], rtol=0,
+                               atol=tol)
+    # Outside: on the edge in the coordinate that was out (V first, then A within V's range).
+    over = m & (V_in > 2.0 * smaller)
+    under = m & (V_in < 0.0)
+    np.testing.assert_allclose(V[over], 2.0 * smaller[over], rtol=0, atol=tol)
+    np.testing.assert_allclose(V[under], 0.0, rtol=0, atol=tol)
+    a_out = m & ~inside & (V_in >= 0.0) & (V_in <= 2.0 * smaller)
+    on_edge = np.isclose(A, low, rtol=0, atol=tol) | np.isclose(A, high, rtol=0, atol=tol)
+    assert np.all(on_edge[a_out])
+    assert over.any() and under.any() and a_out.any()
+
+
+@pytest.mark.parametrize('seed', range(6))
+def test_segments_between_projected_knots_stay_within_their_samples(seed):
+    # The docstring's proof: a segment whose two knots are both in the region stays within
+    # the range of its end samples when they differ (and, between equal samples, within the
+    # samples around it). Spline through the projected knots, checked at 400 points each.
+    from lipo_ros.core.spline import quintic_hermite_coefficients, \
+        shape_preserving_knot_derivatives
+    rng = np.random.default_rng(100 + seed)
+    dt = (1.0 / 10.0, 1.0 / 30.0, 1.0 / 50.0)[seed % 3]
+    positions = _stepped_plan(rng)
+    scale = 0.1
+    velocities = rng.uniform(-4.0, 4.0, positions.shape) * scale / dt
+    accelerations = rng.uniform(-16.0, 16.0, positions.shape) * scale / dt ** 2
+    v, a, _ = shape_preserving_knot_derivatives(positions, velocities, accelerations, dt,
+                                                np.ones(positions.shape, dtype=bool))
+    coefficients = quintic_hermite_coefficients(np.full(positions.shape[0] - 1, dt),
+                                                positions[:-1], v[:-1], a[:-1],
+                                                positions[1:], v[1:], a[1:])
+    s = np.linspace(0.0, 1.0, 400)
+    values = np.einsum('sc,kcj->ksj', np.vander(s, 6, increasing=True), coefficients)
+    p0, p1 = positions[:-1, None, :], positions[1:, None, :]
+    padded = np.vstack((positions[:1], positions, positions[-1:]))
+    around = np.stack([padded[k:k + positions.shape[0] - 1] for k in range(4)])
+    differ = (p0 != p1)[:, 0, :]
+    above = (values - np.maximum(p0, p1)).max(axis=1)
+    below = (np.minimum(p0, p1) - values).max(axis=1)
+    assert np.all(np.maximum(above, below)[differ] <= 1e-12)
+    assert np.all((values.max(axis=1) - around.max(axis=0))[~differ] <= 1e-12)
+    assert np.all((around.min(axis=0) - values.min(axis=1))[~differ] <= 1e-12)
+
+
+def test_a_single_joint_step_stays_between_its_samples():
+    # A plan of one joint (a gripper on its own controller) is shaped like any other: the
+    # step neither overshoots nor undershoots (five-point alone: 0.0041 rad past 0.04).
+    column = np.array([0.0] * 10 + [0.04] * 10)[:, None]
+    spline = QuinticSpline.through_samples(0.0, DT, column)
+    q = spline.evaluate_many(np.arange(0.0, spline.end_time_s, 1.0 / 400.0))[0]
+    assert q.min() >= -1e-12 and q.max() <= 0.04 + 1e-12
+
+
+def test_the_overshoot_check_measures_the_segment_that_is_built():
+    # _segment_excess: how far the segment [i, i+1] passes the range of its end samples at
+    # _SHAPE_CHECK_POINTS interior points, for the quintic that through_samples builds
+    # (quintic_hermite_coefficients). Random knots, both signs of excess.
+    from lipo_ros.core.spline import quintic_hermite_coefficients
+    rng = np.random.default_rng(7)
+    positions = rng.uniform(-0.1, 0.1, (30, 3))
+    velocities = rng.uniform(-3.0, 3.0, (30, 3))
+    accelerations = rng.uniform(-100.0, 100.0, (30, 3))
+    rows, columns = np.nonzero(np.ones((29, 3), dtype=bool))
+    excess = spline_module._segment_excess(positions, velocities, accelerations, DT, rows,
+                                           columns)
+    coefficients = quintic_hermite_coefficients(
+        np.full(29, DT), positions[:-1], velocities[:-1], accelerations[:-1],
+        positions[1:], velocities[1:], accelerations[1:])
+    s = np.linspace(0.0, 1.0, spline_module._SHAPE_CHECK_POINTS + 2)[1:-1]
+    values = np.einsum('sc,kcj->ksj', np.vander(s, 6, increasing=True), coefficients)
+    p0, p1 = positions[:-1], positions[1:]
+    expected = np.maximum(values.max(axis=1) - np.maximum(p0, p1),
+                          np.minimum(p0, p1) - values.min(axis=1))
+    np.testing.assert_allclose(excess, expected[rows, columns], rtol=0, atol=1e-12)
+    assert (excess > 0).any() and (excess < 0).any()
+
+
+@pytest.mark.parametrize('direction', [1.0, -1.0])
+@pytest.mark.parametrize('dt', [1.0 / 10.0, 1.0 / 30.0, 1.0 / 50.0])
+def test_a_step_inside_a_slow_ramp_stays_between_its_samples(direction, dt):
+    # "Monotone (equal ones allowed)": samples that never repeat but jump inside a slow
+    # ramp (a gripper command while the arm creeps) are rough and monotone; the spline stays
+    # within each segment's samples, rising and falling.
+    ramp = 0.001 * np.arange(20)
+    column = direction * (ramp + np.where(np.arange(20) >= 10, 0.04, 0.0))
+    positions = np.column_stack((column, 0.2 * np.sin(np.arange(20) * 0.2)))
+    spline = QuinticSpline.through_samples(0.0, dt, positions)
+    times = np.arange(0.0, spline.end_time_s, dt / 40.0)
+    q = spline.evaluate_many(times)[0][:, 0]
+    index = np.minimum((times / dt).astype(int), 18)
+    low = np.minimum(column[index], column[index + 1])
+    high = np.maximum(column[index], column[index + 1])
+    assert np.all(q >= low - 1e-12) and np.all(q <= high + 1e-12)
+
+
+def test_integer_samples_give_the_same_spline_as_their_floats():
+    # _validated_positions returns a float array: a plan written in whole numbers (a test
+    # fixture, a script's targets) must not be truncated in the knot derivatives.
+    samples = [[0, 2], [1, 2], [1, 3], [3, 3], [4, 1], [4, 1]]
+    as_int = QuinticSpline.through_samples(0.0, DT, samples)
+    as_float = QuinticSpline.through_samples(0.0, DT, np.array(samples, dtype=float))
+    times = np.linspace(-DT, 6 * DT, 50)
+    for got, expected in zip(as_int.evaluate_many(times), as_float.evaluate_many(times)):
+        np.testing.assert_array_equal(got, expected)
+    from lipo_ros.core.spline import five_point_knot_derivatives, knot_derivatives
+    for function in (five_point_knot_derivatives, knot_derivatives):
+        for got, expected in zip(function(samples, DT),
+                                 function(np.array(samples, dtype=float), DT)):
+            np.testing.assert_array_equal(got, expected)
+
+
+def test_a_knot_accelerating_into_a_limit_beyond_the_cap_gets_the_cap():
+    # limit_knot_derivatives: "the acceleration toward each limit is capped at 20 r / h^2",
+    # then |v| at the bound for that acceleration; for either limit.
+    h, room = DT, 0.01
+    lower, upper = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    positions = np.array([[1.0 - room, -1.0 + room]])
+    velocities = np.array([[2.0 * room / h, -2.0 * room / h]])
+    accelerations = np.array([[30.0 * room / h ** 2, -30.0 * room / h ** 2]])
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, h,
+                                                  lower, upper)
+    cap = 20.0 * room / h ** 2
+    np.testing.assert_allclose(limited_a[0], [cap, -cap], rtol=1e-12)
+    bound = (2.5 * room - h ** 2 * cap / 8.0) / h          # 2.5 r - 20 r / 8 = 0
+    np.testing.assert_allclose(limited_v[0], [bound, -bound], rtol=0, atol=1e-12)
+
+
+def test_knots_resting_on_a_limit_meet_the_condition_and_are_returned_as_given():
+    # "A knot already meeting the condition keeps its values bit for bit (the inputs are
+    # returned when all do)": at rest on a limit (v = 0, no acceleration toward it) the
+    # condition h |v| <= 2.5 r holds with equality.
+    positions = np.array([[1.0, -1.0], [1.0, -1.0], [1.0, -1.0]])
+    velocities = np.zeros((3, 2))
+    accelerations = np.array([[0.0, 0.0], [-3.0, 3.0], [0.0, 0.0]])   # away from the limits
+    limited_v, limited_a = limit_knot_derivatives(positions, velocities, accelerations, DT,
+                                                  np.array([-2.0, -1.0]), np.array([1.0, 2.0]))
+    assert limited_v is velocities and limited_a is accelerations
+
+
+@pytest.mark.parametrize('samples', [[[0.0], [0.5]], [[0.0], [0.5], [0.5], [0.5]]])
+def test_a_spline_with_one_moving_segment_rests_where_that_segment_ends(samples):
+    # rest_time_s: the time from which the spline is constant. A single-segment move rests at
+    # its end; a move into a held tail whose knots keep the motion in one segment rests after
+    # it, not at the start.
+    spline = QuinticSpline.through_samples(0.0, DT, samples)
+    q, qd, _ = spline.evaluate_many(np.array([spline.rest_time_s - 1e-6]))
+    assert spline.rest_time_s > 0.0
+    assert np.abs(qd).max() > 0.0 or np.abs(q - spline.final_position).max() > 0.0
+    hold = QuinticSpline.hold(0.5, [0.1])
+    assert hold.rest_time_s == hold.start_time_s == 0.5
+
+
+def test_many_times_past_the_end_of_a_plan_still_moving_hold_its_final_position():
+    # From end_time_s on the spline holds its final position at rest, also on evaluate_many's
+    # vectorised path (more than _FEW_TIMES times), and also when the plan's last knot is
+    # still moving: the same as evaluate at each time.
+    positions = np.column_stack((0.1 * np.arange(8), np.sin(np.arange(8) * 0.4)))
+    spline = QuinticSpline.through_samples(0.0, DT, positions)
+    assert np.abs(spline.evaluate(spline.end_time_s - 1e-6)[1]).max() > 0.1
+    times = np.concatenate((np.linspace(0.0, spline.end_time_s, 50),
+                            spline.end_time_s + np.linspace(0.0, 0.5, 50)))
+    assert times.size > spline_module._FEW_TIMES
+    q, qd, qdd = spline.evaluate_many(times)
+    after = times >= spline.end_time_s
+    np.testing.assert_array_equal(q[after], np.tile(positions[-1], (after.sum(), 1)))
+    np.testing.assert_array_equal(qd[after], 0.0)
+    np.testing.assert_array_equal(qdd[after], 0.0)
+    for index in np.flatnonzero(after)[:3]:
+        for many, one in zip((q, qd, qdd), spline.evaluate(times[index])):
+            np.testing.assert_array_equal(many[index], one)
