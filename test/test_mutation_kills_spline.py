@@ -8,6 +8,11 @@ at least a full step, ``min_first_gap_s = dt``). The per-knot bound ``h |v| <= 2
 tightens with h, so a knot at the bound for dt can carry the segment past the limit over a
 longer lead: from rest on the upper limit into a plan stepping away from it, 1.7e-4 rad past
 the limit without the re-limiting of the first knot (``_limited_first_knot``), 0 with it.
+
+Also (the 89b0a24 run, docs/mutation_survivors.md): the shape-preserving projection's
+documented region and the overshoot check it relies on, steps inside slow ramps, one-joint and
+integer-valued plans, the knot acceleration cap and knots at rest on a limit, the rest time of
+one-segment splines and evaluate_many past the end on its vectorised path.
 """
 
 from lipo_ros.core import spline as spline_module
