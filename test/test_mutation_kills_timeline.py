@@ -7,6 +7,11 @@ position limits, the frozen window kept), the start-up ramp (where it starts and
 bounds, requests while it runs, what follows it), the operator hold, the request rules at
 their exact boundaries, starvation counting, the configuration swap and the latency
 estimator's reconfiguration, and the QP shapes prepared ahead of the chunk path.
+
+From the 89b0a24 run (docs/mutation_survivors.md): the state before reset and the hold flag,
+reset's check, the latency window, whole-step windows and transition zones, a configured blend
+shorter than the minimum, a ramp's rest, the smoother's cache reservation, and the exact
+boundaries of the future-stamp and staleness checks.
 """
 
 import math
