@@ -1188,3 +1188,67 @@ def test_a_chunk_observed_up_to_one_step_before_a_reset_is_accepted():
     outcome = timeline.on_chunk(1.1, validate_chunk(np.zeros((50, 3)),
                                                     1.0 - config.action_period_s, config))
     assert not outcome.ramp
+
+
+# ------------------------------------------------------- review of the equivalents (review-eq)
+@pytest.mark.parametrize('horizon, first_obs_steps', [
+    ({}, -1),                                                # observed one step before reset
+    ({'commit_lookahead_s': 0.0, 'command_lead_s': 0.0}, 0),  # no commit horizon (allowed)
+])
+def test_a_ramp_from_rest_keeps_the_previous_plans_samples_before_its_start(
+        horizon, first_obs_steps):
+    # Module docstring: every plan is sampled on one grid and a new plan equals the old one on
+    # every sample it shares with it. A start-up ramp after a starvation stop is no exception:
+    # its history rows are the stopped plan's samples at the same grid times (the end of its
+    # stop tail), bit for bit. The cases are the two where those rows are not all the rest
+    # position: a first chunk observed exactly one step before reset (its plan sits one step
+    # before the reset's grid index), and a far chunk arriving exactly at the rest time with
+    # no commit horizon.
+    config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0, **horizon)
+    timeline = Timeline(config)
+    timeline.reset(1.0, np.zeros(3))
+    t_obs = 1.0 + first_obs_steps * config.action_period_s
+    moving = line_chunk(t_obs, np.zeros(3), [0.3, -0.2, 0.1])
+    stopped = timeline.on_chunk(t_obs + 0.1, validate_chunk(moving, t_obs, config)).plan
+    far = validate_chunk(np.full((50, 3), 0.9), stopped.rest_time_s - 0.1, config)
+    outcome = timeline.on_chunk(stopped.rest_time_s, far)
+    assert outcome.ramp
+    ramp = outcome.plan
+    first_step = round((ramp.start_time_s - stopped.start_time_s) / DT)
+    np.testing.assert_array_equal(
+        ramp.samples[:HISTORY_STEPS + 1],
+        stopped.positions_at_steps(first_step - HISTORY_STEPS, HISTORY_STEPS + 1))
+    # The stop tail still moves within two steps of those rows (else the case tests nothing).
+    nearby = stopped.positions_at_steps(first_step - HISTORY_STEPS - 2, HISTORY_STEPS + 3)
+    assert np.ptp(nearby[:, 0]) > 1e-5
+
+
+def test_a_ramp_of_exactly_the_longest_allowed_duration_is_made():
+    # _startup_ramp's docstring: ramps go "only up to max_ramp_duration_s: farther is a
+    # reject". A ramp whose rate-bounded duration is exactly the maximum (here 3 s, velocity
+    # bound: 1.875 d / (0.9 v) = 3 s for d = 0.72 rad at 0.5 rad/s) is made; a hair longer is
+    # rejected.
+    from lipo_ros.core.plan import MIN_JERK_PEAK_VELOCITY, ramp_duration_s, RATE_MARGIN
+    config = LipoConfig(joint_names=JOINTS, max_ramp_duration_s=3.0)
+    timeline = resting_timeline(config, np.zeros(3))
+    velocity, acceleration = timeline.ramp_limits()
+    distance = 3.0 * RATE_MARGIN * velocity[0] / MIN_JERK_PEAK_VELOCITY
+    target = np.array([distance, 0.0, 0.0])
+    assert ramp_duration_s(target, velocity, acceleration) == 3.0   # the boundary, exactly
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.tile(target, (50, 1)), 1.9, config))
+    assert outcome.ramp
+    np.testing.assert_array_equal(outcome.plan.final_position, target)
+    timeline = resting_timeline(config, np.zeros(3))
+    longer = np.tile(target * (1.0 + 1e-9), (50, 1))
+    with pytest.raises(chunk_errors.RampTooLongError, match='would take 3.0 s'):
+        timeline.on_chunk(2.0, validate_chunk(longer, 1.9, config))
+
+
+def test_a_tick_that_requests_nothing_says_false():
+    # TickResult.request_chunk is declared bool (like `holding`, read by the node and the
+    # offline tools); a tick with nothing to request returns False, not another falsy value.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.tick(0.0).request_chunk is True
+    assert timeline.tick(DT).request_chunk is False     # the request is outstanding
