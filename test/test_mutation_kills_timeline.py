@@ -1252,3 +1252,48 @@ def test_a_tick_that_requests_nothing_says_false():
     timeline.reset(0.0, np.zeros(3))
     assert timeline.tick(0.0).request_chunk is True
     assert timeline.tick(DT).request_chunk is False     # the request is outstanding
+
+
+def first_request_step(timeline, first_step, last_step, dt):
+    """Return the first grid step in [first_step, last_step] at which a tick requests."""
+    for step in range(first_step, last_step + 1):
+        if timeline.tick(step * dt).request_chunk:
+            return step
+    return None
+
+
+def test_the_request_goes_out_when_the_plan_ends_exactly_within_the_lead():
+    # Timing model: request when the plan's non-tail part ends *within* L_est + b dt + margin.
+    # On a 10 Hz grid with whole-step values (simulated time, a policy answering on its grid)
+    # the boundary is a tick: a 20-step plan from 0 with 1 + 6 + 1 steps of lead requests at
+    # step 11, where exactly 8 steps are left (bit for bit in floats: 1.9 - 1.1 == 0.8 here).
+    dt = 0.1
+    config = LipoConfig(joint_names=JOINTS, action_period_s=dt, chunk_length_steps=20,
+                        delay_steps=5, blend_end_steps=6, execution_horizon_steps=20,
+                        initial_latency_s=dt, request_margin_s=dt)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    plan = timeline.on_chunk(dt, validate_chunk(line_chunk(0.0, np.zeros(3), [0.05, 0.0, 0.0],
+                                                           steps=20), 0.0, config)).plan
+    lead_s = timeline.latency.estimate_s + 6 * dt + config.request_margin_s
+    assert plan.motion_end_time_s - 11 * dt == lead_s        # the boundary, exactly
+    assert first_request_step(timeline, 2, 19, dt) == 11
+
+
+def test_a_ramp_requests_when_it_ends_exactly_within_the_latency_and_margin():
+    # The same rule while ramping (Timeline.tick: rule (b) without the blend, the ramp's end
+    # within L_est + margin): at 10 Hz with 2 + 3 steps (0.2 + 0.3 == 0.5 in floats), the
+    # ramp's tick exactly 5 steps before its end requests.
+    dt = 0.1
+    config = LipoConfig(joint_names=JOINTS, action_period_s=dt, chunk_length_steps=20,
+                        delay_steps=5, blend_end_steps=6, execution_horizon_steps=20,
+                        initial_latency_s=2 * dt, request_margin_s=3 * dt)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.full((20, 3), 1.5), 1.9, config))
+    assert outcome.ramp
+    end_step = round(outcome.plan.motion_end_time_s / dt)
+    lead_s = timeline.latency.estimate_s + config.request_margin_s
+    assert outcome.plan.motion_end_time_s - (end_step - 5) * dt == lead_s   # exactly
+    first = round(outcome.plan.start_time_s / dt)
+    assert first_request_step(timeline, first, end_step, dt) == end_step - 5
