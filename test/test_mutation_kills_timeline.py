@@ -1297,3 +1297,27 @@ def test_a_ramp_requests_when_it_ends_exactly_within_the_latency_and_margin():
     assert outcome.plan.motion_end_time_s - (end_step - 5) * dt == lead_s   # exactly
     first = round(outcome.plan.start_time_s / dt)
     assert first_request_step(timeline, first, end_step, dt) == end_step - 5
+
+
+def test_a_rejected_chunk_observed_one_step_before_the_request_frees_it():
+    # on_chunk: a rejected chunk that answers the outstanding request frees it, so the next
+    # tick asks again at once instead of after request_timeout_s. A chunk answers the request
+    # if it was observed at most one step before it (the policy's observation of the tick
+    # before); exactly one step before is the policy stamping the previous grid tick.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    t_request = 1.0
+    assert timeline.tick(t_request).request_chunk
+    too_far = validate_chunk(np.full((50, 3), 3.5), t_request - config.action_period_s, config)
+    with pytest.raises(chunk_errors.RampTooFarError):
+        timeline.on_chunk(t_request + 0.1, too_far)
+    assert timeline.tick(t_request + 0.1 + DT).request_chunk
+    # An older chunk does not answer it: the request stays outstanding until its timeout.
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.tick(t_request).request_chunk
+    older = validate_chunk(np.full((50, 3), 3.5), t_request - 1.01 * DT, config)
+    with pytest.raises(chunk_errors.RampTooFarError):
+        timeline.on_chunk(t_request + 0.1, older)
+    assert not timeline.tick(t_request + 0.1 + DT).request_chunk
