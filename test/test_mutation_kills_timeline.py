@@ -1321,3 +1321,26 @@ def test_a_rejected_chunk_observed_one_step_before_the_request_frees_it():
     with pytest.raises(chunk_errors.RampTooFarError):
         timeline.on_chunk(t_request + 0.1, older)
     assert not timeline.tick(t_request + 0.1 + DT).request_chunk
+
+
+@pytest.mark.parametrize('how', ['reset outside the limits', 'a far chunk at rest'])
+def test_an_operator_hold_during_a_ramp_stops_it_smoothly(how):
+    # hold(): "bring the arm smoothly to rest from what is already committed", in every state,
+    # ramping included (a ramp after reset outside the limits or to a far chunk). The stop
+    # keeps the ramp up to the commit step bit for bit and comes to rest.
+    config = LipoConfig(joint_names=JOINTS, position_lower_rad=(-1.0,) * 3,
+                        position_upper_rad=(1.0,) * 3)
+    if how == 'reset outside the limits':
+        timeline = Timeline(config)
+        ramp = timeline.reset(0.0, np.array([1.3, 0.0, 0.0]))
+    else:
+        timeline = resting_timeline(config, np.zeros(3))
+        ramp = timeline.on_chunk(2.0, validate_chunk(np.full((50, 3), 0.9), 1.9, config)).plan
+    assert ramp.source == 'ramp'
+    t = ramp.start_time_s + 10 * DT
+    assert timeline.state_at(t) == STATE_RAMPING
+    stop = timeline.hold(t)
+    assert stop.source == 'stop' and timeline.holding
+    kept = HISTORY_STEPS + 11
+    np.testing.assert_array_equal(stop.samples[:kept], ramp.samples[:kept])
+    np.testing.assert_array_equal(stop.samples[-3:], np.tile(stop.final_position, (3, 1)))
