@@ -1193,3 +1193,159 @@ def test_a_chunk_observed_up_to_one_step_before_a_reset_is_accepted():
     outcome = timeline.on_chunk(1.1, validate_chunk(np.zeros((50, 3)),
                                                     1.0 - config.action_period_s, config))
     assert not outcome.ramp
+
+
+# ------------------------------------------------------- review of the equivalents (review-eq)
+@pytest.mark.parametrize('horizon, first_obs_steps', [
+    ({}, -1),                                                # observed one step before reset
+    ({'commit_lookahead_s': 0.0, 'command_lead_s': 0.0}, 0),  # no commit horizon (allowed)
+])
+def test_a_ramp_from_rest_keeps_the_previous_plans_samples_before_its_start(
+        horizon, first_obs_steps):
+    # Module docstring: every plan is sampled on one grid and a new plan equals the old one on
+    # every sample it shares with it. A start-up ramp after a starvation stop is no exception:
+    # its history rows are the stopped plan's samples at the same grid times (the end of its
+    # stop tail), bit for bit. The cases are the two where those rows are not all the rest
+    # position: a first chunk observed exactly one step before reset (its plan sits one step
+    # before the reset's grid index), and a far chunk arriving exactly at the rest time with
+    # no commit horizon.
+    config = LipoConfig(joint_names=JOINTS, solver_time_limit_s=1.0, **horizon)
+    timeline = Timeline(config)
+    timeline.reset(1.0, np.zeros(3))
+    t_obs = 1.0 + first_obs_steps * config.action_period_s
+    moving = line_chunk(t_obs, np.zeros(3), [0.3, -0.2, 0.1])
+    stopped = timeline.on_chunk(t_obs + 0.1, validate_chunk(moving, t_obs, config)).plan
+    far = validate_chunk(np.full((50, 3), 0.9), stopped.rest_time_s - 0.1, config)
+    outcome = timeline.on_chunk(stopped.rest_time_s, far)
+    assert outcome.ramp
+    ramp = outcome.plan
+    first_step = round((ramp.start_time_s - stopped.start_time_s) / DT)
+    np.testing.assert_array_equal(
+        ramp.samples[:HISTORY_STEPS + 1],
+        stopped.positions_at_steps(first_step - HISTORY_STEPS, HISTORY_STEPS + 1))
+    # The stop tail still moves within two steps of those rows (else the case tests nothing).
+    nearby = stopped.positions_at_steps(first_step - HISTORY_STEPS - 2, HISTORY_STEPS + 3)
+    assert np.ptp(nearby[:, 0]) > 1e-5
+
+
+def test_a_ramp_of_exactly_the_longest_allowed_duration_is_made():
+    # _startup_ramp's docstring: ramps go "only up to max_ramp_duration_s: farther is a
+    # reject". A ramp whose rate-bounded duration is exactly the maximum (here 3 s, velocity
+    # bound: 1.875 d / (0.9 v) = 3 s for d = 0.72 rad at 0.5 rad/s) is made; a hair longer is
+    # rejected.
+    from lipo_ros.core.plan import MIN_JERK_PEAK_VELOCITY, ramp_duration_s, RATE_MARGIN
+    config = LipoConfig(joint_names=JOINTS, max_ramp_duration_s=3.0)
+    timeline = resting_timeline(config, np.zeros(3))
+    velocity, acceleration = timeline.ramp_limits()
+    distance = 3.0 * RATE_MARGIN * velocity[0] / MIN_JERK_PEAK_VELOCITY
+    target = np.array([distance, 0.0, 0.0])
+    assert ramp_duration_s(target, velocity, acceleration) == 3.0   # the boundary, exactly
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.tile(target, (50, 1)), 1.9, config))
+    assert outcome.ramp
+    np.testing.assert_array_equal(outcome.plan.final_position, target)
+    timeline = resting_timeline(config, np.zeros(3))
+    longer = np.tile(target * (1.0 + 1e-9), (50, 1))
+    with pytest.raises(chunk_errors.RampTooLongError, match='would take 3.0 s'):
+        timeline.on_chunk(2.0, validate_chunk(longer, 1.9, config))
+
+
+def test_a_tick_that_requests_nothing_says_false():
+    # TickResult.request_chunk is declared bool (like `holding`, read by the node and the
+    # offline tools); a tick with nothing to request returns False, not another falsy value.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.tick(0.0).request_chunk is True
+    assert timeline.tick(DT).request_chunk is False     # the request is outstanding
+
+
+def first_request_step(timeline, first_step, last_step, dt):
+    """Return the first grid step in [first_step, last_step] at which a tick requests."""
+    for step in range(first_step, last_step + 1):
+        if timeline.tick(step * dt).request_chunk:
+            return step
+    return None
+
+
+def test_the_request_goes_out_when_the_plan_ends_exactly_within_the_lead():
+    # Timing model: request when the plan's non-tail part ends *within* L_est + b dt + margin.
+    # On a 10 Hz grid with whole-step values (simulated time, a policy answering on its grid)
+    # the boundary is a tick: a 20-step plan from 0 with 1 + 6 + 1 steps of lead requests at
+    # step 11, where exactly 8 steps are left (bit for bit in floats: 1.9 - 1.1 == 0.8 here).
+    dt = 0.1
+    config = LipoConfig(joint_names=JOINTS, action_period_s=dt, chunk_length_steps=20,
+                        delay_steps=5, blend_end_steps=6, execution_horizon_steps=20,
+                        initial_latency_s=dt, request_margin_s=dt)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    plan = timeline.on_chunk(dt, validate_chunk(line_chunk(0.0, np.zeros(3), [0.05, 0.0, 0.0],
+                                                           steps=20), 0.0, config)).plan
+    lead_s = timeline.latency.estimate_s + 6 * dt + config.request_margin_s
+    assert plan.motion_end_time_s - 11 * dt == lead_s        # the boundary, exactly
+    assert first_request_step(timeline, 2, 19, dt) == 11
+
+
+def test_a_ramp_requests_when_it_ends_exactly_within_the_latency_and_margin():
+    # The same rule while ramping (Timeline.tick: rule (b) without the blend, the ramp's end
+    # within L_est + margin): at 10 Hz with 2 + 3 steps (0.2 + 0.3 == 0.5 in floats), the
+    # ramp's tick exactly 5 steps before its end requests.
+    dt = 0.1
+    config = LipoConfig(joint_names=JOINTS, action_period_s=dt, chunk_length_steps=20,
+                        delay_steps=5, blend_end_steps=6, execution_horizon_steps=20,
+                        initial_latency_s=2 * dt, request_margin_s=3 * dt)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    outcome = timeline.on_chunk(2.0, validate_chunk(np.full((20, 3), 1.5), 1.9, config))
+    assert outcome.ramp
+    end_step = round(outcome.plan.motion_end_time_s / dt)
+    lead_s = timeline.latency.estimate_s + config.request_margin_s
+    assert outcome.plan.motion_end_time_s - (end_step - 5) * dt == lead_s   # exactly
+    first = round(outcome.plan.start_time_s / dt)
+    assert first_request_step(timeline, first, end_step, dt) == end_step - 5
+
+
+def test_a_rejected_chunk_observed_one_step_before_the_request_frees_it():
+    # on_chunk: a rejected chunk that answers the outstanding request frees it, so the next
+    # tick asks again at once instead of after request_timeout_s. A chunk answers the request
+    # if it was observed at most one step before it (the policy's observation of the tick
+    # before); exactly one step before is the policy stamping the previous grid tick.
+    config = LipoConfig(joint_names=JOINTS)
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    t_request = 1.0
+    assert timeline.tick(t_request).request_chunk
+    too_far = validate_chunk(np.full((50, 3), 3.5), t_request - config.action_period_s, config)
+    with pytest.raises(chunk_errors.RampTooFarError):
+        timeline.on_chunk(t_request + 0.1, too_far)
+    assert timeline.tick(t_request + 0.1 + DT).request_chunk
+    # An older chunk does not answer it: the request stays outstanding until its timeout.
+    timeline = Timeline(config)
+    timeline.reset(0.0, np.zeros(3))
+    assert timeline.tick(t_request).request_chunk
+    older = validate_chunk(np.full((50, 3), 3.5), t_request - 1.01 * DT, config)
+    with pytest.raises(chunk_errors.RampTooFarError):
+        timeline.on_chunk(t_request + 0.1, older)
+    assert not timeline.tick(t_request + 0.1 + DT).request_chunk
+
+
+@pytest.mark.parametrize('how', ['reset outside the limits', 'a far chunk at rest'])
+def test_an_operator_hold_during_a_ramp_stops_it_smoothly(how):
+    # hold(): "bring the arm smoothly to rest from what is already committed", in every state,
+    # ramping included (a ramp after reset outside the limits or to a far chunk). The stop
+    # keeps the ramp up to the commit step bit for bit and comes to rest.
+    config = LipoConfig(joint_names=JOINTS, position_lower_rad=(-1.0,) * 3,
+                        position_upper_rad=(1.0,) * 3)
+    if how == 'reset outside the limits':
+        timeline = Timeline(config)
+        ramp = timeline.reset(0.0, np.array([1.3, 0.0, 0.0]))
+    else:
+        timeline = resting_timeline(config, np.zeros(3))
+        ramp = timeline.on_chunk(2.0, validate_chunk(np.full((50, 3), 0.9), 1.9, config)).plan
+    assert ramp.source == 'ramp'
+    t = ramp.start_time_s + 10 * DT
+    assert timeline.state_at(t) == STATE_RAMPING
+    stop = timeline.hold(t)
+    assert stop.source == 'stop' and timeline.holding
+    kept = HISTORY_STEPS + 11
+    np.testing.assert_array_equal(stop.samples[:kept], ramp.samples[:kept])
+    np.testing.assert_array_equal(stop.samples[-3:], np.tile(stop.final_position, (3, 1)))
