@@ -44,6 +44,15 @@ import shutil
 import sys
 import time
 
+# mutmut forks a worker per mutant from a process that has run numpy already: an OpenBLAS (or
+# OpenMP) thread pool in that process can hold a lock at the fork, and the child then waits
+# on it forever (a task_space mutant that only changes a message, `describe__mutmut_2`, sat in
+# futex_do_wait on 8 s of CPU until mutmut's wall-time limit counted it as killed: the
+# "stall" of the earlier runs). One BLAS thread per process, set before numpy is imported
+# (none of the imports above imports it).
+for _variable in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+    os.environ.setdefault(_variable, '1')
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 # Module (under lipo_ros/) -> the test files that cover it. Node tests (test_nodes.py and
@@ -87,10 +96,8 @@ KILLED_STATUSES = ('killed', 'timeout')
 # time (twice that of CPU time), and counts the mutant as killed (timeout). Keep its default,
 # 15, on this shared machine: at 4x, with the run at nice 19 under a load of 5, task_space's
 # largest_scale tests (12 s) ran past 52 s under mutants that change nothing (dtype=float ->
-# None, range(200) -> range(201)): 18 false kills in 268 mutants. (The "stall" of an earlier
-# task_space run, a mutant waiting 9 minutes on 6 s of CPU, was such a mutant starved of CPU
-# or paused by a measurement, not a blocking test.) ``--timeout-multiplier`` is for a quiet
-# machine; changing it makes mutmut re-run the mutants that timed out.
+# None, range(200) -> range(201)): 18 false kills in 268 mutants. ``--timeout-multiplier`` is
+# for a quiet machine; changing it makes mutmut re-run the mutants that timed out.
 TIMEOUT_MULTIPLIERS = {}
 
 
