@@ -44,14 +44,15 @@ import shutil
 import sys
 import time
 
-# mutmut forks a worker per mutant from a process that has run numpy already: an OpenBLAS (or
-# OpenMP) thread pool in that process can hold a lock at the fork, and the child then waits
-# on it forever (a task_space mutant that only changes a message, `describe__mutmut_2`, sat in
-# futex_do_wait on 8 s of CPU until mutmut's wall-time limit counted it as killed: the
-# "stall" of the earlier runs). One BLAS thread per process, set before numpy is imported
-# (none of the imports above imports it).
-for _variable in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
-    os.environ.setdefault(_variable, '1')
+# mutmut forks a worker per mutant from a process that has already run the covering tests
+# once (its stats run). Where those tests start rclpy, the parent's rcl logging (spdlog) has a
+# flush thread, and the forked child's rclpy.init then waits forever for that thread, which
+# does not exist in the child (spdlog's periodic_worker destructor, futex_do_wait; reproduced:
+# rclpy.init, shutdown, fork, rclpy.init in the child hangs). mutmut's wall-time limit then
+# counted such a mutant as killed: task_space's `describe__mutmut_2` (a message change) and
+# `_on_chain__mutmut_2` (`dtype=None`), the "stall" of the earlier runs. rcl_logging_spdlog's
+# old flushing behaviour starts no such thread.
+os.environ.setdefault('RCL_LOGGING_SPDLOG_EXPERIMENTAL_OLD_FLUSHING_BEHAVIOR', '1')
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
