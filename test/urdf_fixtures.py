@@ -95,3 +95,19 @@ def random_chain_urdf(rng, num_joints=6, with_prismatic=True):
     links.append('tip')
     joints.append(_joint('tip_joint', 'fixed', parent, 'tip', xyz=(0.1, 0.05, 0.02)))
     return _robot(links, joints), names
+
+
+def slide_then_turn_urdf(arm_m=0.3):
+    """
+    Return a slide along x ('slide', +-1 m) carrying a turn about z ('turn') and a tip.
+
+    Chain 'world' -> 'tip', the tip ``arm_m`` along x beyond the turn: at q = 0 the slide's
+    Jacobian column is x, the turn's ``arm_m`` y.
+    """
+    links = ['world', 'carriage', 'arm', 'tip']
+    joints = [
+        _joint('slide', 'prismatic', 'world', 'carriage', axis=(1, 0, 0), limits=(-1.0, 1.0)),
+        _joint('turn', 'revolute', 'carriage', 'arm', axis=(0, 0, 1), limits=(-2.5, 2.5)),
+        _joint('tip_joint', 'fixed', 'arm', 'tip', xyz=(arm_m, 0, 0)),
+    ]
+    return _robot(links, joints)
