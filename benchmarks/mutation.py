@@ -99,7 +99,6 @@ KILLED_STATUSES = ('killed', 'timeout')
 # largest_scale tests (12 s) ran past 52 s under mutants that change nothing (dtype=float ->
 # None, range(200) -> range(201)): 18 false kills in 268 mutants. ``--timeout-multiplier`` is
 # for a quiet machine; changing it makes mutmut re-run the mutants that timed out.
-TIMEOUT_MULTIPLIERS = {}
 
 
 def covering_tests(module: str) -> list:
@@ -140,8 +139,6 @@ def configure_mutmut(module: str, timeout_multiplier=None) -> None:
         'pytest_add_cli_args_test_selection': covering_tests(module),
         'mutants_dir': str(mutants_dir_for(module)),
     }
-    if timeout_multiplier is None:
-        timeout_multiplier = TIMEOUT_MULTIPLIERS.get(module)
     if timeout_multiplier is not None:
         overrides['timeout_multiplier'] = float(timeout_multiplier)
     read_setup_cfg = configuration._config_reader
@@ -228,7 +225,7 @@ def main(argv=None) -> int:
                         help='parallel mutant workers (default: the number of cores)')
     parser.add_argument('--timeout-multiplier', type=float, default=None,
                         help="wall-time limit per mutant in units of its tests' measured time "
-                             "(default: TIMEOUT_MULTIPLIERS, else mutmut's 15)")
+                             "(default: mutmut's 15; see the note at KILLED_STATUSES)")
     args = parser.parse_args(argv)
     if args.list:
         for module in sorted(COVERING_TESTS):
