@@ -326,7 +326,10 @@ limit somewhere, by a little), at the default 20 ms budget:
   each, load average 2-4.5 from other jobs): stream CPU p99 1.80-2.49 against 2.01-2.66 ms
   (lower in 12 of 12 runs, by 0.04-0.32 ms), median 0.81-1.18 against 0.87-1.19 ms, the same
   answers (fallbacks 0, limit excess 0, max gap 0.21-0.42 %, dropped 77-84); <= 2 ms in CPU
-  time in 4 of 12 runs against 0 (README, Benchmarks: per-joint rate limits).
+  time in 4 of 12 runs against 0 (README, Benchmarks: per-joint rate limits). Idle (load
+  average 0.1-0.7, nine runs over seeds 0-5, the same side by side): stream p99 1.66-1.95 ms
+  against 1.93-2.21, <= 2 ms in 9 of 9 runs against 3 of 9, median 0.72-0.78 against
+  0.79-0.86 ms.
 
 The iteration budget (``max_iter`` per round, ``max_rounds``) is part of the method: reaching it
 is not a failure, the best iterate is accepted after the checks above, and so is an iterate
